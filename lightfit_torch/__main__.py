@@ -1,0 +1,3 @@
+from lightfit_torch.cli import entry_point
+
+entry_point()
