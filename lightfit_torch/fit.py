@@ -1,0 +1,555 @@
+r"""The batched solver: ambient + N directional lights fitted to probe radiances (step 2).
+
+Problem, per panorama (METHOD.md eqs. 4-9), with the model of :func:`lightfit_torch.model.shade`:
+
+.. math::
+
+    \min_{A \ge 0,\, S \ge 0,\, d_k \in S^2}\;
+        \tfrac12 \sum_{p,c} \big(k_a A_c + \textstyle\sum_k S_{kc} \max(0, n_p \cdot d_k)
+        - L_{pc}\big)^2
+
+Unknowns: the ambient A (3), the light radiances S (N x 3) and the directions d_k, each moved
+on the sphere through two tangent coordinates (an exponential map about the current d_k, so
+there is no pole singularity): 3 + 5N in all, as in the paper.
+
+Jacobian. Write :math:`\Phi = [k_a \mathbf 1, C]` (P x (1+N)) with
+:math:`C_{pk} = \max(0, n_p\cdot d_k)`, and :math:`G_{p,(k,a)} = [n_p \cdot d_k > 0]\,
+(n_p \cdot t_{ka})` for the tangents :math:`t_{k1}, t_{k2}` of :math:`d_k`. The residual of
+channel c is linear in :math:`(A_c, S_{\cdot c})` with Jacobian :math:`\Phi`, and its
+derivative in tangent coordinate (k, a) is :math:`S_{kc} G_{\cdot,(k,a)}`. Every block of
+:math:`J^\top J` and :math:`J^\top r` therefore comes from the small Gram matrix of
+:math:`X = [\Phi, G]` (P x (1 + 3N)) and from :math:`X^\top R`: the 3P x (3 + 5N) Jacobian is
+never formed (:func:`normal_equations`; ``tests/test_fit.py`` checks it against
+``torch.func.jacfwd`` in float64).
+
+Step. Levenberg-Marquardt on the Jacobi-scaled normal equations,
+:math:`(\hat H + \lambda I)\,y = -\hat g`, with one damping :math:`\lambda` per panorama.
+Non-negativity by projection with an active set: a radiance at zero whose gradient points
+below zero is held fixed for the step, and every step is clipped at zero. A step is kept if
+it lowers the cost (then :math:`\lambda \leftarrow \lambda/5`), else it is dropped
+(:math:`\lambda \leftarrow 5\lambda`); a failed Cholesky factorisation counts as a dropped
+step.
+
+Stopping rule, per panorama: converged when a kept step lowers the cost by less than
+``tolerance`` times the cost, when the cost falls below ``tolerance**2`` times
+:math:`\tfrac12\lVert L\rVert^2` (an exact fit), or when :math:`\lambda` exceeds 1e10 (no step
+lowers the cost: a stationary point); otherwise after ``max_iterations``.
+
+Starts. The problem has local minima (several windows, several softboxes). Starts come from
+the targets themselves by a greedy matching pursuit over a dictionary of clamped-cosine
+lobes (642 candidate directions): start s takes the s-th strongest lobe (at least 25 degrees
+from the lobes of earlier starts) as its first light and adds the others greedily. All starts
+of all panoramas are solved together in one batch; after ``prune_after`` iterations only the
+``keep`` best starts of each panorama go on.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from typing import NamedTuple
+
+import torch
+
+from lightfit_torch.errors import LightfitError
+from lightfit_torch.frames import icosphere, tangent_basis
+from lightfit_torch.model import shade
+
+__all__ = [
+    "LightFit",
+    "RefineResult",
+    "fit_lights",
+    "initial_lights",
+    "normal_equations",
+    "refine_lights",
+    "rel_rmse",
+]
+
+Solver = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+DAMPING_START = 1e-3
+DAMPING_DOWN = 0.2
+DAMPING_UP = 5.0
+DAMPING_MIN = 1e-9
+DAMPING_MAX = 1e10
+# Lobes of the start dictionary: vertices of a 3-times subdivided icosahedron (~8 degrees apart).
+START_DICTIONARY_SUBDIVISIONS = 3
+START_SEPARATION_COS = 0.906  # cos(25 degrees)
+LUMINANCE = (0.2126, 0.7152, 0.0722)
+
+
+@dataclass
+class LightFit:
+    """Fitted lights of B panoramas.
+
+    Attributes:
+        ambient: (B, 3) ambient RGB radiance, >= 0.
+        directions: (B, N, 3) unit vectors towards the lights, world frame (+Y up).
+        radiance: (B, N, 3) RGB radiance of each light, >= 0 (unsorted).
+        rel_rmse: (B,) ||shade - targets|| / ||targets|| over probe points and channels.
+        iterations: (B,) Levenberg-Marquardt iterations run for the chosen start.
+        converged: (B,) whether the stopping rule was met before ``max_iterations``.
+    """
+
+    ambient: torch.Tensor
+    directions: torch.Tensor
+    radiance: torch.Tensor
+    rel_rmse: torch.Tensor
+    iterations: torch.Tensor
+    converged: torch.Tensor
+
+
+class RefineResult(NamedTuple):
+    """Result of :func:`refine_lights`: shapes as in :class:`LightFit`."""
+
+    ambient: torch.Tensor
+    directions: torch.Tensor
+    radiance: torch.Tensor
+    rel_rmse: torch.Tensor
+
+
+def rel_rmse(prediction: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """||prediction - targets|| / ||targets|| over the last two dims; 0 where both are 0.
+
+    Args:
+        prediction, targets: (..., P, 3).
+
+    Returns:
+        (...) relative RMS error.
+    """
+    error = (prediction - targets).square().sum(dim=(-1, -2)).sqrt()
+    scale = targets.square().sum(dim=(-1, -2)).sqrt()
+    tiny = torch.finfo(targets.dtype).tiny
+    return torch.where(scale > tiny, error / scale.clamp_min(tiny), error)
+
+
+def _design(normals: torch.Tensor, directions: torch.Tensor, ka: torch.Tensor) -> torch.Tensor:
+    """X = [ka 1, C, G] of the module docstring: (B, P, 1 + 3N)."""
+    batch, n_lights, _ = directions.shape
+    cos = normals @ directions.transpose(-1, -2)  # (B, P, N)
+    lit = (cos > 0).to(cos.dtype)
+    t1, t2 = tangent_basis(directions)
+    tangents = torch.stack((t1, t2), dim=-2).reshape(batch, 2 * n_lights, 3)  # (k, a) order
+    g = (normals @ tangents.transpose(-1, -2)) * lit.repeat_interleave(2, dim=-1)
+    ambient_column = (ka * torch.ones_like(cos[..., :1]))
+    return torch.cat((ambient_column, torch.relu(cos), g), dim=-1)
+
+
+def normal_equations(
+    targets: torch.Tensor,
+    normals: torch.Tensor,
+    ambient: torch.Tensor,
+    directions: torch.Tensor,
+    radiance: torch.Tensor,
+    ka: float | torch.Tensor = 1.0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gauss-Newton normal equations of the fit at the given lights, without forming J.
+
+    Unknowns are ordered channel by channel, ``[A_c, S_1c .. S_Nc]`` for c = R, G, B, then the
+    tangent coordinates ``[a_11, a_12, .., a_N1, a_N2]`` of the directions (tangents from
+    ``frames.tangent_basis``, moved by the exponential map).
+
+    Args:
+        targets: (B, P, 3) probe radiances to match.
+        normals: (P, 3) unit probe normals.
+        ambient: (B, 3); directions: (B, N, 3) unit; radiance: (B, N, 3).
+        ka: ambient coefficient.
+
+    Returns:
+        hessian (B, 3 + 5N, 3 + 5N) = J^T J, gradient (B, 3 + 5N) = J^T r and
+        cost (B,) = 0.5 ||r||^2, with r = shade(...) - targets.
+    """
+    ka = torch.as_tensor(ka, dtype=targets.dtype, device=targets.device).reshape(1, 1, 1)
+    batch, n_lights, _ = directions.shape
+    design = _design(normals, directions, ka)  # (B, P, 1 + 3N)
+    n_lin = 1 + n_lights
+    linear = design[..., :n_lin]
+    prediction = linear @ torch.cat((ambient.unsqueeze(-2), radiance), dim=-2)
+    residual = prediction - targets  # (B, P, 3)
+    gram = design.transpose(-1, -2) @ design  # (B, 1+3N, 1+3N)
+    design_r = design.transpose(-1, -2) @ residual  # (B, 1+3N, 3)
+
+    s_rep = radiance.repeat_interleave(2, dim=-2)  # (B, 2N, 3): S_k for each (k, a)
+    eye3 = torch.eye(3, dtype=targets.dtype, device=targets.device)
+    h_ll = torch.einsum("cd,bij->bcidj", eye3, gram[:, :n_lin, :n_lin]).reshape(
+        batch, 3 * n_lin, 3 * n_lin
+    )
+    h_la = (gram[:, :n_lin, n_lin:].unsqueeze(1) * s_rep.transpose(-1, -2).unsqueeze(-2)).reshape(
+        batch, 3 * n_lin, 2 * n_lights
+    )
+    h_aa = gram[:, n_lin:, n_lin:] * (s_rep @ s_rep.transpose(-1, -2))
+    hessian = torch.cat(
+        (torch.cat((h_ll, h_la), dim=-1), torch.cat((h_la.transpose(-1, -2), h_aa), dim=-1)),
+        dim=-2,
+    )
+    g_lin = design_r[:, :n_lin].transpose(-1, -2).reshape(batch, 3 * n_lin)
+    g_ang = (design_r[:, n_lin:] * s_rep).sum(dim=-1)
+    gradient = torch.cat((g_lin, g_ang), dim=-1)
+    cost = 0.5 * residual.square().sum(dim=(-1, -2))
+    return hessian, gradient, cost
+
+
+def cholesky_solve(matrix: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+    """Solve SPD systems (B, n, n) x = (B, n); NaN where the factorisation fails."""
+    factor, info = torch.linalg.cholesky_ex(matrix)
+    x = torch.cholesky_solve(rhs.unsqueeze(-1), factor).squeeze(-1)
+    return torch.where((info == 0).unsqueeze(-1), x, torch.full_like(x, float("nan")))
+
+
+def _rotate(directions: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+    """Exponential map: move unit (B, N, 3) directions by tangent steps (B, N, 2)."""
+    t1, t2 = tangent_basis(directions)
+    tangent = step[..., :1] * t1 + step[..., 1:] * t2
+    angle = tangent.norm(dim=-1, keepdim=True)
+    safe = angle.clamp_min(1e-12)
+    moved = torch.cos(angle) * directions + torch.sin(angle) * tangent / safe
+    moved = torch.where(angle > 1e-12, moved, directions + tangent)
+    return moved / moved.norm(dim=-1, keepdim=True)
+
+
+@dataclass
+class _State:
+    ambient: torch.Tensor  # (B, 3)
+    directions: torch.Tensor  # (B, N, 3)
+    radiance: torch.Tensor  # (B, N, 3)
+    hessian: torch.Tensor  # (B, n, n)
+    gradient: torch.Tensor  # (B, n)
+    cost: torch.Tensor  # (B,)
+    damping: torch.Tensor  # (B,)
+    converged: torch.Tensor  # (B,) bool
+    iterations: torch.Tensor  # (B,) int
+
+    def select(self, index: torch.Tensor) -> _State:
+        return _State(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+
+
+def _start_state(targets, normals, ambient, directions, radiance, ka) -> _State:
+    hessian, gradient, cost = normal_equations(targets, normals, ambient, directions, radiance, ka)
+    batch = targets.shape[0]
+    return _State(
+        ambient, directions, radiance, hessian, gradient, cost,
+        damping=torch.full((batch,), DAMPING_START, dtype=targets.dtype, device=targets.device),
+        converged=torch.zeros(batch, dtype=torch.bool, device=targets.device),
+        iterations=torch.zeros(batch, dtype=torch.int64, device=targets.device),
+    )  # fmt: skip
+
+
+def _iterate(
+    state: _State,
+    targets: torch.Tensor,
+    normals: torch.Tensor,
+    ka: torch.Tensor,
+    solve: Solver,
+    tolerance: float,
+    target_cost: torch.Tensor,
+) -> _State:
+    """One Levenberg-Marquardt iteration for every problem; converged problems stay put."""
+    batch, n_lights, _ = state.directions.shape
+    n_lin = 3 * (1 + n_lights)
+    dtype = targets.dtype
+    linear = torch.cat((state.ambient.unsqueeze(-2), state.radiance), dim=-2)  # (B, 1+N, 3)
+    x_lin = linear.transpose(-1, -2).reshape(batch, n_lin)  # channel-major, as the unknowns
+    hessian, gradient = state.hessian, state.gradient
+
+    # Active set: a radiance at zero whose gradient pushes it below zero is held; with ka = 0
+    # the ambient is not an unknown at all.
+    held_lin = (x_lin <= 0) & (gradient[:, :n_lin] > 0)
+    ambient_slot = torch.arange(n_lin, device=targets.device) % (1 + n_lights) == 0
+    held_lin = held_lin | (ambient_slot & (ka.reshape(-1, 1) == 0))
+    free = torch.cat((~held_lin, torch.ones_like(gradient[:, n_lin:], dtype=torch.bool)), dim=-1)
+    free_f = free.to(dtype)
+    eye = torch.eye(hessian.shape[-1], dtype=dtype, device=targets.device)
+
+    # Jacobi scaling keeps float32 well conditioned when radiances span many decades.
+    diag = torch.diagonal(hessian, dim1=-2, dim2=-1)
+    floor = diag.amax(dim=-1, keepdim=True) * 1e-12 + torch.finfo(dtype).tiny
+    scale = torch.rsqrt(torch.maximum(diag, floor)) * free_f
+    scaled = hessian * scale.unsqueeze(-1) * scale.unsqueeze(-2)
+    system = scaled + eye * (state.damping.view(batch, 1, 1) + (1.0 - free_f).unsqueeze(-1))
+    step = -scale * solve(system, scale * gradient)
+
+    trial_lin = (x_lin + step[:, :n_lin]).clamp_min(0.0)
+    trial_linear = trial_lin.reshape(batch, 3, 1 + n_lights).transpose(-1, -2)
+    trial_ambient, trial_radiance = trial_linear[:, 0], trial_linear[:, 1:]
+    trial_directions = _rotate(state.directions, step[:, n_lin:].reshape(batch, n_lights, 2))
+    t_hessian, t_gradient, t_cost = normal_equations(
+        targets, normals, trial_ambient, trial_directions, trial_radiance, ka
+    )
+
+    finite = torch.isfinite(step).all(dim=-1) & torch.isfinite(t_cost)
+    accept = finite & (t_cost < state.cost) & ~state.converged
+    small_gain = (state.cost - t_cost) <= tolerance * state.cost
+    damping = torch.where(
+        accept,
+        (state.damping * DAMPING_DOWN).clamp_min(DAMPING_MIN),
+        (state.damping * DAMPING_UP).clamp_max(DAMPING_MAX),
+    )
+    damping = torch.where(state.converged, state.damping, damping)
+    cost = torch.where(accept, t_cost, state.cost)
+    converged = (
+        state.converged
+        | (accept & small_gain)
+        | (cost <= target_cost)
+        | (damping >= DAMPING_MAX)
+    )
+
+    def pick(new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
+        return torch.where(accept.view((batch,) + (1,) * (new.dim() - 1)), new, old)
+
+    return _State(
+        ambient=pick(trial_ambient, state.ambient),
+        directions=pick(trial_directions, state.directions),
+        radiance=pick(trial_radiance, state.radiance),
+        hessian=pick(t_hessian, hessian),
+        gradient=pick(t_gradient, gradient),
+        cost=cost,
+        damping=damping,
+        converged=converged,
+        iterations=state.iterations + (~state.converged).to(state.iterations.dtype),
+    )
+
+
+def _check_problem(targets: torch.Tensor, normals: torch.Tensor, n_lights: int) -> None:
+    if targets.dim() != 3 or targets.shape[-1] != 3:
+        raise LightfitError(f"expected targets of shape (B, P, 3), got {tuple(targets.shape)}")
+    if normals.dim() != 2 or normals.shape != (targets.shape[1], 3):
+        raise LightfitError(
+            f"expected normals of shape ({targets.shape[1]}, 3), got {tuple(normals.shape)}"
+        )
+    if not isinstance(n_lights, int) or n_lights < 1:
+        raise LightfitError(f"expected n_lights >= 1, got {n_lights}")
+    if not torch.isfinite(targets).all():
+        raise LightfitError("targets hold NaN or infinite values")
+
+
+def _ka_tensor(ka: float | torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    ka = torch.as_tensor(ka, dtype=like.dtype, device=like.device).reshape(-1)
+    if ka.numel() != 1 or not torch.isfinite(ka).all() or (ka < 0).any():
+        raise LightfitError(f"expected ka to be one finite number >= 0, got {ka.tolist()}")
+    return ka
+
+
+def refine_lights(
+    targets: torch.Tensor,
+    normals: torch.Tensor,
+    ambient: torch.Tensor,
+    directions: torch.Tensor,
+    radiance: torch.Tensor,
+    ka: float | torch.Tensor = 1.0,
+    iterations: int = 20,
+    solve: Solver | None = None,
+) -> RefineResult:
+    """A fixed number of Levenberg-Marquardt iterations from a given start.
+
+    No data-dependent Python control flow: the function traces as it is (the ONNX
+    estimator exports it with an unrolled Cholesky ``solve``). The stopping rule only
+    freezes a problem once its cost stops falling by more than 1e-6 of itself.
+
+    Args:
+        targets: (B, P, 3) probe radiances; normals: (P, 3) unit probe normals.
+        ambient: (B, 3), directions: (B, N, 3) unit vectors, radiance: (B, N, 3): the start.
+        ka: ambient coefficient, a float or a (1,) tensor.
+        iterations: number of iterations.
+        solve: ``solve(A (B, n, n), rhs (B, n)) -> x (B, n)`` for SPD A, non-finite where
+            it fails; default :func:`cholesky_solve`.
+
+    Returns:
+        the refined lights and their rel_rmse (B,).
+    """
+    solve = cholesky_solve if solve is None else solve
+    ka = torch.as_tensor(ka, dtype=targets.dtype, device=targets.device).reshape(-1)
+    state = _start_state(targets, normals, ambient.clamp_min(0.0), directions, radiance.clamp_min(0.0), ka)
+    target_cost = torch.zeros_like(state.cost)
+    for _ in range(iterations):
+        state = _iterate(state, targets, normals, ka, solve, 1e-6, target_cost)
+    prediction = shade(normals, state.ambient, state.directions, state.radiance, ka)
+    return RefineResult(
+        state.ambient, state.directions, state.radiance, rel_rmse(prediction, targets)
+    )
+
+
+def _luminance(rgb: torch.Tensor) -> torch.Tensor:
+    return rgb @ rgb.new_tensor(LUMINANCE)
+
+
+def _nonnegative_least_squares(design: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Approximate NNLS: ridge-stabilised least squares, then clipped at zero.
+
+    Args:
+        design: (B, P, K); targets: (B, P, C).
+
+    Returns:
+        (B, K, C) coefficients >= 0.
+    """
+    gram = design.transpose(-1, -2) @ design
+    ridge = 1e-6 * torch.diagonal(gram, dim1=-2, dim2=-1).mean(-1).clamp_min(1e-30)
+    gram = gram + ridge.view(-1, 1, 1) * torch.eye(gram.shape[-1], dtype=gram.dtype, device=gram.device)
+    coefficients = torch.linalg.solve(gram, design.transpose(-1, -2) @ targets)
+    return coefficients.clamp_min(0.0)
+
+
+def initial_lights(
+    targets: torch.Tensor,
+    normals: torch.Tensor,
+    n_lights: int,
+    ka: float | torch.Tensor = 1.0,
+    n_starts: int = 8,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Starts for the fit, from the targets alone, by greedy matching pursuit.
+
+    The dictionary holds clamped-cosine lobes ``max(0, n . c_q)`` about 642 candidate
+    directions. Start s puts its first light on the s-th strongest lobe (each at least 25
+    degrees from those of earlier starts); each further light goes on the lobe that best
+    explains what the ambient and earlier lights leave unexplained (luminance, after a
+    non-negative least-squares refit of all of them). Radiances then come from a
+    per-channel least-squares fit, clipped at zero.
+
+    Args:
+        targets: (B, P, 3) probe radiances; normals: (P, 3).
+        n_lights: N; n_starts: S starts per panorama.
+
+    Returns:
+        ambient (B, S, 3), directions (B, S, N, 3), radiance (B, S, N, 3).
+    """
+    dtype, device = targets.dtype, targets.device
+    batch, n_points, _ = targets.shape
+    ka = _ka_tensor(ka, targets)
+    candidates, _ = icosphere(START_DICTIONARY_SUBDIVISIONS, dtype=dtype)
+    candidates = candidates.to(device)
+    lobes = torch.relu(normals @ candidates.T)  # (P, Q)
+    ones = ka * torch.ones(n_points, 1, dtype=dtype, device=device)
+    lum = _luminance(targets).unsqueeze(-1)  # (B, P, 1)
+    with_ambient = bool(ka.item() > 0)
+
+    def unexplained(chosen: list[torch.Tensor]) -> torch.Tensor:
+        """Luminance residual after NNLS on [ambient, lobes of chosen] for each problem."""
+        columns = [ones.expand(lum_rep.shape[0], -1, -1)] if with_ambient else []
+        columns += [lobes.T[c].unsqueeze(-1) for c in chosen]
+        if not columns:
+            return lum_rep[..., 0]
+        design = torch.cat(columns, dim=-1)
+        coeff = _nonnegative_least_squares(design, lum_rep)
+        return (lum_rep - design @ coeff)[..., 0]
+
+    def scores(residual: torch.Tensor) -> torch.Tensor:
+        basis = lobes - lobes.mean(dim=0, keepdim=True) if with_ambient else lobes
+        return (residual @ basis) / basis.norm(dim=0).clamp_min(1e-12)  # (b, Q)
+
+    # First lights: the strongest lobes, kept apart.
+    lum_rep = lum
+    first_scores = scores(unexplained([]))
+    firsts = []
+    masked = first_scores.clone()
+    for _ in range(n_starts):
+        best = masked.argmax(dim=-1)  # (B,)
+        firsts.append(best)
+        near = (candidates[best] @ candidates.T) > START_SEPARATION_COS  # (B, Q)
+        masked = masked.masked_fill(near, float("-inf"))
+        # If everything is masked, argmax returns 0: starts then repeat, which is harmless.
+    chosen = [torch.stack(firsts, dim=1).reshape(batch * n_starts)]
+    lum_rep = lum.repeat_interleave(n_starts, dim=0)
+    for _ in range(1, n_lights):
+        residual = unexplained(chosen)
+        s = scores(residual)
+        for c in chosen:
+            s = s.scatter(1, c.unsqueeze(1), float("-inf"))
+        chosen.append(s.argmax(dim=-1))
+    index = torch.stack(chosen, dim=1)  # (B*S, N)
+    directions = candidates[index]
+    rgb = targets.repeat_interleave(n_starts, dim=0)
+    cos = torch.relu(normals @ directions.transpose(-1, -2))  # (B*S, P, N)
+    design = torch.cat((ones.expand(batch * n_starts, -1, -1), cos), dim=-1) if with_ambient else cos
+    coeff = _nonnegative_least_squares(design, rgb)
+    if with_ambient:
+        ambient, radiance = coeff[:, 0], coeff[:, 1:]
+    else:
+        ambient, radiance = torch.zeros_like(coeff[:, 0]), coeff
+    return (
+        ambient.reshape(batch, n_starts, 3),
+        directions.reshape(batch, n_starts, n_lights, 3),
+        radiance.reshape(batch, n_starts, n_lights, 3),
+    )
+
+
+def fit_lights(
+    targets: torch.Tensor,
+    normals: torch.Tensor,
+    n_lights: int,
+    ka: float | torch.Tensor = 1.0,
+    *,
+    n_starts: int = 8,
+    prune_after: int = 6,
+    keep: int = 2,
+    max_iterations: int = 60,
+    tolerance: float = 1e-7,
+    starts: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+) -> LightFit:
+    """Fit ambient + N directional lights to the probe radiances of B panoramas at once.
+
+    Args:
+        targets: (B, P, 3) true probe radiances (``ibl.probe_radiance``), linear.
+        normals: (P, 3) unit probe normals, world frame (``frames.probe_normals``).
+        n_lights: N >= 1.
+        ka: ambient coefficient (METHOD.md); 0 fits lights only, and the ambient is 0.
+        n_starts: starts per panorama (see the module docstring).
+        prune_after: iterations after which only the ``keep`` best starts go on.
+        keep: starts kept per panorama after pruning.
+        max_iterations: iteration limit per start, pruning phase included.
+        tolerance: relative cost decrease below which a problem has converged.
+        starts: optional explicit starts ``(ambient (B, S, 3), directions (B, S, N, 3),
+            radiance (B, S, N, 3))`` instead of :func:`initial_lights`.
+
+    Returns:
+        :class:`LightFit` of the best start of each panorama.
+
+    Raises:
+        LightfitError: shapes, light count or ka out of range, or non-finite targets.
+    """
+    _check_problem(targets, normals, n_lights)
+    ka = _ka_tensor(ka, targets)
+    normals = normals.to(targets.dtype)
+    batch = targets.shape[0]
+    if starts is None:
+        starts = initial_lights(targets, normals, n_lights, ka, n_starts)
+    ambient, directions, radiance = starts
+    n_starts = ambient.shape[1]
+    if ka.item() == 0:
+        ambient = torch.zeros_like(ambient)
+    repeated = targets.repeat_interleave(n_starts, dim=0)
+    flat = (
+        ambient.reshape(batch * n_starts, 3).clamp_min(0.0),
+        directions.reshape(batch * n_starts, n_lights, 3),
+        radiance.reshape(batch * n_starts, n_lights, 3).clamp_min(0.0),
+    )
+    state = _start_state(repeated, normals, *flat, ka)
+    target_cost = 0.5 * tolerance**2 * repeated.square().sum(dim=(-1, -2))
+
+    def run(state: _State, problem_targets: torch.Tensor, goal: torch.Tensor, until: int) -> _State:
+        for _ in range(until):
+            if bool(state.converged.all()):
+                break
+            state = _iterate(state, problem_targets, normals, ka, cholesky_solve, tolerance, goal)
+        return state
+
+    first_phase = min(prune_after, max_iterations) if keep < n_starts else max_iterations
+    state = run(state, repeated, target_cost, first_phase)
+    n_alive = n_starts
+    if keep < n_starts and first_phase < max_iterations:
+        best = torch.topk(state.cost.view(batch, n_starts), keep, dim=1, largest=False).indices
+        index = (best + n_starts * torch.arange(batch, device=targets.device).unsqueeze(1)).reshape(-1)
+        state = state.select(index)
+        repeated, target_cost, n_alive = repeated[index], target_cost[index], keep
+        state = run(state, repeated, target_cost, max_iterations - first_phase)
+
+    winner = state.cost.view(batch, n_alive).argmin(dim=1)
+    index = winner + n_alive * torch.arange(batch, device=targets.device)
+    best = state.select(index)
+    prediction = shade(normals, best.ambient, best.directions, best.radiance, ka)
+    return LightFit(
+        ambient=best.ambient,
+        directions=best.directions,
+        radiance=best.radiance,
+        rel_rmse=rel_rmse(prediction, targets),
+        iterations=best.iterations,
+        converged=best.converged,
+    )
