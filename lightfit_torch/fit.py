@@ -30,8 +30,8 @@ it lowers the cost (then :math:`\lambda \leftarrow \lambda/5`), else it is dropp
 (:math:`\lambda \leftarrow 5\lambda`); a failed Cholesky factorisation counts as a dropped
 step.
 
-Stopping rule, per panorama: converged when a kept step lowers the cost by less than
-``tolerance`` times the cost, when the cost falls below ``tolerance**2`` times
+Stopping rule, per panorama: converged when a kept step with little damping
+(:math:`\lambda \le 10^{-2}`) lowers the cost by less than ``tolerance`` times the cost, when the cost falls below ``tolerance**2`` times
 :math:`\tfrac12\lVert L\rVert^2` (an exact fit), or when :math:`\lambda` exceeds 1e10 (no step
 lowers the cost: a stationary point); otherwise after ``max_iterations``.
 
@@ -72,9 +72,13 @@ DAMPING_DOWN = 0.2
 DAMPING_UP = 5.0
 DAMPING_MIN = 1e-9
 DAMPING_MAX = 1e10
+DAMPING_CONVERGED = 1e-2
 # Lobes of the start dictionary: vertices of a 3-times subdivided icosahedron (~8 degrees apart).
 START_DICTIONARY_SUBDIVISIONS = 3
 START_SEPARATION_COS = 0.906  # cos(25 degrees)
+ALIVE_FRACTION = 0.1
+# Problems solved together in one block of the batch (see fit_lights).
+BLOCK_PROBLEMS = 1024
 LUMINANCE = (0.2126, 0.7152, 0.0722)
 
 
@@ -222,6 +226,15 @@ class _State:
     def select(self, index: torch.Tensor) -> _State:
         return _State(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
 
+    def update(self, index: torch.Tensor, part: _State) -> _State:
+        """This state with the problems at ``index`` replaced by those of ``part``."""
+        return _State(
+            **{
+                f.name: getattr(self, f.name).index_copy(0, index, getattr(part, f.name))
+                for f in fields(self)
+            }
+        )
+
 
 def _start_state(targets, normals, ambient, directions, radiance, ka) -> _State:
     hessian, gradient, cost = normal_equations(targets, normals, ambient, directions, radiance, ka)
@@ -278,7 +291,16 @@ def _iterate(
 
     finite = torch.isfinite(step).all(dim=-1) & torch.isfinite(t_cost)
     accept = finite & (t_cost < state.cost) & ~state.converged
-    small_gain = (state.cost - t_cost) <= tolerance * state.cost
+    # Gain the quadratic model predicts for the step: when even that is negligible, the cost
+    # cannot fall further in this precision, however the step is damped.
+    h_step = (hessian @ torch.nan_to_num(step).unsqueeze(-1)).squeeze(-1)
+    predicted = -(torch.nan_to_num(step) * (gradient + 0.5 * h_step)).sum(dim=-1)
+    negligible = finite & (predicted <= tolerance * state.cost)
+    # A small gain only means convergence for a nearly undamped (Gauss-Newton) step: a
+    # heavily damped step gains little however far the optimum is.
+    small_gain = ((state.cost - t_cost) <= tolerance * state.cost) & (
+        state.damping <= DAMPING_CONVERGED
+    )
     damping = torch.where(
         accept,
         (state.damping * DAMPING_DOWN).clamp_min(DAMPING_MIN),
@@ -289,6 +311,7 @@ def _iterate(
     converged = (
         state.converged
         | (accept & small_gain)
+        | (~accept & negligible)
         | (cost <= target_cost)
         | (damping >= DAMPING_MAX)
     )
@@ -394,6 +417,8 @@ def initial_lights(
     n_lights: int,
     ka: float | torch.Tensor = 1.0,
     n_starts: int = 8,
+    n_random: int = 0,
+    seed: int = 0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Starts for the fit, from the targets alone, by greedy matching pursuit.
 
@@ -456,6 +481,14 @@ def initial_lights(
         chosen.append(s.argmax(dim=-1))
     index = torch.stack(chosen, dim=1)  # (B*S, N)
     directions = candidates[index]
+    if n_random:
+        generator = torch.Generator().manual_seed(seed)
+        scattered = torch.randn(batch, n_random, n_lights, 3, generator=generator, dtype=dtype)
+        scattered = (scattered / scattered.norm(dim=-1, keepdim=True)).to(device)
+        directions = torch.cat(
+            (directions.reshape(batch, n_starts, n_lights, 3), scattered), dim=1
+        ).reshape(-1, n_lights, 3)
+        n_starts += n_random
     rgb = targets.repeat_interleave(n_starts, dim=0)
     cos = torch.relu(normals @ directions.transpose(-1, -2))  # (B*S, P, N)
     design = torch.cat((ones.expand(batch * n_starts, -1, -1), cos), dim=-1) if with_ambient else cos
@@ -464,6 +497,10 @@ def initial_lights(
         ambient, radiance = coeff[:, 0], coeff[:, 1:]
     else:
         ambient, radiance = torch.zeros_like(coeff[:, 0]), coeff
+    # A light at zero radiance has no direction gradient and would never move: start every
+    # light with at least a little of the mean target radiance.
+    floor = (ALIVE_FRACTION / n_lights) * rgb.mean(dim=1, keepdim=True)  # (B*S, 1, 3)
+    radiance = torch.maximum(radiance, floor)
     return (
         ambient.reshape(batch, n_starts, 3),
         directions.reshape(batch, n_starts, n_lights, 3),
@@ -478,10 +515,11 @@ def fit_lights(
     ka: float | torch.Tensor = 1.0,
     *,
     n_starts: int = 8,
-    prune_after: int = 6,
-    keep: int = 2,
+    n_random: int = 8,
+    prune_after: int = 10,
+    keep: int = 4,
     max_iterations: int = 60,
-    tolerance: float = 1e-7,
+    tolerance: float = 1e-6,
     starts: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
 ) -> LightFit:
     """Fit ambient + N directional lights to the probe radiances of B panoramas at once.
@@ -508,9 +546,39 @@ def fit_lights(
     _check_problem(targets, normals, n_lights)
     ka = _ka_tensor(ka, targets)
     normals = normals.to(targets.dtype)
+    options = dict(
+        n_lights=n_lights, n_starts=n_starts, n_random=n_random, prune_after=prune_after,
+        keep=keep, max_iterations=max_iterations, tolerance=tolerance,
+    )  # fmt: skip
+    # Solve in blocks of about BLOCK_PROBLEMS problems (starts x panoramas): the working set
+    # then stays in cache, which is several times faster than one huge batch.
+    starts_per_panorama = n_starts + n_random if starts is None else starts[0].shape[1]
+    step = max(1, BLOCK_PROBLEMS // starts_per_panorama)
+    parts = []
+    for first in range(0, targets.shape[0], step):
+        block = slice(first, first + step)
+        block_starts = None if starts is None else tuple(x[block] for x in starts)
+        parts.append(_fit_block(targets[block], normals, ka, block_starts, **options))
+    return LightFit(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(LightFit)))
+
+
+def _fit_block(
+    targets: torch.Tensor,
+    normals: torch.Tensor,
+    ka: torch.Tensor,
+    starts: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None,
+    *,
+    n_lights: int,
+    n_starts: int,
+    n_random: int,
+    prune_after: int,
+    keep: int,
+    max_iterations: int,
+    tolerance: float,
+) -> LightFit:
     batch = targets.shape[0]
     if starts is None:
-        starts = initial_lights(targets, normals, n_lights, ka, n_starts)
+        starts = initial_lights(targets, normals, n_lights, ka, n_starts, n_random)
     ambient, directions, radiance = starts
     n_starts = ambient.shape[1]
     if ka.item() == 0:
@@ -525,21 +593,40 @@ def fit_lights(
     target_cost = 0.5 * tolerance**2 * repeated.square().sum(dim=(-1, -2))
 
     def run(state: _State, problem_targets: torch.Tensor, goal: torch.Tensor, until: int) -> _State:
-        for _ in range(until):
-            if bool(state.converged.all()):
-                break
-            state = _iterate(state, problem_targets, normals, ka, cholesky_solve, tolerance, goal)
-        return state
+        """Iterate until every problem has converged or ``until`` iterations have run.
 
-    first_phase = min(prune_after, max_iterations) if keep < n_starts else max_iterations
-    state = run(state, repeated, target_cost, first_phase)
-    n_alive = n_starts
-    if keep < n_starts and first_phase < max_iterations:
-        best = torch.topk(state.cost.view(batch, n_starts), keep, dim=1, largest=False).indices
-        index = (best + n_starts * torch.arange(batch, device=targets.device).unsqueeze(1)).reshape(-1)
-        state = state.select(index)
-        repeated, target_cost, n_alive = repeated[index], target_cost[index], keep
-        state = run(state, repeated, target_cost, max_iterations - first_phase)
+        Converged problems are dropped from the working batch as they accumulate, so the
+        cost of an iteration follows the problems still moving.
+        """
+        full, active = state, None
+        for _ in range(until):
+            done = state.converged
+            if bool(done.all()):
+                break
+            if int(done.sum()) * 4 >= done.numel():  # compact once a quarter has finished
+                keep_index = torch.nonzero(~done).squeeze(1)
+                if active is None:
+                    full, active = state, keep_index
+                else:
+                    full = full.update(active, state)
+                    active = active[keep_index]
+                state = state.select(keep_index)
+                problem_targets, goal = problem_targets[keep_index], goal[keep_index]
+            state = _iterate(state, problem_targets, normals, ka, cholesky_solve, tolerance, goal)
+        return state if active is None else full.update(active, state)
+
+    # Staged pruning: all starts for a few iterations, then the most promising ones go on.
+    n_alive, done_iterations = n_starts, 0
+    for stage_end, stage_keep in ((prune_after, keep), (max_iterations, keep)):
+        stage_end = min(stage_end, max_iterations)
+        state = run(state, repeated, target_cost, stage_end - done_iterations)
+        done_iterations = stage_end
+        if stage_keep < n_alive and done_iterations < max_iterations:
+            best = torch.topk(state.cost.view(batch, n_alive), stage_keep, dim=1, largest=False)
+            offsets = n_alive * torch.arange(batch, device=targets.device).unsqueeze(1)
+            index = (best.indices + offsets).reshape(-1)
+            state = state.select(index)
+            repeated, target_cost, n_alive = repeated[index], target_cost[index], stage_keep
 
     winner = state.cost.view(batch, n_alive).argmin(dim=1)
     index = winner + n_alive * torch.arange(batch, device=targets.device)
