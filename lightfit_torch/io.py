@@ -46,6 +46,7 @@ import math
 import os
 import re
 import struct
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -66,6 +67,10 @@ __all__ = [
 ]
 
 PANORAMA_SUFFIXES = (".exr", ".hdr")
+
+# redirect_stdout swaps the process-wide sys.stdout: threads must take turns, or one thread's
+# restore could leave another's buffer in place and swallow what the program prints later.
+_STDOUT_LOCK = threading.Lock()
 
 _EXR_MAGIC = b"\x76\x2f\x31\x01"
 _HDR_MAGIC = b"#?"
@@ -253,7 +258,7 @@ def write_exr(
         "type": OpenEXR.scanlineimage,
     }
     try:
-        with contextlib.redirect_stdout(_stdio.StringIO()):
+        with _STDOUT_LOCK, contextlib.redirect_stdout(_stdio.StringIO()):
             OpenEXR.File(header, planes).write(name)
     except Exception as error:  # the bindings raise assorted types
         raise LightfitError(f"{name}: cannot write EXR file: {_one_line(str(error))}") from None
@@ -403,7 +408,7 @@ def _decode_exr(data: bytes, warnings: list[str]) -> np.ndarray:
     try:
         # The bindings print their warnings with Python's print: keep stdout clean for the
         # CLI's JSON and report what they said instead.
-        with contextlib.redirect_stdout(log):
+        with _STDOUT_LOCK, contextlib.redirect_stdout(log):
             exr = OpenEXR.File(_stdio.BytesIO(data), separate_channels=True)
             if not exr.parts:
                 said = _one_line(log.getvalue().replace("Warning: ", ""))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from lightfit_torch.errors import LightfitError
@@ -42,6 +43,11 @@ def main(argv: list[str] | None = None) -> int:
     except LightfitError as error:
         print(f"lightfit {args.command}: error: {error}", file=sys.stderr)
         return error.exit_code
+    except BrokenPipeError:
+        # The reader of our output went away (e.g. `| head`): stop quietly, as Unix tools do.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.__stdout__.fileno())
+        return 1
     except KeyboardInterrupt:
         print(f"lightfit {args.command}: interrupted", file=sys.stderr)
         return 130

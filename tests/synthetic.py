@@ -1,0 +1,106 @@
+"""Synthetic panoramas with known answers, and the paths of the bundled samples."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import torch
+
+from lightfit_torch.frames import equirect_directions, equirect_row_solid_angles
+
+ROOT = Path(__file__).resolve().parent.parent
+SAMPLES = ROOT / "examples" / "hdri"
+SAMPLE_FILES = sorted(SAMPLES.glob("*.exr"))
+
+# One table of tolerances per dtype (see STYLE.md).
+TOLERANCES = {torch.float32: {"atol": 1e-5, "rtol": 1e-4}, torch.float64: {"atol": 1e-12, "rtol": 1e-10}}
+
+
+def disc_panorama(
+    height: int,
+    centres: torch.Tensor,
+    radius_deg: float,
+    disc_radiance: torch.Tensor,
+    background: torch.Tensor,
+    supersample: int = 4,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A panorama of small bright discs on a constant background, anti-aliased.
+
+    Args:
+        height: H (W = 2H).
+        centres: (K, 3) unit directions of the disc centres.
+        radius_deg: angular radius of every disc.
+        disc_radiance: (K, 3) RGB radiance of each disc; background: (3,).
+
+    Returns:
+        pixels (H, 2H, 3) float32 and the true solid angle (K,) each disc covers on the grid.
+    """
+    width = 2 * height
+    s = supersample
+    fine = equirect_directions(height * s, width * s, dtype=torch.float64)  # (Hs, Ws, 3)
+    cos_radius = math.cos(math.radians(radius_deg))
+    pixels = background.double().expand(height, width, 3).clone()
+    omega = equirect_row_solid_angles(height * s, width * s).view(-1, 1)
+    solid_angles = []
+    for centre, radiance in zip(centres.double(), disc_radiance.double()):
+        inside = ((fine @ centre) >= cos_radius).double()
+        coverage = inside.view(height, s, width, s).mean(dim=(1, 3))
+        pixels += coverage.unsqueeze(-1) * (radiance - background.double())
+        solid_angles.append(float((inside * omega).sum()))
+    return pixels.float(), torch.tensor(solid_angles, dtype=torch.float64)
+
+
+def sh_basis(directions: torch.Tensor) -> torch.Tensor:
+    """Real spherical harmonics up to l = 2 in Ramamoorthi & Hanrahan's order and constants.
+
+    Order: Y00, Y1-1, Y10, Y11, Y2-2, Y2-1, Y20, Y21, Y22, in the (x, y, z) of the world frame.
+    """
+    x, y, z = directions.unbind(-1)
+    return torch.stack(
+        (
+            0.282095 * torch.ones_like(x),
+            0.488603 * y, 0.488603 * z, 0.488603 * x,
+            1.092548 * x * y, 1.092548 * y * z, 0.315392 * (3 * z * z - 1),
+            1.092548 * x * z, 0.546274 * (x * x - y * y),
+        ),
+        dim=-1,
+    )  # fmt: skip
+
+
+def ramamoorthi_hanrahan_irradiance(coefficients: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+    """Irradiance E(n) of eq. 13 of Ramamoorthi & Hanrahan (2001).
+
+    Args:
+        coefficients: (9, 3) SH coefficients L_lm per channel, in the order of ``sh_basis``.
+        normals: (P, 3) unit normals.
+
+    Returns:
+        (P, 3) irradiance.
+    """
+    c1, c2, c3, c4, c5 = 0.429043, 0.511664, 0.743125, 0.886227, 0.247708
+    L00, L1m1, L10, L11, L2m2, L2m1, L20, L21, L22 = coefficients.unbind(0)
+    x, y, z = (t.unsqueeze(-1) for t in normals.unbind(-1))
+    return (
+        c1 * L22 * (x * x - y * y) + c3 * L20 * z * z + c4 * L00 - c5 * L20
+        + 2 * c1 * (L2m2 * x * y + L21 * x * z + L2m1 * y * z)
+        + 2 * c2 * (L11 * x + L1m1 * y + L10 * z)
+    )  # fmt: skip
+
+
+def sh_panorama(height: int, coefficients: torch.Tensor) -> torch.Tensor:
+    """(H, 2H, 3) panorama whose radiance is sum_lm L_lm Y_lm, coefficients (9, 3)."""
+    directions = equirect_directions(height, 2 * height, dtype=torch.float64)
+    return (sh_basis(directions) @ coefficients.double()).float()
+
+
+def spread_directions(count: int, min_separation_deg: float, generator: torch.Generator) -> torch.Tensor:
+    """``count`` random unit vectors at least ``min_separation_deg`` apart (rejection sampling)."""
+    chosen: list[torch.Tensor] = []
+    limit = math.cos(math.radians(min_separation_deg))
+    while len(chosen) < count:
+        candidate = torch.randn(3, generator=generator, dtype=torch.float64)
+        candidate /= candidate.norm()
+        if all(float(candidate @ c) < limit for c in chosen):
+            chosen.append(candidate)
+    return torch.stack(chosen)

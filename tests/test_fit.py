@@ -1,0 +1,152 @@
+import math
+
+import pytest
+import torch
+from synthetic import disc_panorama, spread_directions
+
+from lightfit_torch.errors import LightfitError
+from lightfit_torch.fit import _rotate, cholesky_solve, fit_lights, normal_equations, refine_lights
+from lightfit_torch.frames import probe_normals
+from lightfit_torch.ibl import probe_radiance
+from lightfit_torch.model import shade
+
+NORMALS = probe_normals(320)
+
+
+def _random_lights(batch: int, n_lights: int, seed: int, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    directions = torch.nn.functional.normalize(torch.randn(batch, n_lights, 3, generator=g, dtype=dtype), dim=-1)
+    radiance = 0.2 + 2.0 * torch.rand(batch, n_lights, 3, generator=g, dtype=dtype)
+    ambient = 0.5 * torch.rand(batch, 3, generator=g, dtype=dtype)
+    return ambient, directions, radiance
+
+
+@pytest.mark.parametrize("n_lights", [1, 3, 6])
+@pytest.mark.parametrize("ka", [1.0, 0.4])
+def test_structured_normal_equations_match_jacfwd(n_lights: int, ka: float) -> None:
+    normals = probe_normals(80, dtype=torch.float64)
+    ambient, directions, radiance = _random_lights(3, n_lights, seed=n_lights, dtype=torch.float64)
+    targets = torch.rand(3, 80, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    hessian, gradient, cost = normal_equations(targets, normals, ambient, directions, radiance, ka)
+    n_lin = 3 * (1 + n_lights)
+    for b in range(3):
+
+        def residual(theta: torch.Tensor, b: int = b) -> torch.Tensor:
+            linear = theta[:n_lin].reshape(3, 1 + n_lights).T
+            moved = _rotate(directions[b : b + 1], theta[n_lin:].reshape(1, n_lights, 2))[0]
+            return (shade(normals, linear[0], moved, linear[1:], ka) - targets[b]).reshape(-1)
+
+        start = torch.cat((torch.cat((ambient[b : b + 1], radiance[b])).T.reshape(-1),
+                           torch.zeros(2 * n_lights, dtype=torch.float64)))  # fmt: skip
+        jacobian = torch.func.jacfwd(residual)(start)
+        r = residual(start)
+        torch.testing.assert_close(hessian[b], jacobian.T @ jacobian, rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(gradient[b], jacobian.T @ r, rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(cost[b], 0.5 * r @ r)
+
+
+@pytest.mark.parametrize("n_lights", [1, 2, 4])
+def test_exact_model_targets_are_recovered(n_lights: int) -> None:
+    ambient, directions, radiance = _random_lights(32, n_lights, seed=10 + n_lights)
+    targets = shade(NORMALS, ambient, directions, radiance)
+    fit = fit_lights(targets, NORMALS, n_lights)
+    assert fit.ambient.shape == (32, 3) and fit.directions.shape == (32, n_lights, 3)
+    assert fit.radiance.shape == (32, n_lights, 3) and fit.rel_rmse.shape == (32,)
+    assert fit.iterations.shape == (32,) and fit.converged.dtype == torch.bool
+    assert float(fit.rel_rmse.median()) < 1e-4
+    assert float((fit.rel_rmse < 1e-3).float().mean()) >= 0.9
+    torch.testing.assert_close(fit.directions.norm(dim=-1), torch.ones(32, n_lights))
+    assert (fit.radiance >= 0).all() and (fit.ambient >= 0).all()
+
+
+@pytest.mark.parametrize("n_discs", [1, 2, 3, 4])
+def test_small_bright_discs_are_found(n_discs: int) -> None:
+    g = torch.Generator().manual_seed(100 + n_discs)
+    centres = spread_directions(n_discs, 40.0, g).float()
+    disc_radiance = 200.0 + 400.0 * torch.rand(n_discs, 3, generator=g)
+    background = torch.tensor([0.20, 0.25, 0.30])
+    pano, omega = disc_panorama(256, centres, 2.0, disc_radiance, background)
+    targets = probe_radiance(pano[None], NORMALS)
+    fit = fit_lights(targets, NORMALS, n_discs)
+    irradiance = disc_radiance.double() * omega.unsqueeze(-1) / math.pi
+    for k in range(n_discs):
+        cosines = fit.directions[0].double() @ centres[k].double()
+        match = int(cosines.argmax())
+        assert math.degrees(math.acos(min(1.0, float(cosines[match])))) < 1.0
+        error = (fit.radiance[0, match].double() - irradiance[k]).abs() / irradiance[k]
+        assert float(error.max()) < 0.03, (k, error)
+    assert float(((fit.ambient[0] - background).abs() / background).max()) < 0.05
+
+
+def test_uniform_environment_is_all_ambient() -> None:
+    targets = torch.full((2, 320, 3), 0.7)
+    fit = fit_lights(targets, NORMALS, 3)
+    torch.testing.assert_close(fit.ambient, torch.full((2, 3), 0.7), rtol=1e-3, atol=1e-4)
+    assert float(fit.radiance.max()) < 1e-3
+
+
+def test_black_panorama_fits_to_zero_without_nan() -> None:
+    fit = fit_lights(torch.zeros(2, 320, 3), NORMALS, 4)
+    for value in (fit.ambient, fit.radiance, fit.rel_rmse):
+        assert torch.isfinite(value).all() and float(value.abs().max()) == 0.0
+    assert torch.isfinite(fit.directions).all() and fit.converged.all()
+
+
+def test_ka_zero_fits_lights_only_and_ka_scales_the_ambient() -> None:
+    ambient, directions, radiance = _random_lights(8, 2, seed=5)
+    for ka in (0.5, 2.0):
+        targets = shade(NORMALS, ambient, directions, radiance, ka)
+        fit = fit_lights(targets, NORMALS, 2, ka)
+        assert float(fit.rel_rmse.median()) < 1e-4
+        torch.testing.assert_close(fit.ambient * ka, ambient * ka, rtol=1e-2, atol=1e-3)
+    targets = shade(NORMALS, ambient, directions, radiance, 1.0)
+    fit = fit_lights(targets, NORMALS, 2, ka=0.0)
+    assert float(fit.ambient.abs().max()) == 0.0
+    assert (fit.rel_rmse > 0).all()  # the lights must carry the ambient now, imperfectly
+    assert float(fit.radiance.sum()) > float(radiance.sum())
+
+
+def test_batch_results_do_not_depend_on_the_company() -> None:
+    ambient, directions, radiance = _random_lights(6, 3, seed=7)
+    targets = shade(NORMALS, ambient, directions, radiance) * (1 + 0.05 * torch.randn(6, 320, 3, generator=torch.Generator().manual_seed(0)))
+    together = fit_lights(targets, NORMALS, 3)
+    alone = fit_lights(targets[2:3], NORMALS, 3)
+    torch.testing.assert_close(together.rel_rmse[2:3], alone.rel_rmse, rtol=1e-4, atol=1e-6)
+
+
+def test_float64_works() -> None:
+    ambient, directions, radiance = _random_lights(4, 2, seed=8, dtype=torch.float64)
+    targets = shade(NORMALS.double(), ambient, directions, radiance)
+    fit = fit_lights(targets, NORMALS.double(), 2)
+    assert fit.ambient.dtype == torch.float64 and float(fit.rel_rmse.max()) < 1e-6
+
+
+def test_refine_lights_from_a_near_start_converges() -> None:
+    ambient, directions, radiance = _random_lights(16, 3, seed=9)
+    targets = shade(NORMALS, ambient, directions, radiance)
+    tilted = torch.nn.functional.normalize(directions + 0.1 * torch.randn(16, 3, 3, generator=torch.Generator().manual_seed(2)), dim=-1)
+    result = refine_lights(targets, NORMALS, ambient * 0 + 0.5, tilted, radiance * 0 + 0.5, 1.0, iterations=30)
+    assert float(result.rel_rmse.median()) < 1e-3
+
+
+def test_cholesky_solve_flags_failures_with_nan() -> None:
+    spd = torch.eye(3).expand(2, 3, 3).clone()
+    spd[1] = -spd[1]
+    x = cholesky_solve(spd, torch.ones(2, 3))
+    torch.testing.assert_close(x[0], torch.ones(3))
+    assert torch.isnan(x[1]).all()
+
+
+@pytest.mark.parametrize(
+    ("targets", "normals", "n_lights", "ka", "message"),
+    [
+        (torch.zeros(2, 320, 4), NORMALS, 2, 1.0, r"targets of shape \(B, P, 3\)"),
+        (torch.zeros(2, 320, 3), NORMALS[:10], 2, 1.0, r"normals of shape \(320, 3\)"),
+        (torch.zeros(2, 320, 3), NORMALS, 0, 1.0, "n_lights >= 1"),
+        (torch.zeros(2, 320, 3), NORMALS, 2, -1.0, "ka"),
+        (torch.full((2, 320, 3), float("nan")), NORMALS, 2, 1.0, "NaN"),
+    ],
+)
+def test_bad_arguments_raise_clear_errors(targets, normals, n_lights, ka, message) -> None:
+    with pytest.raises(LightfitError, match=message):
+        fit_lights(targets, normals, n_lights, ka)
