@@ -1,0 +1,152 @@
+"""``lightfit fit`` end to end: the record contract, bad input, exit statuses."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from synthetic import SAMPLE_FILES
+
+from lightfit_torch.frames import direction_to_uv
+from lightfit_torch.io import write_exr, write_hdr
+from lightfit_torch.records import luminance
+
+RECORD_FIELDS = {
+    "file", "width", "height", "lights_requested", "ka", "ambient", "lights",
+    "rel_rmse", "iterations", "converged",
+}  # fmt: skip
+LIGHT_FIELDS = {"direction", "uv", "azimuth_deg", "elevation_deg", "rgb"}
+
+
+def run_fit(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "lightfit_torch", "fit", *args],
+        capture_output=True, text=True, cwd=cwd, timeout=300,
+    )  # fmt: skip
+
+
+def records_of(stdout: str) -> list[dict]:
+    return [json.loads(line) for line in stdout.splitlines()]
+
+
+def test_fits_the_bundled_samples_with_the_record_contract(tmp_path: Path) -> None:
+    files = [str(p) for p in SAMPLE_FILES[:3]]
+    out = tmp_path / "lights.jsonl"
+    result = run_fit(*files, "--lights", "3", "--ka", "1.0", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    assert "3 fitted, 0 failed" in result.stderr
+    records = records_of(out.read_text())
+    assert [r["file"] for r in records] == files
+    for record in records:
+        assert set(record) - {"warnings"} == RECORD_FIELDS
+        assert (record["width"], record["height"], record["lights_requested"]) == (1024, 512, 3)
+        assert len(record["lights"]) == 3 and min(record["ambient"]) >= 0
+        assert 0 < record["rel_rmse"] < 0.2 and record["iterations"] > 0
+        lum = [float(luminance(torch.tensor(light["rgb"]))) for light in record["lights"]]
+        assert lum == sorted(lum, reverse=True)
+        for light in record["lights"]:
+            assert set(light) == LIGHT_FIELDS and min(light["rgb"]) >= 0
+            d = torch.tensor(light["direction"], dtype=torch.float64)
+            assert math.isclose(float(d.norm()), 1.0, rel_tol=1e-6)
+            torch.testing.assert_close(direction_to_uv(d), torch.tensor(light["uv"], dtype=torch.float64))
+            assert math.isclose(math.sin(math.radians(light["elevation_deg"])), float(d[1]), abs_tol=1e-6)
+            assert math.isclose(math.degrees(math.atan2(d[0], -d[2])), light["azimuth_deg"], abs_tol=1e-6)
+
+
+def test_uv_places_a_light_on_the_image_as_stored(tmp_path: Path) -> None:
+    """A bright disc at pixel (x, y) of the file is reported at uv = (x / W, y / H)."""
+    height, width = 64, 128
+    image = np.full((height, width, 3), 0.1, np.float32)
+    x, y = 90, 20  # pixel column and row of the disc's centre pixel
+    image[y - 1 : y + 2, x - 1 : x + 2] = 500.0
+    write_exr(tmp_path / "disc.exr", image)
+    write_hdr(tmp_path / "disc_bottom_up.hdr", image, orientation="+Y +X")
+    result = run_fit(str(tmp_path), "--lights", "1")
+    assert result.returncode == 0, result.stderr
+    for record in records_of(result.stdout):
+        u, v = record["lights"][0]["uv"]
+        assert abs(u - (x + 0.5) / width) < 1.5 / width and abs(v - (y + 0.5) / height) < 1.5 / height
+
+
+def test_uniform_panorama_gives_ambient_and_no_lights(tmp_path: Path) -> None:
+    write_exr(tmp_path / "grey.exr", np.full((32, 64, 3), 0.75, np.float32))
+    result = run_fit(str(tmp_path / "grey.exr"), "--lights", "2")
+    record = records_of(result.stdout)[0]
+    assert all(abs(a - 0.75) < 0.01 for a in record["ambient"])
+    assert all(max(light["rgb"]) < 0.01 for light in record["lights"])
+
+
+def test_bad_files_get_one_line_errors_and_the_batch_goes_on(tmp_path: Path) -> None:
+    good = tmp_path / "good.exr"
+    write_exr(good, np.random.default_rng(0).uniform(0, 2, (16, 32, 3)).astype(np.float32))
+    (tmp_path / "empty.exr").write_bytes(b"")
+    (tmp_path / "random.hdr").write_bytes(np.random.default_rng(1).bytes(5000))
+    truncated = tmp_path / "truncated.exr"
+    truncated.write_bytes(good.read_bytes()[: len(good.read_bytes()) // 2])
+    write_hdr(tmp_path / "full.hdr", np.ones((16, 32, 3), np.float32))
+    (tmp_path / "truncated.hdr").write_bytes((tmp_path / "full.hdr").read_bytes()[:-200])
+    write_exr(tmp_path / "square.exr", np.ones((16, 16, 3), np.float32))
+    nan_image = np.ones((16, 32, 3), np.float32)
+    nan_image[0, :3] = np.nan
+    nan_image[1, 0, 0] = np.inf
+    write_exr(tmp_path / "nan.exr", nan_image)
+    negative = np.ones((16, 32, 3), np.float32)
+    negative[2, :5, 1] = -1.0
+    write_exr(tmp_path / "negative.exr", negative)
+    black = tmp_path / "black.exr"
+    write_exr(black, np.zeros((16, 32, 3), np.float32))
+    (tmp_path / "nothing").mkdir()
+    (tmp_path / "full.hdr").unlink()
+
+    inputs = [str(tmp_path / name) for name in (
+        "missing.exr", "empty.exr", "good.exr", "random.hdr", "truncated.exr", "truncated.hdr",
+        "square.exr", "nan.exr", "negative.exr", "black.exr", "nothing",
+    )]  # fmt: skip
+    result = run_fit(*inputs, "--lights", "2")
+    assert result.returncode == 1
+    assert "Traceback" not in result.stderr
+    records = records_of(result.stdout)
+    assert [r["file"] for r in records] == inputs
+    by_name = {Path(r["file"]).name: r for r in records}
+    expectations = {
+        "missing.exr": "no such file",
+        "empty.exr": "empty",
+        "random.hdr": "",
+        "truncated.exr": "truncated",
+        "truncated.hdr": "truncated",
+        "square.exr": "W = 2 H",
+        "nan.exr": "3 NaN",
+        "nothing": "no .exr or .hdr",
+    }
+    for name, reason in expectations.items():
+        error = by_name[name]["error"]
+        assert "\n" not in error and by_name[name]["file"] in error and reason in error, (name, error)
+    assert "1 infinite" in by_name["nan.exr"]["error"]
+    for name in ("good.exr", "negative.exr", "black.exr"):
+        assert "error" not in by_name[name], by_name[name]
+    assert any("negative" in w for w in by_name["negative.exr"]["warnings"])
+    black_record = by_name["black.exr"]
+    assert black_record["ambient"] == [0.0, 0.0, 0.0] and black_record["rel_rmse"] == 0.0
+    assert all(light["rgb"] == [0.0, 0.0, 0.0] for light in black_record["lights"])
+    def reject(constant: str) -> None:
+        raise AssertionError(f"output holds {constant}")
+
+    for line in result.stdout.splitlines():
+        json.loads(line, parse_constant=reject)
+    assert "2 fitted" not in result.stderr and "3 fitted, 8 failed" in result.stderr
+
+
+@pytest.mark.parametrize(
+    "args", [["--lights", "0"], ["--lights", "x"], ["--ka", "-1"], ["--probe-faces", "100"], []]
+)
+def test_bad_arguments_exit_2_without_traceback(args: list[str], tmp_path: Path) -> None:
+    paths = [str(SAMPLE_FILES[0])] if args else []
+    result = run_fit(*paths, *args)
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr and result.stderr.strip()
