@@ -26,7 +26,9 @@ def random_rotations(count: int, generator: torch.Generator) -> torch.Tensor:
     return q * torch.where(det < 0, -1.0, 1.0).view(-1, 1, 1)
 
 
-def rotated_targets(count: int, n_faces: int = 320, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+def rotated_targets(
+    count: int, n_faces: int = 320, seed: int = 0
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``count`` probe targets (count, P, 3) and the probe normals (P, 3)."""
     generator = torch.Generator().manual_seed(seed)
     files = [path for path, error in find_panoramas([str(SAMPLES)]) if error is None]

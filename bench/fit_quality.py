@@ -4,7 +4,9 @@ For every panorama and N in (1, 2, 4, 8): lightfit's fit and the best of 8 scipy
 same model (same 320 probe targets, same ka) are both scored by rel_rmse on a dense, even set
 of normals (a Fibonacci lattice) against the exact pixel-level IBL of the panorama.
 The bar: lightfit at most 5 % above scipy's best on at least 9 panoramas in 10, and at most
-2 % above it in the median.
+2 % above it in the median. scipy's best is its run with the lowest value of its own objective;
+the ratio to the lowest dense score over all 8 of its runs (a selection scipy cannot make, as
+it never sees the dense set) is reported as well.
 
     python bench/fit_quality.py [PATH ...] [--lights 1,2,4,8] [--ka 1.0] [--dense 2562]
 
@@ -20,7 +22,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -66,34 +67,55 @@ def main() -> int:
                     exact_dense,
                 )
             )  # fmt: skip
-            best, start = float("inf"), time.perf_counter()
+            runs, start = [], time.perf_counter()
             t_np, n_np = targets[0].double().numpy(), normals.double().numpy()
             for x0 in _reference.starts(t_np, n_lights, args.scipy_starts):
                 x, _ = _reference.solve(t_np, n_np, x0, n_lights, args.ka)
-                ambient, directions, radiance = (torch.from_numpy(v) for v in _reference.unpack(x, n_lights))
-                score = float(rel_rmse(shade(dense, ambient, directions, radiance, args.ka), exact_dense))
-                best = min(best, score)
+                lights = [torch.from_numpy(v) for v in _reference.unpack(x, n_lights)]
+                objective = float(
+                    rel_rmse(shade(normals.double(), *lights, args.ka), targets[0].double())
+                )
+                score = float(rel_rmse(shade(dense, *lights, args.ka), exact_dense))
+                runs.append((objective, score))
             scipy_seconds = time.perf_counter() - start
+            # scipy's best run is the one with the lowest value of its own objective (the
+            # probe points it fitted); the lowest dense score over its runs is reported too.
+            by_objective = min(runs)[1]
+            lowest_dense = min(score for _, score in runs)
             rows.append(
                 {
                     "file": Path(path).name,
                     "lights": n_lights,
                     "lightfit_rel_rmse": ours,
-                    "scipy_best_rel_rmse": best,
-                    "ratio": ours / best if best > 0 else 1.0,
+                    "lightfit_probe_rel_rmse": float(fit.rel_rmse[0]),
+                    "scipy_best_rel_rmse": by_objective,
+                    "scipy_best_probe_rel_rmse": min(runs)[0],
+                    "scipy_lowest_dense_rel_rmse": lowest_dense,
+                    "ratio": ours / by_objective if by_objective > 0 else 1.0,
+                    "ratio_to_lowest_dense": ours / lowest_dense if lowest_dense > 0 else 1.0,
                     "lightfit_seconds": ours_seconds,
                     "scipy_seconds": scipy_seconds,
                 }
             )
             r = rows[-1]
             print(
-                f"{r['file']:<24} N={n_lights:<2} lightfit {ours:.5f}  scipy best {best:.5f}"
-                f"  ratio {r['ratio']:.4f}",
+                f"{r['file']:<24} N={n_lights:<2} lightfit {ours:.5f}"
+                f"  scipy best {by_objective:.5f} (lowest {lowest_dense:.5f})"
+                f"  ratio {r['ratio']:.4f} ({r['ratio_to_lowest_dense']:.4f})",
                 file=sys.stderr,
             )
-    ratios = [r["ratio"] for r in rows]
-    within_5 = sum(x <= 1.05 for x in ratios) / max(len(ratios), 1)
-    median = statistics.median(ratios) if ratios else float("nan")
+
+    def summary(key: str) -> dict:
+        ratios = [r[key] for r in rows]
+        within = sum(x <= 1.05 for x in ratios) / max(len(ratios), 1)
+        median = statistics.median(ratios) if ratios else float("nan")
+        return {
+            "fraction_within_5_percent": within,
+            "median_ratio": median,
+            "worst_ratio": max(ratios) if ratios else float("nan"),
+            "passes": bool(within >= 0.9 and median <= 1.02),
+        }
+
     report = {
         "benchmark": "fit_quality",
         "panoramas": len(files),
@@ -101,10 +123,8 @@ def main() -> int:
         "ka": args.ka,
         "dense_normals": args.dense,
         "scipy_starts": args.scipy_starts,
-        "fraction_within_5_percent": within_5,
-        "median_ratio": median,
-        "worst_ratio": max(ratios) if ratios else float("nan"),
-        "passes": bool(within_5 >= 0.9 and median <= 1.02),
+        "against_scipy_best_by_objective": summary("ratio"),
+        "against_scipy_lowest_dense_score": summary("ratio_to_lowest_dense"),
         "rows": rows,
     }
     print(json.dumps(report, indent=1))

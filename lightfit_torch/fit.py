@@ -13,7 +13,7 @@ on the sphere through two tangent coordinates (an exponential map about the curr
 there is no pole singularity): 3 + 5N in all, as in the paper.
 
 Jacobian. Write :math:`\Phi = [k_a \mathbf 1, C]` (P x (1+N)) with
-:math:`C_{pk} = \max(0, n_p\cdot d_k)`, and :math:`G_{p,(k,a)} = [n_p \cdot d_k > 0]\,
+:math:`C_{pk} = \max(0, n_p\cdot d_k)`, and :math:`G_{p,(a,k)} = [n_p \cdot d_k > 0]\,
 (n_p \cdot t_{ka})` for the tangents :math:`t_{k1}, t_{k2}` of :math:`d_k`. The residual of
 channel c is linear in :math:`(A_c, S_{\cdot c})` with Jacobian :math:`\Phi`, and its
 derivative in tangent coordinate (k, a) is :math:`S_{kc} G_{\cdot,(k,a)}`. Every block of
@@ -31,16 +31,20 @@ it lowers the cost (then :math:`\lambda \leftarrow \lambda/5`), else it is dropp
 step.
 
 Stopping rule, per panorama: converged when a kept step with little damping
-(:math:`\lambda \le 10^{-2}`) lowers the cost by less than ``tolerance`` times the cost, when the cost falls below ``tolerance**2`` times
-:math:`\tfrac12\lVert L\rVert^2` (an exact fit), or when :math:`\lambda` exceeds 1e10 (no step
-lowers the cost: a stationary point); otherwise after ``max_iterations``.
+(:math:`\lambda \le 10^{-2}`) lowers the cost by less than ``tolerance`` times the cost; when
+a dropped step's predicted gain is below ``tolerance`` times the cost (nothing left to gain in
+this precision); when the cost falls below ``tolerance**2`` times
+:math:`\tfrac12\lVert L\rVert^2` (an exact fit); or when :math:`\lambda` exceeds 1e10 (no
+step lowers the cost: a stationary point). Otherwise after ``max_iterations``.
 
 Starts. The problem has local minima (several windows, several softboxes). Starts come from
 the targets themselves by a greedy matching pursuit over a dictionary of clamped-cosine
 lobes (642 candidate directions): start s takes the s-th strongest lobe (at least 25 degrees
-from the lobes of earlier starts) as its first light and adds the others greedily. All starts
-of all panoramas are solved together in one batch; after ``prune_after`` iterations only the
-``keep`` best starts of each panorama go on.
+from the lobes of earlier starts) as its first light and adds the others greedily; more starts
+scatter their directions at random (seeded). Every light starts with some radiance, or it
+would have no direction gradient. All starts of all panoramas are solved together in one
+batch: first screened for ``prune_after`` iterations on an even subset of the probe points,
+then the ``keep`` best of each panorama are refined on every point.
 """
 
 from __future__ import annotations
@@ -77,8 +81,8 @@ DAMPING_CONVERGED = 1e-2
 START_DICTIONARY_SUBDIVISIONS = 3
 START_SEPARATION_COS = 0.906  # cos(25 degrees)
 ALIVE_FRACTION = 0.1
-# Problems solved together in one block of the batch (see fit_lights).
-BLOCK_PROBLEMS = 1024
+# Panoramas solved together in one block of the batch (see fit_lights).
+BLOCK_PANORAMAS = 256
 LUMINANCE = (0.2126, 0.7152, 0.0722)
 
 
@@ -127,18 +131,6 @@ def rel_rmse(prediction: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     return torch.where(scale > tiny, error / scale.clamp_min(tiny), error)
 
 
-def _design(normals: torch.Tensor, directions: torch.Tensor, ka: torch.Tensor) -> torch.Tensor:
-    """X = [ka 1, C, G] of the module docstring: (B, P, 1 + 3N)."""
-    batch, n_lights, _ = directions.shape
-    cos = normals @ directions.transpose(-1, -2)  # (B, P, N)
-    lit = (cos > 0).to(cos.dtype)
-    t1, t2 = tangent_basis(directions)
-    tangents = torch.stack((t1, t2), dim=-2).reshape(batch, 2 * n_lights, 3)  # (k, a) order
-    g = (normals @ tangents.transpose(-1, -2)) * lit.repeat_interleave(2, dim=-1)
-    ambient_column = (ka * torch.ones_like(cos[..., :1]))
-    return torch.cat((ambient_column, torch.relu(cos), g), dim=-1)
-
-
 def normal_equations(
     targets: torch.Tensor,
     normals: torch.Tensor,
@@ -150,8 +142,8 @@ def normal_equations(
     """Gauss-Newton normal equations of the fit at the given lights, without forming J.
 
     Unknowns are ordered channel by channel, ``[A_c, S_1c .. S_Nc]`` for c = R, G, B, then the
-    tangent coordinates ``[a_11, a_12, .., a_N1, a_N2]`` of the directions (tangents from
-    ``frames.tangent_basis``, moved by the exponential map).
+    tangent coordinates of the directions, first along ``t1`` of every light, then along
+    ``t2`` (tangents from ``frames.tangent_basis``, moved by the exponential map ``_rotate``).
 
     Args:
         targets: (B, P, 3) probe radiances to match.
@@ -163,31 +155,69 @@ def normal_equations(
         hessian (B, 3 + 5N, 3 + 5N) = J^T J, gradient (B, 3 + 5N) = J^T r and
         cost (B,) = 0.5 ||r||^2, with r = shade(...) - targets.
     """
-    ka = torch.as_tensor(ka, dtype=targets.dtype, device=targets.device).reshape(1, 1, 1)
-    batch, n_lights, _ = directions.shape
-    design = _design(normals, directions, ka)  # (B, P, 1 + 3N)
-    n_lin = 1 + n_lights
-    linear = design[..., :n_lin]
-    prediction = linear @ torch.cat((ambient.unsqueeze(-2), radiance), dim=-2)
-    residual = prediction - targets  # (B, P, 3)
-    gram = design.transpose(-1, -2) @ design  # (B, 1+3N, 1+3N)
-    design_r = design.transpose(-1, -2) @ residual  # (B, 1+3N, 3)
-
-    s_rep = radiance.repeat_interleave(2, dim=-2)  # (B, 2N, 3): S_k for each (k, a)
-    eye3 = torch.eye(3, dtype=targets.dtype, device=targets.device)
-    h_ll = torch.einsum("cd,bij->bcidj", eye3, gram[:, :n_lin, :n_lin]).reshape(
-        batch, 3 * n_lin, 3 * n_lin
+    ka = torch.as_tensor(ka, dtype=targets.dtype, device=targets.device).reshape(1, 1)
+    return _normal_equations(
+        targets.transpose(-1, -2), normals.T, ambient, directions, radiance, ka
     )
-    h_la = (gram[:, :n_lin, n_lin:].unsqueeze(1) * s_rep.transpose(-1, -2).unsqueeze(-2)).reshape(
+
+
+def _normal_equations(
+    targets_t: torch.Tensor,
+    normals_t: torch.Tensor,
+    ambient: torch.Tensor,
+    directions: torch.Tensor,
+    radiance: torch.Tensor,
+    ka: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`normal_equations` on transposed targets (B, 3, P) and normals (3, P), ka (1, 1).
+
+    Everything large is laid out with the P probe points innermost, so that the masks and
+    products run over long contiguous rows.
+    """
+    batch, n_lights, _ = directions.shape
+    n_points = normals_t.shape[-1]
+    t1, t2 = tangent_basis(directions)
+    # One product gives n.d, n.t1 and n.t2; one mask makes X^T = [C, G1, G2]^T (B, 3N, P).
+    design = torch.cat((directions, t1, t2), dim=1) @ normals_t
+    lit = (design[:, :n_lights] > 0).to(targets_t.dtype)
+    design.view(batch, 3, n_lights * n_points).mul_(lit.view(batch, 1, n_lights * n_points))
+    cosines = design[:, :n_lights]
+    residual = torch.baddbmm(
+        (ka * ambient).unsqueeze(-1) - targets_t, radiance.transpose(-1, -2), cosines
+    )  # (B, 3, P) = shade(...) - targets, transposed
+    gram = design @ design.transpose(-1, -2)  # (B, 3N, 3N)
+    design_r = design @ residual.transpose(-1, -2)  # (B, 3N, 3)
+    column_sums = design.sum(dim=-1)  # (B, 3N): the ambient column's products, over ka
+    residual_sums = residual.sum(dim=-1)  # (B, 3)
+
+    n_lin = 1 + n_lights
+    k_ll = torch.cat(
+        (
+            torch.cat(
+                (ka.expand(batch, 1, 1) ** 2 * n_points, ka * column_sums[:, None, :n_lights]), -1
+            ),
+            torch.cat((ka * column_sums[:, :n_lights, None], gram[:, :n_lights, :n_lights]), -1),
+        ),
+        dim=1,
+    )  # (B, 1+N, 1+N): Gram of [ka 1, C]
+    k_la = torch.cat((ka * column_sums[:, None, n_lights:], gram[:, :n_lights, n_lights:]), dim=1)
+    s_rep = radiance.repeat(1, 2, 1)  # (B, 2N, 3): S_k for each angle unknown
+    eye3 = torch.eye(3, dtype=targets_t.dtype, device=targets_t.device)
+    h_ll = torch.einsum("cd,bij->bcidj", eye3, k_ll).reshape(batch, 3 * n_lin, 3 * n_lin)
+    h_la = (k_la.unsqueeze(1) * s_rep.transpose(-1, -2).unsqueeze(-2)).reshape(
         batch, 3 * n_lin, 2 * n_lights
     )
-    h_aa = gram[:, n_lin:, n_lin:] * (s_rep @ s_rep.transpose(-1, -2))
+    h_aa = gram[:, n_lights:, n_lights:] * (s_rep @ s_rep.transpose(-1, -2))
     hessian = torch.cat(
         (torch.cat((h_ll, h_la), dim=-1), torch.cat((h_la.transpose(-1, -2), h_aa), dim=-1)),
         dim=-2,
     )
-    g_lin = design_r[:, :n_lin].transpose(-1, -2).reshape(batch, 3 * n_lin)
-    g_ang = (design_r[:, n_lin:] * s_rep).sum(dim=-1)
+    g_lin = (
+        torch.cat(((ka * residual_sums).unsqueeze(1), design_r[:, :n_lights]), dim=1)
+        .transpose(-1, -2)
+        .reshape(batch, 3 * n_lin)
+    )
+    g_ang = (design_r[:, n_lights:] * s_rep).sum(dim=-1)
     gradient = torch.cat((g_lin, g_ang), dim=-1)
     cost = 0.5 * residual.square().sum(dim=(-1, -2))
     return hessian, gradient, cost
@@ -201,9 +231,12 @@ def cholesky_solve(matrix: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
 
 
 def _rotate(directions: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
-    """Exponential map: move unit (B, N, 3) directions by tangent steps (B, N, 2)."""
+    """Exponential map: move unit (B, N, 3) directions by tangent steps (B, 2, N).
+
+    ``step[:, 0, k]`` moves light k along ``t1``, ``step[:, 1, k]`` along ``t2``.
+    """
     t1, t2 = tangent_basis(directions)
-    tangent = step[..., :1] * t1 + step[..., 1:] * t2
+    tangent = step[:, 0].unsqueeze(-1) * t1 + step[:, 1].unsqueeze(-1) * t2
     angle = tangent.norm(dim=-1, keepdim=True)
     safe = angle.clamp_min(1e-12)
     moved = torch.cos(angle) * directions + torch.sin(angle) * tangent / safe
@@ -237,7 +270,8 @@ class _State:
 
 
 def _start_state(targets, normals, ambient, directions, radiance, ka) -> _State:
-    hessian, gradient, cost = normal_equations(targets, normals, ambient, directions, radiance, ka)
+    """State at a start; targets (B, 3, P) and normals (3, P) transposed, ka (1, 1)."""
+    hessian, gradient, cost = _normal_equations(targets, normals, ambient, directions, radiance, ka)
     batch = targets.shape[0]
     return _State(
         ambient, directions, radiance, hessian, gradient, cost,
@@ -256,7 +290,10 @@ def _iterate(
     tolerance: float,
     target_cost: torch.Tensor,
 ) -> _State:
-    """One Levenberg-Marquardt iteration for every problem; converged problems stay put."""
+    """One Levenberg-Marquardt iteration for every problem; converged problems stay put.
+
+    Takes targets (B, 3, P) and normals (3, P) transposed, ka (1, 1), as ``_start_state``.
+    """
     batch, n_lights, _ = state.directions.shape
     n_lin = 3 * (1 + n_lights)
     dtype = targets.dtype
@@ -284,8 +321,8 @@ def _iterate(
     trial_lin = (x_lin + step[:, :n_lin]).clamp_min(0.0)
     trial_linear = trial_lin.reshape(batch, 3, 1 + n_lights).transpose(-1, -2)
     trial_ambient, trial_radiance = trial_linear[:, 0], trial_linear[:, 1:]
-    trial_directions = _rotate(state.directions, step[:, n_lin:].reshape(batch, n_lights, 2))
-    t_hessian, t_gradient, t_cost = normal_equations(
+    trial_directions = _rotate(state.directions, step[:, n_lin:].reshape(batch, 2, n_lights))
+    t_hessian, t_gradient, t_cost = _normal_equations(
         targets, normals, trial_ambient, trial_directions, trial_radiance, ka
     )
 
@@ -380,11 +417,13 @@ def refine_lights(
         the refined lights and their rel_rmse (B,).
     """
     solve = cholesky_solve if solve is None else solve
-    ka = torch.as_tensor(ka, dtype=targets.dtype, device=targets.device).reshape(-1)
-    state = _start_state(targets, normals, ambient.clamp_min(0.0), directions, radiance.clamp_min(0.0), ka)
+    ka = torch.as_tensor(ka, dtype=targets.dtype, device=targets.device).reshape(1, 1)
+    targets_t, normals_t = targets.transpose(-1, -2), normals.T
+    start = (ambient.clamp_min(0.0), directions, radiance.clamp_min(0.0))
+    state = _start_state(targets_t, normals_t, *start, ka)
     target_cost = torch.zeros_like(state.cost)
     for _ in range(iterations):
-        state = _iterate(state, targets, normals, ka, solve, 1e-6, target_cost)
+        state = _iterate(state, targets_t, normals_t, ka, solve, 1e-6, target_cost)
     prediction = shade(normals, state.ambient, state.directions, state.radiance, ka)
     return RefineResult(
         state.ambient, state.directions, state.radiance, rel_rmse(prediction, targets)
@@ -406,7 +445,9 @@ def _nonnegative_least_squares(design: torch.Tensor, targets: torch.Tensor) -> t
     """
     gram = design.transpose(-1, -2) @ design
     ridge = 1e-6 * torch.diagonal(gram, dim1=-2, dim2=-1).mean(-1).clamp_min(1e-30)
-    gram = gram + ridge.view(-1, 1, 1) * torch.eye(gram.shape[-1], dtype=gram.dtype, device=gram.device)
+    gram = gram + ridge.view(-1, 1, 1) * torch.eye(
+        gram.shape[-1], dtype=gram.dtype, device=gram.device
+    )
     coefficients = torch.linalg.solve(gram, design.transpose(-1, -2) @ targets)
     return coefficients.clamp_min(0.0)
 
@@ -491,7 +532,9 @@ def initial_lights(
         n_starts += n_random
     rgb = targets.repeat_interleave(n_starts, dim=0)
     cos = torch.relu(normals @ directions.transpose(-1, -2))  # (B*S, P, N)
-    design = torch.cat((ones.expand(batch * n_starts, -1, -1), cos), dim=-1) if with_ambient else cos
+    design = (
+        torch.cat((ones.expand(batch * n_starts, -1, -1), cos), dim=-1) if with_ambient else cos
+    )
     coeff = _nonnegative_least_squares(design, rgb)
     if with_ambient:
         ambient, radiance = coeff[:, 0], coeff[:, 1:]
@@ -516,9 +559,10 @@ def fit_lights(
     *,
     n_starts: int = 8,
     n_random: int = 8,
-    prune_after: int = 10,
-    keep: int = 4,
-    max_iterations: int = 60,
+    screen_points: int = 80,
+    prune_after: int | None = None,
+    keep: int | None = None,
+    max_iterations: int | None = None,
     tolerance: float = 1e-6,
     starts: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
 ) -> LightFit:
@@ -530,9 +574,12 @@ def fit_lights(
         n_lights: N >= 1.
         ka: ambient coefficient (METHOD.md); 0 fits lights only, and the ambient is 0.
         n_starts: starts per panorama (see the module docstring).
-        prune_after: iterations after which only the ``keep`` best starts go on.
-        keep: starts kept per panorama after pruning.
-        max_iterations: iteration limit per start, pruning phase included.
+        screen_points: probe points (an even subset) on which all starts are screened.
+        prune_after: screening iterations, after which only the ``keep`` best starts go on,
+            on every probe point (default 4 for N <= 4, else 0).
+        keep: starts kept per panorama after screening (default 2 for N <= 4, else all).
+        max_iterations: iteration limit per start, screening included (default 60 for
+            N <= 4, else 200).
         tolerance: relative cost decrease below which a problem has converged.
         starts: optional explicit starts ``(ambient (B, S, 3), directions (B, S, N, 3),
             radiance (B, S, N, 3))`` instead of :func:`initial_lights`.
@@ -545,21 +592,78 @@ def fit_lights(
     """
     _check_problem(targets, normals, n_lights)
     ka = _ka_tensor(ka, targets)
+    # Up to four lights the best optimum shows early: screen the starts briefly and refine
+    # two. With more lights the landscape holds many near-equal minima whose order changes
+    # late, so every start is refined.
+    few = n_lights <= 4
+    prune_after = (4 if few else 0) if prune_after is None else prune_after
+    keep = (2 if few else n_starts + n_random) if keep is None else keep
+    max_iterations = (60 if few else 200) if max_iterations is None else max_iterations
     normals = normals.to(targets.dtype)
     options = dict(
-        n_lights=n_lights, n_starts=n_starts, n_random=n_random, prune_after=prune_after,
-        keep=keep, max_iterations=max_iterations, tolerance=tolerance,
+        n_lights=n_lights, n_starts=n_starts, n_random=n_random, screen_points=screen_points,
+        prune_after=prune_after, keep=keep, max_iterations=max_iterations, tolerance=tolerance,
     )  # fmt: skip
-    # Solve in blocks of about BLOCK_PROBLEMS problems (starts x panoramas): the working set
-    # then stays in cache, which is several times faster than one huge batch.
-    starts_per_panorama = n_starts + n_random if starts is None else starts[0].shape[1]
-    step = max(1, BLOCK_PROBLEMS // starts_per_panorama)
+    # Solve in blocks of BLOCK_PANORAMAS panoramas: large enough that the per-operation
+    # overhead is shared by many problems, small enough that the working set stays in cache.
+    step = BLOCK_PANORAMAS
     parts = []
     for first in range(0, targets.shape[0], step):
         block = slice(first, first + step)
         block_starts = None if starts is None else tuple(x[block] for x in starts)
         parts.append(_fit_block(targets[block], normals, ka, block_starts, **options))
     return LightFit(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(LightFit)))
+
+
+def screening_points(normals: torch.Tensor, count: int) -> torch.Tensor:
+    """Indices of ``count`` of the normals spread evenly (farthest-point sampling from the first).
+
+    Args:
+        normals: (P, 3) unit normals.
+
+    Returns:
+        (min(count, P),) int64 indices.
+    """
+    count = min(count, normals.shape[0])
+    chosen = [0]
+    nearest = normals @ normals[0]  # cosine to the nearest chosen point
+    for _ in range(count - 1):
+        index = int(nearest.argmin())
+        chosen.append(index)
+        nearest = torch.maximum(nearest, normals @ normals[index])
+    return torch.tensor(sorted(chosen), dtype=torch.int64, device=normals.device)
+
+
+def _run(
+    state: _State,
+    targets_t: torch.Tensor,
+    normals_t: torch.Tensor,
+    ka_t: torch.Tensor,
+    goal: torch.Tensor,
+    until: int,
+    tolerance: float,
+) -> _State:
+    """Iterate until every problem has converged or ``until`` iterations have run.
+
+    Converged problems are dropped from the working batch as they accumulate, so the cost of
+    an iteration follows the problems still moving.
+    """
+    full, active = state, None
+    for _ in range(until):
+        done = state.converged
+        if bool(done.all()):
+            break
+        if int(done.sum()) * 4 >= done.numel():  # compact once a quarter has finished
+            keep_index = torch.nonzero(~done).squeeze(1)
+            if active is None:
+                full, active = state, keep_index
+            else:
+                full = full.update(active, state)
+                active = active[keep_index]
+            state = state.select(keep_index)
+            targets_t, goal = targets_t[keep_index], goal[keep_index]
+        state = _iterate(state, targets_t, normals_t, ka_t, cholesky_solve, tolerance, goal)
+    return state if active is None else full.update(active, state)
 
 
 def _fit_block(
@@ -571,66 +675,52 @@ def _fit_block(
     n_lights: int,
     n_starts: int,
     n_random: int,
+    screen_points: int,
     prune_after: int,
     keep: int,
     max_iterations: int,
     tolerance: float,
 ) -> LightFit:
     batch = targets.shape[0]
+    ka_t = ka.reshape(1, 1)
+    subset = screening_points(normals, screen_points)
+    coarse_targets, coarse_normals = targets[:, subset], normals[subset]
     if starts is None:
-        starts = initial_lights(targets, normals, n_lights, ka, n_starts, n_random)
+        starts = initial_lights(coarse_targets, coarse_normals, n_lights, ka, n_starts, n_random)
     ambient, directions, radiance = starts
     n_starts = ambient.shape[1]
     if ka.item() == 0:
         ambient = torch.zeros_like(ambient)
-    repeated = targets.repeat_interleave(n_starts, dim=0)
     flat = (
         ambient.reshape(batch * n_starts, 3).clamp_min(0.0),
         directions.reshape(batch * n_starts, n_lights, 3),
         radiance.reshape(batch * n_starts, n_lights, 3).clamp_min(0.0),
     )
-    state = _start_state(repeated, normals, *flat, ka)
-    target_cost = 0.5 * tolerance**2 * repeated.square().sum(dim=(-1, -2))
 
-    def run(state: _State, problem_targets: torch.Tensor, goal: torch.Tensor, until: int) -> _State:
-        """Iterate until every problem has converged or ``until`` iterations have run.
+    # Screening: every start for a few iterations on an even subset of the probe points.
+    screen_t = coarse_targets.transpose(-1, -2).repeat_interleave(n_starts, dim=0)
+    state = _start_state(screen_t, coarse_normals.T, *flat, ka_t)
+    goal = 0.5 * tolerance**2 * screen_t.square().sum(dim=(-1, -2))
+    state = _run(
+        state, screen_t, coarse_normals.T, ka_t, goal, min(prune_after, max_iterations), tolerance
+    )
+    n_alive = min(keep, n_starts)
+    best = torch.topk(state.cost.view(batch, n_starts), n_alive, dim=1, largest=False).indices
+    index = (best + n_starts * torch.arange(batch, device=targets.device).unsqueeze(1)).reshape(-1)
+    screened = state.select(index)
 
-        Converged problems are dropped from the working batch as they accumulate, so the
-        cost of an iteration follows the problems still moving.
-        """
-        full, active = state, None
-        for _ in range(until):
-            done = state.converged
-            if bool(done.all()):
-                break
-            if int(done.sum()) * 4 >= done.numel():  # compact once a quarter has finished
-                keep_index = torch.nonzero(~done).squeeze(1)
-                if active is None:
-                    full, active = state, keep_index
-                else:
-                    full = full.update(active, state)
-                    active = active[keep_index]
-                state = state.select(keep_index)
-                problem_targets, goal = problem_targets[keep_index], goal[keep_index]
-            state = _iterate(state, problem_targets, normals, ka, cholesky_solve, tolerance, goal)
-        return state if active is None else full.update(active, state)
-
-    # Staged pruning: all starts for a few iterations, then the most promising ones go on.
-    n_alive, done_iterations = n_starts, 0
-    for stage_end, stage_keep in ((prune_after, keep), (max_iterations, keep)):
-        stage_end = min(stage_end, max_iterations)
-        state = run(state, repeated, target_cost, stage_end - done_iterations)
-        done_iterations = stage_end
-        if stage_keep < n_alive and done_iterations < max_iterations:
-            best = torch.topk(state.cost.view(batch, n_alive), stage_keep, dim=1, largest=False)
-            offsets = n_alive * torch.arange(batch, device=targets.device).unsqueeze(1)
-            index = (best.indices + offsets).reshape(-1)
-            state = state.select(index)
-            repeated, target_cost, n_alive = repeated[index], target_cost[index], stage_keep
+    # Refinement: the best starts on every probe point, until converged.
+    full_t = targets.transpose(-1, -2).repeat_interleave(n_alive, dim=0)
+    state = _start_state(
+        full_t, normals.T, screened.ambient, screened.directions, screened.radiance, ka_t
+    )
+    state.damping, state.iterations = screened.damping, screened.iterations
+    goal = 0.5 * tolerance**2 * full_t.square().sum(dim=(-1, -2))
+    remaining = max_iterations - int(screened.iterations.max())
+    state = _run(state, full_t, normals.T, ka_t, goal, max(remaining, 0), tolerance)
 
     winner = state.cost.view(batch, n_alive).argmin(dim=1)
-    index = winner + n_alive * torch.arange(batch, device=targets.device)
-    best = state.select(index)
+    best = state.select(winner + n_alive * torch.arange(batch, device=targets.device))
     prediction = shade(normals, best.ambient, best.directions, best.radiance, ka)
     return LightFit(
         ambient=best.ambient,

@@ -154,10 +154,10 @@ def _icosphere64(subdivisions: int) -> tuple[torch.Tensor, torch.Tensor]:
     for _ in range(subdivisions):
         midpoint_of: dict[tuple[int, int], int] = {}
 
-        def midpoint(a: int, b: int) -> int:
+        def midpoint(a: int, b: int, midpoint_of: dict[tuple[int, int], int] = midpoint_of) -> int:
             key = (min(a, b), max(a, b))
             if key not in midpoint_of:
-                m = [(p + q) / 2.0 for p, q in zip(verts[a], verts[b])]
+                m = [(p + q) / 2.0 for p, q in zip(verts[a], verts[b], strict=True)]
                 norm = math.sqrt(sum(c * c for c in m))
                 verts.append(tuple(c / norm for c in m))
                 midpoint_of[key] = len(verts) - 1
@@ -171,7 +171,9 @@ def _icosphere64(subdivisions: int) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.tensor(verts, dtype=torch.float64), torch.tensor(faces, dtype=torch.int64)
 
 
-def icosphere(subdivisions: int, dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
+def icosphere(
+    subdivisions: int, dtype: torch.dtype = torch.float32
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Unit icosphere: an icosahedron whose faces are split in four ``subdivisions`` times.
 
     Returns:

@@ -34,11 +34,13 @@ DEFAULT_CELLS = (64, 128)
 def _cell_weights(n: int, n_cells: int, values: torch.Tensor) -> torch.Tensor:
     """(n_cells, n, K): values (n, K) of each pixel placed in the cell holding its centre."""
     cell = torch.div(torch.arange(n, device=values.device) * n_cells, n, rounding_mode="floor")
-    onehot = (cell.unsqueeze(0) == torch.arange(n_cells, device=values.device).unsqueeze(1))
+    onehot = cell.unsqueeze(0) == torch.arange(n_cells, device=values.device).unsqueeze(1)
     return onehot.to(values.dtype).unsqueeze(-1) * values.unsqueeze(0)
 
 
-def direction_moments(panoramas: torch.Tensor, cells: tuple[int, int] = DEFAULT_CELLS) -> torch.Tensor:
+def direction_moments(
+    panoramas: torch.Tensor, cells: tuple[int, int] = DEFAULT_CELLS
+) -> torch.Tensor:
     """Flux-weighted direction moments of the panorama, integrated into a grid of cells by area.
 
     Args:

@@ -47,7 +47,11 @@ class FitOptions:
     readers: int | None = None
 
     def __post_init__(self) -> None:
-        if isinstance(self.n_lights, bool) or not isinstance(self.n_lights, int) or self.n_lights < 1:
+        if (
+            isinstance(self.n_lights, bool)
+            or not isinstance(self.n_lights, int)
+            or self.n_lights < 1
+        ):
             raise UsageError(f"--lights must be a whole number >= 1, got {self.n_lights}")
         if not (isinstance(self.ka, (int, float)) and self.ka >= 0 and self.ka < float("inf")):
             raise UsageError(f"--ka must be a finite number >= 0, got {self.ka}")
@@ -90,9 +94,16 @@ def fit_panoramas(
         height, width = panorama.pixels.shape[:2]
         out.append(
             fit_record(
-                panorama.path, width, height, options.ka,
-                fit.ambient[i], fit.directions[i], fit.radiance[i],
-                float(fit.rel_rmse[i]), int(fit.iterations[i]), bool(fit.converged[i]),
+                panorama.path,
+                width,
+                height,
+                options.ka,
+                fit.ambient[i],
+                fit.directions[i],
+                fit.radiance[i],
+                float(fit.rel_rmse[i]),
+                int(fit.iterations[i]),
+                bool(fit.converged[i]),
                 panorama.warnings,
             )  # fmt: skip
         )
@@ -147,7 +158,7 @@ def fit_files(paths: Sequence[str], options: FitOptions) -> Iterator[dict]:
 
     def flush() -> Iterator[dict]:
         fitted = _fit_or_explain([p for _, p in batch], options, normals)
-        for (slot, _), record in zip(batch, fitted):
+        for (slot, _), record in zip(batch, fitted, strict=True):
             slots[slot] = record
         batch.clear()
         yield from (record for record in slots if record is not None)

@@ -14,7 +14,10 @@ SAMPLES = ROOT / "examples" / "hdri"
 SAMPLE_FILES = sorted(SAMPLES.glob("*.exr"))
 
 # One table of tolerances per dtype (see STYLE.md).
-TOLERANCES = {torch.float32: {"atol": 1e-5, "rtol": 1e-4}, torch.float64: {"atol": 1e-12, "rtol": 1e-10}}
+TOLERANCES = {
+    torch.float32: {"atol": 1e-5, "rtol": 1e-4},
+    torch.float64: {"atol": 1e-12, "rtol": 1e-10},
+}
 
 
 def disc_panorama(
@@ -43,7 +46,7 @@ def disc_panorama(
     pixels = background.double().expand(height, width, 3).clone()
     omega = equirect_row_solid_angles(height * s, width * s).view(-1, 1)
     solid_angles = []
-    for centre, radiance in zip(centres.double(), disc_radiance.double()):
+    for centre, radiance in zip(centres.double(), disc_radiance.double(), strict=True):
         inside = ((fine @ centre) >= cos_radius).double()
         coverage = inside.view(height, s, width, s).mean(dim=(1, 3))
         pixels += coverage.unsqueeze(-1) * (radiance - background.double())
@@ -68,7 +71,9 @@ def sh_basis(directions: torch.Tensor) -> torch.Tensor:
     )  # fmt: skip
 
 
-def ramamoorthi_hanrahan_irradiance(coefficients: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+def ramamoorthi_hanrahan_irradiance(
+    coefficients: torch.Tensor, normals: torch.Tensor
+) -> torch.Tensor:
     """Irradiance E(n) of eq. 13 of Ramamoorthi & Hanrahan (2001).
 
     Args:
@@ -94,7 +99,9 @@ def sh_panorama(height: int, coefficients: torch.Tensor) -> torch.Tensor:
     return (sh_basis(directions) @ coefficients.double()).float()
 
 
-def spread_directions(count: int, min_separation_deg: float, generator: torch.Generator) -> torch.Tensor:
+def spread_directions(
+    count: int, min_separation_deg: float, generator: torch.Generator
+) -> torch.Tensor:
     """``count`` random unit vectors at least ``min_separation_deg`` apart (rejection sampling)."""
     chosen: list[torch.Tensor] = []
     limit = math.cos(math.radians(min_separation_deg))

@@ -54,9 +54,15 @@ def test_fits_the_bundled_samples_with_the_record_contract(tmp_path: Path) -> No
             assert set(light) == LIGHT_FIELDS and min(light["rgb"]) >= 0
             d = torch.tensor(light["direction"], dtype=torch.float64)
             assert math.isclose(float(d.norm()), 1.0, rel_tol=1e-6)
-            torch.testing.assert_close(direction_to_uv(d), torch.tensor(light["uv"], dtype=torch.float64))
-            assert math.isclose(math.sin(math.radians(light["elevation_deg"])), float(d[1]), abs_tol=1e-6)
-            assert math.isclose(math.degrees(math.atan2(d[0], -d[2])), light["azimuth_deg"], abs_tol=1e-6)
+            torch.testing.assert_close(
+                direction_to_uv(d), torch.tensor(light["uv"], dtype=torch.float64)
+            )
+            assert math.isclose(
+                math.sin(math.radians(light["elevation_deg"])), float(d[1]), abs_tol=1e-6
+            )
+            assert math.isclose(
+                math.degrees(math.atan2(d[0], -d[2])), light["azimuth_deg"], abs_tol=1e-6
+            )
 
 
 def test_uv_places_a_light_on_the_image_as_stored(tmp_path: Path) -> None:
@@ -71,7 +77,9 @@ def test_uv_places_a_light_on_the_image_as_stored(tmp_path: Path) -> None:
     assert result.returncode == 0, result.stderr
     for record in records_of(result.stdout):
         u, v = record["lights"][0]["uv"]
-        assert abs(u - (x + 0.5) / width) < 1.5 / width and abs(v - (y + 0.5) / height) < 1.5 / height
+        assert (
+            abs(u - (x + 0.5) / width) < 1.5 / width and abs(v - (y + 0.5) / height) < 1.5 / height
+        )
 
 
 def test_uniform_panorama_gives_ambient_and_no_lights(tmp_path: Path) -> None:
@@ -126,7 +134,10 @@ def test_bad_files_get_one_line_errors_and_the_batch_goes_on(tmp_path: Path) -> 
     }
     for name, reason in expectations.items():
         error = by_name[name]["error"]
-        assert "\n" not in error and by_name[name]["file"] in error and reason in error, (name, error)
+        assert "\n" not in error and by_name[name]["file"] in error and reason in error, (
+            name,
+            error,
+        )
     assert "1 infinite" in by_name["nan.exr"]["error"]
     for name in ("good.exr", "negative.exr", "black.exr"):
         assert "error" not in by_name[name], by_name[name]
@@ -134,6 +145,7 @@ def test_bad_files_get_one_line_errors_and_the_batch_goes_on(tmp_path: Path) -> 
     black_record = by_name["black.exr"]
     assert black_record["ambient"] == [0.0, 0.0, 0.0] and black_record["rel_rmse"] == 0.0
     assert all(light["rgb"] == [0.0, 0.0, 0.0] for light in black_record["lights"])
+
     def reject(constant: str) -> None:
         raise AssertionError(f"output holds {constant}")
 

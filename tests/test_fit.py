@@ -15,7 +15,9 @@ NORMALS = probe_normals(320)
 
 def _random_lights(batch: int, n_lights: int, seed: int, dtype=torch.float32):
     g = torch.Generator().manual_seed(seed)
-    directions = torch.nn.functional.normalize(torch.randn(batch, n_lights, 3, generator=g, dtype=dtype), dim=-1)
+    directions = torch.nn.functional.normalize(
+        torch.randn(batch, n_lights, 3, generator=g, dtype=dtype), dim=-1
+    )
     radiance = 0.2 + 2.0 * torch.rand(batch, n_lights, 3, generator=g, dtype=dtype)
     ambient = 0.5 * torch.rand(batch, 3, generator=g, dtype=dtype)
     return ambient, directions, radiance
@@ -33,7 +35,7 @@ def test_structured_normal_equations_match_jacfwd(n_lights: int, ka: float) -> N
 
         def residual(theta: torch.Tensor, b: int = b) -> torch.Tensor:
             linear = theta[:n_lin].reshape(3, 1 + n_lights).T
-            moved = _rotate(directions[b : b + 1], theta[n_lin:].reshape(1, n_lights, 2))[0]
+            moved = _rotate(directions[b : b + 1], theta[n_lin:].reshape(1, 2, n_lights))[0]
             return (shade(normals, linear[0], moved, linear[1:], ka) - targets[b]).reshape(-1)
 
         start = torch.cat((torch.cat((ambient[b : b + 1], radiance[b])).T.reshape(-1),
@@ -108,7 +110,9 @@ def test_ka_zero_fits_lights_only_and_ka_scales_the_ambient() -> None:
 
 def test_batch_results_do_not_depend_on_the_company() -> None:
     ambient, directions, radiance = _random_lights(6, 3, seed=7)
-    targets = shade(NORMALS, ambient, directions, radiance) * (1 + 0.05 * torch.randn(6, 320, 3, generator=torch.Generator().manual_seed(0)))
+    targets = shade(NORMALS, ambient, directions, radiance) * (
+        1 + 0.05 * torch.randn(6, 320, 3, generator=torch.Generator().manual_seed(0))
+    )
     together = fit_lights(targets, NORMALS, 3)
     alone = fit_lights(targets[2:3], NORMALS, 3)
     torch.testing.assert_close(together.rel_rmse[2:3], alone.rel_rmse, rtol=1e-4, atol=1e-6)
@@ -124,8 +128,12 @@ def test_float64_works() -> None:
 def test_refine_lights_from_a_near_start_converges() -> None:
     ambient, directions, radiance = _random_lights(16, 3, seed=9)
     targets = shade(NORMALS, ambient, directions, radiance)
-    tilted = torch.nn.functional.normalize(directions + 0.1 * torch.randn(16, 3, 3, generator=torch.Generator().manual_seed(2)), dim=-1)
-    result = refine_lights(targets, NORMALS, ambient * 0 + 0.5, tilted, radiance * 0 + 0.5, 1.0, iterations=30)
+    tilted = torch.nn.functional.normalize(
+        directions + 0.1 * torch.randn(16, 3, 3, generator=torch.Generator().manual_seed(2)), dim=-1
+    )
+    result = refine_lights(
+        targets, NORMALS, ambient * 0 + 0.5, tilted, radiance * 0 + 0.5, 1.0, iterations=30
+    )
     assert float(result.rel_rmse.median()) < 1e-3
 
 

@@ -28,7 +28,9 @@ def test_pixel_centres_map_to_their_uv() -> None:
 )
 def test_convention(uv: tuple[float, float], direction: tuple[float, float, float]) -> None:
     got = frames.uv_to_direction(torch.tensor(uv, dtype=torch.float64))
-    torch.testing.assert_close(got, torch.tensor(direction, dtype=torch.float64), atol=1e-12, rtol=0)
+    torch.testing.assert_close(
+        got, torch.tensor(direction, dtype=torch.float64), atol=1e-12, rtol=0
+    )
 
 
 def test_uv_round_trip_and_azimuth_elevation() -> None:
@@ -53,7 +55,9 @@ def test_probe_normals_are_even_unit_face_centroids(n_faces: int) -> None:
     normals = frames.probe_normals(n_faces, dtype=torch.float64)
     assert normals.shape == (n_faces, 3)
     torch.testing.assert_close(normals.norm(dim=-1), torch.ones(n_faces, dtype=torch.float64))
-    torch.testing.assert_close(normals.mean(dim=0), torch.zeros(3, dtype=torch.float64), atol=1e-12, rtol=0)
+    torch.testing.assert_close(
+        normals.mean(dim=0), torch.zeros(3, dtype=torch.float64), atol=1e-12, rtol=0
+    )
     vertices, faces = frames.icosphere(round(math.log(n_faces / 20, 4)))
     assert faces.shape == (n_faces, 3) and vertices.shape[0] == n_faces // 2 + 2
 

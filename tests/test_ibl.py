@@ -45,7 +45,9 @@ def test_band_limited_panorama_matches_ramamoorthi_hanrahan() -> None:
 
 def test_small_disc_acts_as_a_directional_light() -> None:
     centre = torch.nn.functional.normalize(torch.tensor([[0.3, 0.5, -0.8]]), dim=-1)
-    pano, omega = disc_panorama(256, centre, 2.0, torch.tensor([[400.0, 300.0, 200.0]]), torch.zeros(3))
+    pano, omega = disc_panorama(
+        256, centre, 2.0, torch.tensor([[400.0, 300.0, 200.0]]), torch.zeros(3)
+    )
     normals = probe_normals(320)
     got = probe_radiance(pano[None], normals)[0]
     irradiance = torch.tensor([400.0, 300.0, 200.0]) * float(omega[0]) / math.pi

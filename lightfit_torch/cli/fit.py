@@ -21,14 +21,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "Directories are searched recursively. One JSON record per file, in input order.",
     )
     parser.add_argument("paths", nargs="+", metavar="PATH", help="panorama files or directories")
-    parser.add_argument("--lights", type=int, default=4, metavar="N", help="lights per panorama (default 4)")
-    parser.add_argument("--ka", type=float, default=1.0, help="ambient coefficient of the renderer (default 1.0)")
-    parser.add_argument("--out", default="-", help="JSON-lines output file, - for standard output (default)")
+    parser.add_argument(
+        "--lights", type=int, default=4, metavar="N", help="lights per panorama (default 4)"
+    )
+    parser.add_argument(
+        "--ka", type=float, default=1.0, help="ambient coefficient of the renderer (default 1.0)"
+    )
+    parser.add_argument(
+        "--out", default="-", help="JSON-lines output file, - for standard output (default)"
+    )
     parser.add_argument(
         "--probe-faces", type=int, default=320, metavar="F",
         help="faces of the probe icosphere, 20*4^k (default 320, as in the paper)",
     )  # fmt: skip
-    parser.add_argument("--batch-size", type=int, default=64, help="panoramas fitted together (default 64)")
+    parser.add_argument(
+        "--batch-size", type=int, default=64, help="panoramas fitted together (default 64)"
+    )
     parser.set_defaults(run=run)
 
 

@@ -1,0 +1,130 @@
+"""Throughput of the batched fit against scipy.optimize.least_squares one problem at a time.
+
+Targets: probe radiances (P = 320) of the bundled panoramas under random rotations and
+exposures (seeded). The torch fit runs on ``--threads`` threads; scipy runs with one BLAS
+thread and its rate is multiplied by the core count (as if one scipy process ran on every
+core). scipy solves a subset of the same problems from two kinds of start: the paper's
+(radiances 0.5 x the mean target, directions spread evenly) and lightfit's own first start.
+Errors are rel_rmse on the probe points; medians are over the same subset.
+
+    python bench/fit_throughput.py [--lights 4] [--batches 1024] [--scipy-problems 32]
+
+Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+from threadpoolctl import threadpool_limits
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _reference  # noqa: E402
+import _targets  # noqa: E402
+
+from lightfit_torch.fit import fit_lights, initial_lights, rel_rmse  # noqa: E402
+from lightfit_torch.model import shade  # noqa: E402
+
+
+def scipy_run(targets, normals, n_lights, ka, start_kind):
+    errors, start = [], time.perf_counter()
+    t64, n64 = targets.double(), normals.double()
+    with threadpool_limits(1):
+        for b in range(targets.shape[0]):
+            if start_kind == "paper":
+                x0 = _reference.starts(t64[b].numpy(), n_lights, 1)[0]
+            else:
+                a, d, s = initial_lights(targets[b : b + 1], normals, n_lights, ka, 1)
+                x0 = _reference.pack(
+                    a[0, 0].double().numpy(), d[0, 0].double().numpy(), s[0, 0].double().numpy()
+                )
+            x, _ = _reference.solve(t64[b].numpy(), n64.numpy(), x0, n_lights, ka)
+            ambient, directions, radiance = (
+                torch.from_numpy(v) for v in _reference.unpack(x, n_lights)
+            )
+            errors.append(float(rel_rmse(shade(n64, ambient, directions, radiance, ka), t64[b])))
+    seconds = time.perf_counter() - start
+    return targets.shape[0] / seconds, errors
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--lights", default="4", help="comma-separated light counts")
+    parser.add_argument("--batches", default="1024", help="comma-separated batch sizes")
+    parser.add_argument("--ka", type=float, default=1.0)
+    parser.add_argument(
+        "--threads", type=int, default=2, help="torch threads = cores counted for scipy"
+    )
+    parser.add_argument("--scipy-problems", type=int, default=32)
+    parser.add_argument("--repeats", type=int, default=3, help="timed torch runs (best is kept)")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    light_counts = [int(x) for x in args.lights.split(",")]
+    batches = [int(x) for x in args.batches.split(",")]
+    all_targets, normals = _targets.rotated_targets(max(batches))
+
+    results = []
+    for n_lights in light_counts:
+        fit_lights(all_targets[:8], normals, n_lights, args.ka)  # warm-up
+        subset = all_targets[: args.scipy_problems]
+        scipy = {}
+        for kind in ("paper", "lightfit_start"):
+            rate, errors = scipy_run(subset, normals, n_lights, args.ka, kind)
+            scipy[kind] = {
+                "panoramas_per_second_one_core": rate,
+                "panoramas_per_second_all_cores": rate * args.threads,
+                "median_rel_rmse": statistics.median(errors),
+            }
+        for batch in batches:
+            targets = all_targets[:batch]
+            best = float("inf")
+            for _ in range(args.repeats):
+                start = time.perf_counter()
+                fit = fit_lights(targets, normals, n_lights, args.ka)
+                best = min(best, time.perf_counter() - start)
+            rate = batch / best
+            sub = fit.rel_rmse[: args.scipy_problems]
+            row = {
+                "lights": n_lights,
+                "batch": batch,
+                "torch_panoramas_per_second": rate,
+                "torch_seconds": best,
+                "torch_median_rel_rmse": float(fit.rel_rmse.median()),
+                "torch_median_rel_rmse_on_scipy_subset": float(sub.median()),
+                "torch_mean_iterations": float(fit.iterations.double().mean()),
+                "scipy": scipy,
+            }
+            for kind, s in scipy.items():
+                row[f"speedup_vs_scipy_{kind}"] = rate / s["panoramas_per_second_all_cores"]
+                row[f"error_equal_or_better_than_scipy_{kind}"] = bool(
+                    float(sub.median()) <= s["median_rel_rmse"] * (1 + 1e-6)
+                )
+            results.append(row)
+            print(
+                f"N={n_lights} B={batch}: torch {rate:.0f}/s, scipy(paper) "
+                f"{scipy['paper']['panoramas_per_second_all_cores']:.1f}/s, scipy(lightfit start) "
+                f"{scipy['lightfit_start']['panoramas_per_second_all_cores']:.1f}/s",
+                file=sys.stderr,
+            )
+    report = {
+        "benchmark": "fit_throughput",
+        "threads": args.threads,
+        "cpu_count": os.cpu_count(),
+        "torch": torch.__version__,
+        "probe_points": int(normals.shape[0]),
+        "scipy_problems": args.scipy_problems,
+        "results": results,
+    }
+    print(json.dumps(report, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
