@@ -523,9 +523,12 @@ def initial_lights(
     index = torch.stack(chosen, dim=1)  # (B*S, N)
     directions = candidates[index]
     if n_random:
+        # The same scattered directions for every panorama: a panorama's fit does not depend
+        # on the batch it is in.
         generator = torch.Generator().manual_seed(seed)
-        scattered = torch.randn(batch, n_random, n_lights, 3, generator=generator, dtype=dtype)
+        scattered = torch.randn(1, n_random, n_lights, 3, generator=generator, dtype=dtype)
         scattered = (scattered / scattered.norm(dim=-1, keepdim=True)).to(device)
+        scattered = scattered.expand(batch, -1, -1, -1)
         directions = torch.cat(
             (directions.reshape(batch, n_starts, n_lights, 3), scattered), dim=1
         ).reshape(-1, n_lights, 3)
@@ -558,7 +561,7 @@ def fit_lights(
     ka: float | torch.Tensor = 1.0,
     *,
     n_starts: int = 8,
-    n_random: int = 8,
+    n_random: int | None = None,
     screen_points: int = 80,
     prune_after: int | None = None,
     keep: int | None = None,
@@ -573,7 +576,8 @@ def fit_lights(
         normals: (P, 3) unit probe normals, world frame (``frames.probe_normals``).
         n_lights: N >= 1.
         ka: ambient coefficient (METHOD.md); 0 fits lights only, and the ambient is 0.
-        n_starts: starts per panorama (see the module docstring).
+        n_starts: greedy starts per panorama (see the module docstring).
+        n_random: scattered starts per panorama (default 0 for N <= 4, else 16).
         screen_points: probe points (an even subset) on which all starts are screened.
         prune_after: screening iterations, after which only the ``keep`` best starts go on,
             on every probe point (default 4 for N <= 4, else 0).
@@ -596,6 +600,7 @@ def fit_lights(
     # two. With more lights the landscape holds many near-equal minima whose order changes
     # late, so every start is refined.
     few = n_lights <= 4
+    n_random = (0 if few else 16) if n_random is None else n_random
     prune_after = (4 if few else 0) if prune_after is None else prune_after
     keep = (2 if few else n_starts + n_random) if keep is None else keep
     max_iterations = (60 if few else 200) if max_iterations is None else max_iterations
