@@ -80,7 +80,7 @@ DAMPING_CONVERGED = 1e-2
 # Lobes of the start dictionary: vertices of a 3-times subdivided icosahedron (~8 degrees apart).
 START_DICTIONARY_SUBDIVISIONS = 3
 START_SEPARATION_COS = 0.906  # cos(25 degrees)
-ALIVE_FRACTION = 0.1
+ALIVE_FRACTION = 2.0
 # Panoramas solved together in one block of the batch (see fit_lights).
 BLOCK_PANORAMAS = 256
 LUMINANCE = (0.2126, 0.7152, 0.0722)
@@ -543,8 +543,8 @@ def initial_lights(
         ambient, radiance = coeff[:, 0], coeff[:, 1:]
     else:
         ambient, radiance = torch.zeros_like(coeff[:, 0]), coeff
-    # A light at zero radiance has no direction gradient and would never move: start every
-    # light with at least a little of the mean target radiance.
+    # A light at zero radiance has no direction gradient and would never move: every light
+    # starts with a fair share of the mean target radiance (as the paper's start of 0.5 does).
     floor = (ALIVE_FRACTION / n_lights) * rgb.mean(dim=1, keepdim=True)  # (B*S, 1, 3)
     radiance = torch.maximum(radiance, floor)
     return (
@@ -552,6 +552,19 @@ def initial_lights(
         directions.reshape(batch, n_starts, n_lights, 3),
         radiance.reshape(batch, n_starts, n_lights, 3),
     )
+
+
+def _search_effort(n_lights: int) -> dict[str, int]:
+    """Default search effort by light count, measured on rotated sample panoramas against a
+    48-start reference (see the README): one or two lights find their optimum from the greedy
+    starts alone; three or four need scattered starts too and four survivors of the screening;
+    with more lights the landscape holds many near-equal minima whose order changes late, so
+    every start is refined (``keep`` 0 means all)."""
+    if n_lights <= 2:
+        return {"n_random": 0, "prune_after": 4, "keep": 2, "max_iterations": 60}
+    if n_lights <= 4:
+        return {"n_random": 8, "prune_after": 4, "keep": 4, "max_iterations": 60}
+    return {"n_random": 16, "prune_after": 0, "keep": 0, "max_iterations": 200}
 
 
 def fit_lights(
@@ -577,13 +590,12 @@ def fit_lights(
         n_lights: N >= 1.
         ka: ambient coefficient (METHOD.md); 0 fits lights only, and the ambient is 0.
         n_starts: greedy starts per panorama (see the module docstring).
-        n_random: scattered starts per panorama (default 0 for N <= 4, else 16).
+        n_random: scattered starts per panorama (default by N, see ``_search_effort``).
         screen_points: probe points (an even subset) on which all starts are screened.
         prune_after: screening iterations, after which only the ``keep`` best starts go on,
-            on every probe point (default 4 for N <= 4, else 0).
-        keep: starts kept per panorama after screening (default 2 for N <= 4, else all).
-        max_iterations: iteration limit per start, screening included (default 60 for
-            N <= 4, else 200).
+            on every probe point.
+        keep: starts kept per panorama after screening.
+        max_iterations: iteration limit per start, screening included.
         tolerance: relative cost decrease below which a problem has converged.
         starts: optional explicit starts ``(ambient (B, S, 3), directions (B, S, N, 3),
             radiance (B, S, N, 3))`` instead of :func:`initial_lights`.
@@ -596,14 +608,11 @@ def fit_lights(
     """
     _check_problem(targets, normals, n_lights)
     ka = _ka_tensor(ka, targets)
-    # Up to four lights the best optimum shows early: screen the starts briefly and refine
-    # two. With more lights the landscape holds many near-equal minima whose order changes
-    # late, so every start is refined.
-    few = n_lights <= 4
-    n_random = (0 if few else 16) if n_random is None else n_random
-    prune_after = (4 if few else 0) if prune_after is None else prune_after
-    keep = (2 if few else n_starts + n_random) if keep is None else keep
-    max_iterations = (60 if few else 200) if max_iterations is None else max_iterations
+    tier = _search_effort(n_lights)
+    n_random = tier["n_random"] if n_random is None else n_random
+    prune_after = tier["prune_after"] if prune_after is None else prune_after
+    keep = (tier["keep"] or n_starts + n_random) if keep is None else keep
+    max_iterations = tier["max_iterations"] if max_iterations is None else max_iterations
     normals = normals.to(targets.dtype)
     options = dict(
         n_lights=n_lights, n_starts=n_starts, n_random=n_random, screen_points=screen_points,
