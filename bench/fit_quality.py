@@ -10,7 +10,9 @@ it never sees the dense set) is reported as well.
 
     python bench/fit_quality.py [PATH ...] [--lights 1,2,4,8] [--ka 1.0] [--dense 2562]
 
-PATHs default to examples/hdri. Prints one JSON object on stdout, a table on stderr.
+PATHs default to examples/hdri. ``--rotations K`` also scores every panorama under K random
+rotations (seeded), views of the scene that no default was tuned on. Prints one JSON object
+on stdout, a table on stderr.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _reference  # noqa: E402
+from _targets import random_rotations  # noqa: E402
 
 from lightfit_torch.fit import fit_lights, rel_rmse  # noqa: E402
 from lightfit_torch.frames import fibonacci_sphere, probe_normals  # noqa: E402
@@ -44,6 +47,11 @@ def main() -> int:
     parser.add_argument("--dense", type=int, default=2562, help="normals of the scoring set")
     parser.add_argument("--scipy-starts", type=int, default=8)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--rotations", type=int, default=0,
+        help="also score each panorama under this many random rotations (unseen views)",
+    )  # fmt: skip
+    parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     light_counts = [int(x) for x in args.lights.split(",")]
@@ -52,10 +60,17 @@ def main() -> int:
     normals = probe_normals(320)
     dense = fibonacci_sphere(args.dense, dtype=torch.float64)
     rows = []
-    for path in files:
+    generator = torch.Generator().manual_seed(args.seed)
+    rotations = torch.cat(
+        (torch.eye(3, dtype=torch.float64)[None], random_rotations(args.rotations, generator))
+    )
+    cases = [(path, r) for path in files for r in range(len(rotations))]
+    for path, r in cases:
         pixels = load_panorama(path)
-        targets = probe_radiance(pixels[None], normals)  # (1, P, 3)
-        exact_dense = probe_radiance_exact(pixels[None].double(), dense)[0]
+        # The environment turned by rotation R is seen by a normal n as the original at R^T n.
+        rotation = rotations[r]
+        targets = probe_radiance(pixels[None], normals @ rotation.float())  # (1, P, 3)
+        exact_dense = probe_radiance_exact(pixels[None].double(), dense @ rotation)[0]
         for n_lights in light_counts:
             start = time.perf_counter()
             fit = fit_lights(targets, normals, n_lights, args.ka)
@@ -85,6 +100,7 @@ def main() -> int:
             rows.append(
                 {
                     "file": Path(path).name,
+                    "rotation": r,
                     "lights": n_lights,
                     "lightfit_rel_rmse": ours,
                     "lightfit_probe_rel_rmse": float(fit.rel_rmse[0]),
@@ -99,7 +115,7 @@ def main() -> int:
             )
             r = rows[-1]
             print(
-                f"{r['file']:<24} N={n_lights:<2} lightfit {ours:.5f}"
+                f"{r['file']:<20} rot {r['rotation']} N={n_lights:<2} lightfit {ours:.5f}"
                 f"  scipy best {by_objective:.5f} (lowest {lowest_dense:.5f})"
                 f"  ratio {r['ratio']:.4f} ({r['ratio_to_lowest_dense']:.4f})",
                 file=sys.stderr,
@@ -119,6 +135,7 @@ def main() -> int:
     report = {
         "benchmark": "fit_quality",
         "panoramas": len(files),
+        "rotations_per_panorama": args.rotations,
         "light_counts": light_counts,
         "ka": args.ka,
         "dense_normals": args.dense,
