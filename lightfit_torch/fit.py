@@ -180,7 +180,10 @@ def _normal_equations(
     # One product gives n.d, n.t1 and n.t2; one mask makes X^T = [C, G1, G2]^T (B, 3N, P).
     design = torch.cat((directions, t1, t2), dim=1) @ normals_t
     lit = (design[:, :n_lights] > 0).to(targets_t.dtype)
-    design.view(batch, 3, n_lights * n_points).mul_(lit.view(batch, 1, n_lights * n_points))
+    # Out of place: the ONNX tracer drops an in-place product through a view.
+    design = (
+        design.view(batch, 3, n_lights * n_points) * lit.view(batch, 1, n_lights * n_points)
+    ).view(batch, 3 * n_lights, n_points)
     cosines = design[:, :n_lights]
     residual = torch.baddbmm(
         (ka * ambient).unsqueeze(-1) - targets_t, radiance.transpose(-1, -2), cosines

@@ -1,0 +1,130 @@
+"""``lightfit export-onnx`` and ``lightfit check-onnx``: parsing and printing only.
+
+The work is done by :mod:`lightfit_torch.onnx_export`, the functions a Python user calls.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from lightfit_torch.onnx_export import (
+    DEFAULT_ITERATIONS,
+    DEFAULT_LIGHTS,
+    DEFAULT_OPSET,
+    DEFAULT_PRECISION,
+    MAX_LIGHTS,
+    PRECISIONS,
+    SUPPORTED_OPSETS,
+    check_models,
+    export_models,
+)
+
+DEFAULT_OUT = "models"
+
+
+def _int_in(low: int, high: int | None, what: str):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer {what}, got {text!r}") from None
+        if value < low or (high is not None and value > high):
+            bounds = f"{low} to {high}" if high is not None else f"at least {low}"
+            raise argparse.ArgumentTypeError(f"expected {bounds} {what}, got {value}")
+        return value
+
+    return parse
+
+
+def register(subparsers: Any) -> None:
+    export = subparsers.add_parser(
+        "export-onnx",
+        help="write shading.onnx and fit.onnx (and their JSON descriptions)",
+        description=(
+            "Export the shading model and the fitter to ONNX, each with a JSON description "
+            "of its inputs, outputs, frame and units beside it."
+        ),
+    )
+    export.add_argument(
+        "--out",
+        default=DEFAULT_OUT,
+        metavar="FOLDER",
+        help=f"output folder (default {DEFAULT_OUT})",
+    )
+    export.add_argument(
+        "--lights",
+        type=_int_in(1, MAX_LIGHTS, "lights"),
+        default=DEFAULT_LIGHTS,
+        help=f"light count of fit.onnx, 1 to {MAX_LIGHTS} (default {DEFAULT_LIGHTS})",
+    )
+    export.add_argument(
+        "--iterations",
+        type=_int_in(1, None, "iterations"),
+        default=DEFAULT_ITERATIONS,
+        help=f"Levenberg-Marquardt iterations of fit.onnx (default {DEFAULT_ITERATIONS})",
+    )
+    export.add_argument(
+        "--opset",
+        type=_int_in(SUPPORTED_OPSETS.start, SUPPORTED_OPSETS.stop - 1, "opset"),
+        default=DEFAULT_OPSET,
+        help=f"ONNX opset (default {DEFAULT_OPSET})",
+    )
+    export.add_argument(
+        "--precision",
+        choices=tuple(PRECISIONS),
+        default=DEFAULT_PRECISION,
+        help="arithmetic inside fit.onnx, whose inputs and outputs are float32 "
+        f"(default {DEFAULT_PRECISION})",
+    )
+    export.set_defaults(run=run_export)
+
+    check = subparsers.add_parser(
+        "check-onnx",
+        help="check exported models against torch in onnxruntime, print a JSON report",
+        description=(
+            "Run the parity suite on FOLDER/shading.onnx and FOLDER/fit.onnx (onnxruntime, "
+            "CPU) and print a JSON report; exit status 1 if a figure is out of tolerance."
+        ),
+    )
+    check.add_argument("folder", metavar="FOLDER", help="folder written by lightfit export-onnx")
+    check.add_argument(
+        "--panoramas",
+        metavar="DIR",
+        help="real panoramas for fit targets (default: the bundled examples/hdri)",
+    )
+    check.add_argument(
+        "--rotations",
+        type=_int_in(1, None, "rotations"),
+        default=16,
+        help="problems per real panorama, each turned by a random rotation (default 16)",
+    )
+    check.add_argument(
+        "--synthetic",
+        type=_int_in(0, None, "synthetic problems"),
+        default=128,
+        help="synthetic problems (default 128)",
+    )
+    check.add_argument(
+        "--threads", type=_int_in(1, None, "threads"), help="onnxruntime threads (default: its own)"
+    )
+    check.set_defaults(run=run_check)
+
+
+def run_export(args: argparse.Namespace) -> int:
+    for path in export_models(args.out, args.lights, args.iterations, args.opset, args.precision):
+        print(path)
+    return 0
+
+
+def run_check(args: argparse.Namespace) -> int:
+    report = check_models(
+        args.folder,
+        panoramas=args.panoramas,
+        rotations=args.rotations,
+        synthetic=args.synthetic,
+        threads=args.threads,
+    )
+    print(json.dumps(report, indent=2, allow_nan=False))
+    return 0 if report["passed"] else 1

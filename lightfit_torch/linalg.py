@@ -1,0 +1,109 @@
+"""Small dense solves written with elementwise operators only, so that they export to ONNX.
+
+ONNX has no linear solver. The fitter's damped normal equations ``A x = rhs`` are small (n =
+3 + 5N unknowns, N lights) and symmetric positive definite, so a Cholesky factorisation
+unrolled over the n columns, a number known when the graph is traced, needs nothing but
+slices, products, differences and one reciprocal square root per column.
+:func:`cholesky_solve_unrolled` is the ``solve=`` that ``onnx_export.export_fit`` hands to
+the fitter; ``tests/test_linalg.py`` checks it against ``torch.linalg``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["cholesky_solve_unrolled", "cholesky_unrolled"]
+
+
+def _static_size(size: int | torch.Tensor) -> int:
+    # While tracing, a tensor's size is itself a traced tensor; the unrolled loops need a plain
+    # int, fixed in the graph, and ``len(range(...))`` gives one without a TracerWarning.
+    return len(range(size))
+
+
+def _eliminate(work: torch.Tensor, steps: int) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """Right-looking Cholesky elimination of the first ``steps`` columns of ``work``.
+
+    Args:
+        work: (..., m, m) symmetric, m >= steps; its leading (steps x steps) block positive
+            definite.
+
+    Returns:
+        The columns of the factor, each (..., m, 1) with zeros above its diagonal entry, and
+        the reciprocal diagonal entries 1 / L_jj, each (..., 1, 1).
+    """
+    size = _static_size(work.shape[-1])
+    columns, inverse_diagonal = [], []
+    # index_select with a constant index exports as one Gather: fewer graph nodes than a slice.
+    for j in range(steps):
+        index = work.new_tensor([j], dtype=torch.int64)
+        mask = work.new_tensor([[1.0 if i >= j else 0.0] for i in range(size)])  # (m, 1)
+        column = work.index_select(-1, index)  # (..., m, 1)
+        inverse_root = torch.rsqrt(column.index_select(-2, index))  # (..., 1, 1)
+        column = column * inverse_root * mask
+        columns.append(column)
+        inverse_diagonal.append(inverse_root)
+        if j + 1 < steps:
+            work = work - column * column.transpose(-1, -2)
+    return columns, inverse_diagonal
+
+
+def cholesky_unrolled(matrices: torch.Tensor) -> torch.Tensor:
+    """Lower Cholesky factor L of symmetric positive definite matrices, A = L L^T.
+
+    The loop runs over the n columns (n read from the shape when traced), so the exported
+    graph holds n copies of a few elementwise operators and serves any batch size.
+
+    Args:
+        matrices: (..., n, n) symmetric positive definite (the whole matrix is read: pass a
+            symmetric one).
+
+    Returns:
+        (..., n, n) lower triangular L. A matrix that is not positive definite meets a
+        non-positive pivot, which gives non-finite entries from that column on: no exception,
+        the caller checks ``isfinite`` as it would check ``info`` of ``cholesky_ex``.
+    """
+    n = _static_size(matrices.shape[-1])
+    columns, _ = _eliminate(matrices, n)
+    return torch.cat(columns, dim=-1)
+
+
+def cholesky_solve_unrolled(matrices: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+    """Solve A x = rhs for symmetric positive definite A with an unrolled Cholesky factor.
+
+    The factorisation runs on the bordered matrix [[A, rhs], [rhs^T, 0]]: after n columns the
+    last row of its factor is y^T with L y = rhs, so the forward substitution comes with it.
+    The back substitution L^T x = y then goes column by column (each step removes one solved
+    unknown times one row of L). Only slices, products, differences, concatenations and
+    reciprocal square roots enter the graph.
+
+    Args:
+        matrices: (..., n, n) symmetric positive definite, n fixed when traced (the fitter's
+            3 + 5N).
+        rhs: (..., n) right-hand sides, batch dimensions equal to those of ``matrices``.
+
+    Returns:
+        (..., n) the solution x. Where A is not positive definite, x holds non-finite values.
+    """
+    n = _static_size(matrices.shape[-1])
+    border = rhs.unsqueeze(-1)  # (..., n, 1)
+    corner = torch.zeros_like(border[..., :1, :])  # (..., 1, 1)
+    bordered = torch.cat(
+        (torch.cat((matrices, border), dim=-1), torch.cat((border.transpose(-1, -2), corner), -1)),
+        dim=-2,
+    )  # (..., n + 1, n + 1)
+    columns, inverse_diagonal = _eliminate(bordered, n)
+    factor = torch.cat(columns, dim=-1)  # (..., n + 1, n): L above, y^T in the last row
+
+    # L^T x = y from the last unknown up: column j of L^T is row j of L.
+    rows = factor.split(1, dim=-2)  # n + 1 rows, each (..., 1, n); the last is y^T
+    remainder = rows[n]
+    solution = []
+    for j in reversed(range(n)):
+        x_j = (
+            remainder.index_select(-1, rhs.new_tensor([j], dtype=torch.int64)) * inverse_diagonal[j]
+        )
+        solution.append(x_j)  # (..., 1, 1)
+        if j > 0:
+            remainder = remainder - x_j * rows[j]
+    return torch.cat(solution[::-1], dim=-1).squeeze(-2)

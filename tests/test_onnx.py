@@ -1,0 +1,222 @@
+"""ONNX export: shading.onnx and fit.onnx against torch in onnxruntime, and the commands."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from lightfit_torch import onnx_export
+from lightfit_torch.cli import main
+from lightfit_torch.errors import LightfitError
+from lightfit_torch.frames import probe_normals
+from lightfit_torch.model import shade
+from lightfit_torch.onnx_export import (
+    FIT_FILE,
+    SHADING_FILE,
+    TOLERANCES,
+    check_models,
+    convergence_check,
+    fit_parity,
+    load_fit_model,
+    load_shading_model,
+    parity_problems,
+    run_fit,
+    shading_parity,
+)
+
+# A small fit.onnx keeps the export (the slow part) near ten seconds; the default N = 4 is
+# the same graph with wider blocks.
+LIGHTS = 2
+ITERATIONS = 20
+THREADS = 2
+BRANCH_CUT_OPS = {"Atan", "Acos", "Asin", "Atan2"}
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("models")
+    args = ["export-onnx", "--out", str(folder), "--lights", str(LIGHTS)]
+    assert main(args + ["--iterations", str(ITERATIONS)]) == 0
+    return folder
+
+
+@pytest.fixture(scope="module")
+def fit_model(models):
+    return load_fit_model(models / FIT_FILE, threads=THREADS)
+
+
+def test_export_writes_both_models_with_their_descriptions(models) -> None:
+    for name, inputs, outputs in (
+        (SHADING_FILE, ["normals", "ambient", "directions", "radiance", "ka"], ["probe_radiance"]),
+        (
+            FIT_FILE,
+            ["targets", "normals", "ambient", "directions", "radiance", "ka"],
+            ["fitted_ambient", "fitted_directions", "fitted_radiance", "rel_rmse"],
+        ),
+    ):
+        model = onnx.load(str(models / name))
+        description = json.loads((models / name).with_suffix(".json").read_text())
+        embedded = {entry.key: entry.value for entry in model.metadata_props}
+        assert json.loads(embedded["lightfit"]) == description
+        assert [spec["name"] for spec in description["inputs"]] == inputs
+        assert [spec["name"] for spec in description["outputs"]] == outputs
+        assert [value.name for value in model.graph.input] == inputs
+        assert [value.name for value in model.graph.output] == outputs
+        assert model.opset_import[0].version == description["opset"] == 17
+        assert "+Y up" in description["frame"] and "radiance" in description["units"]
+        ops = {node.op_type for node in model.graph.node}
+        assert not ops & BRANCH_CUT_OPS, f"{name} holds angle functions {ops & BRANCH_CUT_OPS}"
+
+    shading = json.loads((models / "shading.json").read_text())
+    assert shading["inputs"][2]["shape"] == ["B", "N", 3]
+    fit = json.loads((models / "fit.json").read_text())
+    assert (fit["lights"], fit["iterations"], fit["unknowns"]) == (LIGHTS, ITERATIONS, 13)
+    assert fit["inputs"][0]["shape"] == ["B", "P", 3]
+    assert fit["inputs"][3]["shape"] == ["B", LIGHTS, 3]
+    assert fit["precision"] == "float64"
+
+
+def test_shading_onnx_matches_shade_on_the_whole_grid(models) -> None:
+    report = shading_parity(load_shading_model(models / SHADING_FILE, threads=THREADS))
+    assert report["cases"] == 27
+    assert report["max_rel_error"] <= TOLERANCES["shading_rel"], report
+    assert report["passed"]
+
+
+def test_fit_onnx_matches_torch_on_real_and_synthetic_targets(fit_model) -> None:
+    normals = probe_normals(320)
+    panoramas = onnx_export._bundled_panoramas()
+    problems = parity_problems(normals, LIGHTS, panoramas, rotations=2, synthetic=32)
+    assert problems["real"].shape == (16, 320, 3)
+    for kind, ka in (("real", 1.0), ("synthetic", onnx_export.SYNTHETIC_KA)):
+        report = fit_parity(fit_model, problems[kind], normals, ka)
+        assert report["fraction_within_tolerance"] >= TOLERANCES["fit_fraction"], report
+        assert report["passed"], report
+        # The fits are real fits, not a start passed through.
+        assert report["median_rel_rmse"] < 0.2
+
+
+@pytest.mark.parametrize(("batch", "points", "ka"), [(1, 80, 1.0), (5, 1280, 0.0), (3, 20, 0.3)])
+def test_fit_onnx_serves_any_batch_and_probe_size(fit_model, batch, points, ka) -> None:
+    normals = probe_normals(points)
+    generator = torch.Generator().manual_seed(points)
+    lights = onnx_export._random_light_sets(batch, LIGHTS + 1, generator)
+    targets = shade(normals, *lights, ka)
+    report = fit_parity(fit_model, targets, normals, ka)
+    assert report["problems"] == batch and report["passed"], report
+
+
+def test_fit_onnx_converges_from_within_10_degrees(fit_model) -> None:
+    report = convergence_check(fit_model, probe_normals(320), problems=24)
+    assert report["max_rel_rmse"] <= TOLERANCES["converged_rel_rmse"], report
+
+
+def test_fit_onnx_keeps_radiances_non_negative_and_directions_unit(fit_model) -> None:
+    normals = probe_normals(320)
+    generator = torch.Generator().manual_seed(5)
+    targets = shade(normals, *onnx_export._random_light_sets(8, 5, generator))
+    start = onnx_export.start_lights(targets, normals, LIGHTS)
+    ambient, directions, radiance, rel_rmse = run_fit(fit_model, targets, normals, *start, 1.0)
+    assert (ambient >= 0).all() and (radiance >= 0).all()
+    np.testing.assert_allclose(np.linalg.norm(directions, axis=-1), 1.0, atol=1e-6)
+    assert rel_rmse.shape == (8,) and np.isfinite(rel_rmse).all()
+
+
+def test_check_onnx_prints_a_passing_json_report(models, capsys) -> None:
+    args = ["check-onnx", str(models), "--rotations", "1", "--synthetic", "16"]
+    status = main(args + ["--threads", str(THREADS)])
+    report = json.loads(capsys.readouterr().out)
+    assert status == 0 and report["passed"], report
+    assert report["versions"]["onnxruntime"] and report["versions"]["torch"] == torch.__version__
+    assert report["execution_provider"] == "CPUExecutionProvider"
+    assert report["fit"]["real"]["problems"] == 8
+    assert report["fit_model"] == {
+        "lights": LIGHTS,
+        "iterations": ITERATIONS,
+        "precision": "float64",
+        "probe_normals": 320,
+    }
+
+
+def _bad_folder(tmp_path, models, shading: bytes | None, fit: bytes | None):
+    folder = tmp_path / "bad"
+    folder.mkdir()
+    for name, content in ((SHADING_FILE, shading), (FIT_FILE, fit)):
+        if content is not None:
+            (folder / name).write_bytes(content)
+    return folder
+
+
+@pytest.mark.parametrize(
+    ("case", "expected"),
+    [
+        ("missing folder", "no such folder"),
+        ("not onnx", "shading.onnx: not an ONNX model"),
+        ("empty file", "shading.onnx: not an ONNX model"),
+        ("missing fit", "fit.onnx: no such file"),
+        ("shading as fit", "fit.onnx: expected inputs (targets, normals, ambient"),
+        ("fit as shading", "shading.onnx: expected inputs (normals, ambient, directions"),
+    ],
+)
+def test_check_onnx_on_bad_input_says_one_line(tmp_path, models, capsys, case, expected) -> None:
+    shading = (models / SHADING_FILE).read_bytes()
+    fit = (models / FIT_FILE).read_bytes()
+    folder = {
+        "missing folder": lambda: tmp_path / "nowhere",
+        "not onnx": lambda: _bad_folder(tmp_path, models, b"this is not a model\n", fit),
+        "empty file": lambda: _bad_folder(tmp_path, models, b"", fit),
+        "missing fit": lambda: _bad_folder(tmp_path, models, shading, None),
+        "shading as fit": lambda: _bad_folder(tmp_path, models, shading, shading),
+        "fit as shading": lambda: _bad_folder(tmp_path, models, fit, fit),
+    }[case]()
+    assert main(["check-onnx", str(folder)]) == 1
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and expected in lines[0], captured.err
+    assert "Traceback" not in captured.err
+
+
+def test_a_model_with_a_wrong_input_shape_is_refused(tmp_path, models) -> None:
+    model = onnx.load(str(models / SHADING_FILE))
+    model.graph.input[0].type.tensor_type.shape.dim[1].dim_value = 4
+    onnx.save(model, str(tmp_path / SHADING_FILE))
+    with pytest.raises(LightfitError, match=r"normals of shape \(P, 3\), got \(P, 4\)"):
+        load_shading_model(tmp_path / SHADING_FILE)
+
+
+def test_check_models_refuses_a_folder_without_panoramas(tmp_path, models) -> None:
+    with pytest.raises(LightfitError, match="not a folder of .exr or .hdr"):
+        check_models(models, panoramas=tmp_path)
+
+
+@pytest.mark.parametrize(
+    "args",
+    [["--lights", "0"], ["--lights", "11"], ["--iterations", "0"], ["--opset", "9"]],
+)
+def test_export_onnx_refuses_bad_options(capsys, args) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(["export-onnx", "--out", "unused", *args])
+    assert exit_info.value.code == 2
+    assert "expected" in capsys.readouterr().err
+
+
+def test_export_refuses_a_fitter_that_does_not_trace(tmp_path, monkeypatch) -> None:
+    from lightfit_torch import fit
+
+    def mistraced(targets, normals, ambient, directions, radiance, ka, iterations, solve=None):
+        residual = shade(normals, ambient, directions, radiance, ka) - targets
+        residual.view(-1).mul_(0.0)  # torch sees a perfect fit; the tracer loses the write
+        rel_rmse = (
+            residual.square().sum(dim=(-1, -2)).sqrt() / targets.square().sum(dim=(-1, -2)).sqrt()
+        )
+        return fit.RefineResult(ambient, directions, radiance, rel_rmse)
+
+    monkeypatch.setattr(fit, "refine_lights", mistraced)
+    with pytest.raises(LightfitError, match="disagrees with torch"):
+        onnx_export.export_fit(tmp_path / FIT_FILE, n_lights=1, iterations=1)
+    assert not list(tmp_path.iterdir())
