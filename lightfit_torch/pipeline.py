@@ -25,7 +25,7 @@ from lightfit_torch.ibl import probe_radiance
 from lightfit_torch.io import Panorama, find_panoramas, read_panorama
 from lightfit_torch.records import error_record, fit_record
 
-__all__ = ["FitOptions", "fit_files", "fit_panoramas"]
+__all__ = ["FitOptions", "find_work", "fit_entries", "fit_files", "fit_panoramas"]
 
 
 @dataclass(frozen=True)
@@ -135,6 +135,17 @@ def _in_order_reads(paths: Iterable[str], readers: int, window: int) -> Iterator
             yield future.result()
 
 
+def find_work(paths: Sequence[str], skip: Iterable[str] = ()) -> list[tuple[str, str | None]]:
+    """The files a run will fit, in input order: ``io.find_panoramas`` less those in ``skip``.
+
+    Returns:
+        ``(path, None)`` for a file to fit, ``(path, message)`` for a path that gets an error
+        record (missing, or a directory without panoramas).
+    """
+    done = set(skip)
+    return [entry for entry in find_panoramas(paths) if entry[0] not in done]
+
+
 def fit_files(paths: Sequence[str], options: FitOptions) -> Iterator[dict]:
     """Records for every panorama found under ``paths``, in input order.
 
@@ -146,9 +157,13 @@ def fit_files(paths: Sequence[str], options: FitOptions) -> Iterator[dict]:
         one record per file found (see ``records``); an error record for a file that cannot
         be read, a missing path or a directory without panoramas.
     """
+    return fit_entries(find_work(paths), options)
+
+
+def fit_entries(entries: Sequence[tuple[str, str | None]], options: FitOptions) -> Iterator[dict]:
+    """Records for the entries of :func:`find_work`, one each, in their order."""
     normals = probe_normals(options.probe_faces)
     readers = options.readers or os.cpu_count() or 1
-    entries = find_panoramas(paths)
     errors = {path: message for path, message in entries if message is not None}
     readable = [path for path, message in entries if message is None]
     reads = _in_order_reads(readable, readers, window=max(2 * readers, options.batch_size))

@@ -34,6 +34,7 @@ __all__ = [
     "light_set_from_record",
     "luminance",
     "read_records",
+    "resume_output",
 ]
 
 # Rec. 709 / sRGB luminance weights of linear RGB; "brightest first" orders by this.
@@ -215,3 +216,44 @@ def read_records(path: str | Path) -> list[dict[str, Any]]:
     if not records:
         raise LightfitError(f"{path}: holds no records")
     return records
+
+
+def resume_output(path: str | Path, retry_errors: bool = False) -> set[str]:
+    """Prepare an existing output file for ``--resume``; return the files it already covers.
+
+    A run killed mid-write may leave a torn last line: the file is cut back to its last
+    complete record. With ``retry_errors`` the error records are dropped from the file (by an
+    atomic rewrite), so those files are fitted again and keep exactly one record.
+
+    Args:
+        path: the JSON-lines output of an earlier run; a missing file covers nothing.
+
+    Returns:
+        the ``file`` of every record kept.
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return set()
+    except OSError as error:
+        raise LightfitError(f"{path}: cannot read for --resume ({error.strerror})") from None
+    kept_lines, done, dropped = [], set(), False
+    end = data.rfind(b"\n") + 1  # bytes after the last newline are a torn write
+    for raw in data[:end].splitlines():
+        try:
+            record = json.loads(raw)
+            name = record["file"]
+        except (ValueError, TypeError, KeyError):
+            dropped = True  # a damaged line: its file is fitted again
+            continue
+        if retry_errors and "error" in record:
+            dropped = True
+            continue
+        kept_lines.append(raw)
+        done.add(name)
+    if dropped or end < len(data):
+        temporary = path.with_name(path.name + ".resume-tmp")
+        temporary.write_bytes(b"".join(line + b"\n" for line in kept_lines))
+        temporary.replace(path)
+    return done

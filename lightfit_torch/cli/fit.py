@@ -9,8 +9,8 @@ from contextlib import nullcontext
 from pathlib import Path
 
 from lightfit_torch.errors import LightfitError, UsageError
-from lightfit_torch.pipeline import FitOptions, fit_files
-from lightfit_torch.records import dumps
+from lightfit_torch.pipeline import FitOptions, find_work, fit_entries
+from lightfit_torch.records import dumps, resume_output
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -37,39 +37,92 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--batch-size", type=int, default=64, help="panoramas fitted together (default 64)"
     )
+    parser.add_argument(
+        "--resume", action="store_true",
+        help="keep the records already in --out, fit only the files without one, append",
+    )  # fmt: skip
+    parser.add_argument(
+        "--retry-errors",
+        action="store_true",
+        help="with --resume, fit files with an error record again",
+    )
+    parser.add_argument(
+        "--progress", action=argparse.BooleanOptionalAction, default=None,
+        help="progress bar on standard error (default: when it is a terminal)",
+    )  # fmt: skip
     parser.set_defaults(run=run)
+
+
+class _Progress:
+    """A one-line progress bar with rate and time left, redrawn on standard error."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.total, self.enabled, self.done = total, enabled, 0
+        self.start = time.perf_counter()
+
+    def step(self) -> None:
+        self.done += 1
+        if not self.enabled:
+            return
+        elapsed = time.perf_counter() - self.start
+        rate = self.done / elapsed if elapsed > 0 else 0.0
+        left = (self.total - self.done) / rate if rate > 0 else 0.0
+        width = 30
+        filled = width * self.done // max(self.total, 1)
+        bar = "#" * filled + "-" * (width - filled)
+        sys.stderr.write(
+            f"\r[{bar}] {self.done}/{self.total} {rate:.1f} files/s, {left:.0f} s left "
+        )
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
 
 
 def run(args: argparse.Namespace) -> int:
     options = FitOptions(
         n_lights=args.lights, ka=args.ka, probe_faces=args.probe_faces, batch_size=args.batch_size
     )
+    if (args.resume or args.retry_errors) and args.out == "-":
+        raise UsageError("--resume and --retry-errors need --out FILE")
+    if args.retry_errors and not args.resume:
+        raise UsageError("--retry-errors goes with --resume")
     start = time.perf_counter()
     fitted = failed = 0
+    skip: set[str] = set()
     if args.out == "-":
         sink = nullcontext(sys.stdout)
     else:
         out = Path(args.out)
         if out.is_dir():
             raise UsageError(f"--out {out}: is a directory")
+        if args.resume:
+            skip = resume_output(out, args.retry_errors)
         try:
             out.parent.mkdir(parents=True, exist_ok=True)
-            sink = out.open("w", encoding="utf-8")
+            sink = out.open("a" if args.resume else "w", encoding="utf-8")
         except OSError as error:
             raise LightfitError(f"--out {out}: cannot write ({error.strerror})") from None
+    entries = find_work(args.paths, skip)
+    show = sys.stderr.isatty() if args.progress is None else args.progress
+    progress = _Progress(len(entries), show)
     with sink as stream:
-        for record in fit_files(args.paths, options):
-            line = dumps(record)
-            stream.write(line + "\n")
-            stream.flush()
+        for record in fit_entries(entries, options):
+            stream.write(dumps(record) + "\n")
+            stream.flush()  # every record is on disk before the next is fitted
+            progress.step()
             if "error" in record:
                 failed += 1
-                print(f"lightfit fit: {record['error']}", file=sys.stderr)
+                if not show:
+                    print(f"lightfit fit: {record['error']}", file=sys.stderr)
             else:
                 fitted += 1
+    progress.close()
     seconds = time.perf_counter() - start
+    resumed = f", {len(skip)} already done" if args.resume else ""
     print(
-        f"lightfit fit: {fitted} fitted, {failed} failed, in {seconds:.2f} s",
+        f"lightfit fit: {fitted} fitted, {failed} failed{resumed}, in {seconds:.2f} s",
         file=sys.stderr,
     )
     return 1 if failed else 0
