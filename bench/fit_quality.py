@@ -65,10 +65,10 @@ def main() -> int:
         (torch.eye(3, dtype=torch.float64)[None], random_rotations(args.rotations, generator))
     )
     cases = [(path, r) for path in files for r in range(len(rotations))]
-    for path, r in cases:
+    for path, turn in cases:
         pixels = load_panorama(path)
         # The environment turned by rotation R is seen by a normal n as the original at R^T n.
-        rotation = rotations[r]
+        rotation = rotations[turn]
         targets = probe_radiance(pixels[None], normals @ rotation.float())  # (1, P, 3)
         exact_dense = probe_radiance_exact(pixels[None].double(), dense @ rotation)[0]
         for n_lights in light_counts:
@@ -100,7 +100,7 @@ def main() -> int:
             rows.append(
                 {
                     "file": Path(path).name,
-                    "rotation": r,
+                    "rotation": turn,
                     "lights": n_lights,
                     "lightfit_rel_rmse": ours,
                     "lightfit_probe_rel_rmse": float(fit.rel_rmse[0]),
