@@ -3,8 +3,9 @@
 Targets: probe radiances (P = 320) of the bundled panoramas under random rotations and
 exposures (seeded). The torch fit runs on ``--threads`` threads; scipy runs with one BLAS
 thread and its rate is multiplied by the core count (as if one scipy process ran on every
-core). scipy solves a subset of the same problems from two kinds of start: the paper's
-(radiances 0.5 x the mean target, directions spread evenly) and lightfit's own first start.
+core). scipy solves a subset of the same problems from three kinds of start: the paper's
+(radiances 0.5 x the mean target, directions spread evenly), lightfit's own first start, and
+the best of 8 (the paper's and 7 random ones: what scipy needs to reach lightfit's error).
 Errors are rel_rmse on the probe points; medians are over the same subset.
 
     python bench/fit_throughput.py [--lights 4] [--batches 1024] [--scipy-problems 32]
@@ -39,17 +40,22 @@ def scipy_run(targets, normals, n_lights, ka, start_kind):
     with threadpool_limits(1):
         for b in range(targets.shape[0]):
             if start_kind == "paper":
-                x0 = _reference.starts(t64[b].numpy(), n_lights, 1)[0]
+                x0s = _reference.starts(t64[b].numpy(), n_lights, 1)
+            elif start_kind == "best_of_8":
+                x0s = _reference.starts(t64[b].numpy(), n_lights, 8, seed=b)
             else:
                 a, d, s = initial_lights(targets[b : b + 1], normals, n_lights, ka, 1)
-                x0 = _reference.pack(
-                    a[0, 0].double().numpy(), d[0, 0].double().numpy(), s[0, 0].double().numpy()
-                )
-            x, _ = _reference.solve(t64[b].numpy(), n64.numpy(), x0, n_lights, ka)
-            ambient, directions, radiance = (
-                torch.from_numpy(v) for v in _reference.unpack(x, n_lights)
-            )
-            errors.append(float(rel_rmse(shade(n64, ambient, directions, radiance, ka), t64[b])))
+                x0s = [
+                    _reference.pack(
+                        a[0, 0].double().numpy(), d[0, 0].double().numpy(), s[0, 0].double().numpy()
+                    )
+                ]
+            best = float("inf")
+            for x0 in x0s:
+                x, _ = _reference.solve(t64[b].numpy(), n64.numpy(), x0, n_lights, ka)
+                lights = [torch.from_numpy(v) for v in _reference.unpack(x, n_lights)]
+                best = min(best, float(rel_rmse(shade(n64, *lights, ka), t64[b])))
+            errors.append(best)
     seconds = time.perf_counter() - start
     return targets.shape[0] / seconds, errors
 
@@ -75,7 +81,7 @@ def main() -> int:
         fit_lights(all_targets[:8], normals, n_lights, args.ka)  # warm-up
         subset = all_targets[: args.scipy_problems]
         scipy = {}
-        for kind in ("paper", "lightfit_start"):
+        for kind in ("paper", "lightfit_start", "best_of_8"):
             rate, errors = scipy_run(subset, normals, n_lights, args.ka, kind)
             scipy[kind] = {
                 "panoramas_per_second_one_core": rate,
