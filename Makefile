@@ -31,3 +31,5 @@ lint: $(VENV)/.installed
 bench: $(VENV)/.installed
 	$(BIN)/python bench/fit_quality.py
 	$(BIN)/python bench/fit_throughput.py
+	$(BIN)/python bench/onnx_throughput.py
+	$(BIN)/python bench/render_fps.py

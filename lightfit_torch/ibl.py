@@ -97,16 +97,21 @@ def probe_radiance(
     Returns:
         (B, P, 3) RGB probe radiance; a uniform panorama of radiance c gives c everywhere.
     """
-    moments = direction_moments(panoramas, cells)  # (B, C, 3c, 3xyz)
+    moments = direction_moments(panoramas, cells).transpose(1, 2)  # (B, 3c, C, 3xyz)
     normals = normals.to(panoramas.dtype)
-    out = []
-    # Chunk the batch so the (cells x channels x P) intermediate stays near 64 MB.
-    per_item = moments.shape[1] * 3 * normals.shape[0]
-    step = max(1, (16 * 1024 * 1024) // per_item)
-    for start in range(0, moments.shape[0], step):
-        chunk = moments[start : start + step].transpose(1, 2)  # (b, 3c, C, 3xyz)
-        out.append(torch.relu(chunk @ normals.T).sum(dim=2).transpose(1, 2) / math.pi)
-    return torch.cat(out, dim=0)
+    # Chunk normals and batch so the (cells x channels x normals) intermediate stays near 64 MB.
+    budget = 16 * 1024 * 1024
+    normal_step = max(1, budget // (moments.shape[2] * 3))
+    rows = []
+    for first_normal in range(0, normals.shape[0], normal_step):
+        block = normals[first_normal : first_normal + normal_step].T
+        batch_step = max(1, budget // (moments.shape[2] * 3 * block.shape[1]))
+        parts = [
+            torch.relu(moments[b : b + batch_step] @ block).sum(dim=2).transpose(1, 2)
+            for b in range(0, moments.shape[0], batch_step)
+        ]
+        rows.append(torch.cat(parts, dim=0) / math.pi)
+    return torch.cat(rows, dim=1)
 
 
 def probe_radiance_exact(

@@ -1,0 +1,260 @@
+"""compare: one PNG sheet showing fits of a panorama with several light counts.
+
+One row per fit, like the paper's figures 2, 3, 5 and 6: the panorama with the fitted lights
+marked at their ``uv`` (numbered brightest first, ring size growing with luminance), the
+true IBL probe (:func:`lightfit_torch.ibl.probe_radiance`), the fitted probe (rendered by the
+GLSL ``shade``, :func:`.probe.render_probe`) and a map of the error with its colour scale and
+the fit's ``rel_rmse``. Both probes of every row share one exposure, so they compare by eye.
+
+The error map shows ``||M_i - L_i|| / sqrt(mean_i ||L_i||^2)`` per pixel (M fitted, L true,
+RGB norms, mean over the disc), so its RMS over the disc is the relative RMS error of the
+fit on the visible half of the probe. Each row has its own colour scale (a round number above
+the row's 99.5th percentile), so a good fit's error pattern shows as well as a poor one's.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import kornia
+import moderngl
+import torch
+from PIL import Image, ImageDraw, ImageFont
+
+from lightfit_torch.frames import direction_to_uv
+from lightfit_torch.ibl import probe_radiance
+from lightfit_torch.records import LightSet, luminance
+from lightfit_torch.render.display import auto_exposure, to_display
+from lightfit_torch.render.probe import probe_image_normals, render_probe
+
+__all__ = ["SheetRow", "compare_sheet", "sheet_size", "true_probe_image"]
+
+# Layout, in pixels at the default probe size (everything scales with it).
+GAP = 10
+MARGIN = 16
+COLOR_BAR_WIDTH = 14
+BACKGROUND = (28, 28, 30)
+TEXT = (232, 232, 232)
+DIM_TEXT = (150, 150, 155)
+# The brightest probe radiance of the sheet maps to this display value (linear, before sRGB).
+PROBE_WHITE = 0.85
+ERROR_COLORMAP = "viridis"
+# Normals sent to probe_radiance at once: keeps its (cells x 3 x P) intermediate near 200 MB.
+_NORMALS_PER_CHUNK = 2048
+
+
+@dataclass(frozen=True)
+class SheetRow:
+    """One fit shown on the sheet: its lights and the ``rel_rmse`` its record reports."""
+
+    lights: LightSet
+    rel_rmse: float
+
+
+def true_probe_image(panorama: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The true IBL radiance of the probe image (see :mod:`.probe` for the view).
+
+    Args:
+        panorama: (H, W, 3) linear radiance, equirectangular.
+
+    Returns:
+        radiance (S, S, 3) float32 (0 outside the disc) and inside (S, S) bool.
+    """
+    normals, inside = probe_image_normals(size)
+    disc = normals[inside]
+    radiance = torch.cat(
+        [
+            probe_radiance(panorama[None], disc[start : start + _NORMALS_PER_CHUNK])[0]
+            for start in range(0, len(disc), _NORMALS_PER_CHUNK)
+        ]
+    )
+    image = torch.zeros(size, size, 3)
+    image[inside] = radiance
+    return image, inside
+
+
+def _font(size: int) -> ImageFont.ImageFont:
+    return ImageFont.load_default(size=size)
+
+
+def _panorama_panel(panorama: torch.Tensor, lights: LightSet, width: int) -> Image.Image:
+    """The panorama, exposed by its log-average, with the lights marked at their uv."""
+    height = width // 2
+    small = torch.nn.functional.interpolate(
+        panorama.permute(2, 0, 1)[None], size=(height, width), mode="area"
+    )[0].permute(1, 2, 0)
+    panel = Image.fromarray(to_display(small, auto_exposure(panorama)).numpy()).convert("RGBA")
+    overlay = Image.new("RGBA", panel.size, (0, 0, 0, 0))
+    draw = ImageDraw.Draw(overlay)
+    uv = direction_to_uv(lights.directions.double())
+    strength = luminance(lights.radiance.double())
+    brightest = float(strength.max()) if len(strength) else 1.0
+    font = _font(max(10, width // 40))
+    smallest, largest = width / 110.0, width / 28.0
+    # Draw the faintest first so the brightest lights' rings stay on top.
+    for k in reversed(range(len(uv))):
+        x, y = float(uv[k, 0]) * width, float(uv[k, 1]) * height
+        share = math.sqrt(max(float(strength[k]), 0.0) / brightest) if brightest > 0 else 0.0
+        radius = smallest + (largest - smallest) * share
+        box = (x - radius, y - radius, x + radius, y + radius)
+        draw.ellipse(box, outline=(0, 0, 0, 200), width=max(2, int(radius / 3)) + 2)
+        draw.ellipse(box, outline=(255, 220, 60, 255), width=max(2, int(radius / 3)))
+        label = str(k + 1)
+        # Up and to the right of the ring, or to the left where that would leave the panel.
+        label_x = x + radius + 2
+        if label_x + font.getlength(label) + 2 > width:
+            label_x = x - radius - 2 - font.getlength(label)
+        label_y = min(max(y - radius - 2, 0), height - font.size)
+        draw.text(
+            (label_x, label_y), label, font=font, fill=(255, 255, 255, 255),
+            stroke_width=2, stroke_fill=(0, 0, 0, 255),
+        )  # fmt: skip
+    return Image.alpha_composite(panel, overlay).convert("RGB")
+
+
+def _probe_panel(radiance: torch.Tensor, inside: torch.Tensor, exposure_ev: float) -> Image.Image:
+    pixels = to_display(radiance, exposure_ev)
+    pixels[~inside] = torch.tensor(BACKGROUND, dtype=torch.uint8)
+    return Image.fromarray(pixels.numpy())
+
+
+def _error_colors(values: torch.Tensor) -> torch.Tensor:
+    """(...,) values in [0, 1] -> (..., 3) uint8 colours of the error colour map."""
+    colormap = kornia.color.ColorMap(base=ERROR_COLORMAP, num_colors=256)
+    flat = (values.clamp(0.0, 1.0) * 255.0).reshape(1, 1, -1)
+    rgb = kornia.color.apply_colormap(flat, colormap)[0]  # (3, 1, n) in [0, 1]
+    return (rgb.reshape(3, -1).T.reshape(*values.shape, 3) * 255.0 + 0.5).to(torch.uint8)
+
+
+def _nice_ceiling(value: float) -> float:
+    """The smallest of 1, 2, 2.5, 5 times a power of ten that is >= value."""
+    if value <= 0:
+        return 0.01
+    power = 10.0 ** math.floor(math.log10(value))
+    return next(
+        step * power for step in (1.0, 2.0, 2.5, 5.0, 10.0) if step * power >= value * 0.999
+    )
+
+
+def _error_panel(error: torch.Tensor, inside: torch.Tensor, scale: float) -> Image.Image:
+    pixels = _error_colors(error / scale)
+    pixels[~inside] = torch.tensor(BACKGROUND, dtype=torch.uint8)
+    return Image.fromarray(pixels.numpy())
+
+
+def _color_bar_width(font: ImageFont.ImageFont) -> int:
+    # Room for the longest label _nice_ceiling can give, so the layout never depends on it.
+    return COLOR_BAR_WIDTH + int(font.getlength("0.0125%")) + 6
+
+
+def _color_bar(height: int, scale: float, font: ImageFont.ImageFont) -> Image.Image:
+    ramp = torch.linspace(1.0, 0.0, height).unsqueeze(1).expand(height, COLOR_BAR_WIDTH)
+    bar = Image.fromarray(_error_colors(ramp).numpy())
+    labels = [f"{100 * scale * f:.3g}%" for f in (1.0, 0.5, 0.0)]
+    image = Image.new("RGB", (_color_bar_width(font), height), BACKGROUND)
+    image.paste(bar, (0, 0))
+    draw = ImageDraw.Draw(image)
+    ascent = font.getbbox("0")[3]
+    for fraction, label in zip((0.0, 0.5, 1.0), labels, strict=True):
+        y = min(max(fraction * (height - 1), 0), height - 1)
+        draw.line((COLOR_BAR_WIDTH - 4, y, COLOR_BAR_WIDTH, y), fill=TEXT)
+        draw.text(
+            (COLOR_BAR_WIDTH + 4, min(max(y - ascent / 2, 0), height - ascent)),
+            label,
+            fill=TEXT,
+            font=font,
+        )
+    return image
+
+
+class _Layout:
+    """Where everything goes on a sheet of ``n_rows`` rows of probe images S x S."""
+
+    def __init__(self, probe_size: int, n_rows: int, titled: bool) -> None:
+        s = probe_size
+        self.font = _font(max(11, s // 16))
+        self.small_font = _font(max(10, s // 20))
+        self.line = self.font.getbbox("Ag")[3] + 6
+        label_width = int(self.font.getlength("N = 10")) + GAP
+        columns = [2 * s, s, s, s + GAP // 2 + _color_bar_width(self.small_font)]
+        self.x_columns = [
+            MARGIN + label_width + sum(columns[:i]) + GAP * i for i in range(len(columns))
+        ]
+        self.top = MARGIN + (self.line if titled else 0) + self.line
+        width = MARGIN * 2 + label_width + sum(columns) + GAP * (len(columns) - 1)
+        height = self.top + n_rows * s + max(n_rows - 1, 0) * GAP + MARGIN + self.line
+        self.size = (width, height)
+
+
+def compare_sheet(
+    ctx: moderngl.Context,
+    panorama: torch.Tensor,
+    rows: Sequence[SheetRow],
+    probe_size: int = 256,
+    title: str = "",
+) -> Image.Image:
+    """Compose the comparison sheet (see the module): one row per fit, in the given order.
+
+    Args:
+        ctx: an OpenGL >= 3.3 context (the fitted probes are rendered with it).
+        panorama: (H, W, 3) linear radiance, equirectangular, world frame of ``frames``.
+        rows: the fits to show.
+        probe_size: side of the probe images in pixels; the panorama panel is twice as wide.
+        title: a line written above the columns (e.g. the file name).
+
+    Returns:
+        The sheet, an RGB image.
+    """
+    true_probe, inside = true_probe_image(panorama, probe_size)
+    disc_luminance = luminance(true_probe[inside])
+    exposure_ev = math.log2(PROBE_WHITE / max(float(disc_luminance.max()), 1e-12))
+    rms_true = float(true_probe[inside].square().sum(-1).mean().sqrt())
+    fitted = [render_probe(ctx, row.lights, probe_size)[..., :3] for row in rows]
+    errors = [(probe - true_probe).norm(dim=-1) / max(rms_true, 1e-12) for probe in fitted]
+    scales = [_nice_ceiling(float(torch.quantile(e[inside], 0.995))) for e in errors]
+
+    layout = _Layout(probe_size, len(rows), bool(title))
+    s, font, line = probe_size, layout.font, layout.line
+    sheet = Image.new("RGB", layout.size, BACKGROUND)
+    draw = ImageDraw.Draw(sheet)
+    if title:
+        draw.text((MARGIN, MARGIN), title, fill=TEXT, font=font)
+    x_columns, top = layout.x_columns, layout.top
+    headings = (
+        "panorama and fitted lights",
+        "true IBL probe",
+        "fitted probe",
+        "error |M - L| / rms L",
+    )
+    for x, heading in zip(x_columns, headings, strict=True):
+        draw.text((x, top - line), heading, fill=TEXT, font=font)
+
+    true_panel = _probe_panel(true_probe, inside, exposure_ev)
+    for r, (row, probe, error, scale) in enumerate(zip(rows, fitted, errors, scales, strict=True)):
+        y = top + r * (s + GAP)
+        n_lights = row.lights.directions.shape[0]
+        draw.text((MARGIN, y + s // 2 - line // 2), f"N = {n_lights}", fill=TEXT, font=font)
+        sheet.paste(_panorama_panel(panorama, row.lights, 2 * s), (x_columns[0], y))
+        sheet.paste(true_panel, (x_columns[1], y))
+        sheet.paste(_probe_panel(probe, inside, exposure_ev), (x_columns[2], y))
+        sheet.paste(_error_panel(error, inside, scale), (x_columns[3], y))
+        sheet.paste(_color_bar(s, scale, layout.small_font), (x_columns[3] + s + GAP // 2, y))
+        draw.text(
+            (x_columns[3], y), f"rel_rmse {100 * row.rel_rmse:.2f}%", fill=TEXT, font=font,
+            stroke_width=3, stroke_fill=BACKGROUND,
+        )  # fmt: skip
+    footer = (
+        "probes: white Lambertian sphere seen from +Z, +Y up, "
+        f"exposure {exposure_ev:+.2f} EV for both; lights numbered brightest first"
+    )
+    draw.text(
+        (MARGIN, layout.size[1] - MARGIN - line + 6), footer, fill=DIM_TEXT, font=layout.small_font
+    )
+    return sheet
+
+
+def sheet_size(n_rows: int, probe_size: int = 256, titled: bool = True) -> tuple[int, int]:
+    """(width, height) in pixels of the sheet :func:`compare_sheet` composes."""
+    return _Layout(probe_size, n_rows, titled).size

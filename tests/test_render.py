@@ -1,0 +1,337 @@
+"""The renderer against the torch model and the frame conventions, rendering for real (EGL)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import OpenEXR
+import pytest
+import torch
+from PIL import Image
+from synthetic import SAMPLE_FILES, disc_panorama
+
+from lightfit_torch.cli import main
+from lightfit_torch.frames import azimuth_elevation_to_direction, direction_to_uv
+from lightfit_torch.model import shade
+from lightfit_torch.records import LightSet, fit_record, light_set_from_record, read_records
+from lightfit_torch.render import (
+    Camera,
+    PreviewScene,
+    Sphere,
+    Stage,
+    create_headless_context,
+    probe_image_normals,
+    render_probe,
+)
+from lightfit_torch.render.sheet import sheet_size
+
+# The parity bound of the issue: GLSL shade vs torch shade over the probe disc.
+PROBE_REL_TOL = 1e-3
+# Shadow ratios are kept in an RGBA8 target: each blocked light's share is rounded to 1/255.
+SHADOW_RATIO_ATOL = 2 * 0.5 / 255 + 1e-4
+FLOOR = -1.0
+
+
+@pytest.fixture(scope="module")
+def ctx():
+    context = create_headless_context()
+    yield context
+    context.release()
+
+
+def lights_from_angles(ambient, angles_deg, radiance, ka=1.0) -> LightSet:
+    """Lights at (azimuth, elevation) in degrees, with (N, 3) RGB radiance."""
+    az_el = torch.deg2rad(torch.tensor(angles_deg, dtype=torch.float64).reshape(-1, 2))
+    return LightSet(
+        torch.tensor(ambient, dtype=torch.float32),
+        azimuth_elevation_to_direction(az_el).float(),
+        torch.tensor(radiance, dtype=torch.float32).reshape(-1, 3),
+        ka,
+    )
+
+
+def random_lights(n_lights: int, seed: int, ka: float) -> LightSet:
+    generator = torch.Generator().manual_seed(seed)
+    directions = torch.randn(n_lights, 3, generator=generator)
+    directions = directions / directions.norm(dim=-1, keepdim=True)
+    radiance = torch.rand(n_lights, 3, generator=generator) * 2.0
+    ambient = 0.05 + 0.5 * torch.rand(3, generator=generator)
+    return LightSet(ambient, directions, radiance, ka)
+
+
+def record_file(path: Path, lights: LightSet, file: str = "scene.exr") -> Path:
+    record = fit_record(
+        file, 64, 32, lights.ka, lights.ambient, lights.directions, lights.radiance, 0.01, 5, True
+    )
+    path.write_text(json.dumps(record) + "\n")
+    return path
+
+
+@pytest.mark.parametrize(("n_lights", "ka", "size"), [(1, 1.0, 64), (4, 0.5, 97), (10, 1.0, 128)])
+def test_render_probe_matches_shade(ctx, n_lights: int, ka: float, size: int) -> None:
+    lights = random_lights(n_lights, seed=n_lights, ka=ka)
+    image = render_probe(ctx, lights, size)
+    normals, inside = probe_image_normals(size)
+    expected = shade(normals[inside], lights.ambient, lights.directions, lights.radiance, ka)
+    got = image[inside][:, :3]
+    assert float(((got - expected).abs() / expected.abs()).max()) <= PROBE_REL_TOL
+    assert torch.all(image[inside][:, 3] == 1.0)
+    assert torch.all(image[~inside] == 0.0)
+
+
+def test_probe_normals_follow_the_documented_pixel_mapping() -> None:
+    size = 8
+    normals, inside = probe_image_normals(size)
+    x, y = 6, 1
+    sx, sy = 2 * (x + 0.5) / size - 1, 1 - 2 * (y + 0.5) / size
+    expected = torch.tensor([sx, sy, math.sqrt(1 - sx * sx - sy * sy)])
+    torch.testing.assert_close(normals[y, x], expected)
+    assert not inside[0, 0] and inside[size // 2, size // 2]
+
+
+def test_render_probe_cli_writes_linear_rgba_exr(ctx, tmp_path: Path) -> None:
+    lights = random_lights(3, seed=7, ka=1.0)
+    records = record_file(tmp_path / "lights.jsonl", lights)
+    out = tmp_path / "probe.exr"
+    assert main(["render-probe", str(records), "--size", "48", "--out", str(out)]) == 0
+    with OpenEXR.File(str(out)) as exr:
+        pixels = np.asarray(exr.channels()["RGBA"].pixels)
+    recorded = light_set_from_record(read_records(records)[0])
+    np.testing.assert_array_equal(pixels, render_probe(ctx, recorded, 48).numpy())
+
+
+def project(
+    camera: Camera, direction: torch.Tensor, width: int, height: int
+) -> tuple[float, float]:
+    """Continuous image coordinates (x rightwards, y downwards, pixel centres at +0.5) of a
+    direction seen by the pinhole camera."""
+    forward, right, up = camera.ray_axes(width / height)
+    d = direction.double() / float(direction.double() @ forward)
+    x_ndc, y_ndc = float(d @ right) / float(right @ right), float(d @ up) / float(up @ up)
+    return (x_ndc + 1) * width / 2, (1 - y_ndc) * height / 2
+
+
+@pytest.mark.parametrize(
+    ("yaw", "pitch", "fov", "markers"),
+    [
+        (0.0, 20.0, 50.0, [(0.0, 20.0), (-25.0, 35.0), (30.0, 5.0), (10.0, 38.0)]),
+        (135.0, 30.0, 60.0, [(135.0, 30.0), (110.0, 45.0), (165.0, 15.0)]),
+        (-100.0, 10.0, 40.0, [(-100.0, 10.0), (-120.0, 20.0), (-85.0, 0.0)]),
+    ],
+)
+def test_background_puts_panorama_pixels_where_the_camera_looks(
+    ctx, yaw, pitch, fov, markers
+) -> None:
+    """Small discs placed with the frames convention land where the pinhole camera projects
+    their directions: the GLSL mapping agrees with frames.direction_to_uv both ways round."""
+    centres = azimuth_elevation_to_direction(
+        torch.deg2rad(torch.tensor(markers, dtype=torch.float64))
+    )
+    radiance = torch.ones(len(markers), 3)
+    panorama, _ = disc_panorama(512, centres, 1.0, radiance, torch.zeros(3))
+    # No light and no ambient: the objects are black and cast nothing; they stay below the view.
+    dark = LightSet(torch.zeros(3), torch.zeros(0, 3), torch.zeros(0, 3), 1.0)
+    scene = PreviewScene(ctx, panorama, dark)
+    width, height = 480, 320
+    camera = Camera(yaw, pitch, fov)
+    image = scene.render_radiance(width, height, camera, shadows=False).sum(-1)
+    scene.release()
+    ys, xs = torch.meshgrid(torch.arange(height) + 0.5, torch.arange(width) + 0.5, indexing="ij")
+    for centre in centres:
+        x, y = project(camera, centre, width, height)
+        window = ((xs - x).abs() < 25) & ((ys - y).abs() < 25)
+        weights = image * window
+        assert float(weights.sum()) > 0, (
+            f"marker at {direction_to_uv(centre)} not found near ({x}, {y})"
+        )
+        found = (
+            float((weights * xs).sum() / weights.sum()),
+            float((weights * ys).sum() / weights.sum()),
+        )
+        assert math.dist(found, (x, y)) < 1.0, (found, (x, y))
+
+
+def floor_points(camera: Camera, width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where each pixel's view ray meets the floor, and whether it does."""
+    forward, right, up = camera.ray_axes(width / height)
+    ys, xs = torch.meshgrid(torch.arange(height) + 0.5, torch.arange(width) + 0.5, indexing="ij")
+    x_ndc = (2 * xs / width - 1).double().unsqueeze(-1)
+    y_ndc = (1 - 2 * ys / height).double().unsqueeze(-1)
+    rays = forward + x_ndc * right + y_ndc * up
+    distance = FLOOR / rays[..., 1]
+    return rays * distance.unsqueeze(-1), rays[..., 1] < 0
+
+
+def sphere_blocks(points: torch.Tensor, sphere: Sphere, direction: torch.Tensor) -> torch.Tensor:
+    """Distance, in sphere radii, from the ray point -> light to the sphere's centre (< 1:
+    blocked), or inf where the sphere is behind the point."""
+    to_centre = torch.tensor(sphere.centre, dtype=torch.float64) - points
+    along = to_centre @ direction.double()
+    distance = (to_centre - along.unsqueeze(-1) * direction.double()).norm(dim=-1) / sphere.radius
+    return torch.where(along > 0, distance, torch.full_like(distance, math.inf))
+
+
+def erode(masks: torch.Tensor, pixels: int = 3) -> torch.Tensor:
+    """(K, H, W) masks shrunk by ``pixels`` on every side."""
+    outside = (~masks).float().unsqueeze(1)
+    grown = torch.nn.functional.max_pool2d(outside, 2 * pixels + 1, stride=1, padding=pixels)
+    return grown.squeeze(1) == 0
+
+
+def test_shadow_ratios_follow_shade_at_the_floor_normal(ctx) -> None:
+    """A dominant light casts a dark shadow, a weak one a faint shadow, and a point blocked
+    from both loses both: (ka A + unblocked lights) / (ka A + all lights), not a product."""
+    sphere = Sphere((0.0, FLOOR + 0.5, -3.0), 0.5)
+    stage = Stage(FLOOR, (sphere,))
+    lights = lights_from_angles(
+        [0.3, 0.3, 0.3], [(0.0, 45.0), (35.0, 50.0)], [[4.0, 3.6, 3.0], [0.3, 0.3, 0.3]], ka=1.0
+    )
+    background = torch.tensor([0.5, 0.375, 0.25])  # exact in half floats
+    panorama = background.expand(64, 128, 3).contiguous()
+    scene = PreviewScene(ctx, panorama, lights, stage)
+    camera = Camera(0.0, -40.0, 50.0)
+    width, height = 480, 360
+    lit = scene.render_radiance(width, height, camera, shadows=False)
+    shadowed = scene.render_radiance(width, height, camera, shadows=True)
+    scene.release()
+
+    points, on_floor = floor_points(camera, width, height)
+    clear = on_floor & (lit - background).abs().amax(-1).lt(1e-6)  # floor not hidden by the sphere
+    distances = torch.stack([sphere_blocks(points, sphere, d) for d in lights.directions])
+    # Away from the outline of each umbra: the casters are polygons within 1.5% of the sphere,
+    # and the shadow target, half the view's resolution, moves its edges by up to two pixels.
+    blocked, unblocked = erode(distances < 1.0), erode(distances >= 1.0)
+    certain = clear & (blocked | unblocked).all(0)
+
+    normal = torch.tensor([[0.0, 1.0, 0.0]])
+    total = shade(normal, lights.ambient, lights.directions, lights.radiance, lights.ka)[0]
+    ratios = {}
+    for mask in ((False, False), (True, False), (False, True), (True, True)):
+        region = certain & (blocked[0] == mask[0]) & (blocked[1] == mask[1])
+        assert int(region.sum()) > 50, f"too few pixels blocked from lights {mask}"
+        keep = torch.tensor([not m for m in mask])
+        expected = (
+            shade(
+                normal, lights.ambient, lights.directions[keep], lights.radiance[keep], lights.ka
+            )[0]
+            / total
+        )
+        got = shadowed[region] / background
+        torch.testing.assert_close(got, expected.expand_as(got), atol=SHADOW_RATIO_ATOL, rtol=0)
+        ratios[mask] = expected
+    assert float(ratios[(True, False)].max()) < 0.25  # the dominant light: a dark shadow
+    assert float(ratios[(False, True)].min()) > 0.9  # the weak light: a faint one
+    product = ratios[(True, False)] * ratios[(False, True)]
+    assert float((product - ratios[(True, True)]).abs().min()) > 10 * SHADOW_RATIO_ATOL
+
+
+def test_objects_are_shaded_and_specular_adds_highlights(ctx) -> None:
+    lights = lights_from_angles([0.1, 0.1, 0.1], [(0.0, 40.0)], [[1.0, 1.0, 1.0]])
+    panorama = torch.full((32, 64, 3), 0.25)
+    images = []
+    for specular in (0.0, 1.0):
+        scene = PreviewScene(ctx, panorama, lights, specular=specular)
+        images.append(scene.render_radiance(320, 180, Camera(), shadows=False))
+        scene.release()
+    matte, shiny = images
+    objects = (matte - 0.25).abs().amax(-1) > 1e-3
+    assert objects.float().mean() > 0.02
+    assert float(matte[objects].max()) <= 1.1 + 1e-4  # ambient + one light of radiance 1
+    assert torch.all(shiny >= matte - 1e-5) and float((shiny - matte).max()) > 0.3
+
+
+def test_preview_cli_writes_the_png(tmp_path: Path) -> None:
+    lights = lights_from_angles(
+        [0.2, 0.2, 0.2], [(10.0, 40.0), (-120.0, 25.0)], [[2.0, 1.8, 1.5], [0.3, 0.3, 0.4]]
+    )
+    records = record_file(tmp_path / "lights.jsonl", lights, file=str(SAMPLE_FILES[0]))
+    with_shadows, without = tmp_path / "preview.png", tmp_path / "flat.png"
+    common = [str(SAMPLE_FILES[0]), "--from", str(records), "--size", "200x120"]
+    assert main(["preview", *common, "--out", str(with_shadows)]) == 0
+    assert main(["preview", *common, "--no-shadows", "--out", str(without)]) == 0
+    shadowed, flat = (
+        np.asarray(Image.open(path).convert("RGB"), dtype=np.float64)
+        for path in (with_shadows, without)
+    )
+    assert shadowed.shape == (120, 200, 3)
+    assert shadowed.std() > 5
+    darker = (flat - shadowed).sum(-1)
+    assert (darker > 10).mean() > 0.01 and (darker < -3).mean() < 0.001  # shadows only darken
+
+
+def test_compare_sheet_shows_every_fit(ctx, tmp_path: Path) -> None:
+    out = tmp_path / "sheet.png"
+    argv = [
+        "compare",
+        str(SAMPLE_FILES[0]),
+        "--lights",
+        "1,3",
+        "--probe-size",
+        "128",
+        "--out",
+        str(out),
+    ]
+    assert main(argv) == 0
+    sheet = Image.open(out)
+    assert sheet.mode == "RGB" and sheet.size == sheet_size(2, 128, titled=True)
+    # Per row: panorama (2 S wide), true probe, fitted probe, error map with its colour bar.
+    width, height = sheet_size(1, 128, titled=False)
+    assert width > 5 * 128 and height > 128
+    assert sheet_size(3, 128, False)[1] - height == 2 * (sheet_size(2, 128, False)[1] - height)
+    pixels = np.asarray(sheet)
+    background = pixels[0, 0]
+    assert (np.abs(pixels.astype(int) - background).sum(-1) > 30).mean() > 0.3  # mostly panels
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["preview", "{pano}", "--size", "12x", "--out", "{tmp}/a.png"], "--size"),
+        (["preview", "{pano}", "--size", "0x10", "--out", "{tmp}/a.png"], "--size"),
+        (["preview", "{tmp}/missing.exr", "--out", "{tmp}/a.png"], "missing.exr"),
+        (
+            ["preview", "{pano}", "--from", "{tmp}/bad.jsonl", "--out", "{tmp}/a.png"],
+            "missing field 'ambient'",
+        ),
+        (["render-probe", "{tmp}/bad.jsonl", "--out", "{tmp}/p.exr"], "missing field 'ambient'"),
+        (["render-probe", "{tmp}/missing.jsonl", "--out", "{tmp}/p.exr"], "no such file"),
+        (["compare", "{pano}", "--lights", "1,x", "--out", "{tmp}/s.png"], "--lights"),
+        (["compare", "{tmp}/not-a-panorama.exr", "--out", "{tmp}/s.png"], "not-a-panorama.exr"),
+    ],
+)
+def test_bad_input_gives_one_line_and_exit_1(tmp_path: Path, capsys, argv, message) -> None:
+    (tmp_path / "bad.jsonl").write_text(
+        json.dumps({"file": "x.exr", "lights": [], "ka": 1.0}) + "\n"
+    )
+    (tmp_path / "not-a-panorama.exr").write_text("hello")
+    argv = [a.format(pano=SAMPLE_FILES[0], tmp=tmp_path) for a in argv]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and message in err and "Traceback" not in err
+
+
+def test_view_without_a_display_says_so(monkeypatch, capsys) -> None:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert main(["view", str(SAMPLE_FILES[0]), "--lights", "2"]) == 1
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "no display" in err
+
+
+def test_missing_egl_is_one_clear_line(tmp_path: Path) -> None:
+    records = record_file(tmp_path / "lights.jsonl", random_lights(2, seed=3, ka=1.0))
+    env = dict(os.environ, GLCONTEXT_LINUX_LIBEGL=str(tmp_path / "no" / "libEGL.so.1"))
+    argv = ["render-probe", str(records), "--out", str(tmp_path / "p.exr")]
+    result = subprocess.run(
+        [sys.executable, "-m", "lightfit_torch", *argv],
+        capture_output=True, text=True, env=env, timeout=120,
+    )  # fmt: skip
+    assert result.returncode == 1
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "EGL" in lines[0] and "apt-get install" in lines[0], result.stderr
