@@ -16,7 +16,7 @@ Jacobian. Write :math:`\Phi = [k_a \mathbf 1, C]` (P x (1+N)) with
 :math:`C_{pk} = \max(0, n_p\cdot d_k)`, and :math:`G_{p,(a,k)} = [n_p \cdot d_k > 0]\,
 (n_p \cdot t_{ka})` for the tangents :math:`t_{k1}, t_{k2}` of :math:`d_k`. The residual of
 channel c is linear in :math:`(A_c, S_{\cdot c})` with Jacobian :math:`\Phi`, and its
-derivative in tangent coordinate (k, a) is :math:`S_{kc} G_{\cdot,(k,a)}`. Every block of
+derivative in tangent coordinate (a, k) is :math:`S_{kc} G_{\cdot,(a,k)}`. Every block of
 :math:`J^\top J` and :math:`J^\top r` therefore comes from the small Gram matrix of
 :math:`X = [\Phi, G]` (P x (1 + 3N)) and from :math:`X^\top R`: the 3P x (3 + 5N) Jacobian is
 never formed (:func:`normal_equations`; ``tests/test_fit.py`` checks it against
