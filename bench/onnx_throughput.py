@@ -29,7 +29,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _targets  # noqa: E402
 
-from lightfit_torch.fit import refine_lights  # noqa: E402
+from lightfit_torch.fit import fit_lights, refine_lights  # noqa: E402
 from lightfit_torch.onnx_export import (  # noqa: E402
     DEFAULT_ITERATIONS,
     DEFAULT_LIGHTS,
@@ -68,7 +68,7 @@ def main() -> int:
             export_seconds = time.perf_counter() - start
         else:
             path, export_seconds = Path(args.model) / FIT_FILE, None
-        model = load_fit_model(path, threads=args.threads)
+        model = load_fit_model(path, threads=args.threads, spinning=True)
 
     targets, normals = _targets.rotated_targets(args.batch)
     start_time = time.perf_counter()
@@ -87,7 +87,11 @@ def main() -> int:
             result = refine_lights(*inputs, iterations=model.iterations)
         outputs[str(dtype)] = result.rel_rmse.double().numpy()
 
+    def full_fit_run() -> None:
+        outputs["fit_lights"] = fit_lights(targets, normals, model.n_lights, args.ka).rel_rmse
+
     onnx_seconds = best_seconds(onnx_run, args.repeats)
+    full_fit_seconds = best_seconds(full_fit_run, 1)
     torch32_seconds = best_seconds(lambda: torch_run(torch.float32), args.repeats)
     torch64_seconds = best_seconds(lambda: torch_run(torch.float64), args.repeats)
 
@@ -110,6 +114,11 @@ def main() -> int:
         "torch_float64_panoramas_per_second": args.batch / torch64_seconds,
         "onnx_over_torch_float32": rate / torch_rate,
         "onnx_at_least_a_quarter_of_torch": bool(rate >= 0.25 * torch_rate),
+        # The whole PyTorch estimator (multi-start fit_lights, its own starts and stopping
+        # rule), for scale: fit.onnx runs one start for a fixed number of iterations.
+        "torch_fit_lights_panoramas_per_second": args.batch / full_fit_seconds,
+        "onnx_over_torch_fit_lights": rate * full_fit_seconds / args.batch,
+        "median_rel_rmse_torch_fit_lights": float(outputs["fit_lights"].median()),
         "start_seconds": start_seconds,
         "export_seconds": export_seconds,
         "median_rel_rmse_onnx": float(np.median(onnx_rel_rmse)),

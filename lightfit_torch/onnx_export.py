@@ -524,13 +524,16 @@ def _one_line(error: BaseException) -> str:
     return text if len(text) <= 200 else text[:197] + "..."
 
 
-def _session(path: Path, threads: int | None) -> onnxruntime.InferenceSession:
+def _session(
+    path: Path, threads: int | None, spinning: bool = False
+) -> onnxruntime.InferenceSession:
     import onnxruntime
 
     options = onnxruntime.SessionOptions()
     options.log_severity_level = 3
-    # Idle threads sleep instead of spinning, so they leave the cores to torch running beside.
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    if not spinning:
+        # Idle threads sleep instead of spinning, so they leave the cores to torch beside.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     if threads is not None:
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
@@ -618,8 +621,15 @@ def load_shading_model(
     return _session(path, threads)
 
 
-def load_fit_model(path: str | Path, threads: int | None = None) -> FitModel:
+def load_fit_model(
+    path: str | Path, threads: int | None = None, spinning: bool = False
+) -> FitModel:
     """An onnxruntime session (CPU) of a fit.onnx, its inputs, outputs and metadata checked.
+
+    Args:
+        threads: onnxruntime intra-op threads (default: its own choice).
+        spinning: let idle threads spin between operators (fastest when onnxruntime has the
+            cores to itself, as in a benchmark; off by default so torch beside keeps them).
 
     Raises:
         LightfitError: missing file, not ONNX, wrong inputs or outputs, no lightfit metadata.
@@ -632,7 +642,7 @@ def load_fit_model(path: str | Path, threads: int | None = None) -> FitModel:
         raise LightfitError(f"{path}: no lightfit metadata (write it with lightfit export-onnx)")
     if precision not in PRECISIONS:
         raise LightfitError(f"{path}: unknown precision {precision!r} in its metadata")
-    session = _session(path, threads)
+    session = _session(path, threads, spinning)
     n_lights = session.get_inputs()[3].shape[1]
     if lights != n_lights:
         raise LightfitError(f"{path}: its metadata says {lights} lights, its inputs {n_lights}")
