@@ -1,0 +1,94 @@
+"""End-to-end throughput of ``lightfit fit DIR`` against decoding alone, and its peak memory.
+
+Builds two directories of 1024 x 512 EXRs (copies of the bundled samples), runs the command on
+each and takes the marginal rate (files per second between the two sizes, so start-up cancels
+out). The reference is the marginal rate at which the same number of processes (one per core)
+only decode the same files. Peak resident memory of the command is read from the OS.
+
+    python bench/library_throughput.py [--small 32] [--large 96]
+
+Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from multiprocessing import Pool
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+SAMPLES = sorted((ROOT / "examples" / "hdri").glob("*.exr"))
+
+
+def _library(folder: Path, count: int) -> list[Path]:
+    folder.mkdir(parents=True)
+    files = []
+    for i in range(count):
+        files.append(folder / f"{i:05d}_{SAMPLES[i % len(SAMPLES)].name}")
+        shutil.copyfile(SAMPLES[i % len(SAMPLES)], files[-1])
+    return files
+
+
+def _decode(path: Path) -> tuple[int, ...]:
+    from lightfit_torch.io import load_panorama
+
+    return tuple(load_panorama(path).shape)
+
+
+def _decode_seconds(files: list[Path], processes: int) -> float:
+    with Pool(processes) as pool:
+        pool.map(_decode, files[:processes])  # warm the workers' imports
+        start = time.perf_counter()
+        pool.map(_decode, files, chunksize=1)
+        return time.perf_counter() - start
+
+
+def _fit_seconds(folder: Path, out: Path) -> float:
+    start = time.perf_counter()
+    command = [sys.executable, "-m", "lightfit_torch", "fit", str(folder), "--out", str(out)]
+    subprocess.run([*command, "--no-progress"], check=True, capture_output=True)
+    return time.perf_counter() - start
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--small", type=int, default=32)
+    parser.add_argument("--large", type=int, default=96)
+    args = parser.parse_args()
+    cores = os.cpu_count() or 1
+    with tempfile.TemporaryDirectory() as scratch:
+        small = _library(Path(scratch) / "small", args.small)
+        large = _library(Path(scratch) / "large", args.large)
+        fit_small = _fit_seconds(small[0].parent, Path(scratch) / "small.jsonl")
+        fit_large = _fit_seconds(large[0].parent, Path(scratch) / "large.jsonl")
+        peak_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+        decode_small = _decode_seconds(small, cores)
+        decode_large = _decode_seconds(large, cores)
+    extra = args.large - args.small
+    fit_rate = extra / max(fit_large - fit_small, 1e-9)
+    decode_rate = extra / max(decode_large - decode_small, 1e-9)
+    report = {
+        "benchmark": "library_throughput",
+        "cores": cores,
+        "files": [args.small, args.large],
+        "fit_seconds": [fit_small, fit_large],
+        "decode_seconds": [decode_small, decode_large],
+        "fit_marginal_files_per_second": fit_rate,
+        "decode_only_marginal_files_per_second": decode_rate,
+        "fit_over_decode": fit_rate / decode_rate,
+        "fit_peak_resident_mib": peak_kib / 1024,
+    }
+    print(json.dumps(report, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
