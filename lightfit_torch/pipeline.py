@@ -11,10 +11,13 @@ A file that cannot be read or fitted yields an error record in its place; the ru
 
 from __future__ import annotations
 
+import multiprocessing
 import os
-from collections.abc import Iterable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
 
 import torch
 
@@ -25,7 +28,17 @@ from lightfit_torch.ibl import probe_radiance
 from lightfit_torch.io import Panorama, find_panoramas, read_panorama
 from lightfit_torch.records import error_record, fit_record
 
-__all__ = ["FitOptions", "find_work", "fit_entries", "fit_files", "fit_panoramas"]
+__all__ = [
+    "FitOptions",
+    "Prepared",
+    "find_work",
+    "fit_entries",
+    "fit_files",
+    "fit_panoramas",
+    "fit_prepared",
+    "prepare",
+    "prepared_in_order",
+]
 
 
 @dataclass(frozen=True)
@@ -65,13 +78,36 @@ class FitOptions:
             raise UsageError(f"--batch-size must be >= 1, got {self.batch_size}")
 
 
-def _read(path: str) -> Panorama | dict:
+@dataclass(frozen=True)
+class Prepared:
+    """A panorama reduced to what the fit needs: its probe radiances (step 1 done).
+
+    Attributes:
+        path: the file as found; width, height: its size in pixels.
+        targets: (P, 3) true probe radiances; warnings: notes from reading it.
+    """
+
+    path: str
+    width: int
+    height: int
+    targets: torch.Tensor
+    warnings: list[str] = field(default_factory=list)
+
+
+def prepare(path: str, probe_faces: int = 320) -> Prepared | dict:
+    """Read one file and compute its probe radiances, or its error record.
+
+    Runs in the reader processes: only the (P, 3) targets travel back, never the pixels.
+    """
     try:
-        return read_panorama(path)
+        panorama = read_panorama(path)
     except LightfitError as error:
         return error_record(path, str(error))
     except MemoryError:
         return error_record(path, f"{path}: not enough memory to read this panorama")
+    targets = probe_radiance(panorama.pixels[None], probe_normals(probe_faces))[0]
+    height, width = panorama.pixels.shape[:2]
+    return Prepared(path, width, height, targets, panorama.warnings)
 
 
 def fit_panoramas(
@@ -84,55 +120,115 @@ def fit_panoramas(
         options: what to fit.
         normals: (P, 3) probe normals; default ``probe_normals(options.probe_faces)``.
     """
-    if not panoramas:
+    normals = probe_normals(options.probe_faces) if normals is None else normals
+    prepared = [
+        Prepared(
+            p.path,
+            p.pixels.shape[1],
+            p.pixels.shape[0],
+            probe_radiance(p.pixels[None], normals)[0],
+            p.warnings,
+        )  # fmt: skip
+        for p in panoramas
+    ]
+    return fit_prepared(prepared, options, normals)
+
+
+def fit_prepared(
+    prepared: Sequence[Prepared], options: FitOptions, normals: torch.Tensor | None = None
+) -> list[dict]:
+    """Fit a batch of prepared panoramas together; one record each, in order."""
+    if not prepared:
         return []
     normals = probe_normals(options.probe_faces) if normals is None else normals
-    targets = torch.cat([probe_radiance(p.pixels[None], normals) for p in panoramas])
+    targets = torch.stack([p.targets for p in prepared])
     fit = fit_lights(targets, normals, options.n_lights, options.ka)
-    out = []
-    for i, panorama in enumerate(panoramas):
-        height, width = panorama.pixels.shape[:2]
-        out.append(
-            fit_record(
-                panorama.path,
-                width,
-                height,
-                options.ka,
-                fit.ambient[i],
-                fit.directions[i],
-                fit.radiance[i],
-                float(fit.rel_rmse[i]),
-                int(fit.iterations[i]),
-                bool(fit.converged[i]),
-                panorama.warnings,
-            )  # fmt: skip
-        )
-    return out
+    return [
+        fit_record(
+            p.path,
+            p.width,
+            p.height,
+            options.ka,
+            fit.ambient[i],
+            fit.directions[i],
+            fit.radiance[i],
+            float(fit.rel_rmse[i]),
+            int(fit.iterations[i]),
+            bool(fit.converged[i]),
+            p.warnings,
+        )  # fmt: skip
+        for i, p in enumerate(prepared)
+    ]
 
 
 def _fit_or_explain(
-    panoramas: Sequence[Panorama], options: FitOptions, normals: torch.Tensor
+    prepared: Sequence[Prepared], options: FitOptions, normals: torch.Tensor
 ) -> list[dict]:
     """Fit a batch; should it fail, fit one by one so only the culprit gets an error record."""
     try:
-        return fit_panoramas(panoramas, options, normals)
+        return fit_prepared(prepared, options, normals)
     except (LightfitError, RuntimeError, MemoryError):
-        if len(panoramas) == 1:
-            path = panoramas[0].path
+        if len(prepared) == 1:
+            path = prepared[0].path
             return [error_record(path, f"{path}: the fit failed on this panorama")]
-        return [record for p in panoramas for record in _fit_or_explain([p], options, normals)]
+        return [record for p in prepared for record in _fit_or_explain([p], options, normals)]
 
 
-def _in_order_reads(paths: Iterable[str], readers: int, window: int) -> Iterator[Panorama | dict]:
-    """Read files on a thread pool, at most ``window`` ahead, yielding in input order."""
-    pending = []
-    with ThreadPoolExecutor(max_workers=readers) as pool:
+def _start_reader() -> None:
+    # One thread per reader process: the processes already fill the cores.
+    torch.set_num_threads(1)
+
+
+def _reader_pool(workers: int) -> ProcessPoolExecutor:
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["lightfit_torch.pipeline"])
+    return ProcessPoolExecutor(workers, mp_context=context, initializer=_start_reader)
+
+
+def prepared_in_order(
+    paths: Sequence[str],
+    probe_faces: int,
+    workers: int,
+    window: int,
+    work: Callable[[str, int], Prepared | dict] = prepare,
+) -> Iterator[Prepared | dict]:
+    """:func:`prepare` every path, on ``workers`` processes, yielding in input order.
+
+    At most ``window`` files are in flight, so memory stays bounded whatever the number of
+    files. A reader process that dies (a decoder crash on a hostile file) breaks the pool: the
+    files then in flight are prepared again one by one, each in a process of its own, so only
+    the culprit gets an error record, and a new pool takes the rest.
+    """
+    if workers <= 1 or len(paths) < 2 * workers:
         for path in paths:
-            pending.append(pool.submit(_read, path))
-            if len(pending) >= window:
-                yield pending.pop(0).result()
-        for future in pending:
-            yield future.result()
+            yield work(path, probe_faces)
+        return
+    queue = deque(paths)
+    while queue:
+        pending: deque[tuple[str, object]] = deque()
+        with _reader_pool(workers) as pool:
+            try:
+                while queue or pending:
+                    while queue and len(pending) < window:
+                        path = queue.popleft()
+                        pending.append((path, pool.submit(work, path, probe_faces)))
+                    result = pending[0][1].result()
+                    pending.popleft()
+                    yield result
+            except BrokenProcessPool:
+                stranded = [path for path, _ in pending]
+        if pending:
+            for path in stranded:
+                yield _isolated(path, probe_faces, work)
+
+
+def _isolated(path: str, probe_faces: int, work: Callable) -> Prepared | dict:
+    """Prepare one file in a process of its own: a crash there costs only this file."""
+    with _reader_pool(1) as pool:
+        try:
+            return pool.submit(work, path, probe_faces).result()
+        except BrokenProcessPool:
+            return error_record(path, f"{path}: the reader process died on this file")
 
 
 def find_work(paths: Sequence[str], skip: Iterable[str] = ()) -> list[tuple[str, str | None]]:
@@ -166,9 +262,11 @@ def fit_entries(entries: Sequence[tuple[str, str | None]], options: FitOptions) 
     readers = options.readers or os.cpu_count() or 1
     errors = {path: message for path, message in entries if message is not None}
     readable = [path for path, message in entries if message is None]
-    reads = _in_order_reads(readable, readers, window=max(2 * readers, options.batch_size))
+    reads = prepared_in_order(
+        readable, options.probe_faces, readers, window=max(4 * readers, options.batch_size)
+    )
 
-    batch: list[tuple[int, Panorama]] = []
+    batch: list[tuple[int, Prepared]] = []
     slots: list[dict | None] = []
 
     def flush() -> Iterator[dict]:
