@@ -23,7 +23,7 @@ import math
 
 import torch
 
-from lightfit_torch.frames import equirect_row_solid_angles
+from lightfit_torch.frames import equirect_row_solid_angles, uv_to_direction
 
 __all__ = ["DEFAULT_CELLS", "direction_moments", "probe_radiance", "probe_radiance_exact"]
 
@@ -97,21 +97,68 @@ def probe_radiance(
     Returns:
         (B, P, 3) RGB probe radiance; a uniform panorama of radiance c gives c everywhere.
     """
-    moments = direction_moments(panoramas, cells).transpose(1, 2)  # (B, 3c, C, 3xyz)
+    batch, h, w, _ = panoramas.shape
+    grid = (min(cells[0], h), min(cells[1], w))
+    moments = direction_moments(panoramas, cells).reshape(batch, -1, 9)  # (B, C, 3c x 3xyz)
     normals = normals.to(panoramas.dtype)
-    # Chunk normals and batch so the (cells x channels x normals) intermediate stays near 64 MB.
-    budget = 16 * 1024 * 1024
-    normal_step = max(1, budget // (moments.shape[2] * 3))
-    rows = []
-    for first_normal in range(0, normals.shape[0], normal_step):
-        block = normals[first_normal : first_normal + normal_step].T
-        batch_step = max(1, budget // (moments.shape[2] * 3 * block.shape[1]))
-        parts = [
-            torch.relu(moments[b : b + batch_step] @ block).sum(dim=2).transpose(1, 2)
-            for b in range(0, moments.shape[0], batch_step)
-        ]
-        rows.append(torch.cat(parts, dim=0) / math.pi)
-    return torch.cat(rows, dim=1)
+    lit, straddling = _terminator_split(h, w, grid, normals)
+    # Cells wholly on the lit side of a normal's terminator add n . m exactly: one product.
+    lit_sum = (lit.to(moments.dtype) @ moments).view(batch, -1, 3, 3)  # (B, P, 3c, 3xyz)
+    out = (lit_sum @ normals.unsqueeze(-1)).squeeze(-1)
+    # Cells the terminator crosses: max(0, n . m), gathered per normal (padding: a zero cell).
+    padded = torch.cat((moments, torch.zeros_like(moments[:, :1])), dim=1)
+    step = max(1, (16 * 1024 * 1024) // max(straddling.numel() * 9, 1))
+    for first in range(0, batch, step):
+        crossed = padded[first : first + step, straddling]  # (b, P, S, 9)
+        crossed = crossed.view(*crossed.shape[:3], 3, 3) @ normals.view(-1, 1, 3, 1)
+        out[first : first + step] += torch.relu(crossed.squeeze(-1)).sum(dim=2)
+    return out / math.pi
+
+
+_SPLIT_CACHE: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+
+
+def _terminator_split(
+    h: int, w: int, grid: tuple[int, int], normals: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which cells lie wholly on the lit side of each normal, and which its terminator crosses.
+
+    Each cell is sampled on a 5 x 5 grid over its extent, edges included; a cell whose samples
+    all face the normal is lit, one whose samples all face away is dark, any other crossed.
+
+    Returns:
+        lit (P, C) bool, and crossed (P, S) int64 cell indices, padded with C (a zero cell).
+    """
+    key = (h, w, grid, normals.dtype, normals.device, normals.cpu().numpy().tobytes())
+    if key in _SPLIT_CACHE:
+        return _SPLIT_CACHE[key]
+    rows, cols = grid
+
+    def extents(n: int, n_cells: int) -> tuple[torch.Tensor, torch.Tensor]:
+        cell = torch.div(torch.arange(n) * n_cells, n, rounding_mode="floor")
+        first = torch.searchsorted(cell, torch.arange(n_cells))
+        last = torch.searchsorted(cell, torch.arange(n_cells), right=True)
+        return first.double() / n, last.double() / n  # cell edges as fractions of the image
+
+    samples = torch.linspace(0.0, 1.0, 5, dtype=torch.float64)
+    v0, v1 = extents(h, rows)
+    u0, u1 = extents(w, cols)
+    v = v0[:, None] + (v1 - v0)[:, None] * samples  # (rows, 5)
+    u = u0[:, None] + (u1 - u0)[:, None] * samples  # (cols, 5)
+    uv = torch.stack(torch.broadcast_tensors(u[None, :, None, :], v[:, None, :, None]), dim=-1)
+    directions = uv_to_direction(uv).reshape(rows * cols, 25, 3)  # (C, 25, 3)
+    dots = torch.einsum("pk,csk->pcs", normals.double().cpu(), directions)
+    lit = (dots > 0).all(dim=-1)
+    crossed = ~lit & (dots > 0).any(dim=-1)
+    width = max(int(crossed.sum(dim=1).max()), 1)
+    # Stable sort puts each normal's crossed cells first, in cell order; the rest is padding.
+    order = torch.argsort((~crossed).to(torch.int8), dim=1, stable=True)[:, :width]
+    index = torch.where(crossed.gather(1, order), order, rows * cols)
+    result = (lit.to(normals.device), index.to(normals.device))
+    if len(_SPLIT_CACHE) > 16:
+        _SPLIT_CACHE.clear()
+    _SPLIT_CACHE[key] = result
+    return result
 
 
 def probe_radiance_exact(
