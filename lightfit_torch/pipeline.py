@@ -50,7 +50,8 @@ class FitOptions:
         ka: ambient coefficient of the renderer that will use the lights (>= 0).
         probe_faces: faces of the probe icosphere (20 * 4**k; the paper's 320).
         batch_size: panoramas fitted together in one batch.
-        readers: threads reading files ahead of the fit (default: the CPU count).
+        readers: processes reading files and computing their probe radiances ahead of the
+            fit (default: the CPU count; 1 reads in this process).
     """
 
     n_lights: int = 4
@@ -76,6 +77,8 @@ class FitOptions:
             ) from None
         if self.batch_size < 1:
             raise UsageError(f"--batch-size must be >= 1, got {self.batch_size}")
+        if self.readers is not None and self.readers < 1:
+            raise UsageError(f"--readers must be >= 1, got {self.readers}")
 
 
 @dataclass(frozen=True)

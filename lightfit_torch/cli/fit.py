@@ -38,6 +38,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--batch-size", type=int, default=64, help="panoramas fitted together (default 64)"
     )
     parser.add_argument(
+        "--readers", type=int, default=None, metavar="K",
+        help="processes reading files and computing probe radiances (default: one per core)",
+    )  # fmt: skip
+    parser.add_argument(
         "--resume", action="store_true",
         help="keep the records already in --out, fit only the files without one, append",
     )  # fmt: skip
@@ -82,7 +86,11 @@ class _Progress:
 
 def run(args: argparse.Namespace) -> int:
     options = FitOptions(
-        n_lights=args.lights, ka=args.ka, probe_faces=args.probe_faces, batch_size=args.batch_size
+        n_lights=args.lights,
+        ka=args.ka,
+        probe_faces=args.probe_faces,
+        batch_size=args.batch_size,
+        readers=args.readers,
     )
     if (args.resume or args.retry_errors) and args.out == "-":
         raise UsageError("--resume and --retry-errors need --out FILE")
