@@ -81,8 +81,6 @@ DAMPING_CONVERGED = 1e-2
 START_DICTIONARY_SUBDIVISIONS = 3
 START_SEPARATION_COS = 0.906  # cos(25 degrees)
 ALIVE_FRACTION = 2.0
-# Panoramas solved together in one block of the batch (see fit_lights).
-BLOCK_PANORAMAS = 256
 LUMINANCE = (0.2126, 0.7152, 0.0722)
 
 
@@ -564,10 +562,11 @@ def _search_effort(n_lights: int) -> dict[str, int]:
     with more lights the landscape holds many near-equal minima whose order changes late, so
     every start is refined (``keep`` 0 means all)."""
     if n_lights <= 2:
-        return {"n_random": 0, "prune_after": 4, "keep": 2, "max_iterations": 60}
+        return {"n_random": 0, "prune_after": 4, "keep": 2, "max_iterations": 60, "block": 256}
     if n_lights <= 4:
-        return {"n_random": 8, "prune_after": 4, "keep": 4, "max_iterations": 60}
-    return {"n_random": 16, "prune_after": 0, "keep": 0, "max_iterations": 200}
+        return {"n_random": 8, "prune_after": 4, "keep": 4, "max_iterations": 60, "block": 256}
+    # Long runs of many starts: small blocks keep their working set in cache.
+    return {"n_random": 16, "prune_after": 0, "keep": 0, "max_iterations": 200, "block": 16}
 
 
 def fit_lights(
@@ -621,9 +620,9 @@ def fit_lights(
         n_lights=n_lights, n_starts=n_starts, n_random=n_random, screen_points=screen_points,
         prune_after=prune_after, keep=keep, max_iterations=max_iterations, tolerance=tolerance,
     )  # fmt: skip
-    # Solve in blocks of BLOCK_PANORAMAS panoramas: large enough that the per-operation
-    # overhead is shared by many problems, small enough that the working set stays in cache.
-    step = BLOCK_PANORAMAS
+    # Solve in blocks of panoramas: large enough that the per-operation overhead is shared by
+    # many problems, small enough that the working set stays in cache.
+    step = tier["block"]
     parts = []
     for first in range(0, targets.shape[0], step):
         block = slice(first, first + step)
