@@ -56,7 +56,7 @@ from typing import NamedTuple
 import torch
 
 from lightfit_torch.errors import LightfitError
-from lightfit_torch.frames import icosphere, tangent_basis
+from lightfit_torch.frames import icosphere, luminance, tangent_basis
 from lightfit_torch.model import shade
 
 __all__ = [
@@ -81,7 +81,6 @@ DAMPING_CONVERGED = 1e-2
 START_DICTIONARY_SUBDIVISIONS = 3
 START_SEPARATION_COS = 0.906  # cos(25 degrees)
 ALIVE_FRACTION = 2.0
-LUMINANCE = (0.2126, 0.7152, 0.0722)
 
 
 @dataclass
@@ -431,10 +430,6 @@ def refine_lights(
     )
 
 
-def _luminance(rgb: torch.Tensor) -> torch.Tensor:
-    return rgb @ rgb.new_tensor(LUMINANCE)
-
-
 def _nonnegative_least_squares(design: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     """Approximate NNLS: ridge-stabilised least squares, then clipped at zero.
 
@@ -485,7 +480,7 @@ def initial_lights(
     candidates = candidates.to(device)
     lobes = torch.relu(normals @ candidates.T)  # (P, Q)
     ones = ka * torch.ones(n_points, 1, dtype=dtype, device=device)
-    lum = _luminance(targets).unsqueeze(-1)  # (B, P, 1)
+    lum = luminance(targets).unsqueeze(-1)  # (B, P, 1)
     with_ambient = bool(ka.item() > 0)
 
     def unexplained(chosen: list[torch.Tensor]) -> torch.Tensor:

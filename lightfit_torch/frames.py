@@ -35,10 +35,20 @@ __all__ = [
     "equirect_row_solid_angles",
     "fibonacci_sphere",
     "icosphere",
+    "luminance",
     "probe_normals",
     "tangent_basis",
     "uv_to_direction",
 ]
+
+
+# Rec. 709 / sRGB luminance weights of linear RGB: "brightest" means largest luminance.
+LUMINANCE_WEIGHTS = (0.2126, 0.7152, 0.0722)
+
+
+def luminance(rgb: torch.Tensor) -> torch.Tensor:
+    """(..., 3) linear RGB -> (...) Rec. 709 luminance."""
+    return rgb @ rgb.new_tensor(LUMINANCE_WEIGHTS)
 
 
 def uv_to_direction(uv: torch.Tensor) -> torch.Tensor:

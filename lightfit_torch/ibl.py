@@ -23,7 +23,7 @@ import math
 
 import torch
 
-from lightfit_torch.frames import equirect_row_solid_angles, uv_to_direction
+from lightfit_torch.frames import equirect_directions, equirect_row_solid_angles, uv_to_direction
 
 __all__ = ["DEFAULT_CELLS", "direction_moments", "probe_radiance", "probe_radiance_exact"]
 
@@ -176,8 +176,6 @@ def probe_radiance_exact(
     Returns:
         (B, P, 3) RGB probe radiance, in the dtype of ``panoramas``.
     """
-    from lightfit_torch.frames import equirect_directions
-
     batch, h, w, _ = panoramas.shape
     directions = equirect_directions(h, w, dtype=torch.float64, device=panoramas.device)
     omega = equirect_row_solid_angles(h, w, device=panoramas.device)

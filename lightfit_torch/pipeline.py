@@ -219,10 +219,9 @@ def prepared_in_order(
                     pending.popleft()
                     yield result
             except BrokenProcessPool:
-                stranded = [path for path, _ in pending]
-        if pending:
-            for path in stranded:
-                yield _isolated(path, probe_faces, work)
+                pass  # what is still pending was in flight when the pool broke
+        for path, _ in pending:
+            yield _isolated(path, probe_faces, work)
 
 
 def _isolated(path: str, probe_faces: int, work: Callable) -> Prepared | dict:

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 
 from lightfit_torch.errors import LightfitError
-from lightfit_torch.frames import direction_to_azimuth_elevation, direction_to_uv
+from lightfit_torch.frames import direction_to_azimuth_elevation, direction_to_uv, luminance
 
 __all__ = [
     "LightSet",
@@ -36,14 +36,6 @@ __all__ = [
     "read_records",
     "resume_output",
 ]
-
-# Rec. 709 / sRGB luminance weights of linear RGB; "brightest first" orders by this.
-LUMINANCE_WEIGHTS = (0.2126, 0.7152, 0.0722)
-
-
-def luminance(rgb: torch.Tensor) -> torch.Tensor:
-    """(..., 3) linear RGB -> (...) Rec. 709 luminance."""
-    return rgb @ rgb.new_tensor(LUMINANCE_WEIGHTS)
 
 
 @dataclass(frozen=True)
