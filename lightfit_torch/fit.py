@@ -58,6 +58,18 @@ import torch
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.frames import icosphere, luminance, tangent_basis
 from lightfit_torch.model import shade
+from lightfit_torch.projected import (
+    DAMPING_CONVERGED,
+    DAMPING_DOWN,
+    DAMPING_MAX,
+    DAMPING_MIN,
+    DAMPING_START,
+    DAMPING_UP,
+    Problems,
+)
+from lightfit_torch.projected import rotate as _rotate
+from lightfit_torch.projected import run as _run_projected
+from lightfit_torch.projected import start as _start_projected
 
 __all__ = [
     "LightFit",
@@ -71,12 +83,6 @@ __all__ = [
 
 Solver = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
-DAMPING_START = 1e-3
-DAMPING_DOWN = 0.2
-DAMPING_UP = 5.0
-DAMPING_MIN = 1e-9
-DAMPING_MAX = 1e10
-DAMPING_CONVERGED = 1e-2
 # Lobes of the start dictionary: vertices of a 3-times subdivided icosahedron (~8 degrees apart).
 START_DICTIONARY_SUBDIVISIONS = 3
 START_SEPARATION_COS = 0.906  # cos(25 degrees)
@@ -228,20 +234,6 @@ def cholesky_solve(matrix: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
     factor, info = torch.linalg.cholesky_ex(matrix)
     x = torch.cholesky_solve(rhs.unsqueeze(-1), factor).squeeze(-1)
     return torch.where((info == 0).unsqueeze(-1), x, torch.full_like(x, float("nan")))
-
-
-def _rotate(directions: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
-    """Exponential map: move unit (B, N, 3) directions by tangent steps (B, 2, N).
-
-    ``step[:, 0, k]`` moves light k along ``t1``, ``step[:, 1, k]`` along ``t2``.
-    """
-    t1, t2 = tangent_basis(directions)
-    tangent = step[:, 0].unsqueeze(-1) * t1 + step[:, 1].unsqueeze(-1) * t2
-    angle = tangent.norm(dim=-1, keepdim=True)
-    safe = angle.clamp_min(1e-12)
-    moved = torch.cos(angle) * directions + torch.sin(angle) * tangent / safe
-    moved = torch.where(angle > 1e-12, moved, directions + tangent)
-    return moved / moved.norm(dim=-1, keepdim=True)
 
 
 @dataclass
@@ -645,38 +637,6 @@ def screening_points(normals: torch.Tensor, count: int) -> torch.Tensor:
     return torch.tensor(sorted(chosen), dtype=torch.int64, device=normals.device)
 
 
-def _run(
-    state: _State,
-    targets_t: torch.Tensor,
-    normals_t: torch.Tensor,
-    ka_t: torch.Tensor,
-    goal: torch.Tensor,
-    until: int,
-    tolerance: float,
-) -> _State:
-    """Iterate until every problem has converged or ``until`` iterations have run.
-
-    Converged problems are dropped from the working batch as they accumulate, so the cost of
-    an iteration follows the problems still moving.
-    """
-    full, active = state, None
-    for _ in range(until):
-        done = state.converged
-        if bool(done.all()):
-            break
-        if int(done.sum()) * 4 >= done.numel():  # compact once a quarter has finished
-            keep_index = torch.nonzero(~done).squeeze(1)
-            if active is None:
-                full, active = state, keep_index
-            else:
-                full = full.update(active, state)
-                active = active[keep_index]
-            state = state.select(keep_index)
-            targets_t, goal = targets_t[keep_index], goal[keep_index]
-        state = _iterate(state, targets_t, normals_t, ka_t, cholesky_solve, tolerance, goal)
-    return state if active is None else full.update(active, state)
-
-
 def _fit_block(
     targets: torch.Tensor,
     normals: torch.Tensor,
@@ -693,50 +653,41 @@ def _fit_block(
     tolerance: float,
 ) -> LightFit:
     batch = targets.shape[0]
-    ka_t = ka.reshape(1, 1)
     subset = screening_points(normals, screen_points)
     coarse_targets, coarse_normals = targets[:, subset], normals[subset]
     if starts is None:
         starts = initial_lights(coarse_targets, coarse_normals, n_lights, ka, n_starts, n_random)
-    ambient, directions, radiance = starts
-    n_starts = ambient.shape[1]
-    if ka.item() == 0:
-        ambient = torch.zeros_like(ambient)
-    flat = (
-        ambient.reshape(batch * n_starts, 3).clamp_min(0.0),
-        directions.reshape(batch * n_starts, n_lights, 3),
-        radiance.reshape(batch * n_starts, n_lights, 3).clamp_min(0.0),
-    )
+    directions = starts[1]
+    n_starts = directions.shape[1]
+    flat = directions.reshape(batch * n_starts, n_lights, 3)
+    fixed = torch.zeros(1 + n_lights, dtype=torch.bool, device=targets.device)
+    fixed[0] = bool(ka.item() == 0)
 
     # Screening: every start for a few iterations on an even subset of the probe points.
-    screen_t = coarse_targets.transpose(-1, -2).repeat_interleave(n_starts, dim=0)
-    state = _start_state(screen_t, coarse_normals.T, *flat, ka_t)
-    goal = 0.5 * tolerance**2 * screen_t.square().sum(dim=(-1, -2))
-    state = _run(
-        state, screen_t, coarse_normals.T, ka_t, goal, min(prune_after, max_iterations), tolerance
-    )
+    coarse = Problems.of(coarse_targets.repeat_interleave(n_starts, dim=0), coarse_normals, ka,
+                         tolerance)  # fmt: skip
+    state = _start_projected(flat, coarse, fixed)
+    state = _run_projected(state, coarse, fixed, min(prune_after, max_iterations), tolerance)
     n_alive = min(keep, n_starts)
     best = torch.topk(state.cost.view(batch, n_starts), n_alive, dim=1, largest=False).indices
     index = (best + n_starts * torch.arange(batch, device=targets.device).unsqueeze(1)).reshape(-1)
     screened = state.select(index)
 
     # Refinement: the best starts on every probe point, until converged.
-    full_t = targets.transpose(-1, -2).repeat_interleave(n_alive, dim=0)
-    state = _start_state(
-        full_t, normals.T, screened.ambient, screened.directions, screened.radiance, ka_t
-    )
+    full = Problems.of(targets.repeat_interleave(n_alive, dim=0), normals, ka, tolerance)
+    state = _start_projected(screened.directions, full, fixed)
     state.damping, state.iterations = screened.damping, screened.iterations
-    goal = 0.5 * tolerance**2 * full_t.square().sum(dim=(-1, -2))
     remaining = max_iterations - int(screened.iterations.max())
-    state = _run(state, full_t, normals.T, ka_t, goal, max(remaining, 0), tolerance)
+    state = _run_projected(state, full, fixed, max(remaining, 0), tolerance)
 
     winner = state.cost.view(batch, n_alive).argmin(dim=1)
     best = state.select(winner + n_alive * torch.arange(batch, device=targets.device))
-    prediction = shade(normals, best.ambient, best.directions, best.radiance, ka)
+    ambient, radiance = best.linear[:, 0], best.linear[:, 1:]
+    prediction = shade(normals, ambient, best.directions, radiance, ka)
     return LightFit(
-        ambient=best.ambient,
+        ambient=ambient,
         directions=best.directions,
-        radiance=best.radiance,
+        radiance=radiance,
         rel_rmse=rel_rmse(prediction, targets),
         iterations=best.iterations,
         converged=best.converged,
