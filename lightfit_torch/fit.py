@@ -22,7 +22,14 @@ derivative in tangent coordinate (a, k) is :math:`S_{kc} G_{\cdot,(a,k)}`. Every
 never formed (:func:`normal_equations`; ``tests/test_fit.py`` checks it against
 ``torch.func.jacfwd`` in float64).
 
-Step. Levenberg-Marquardt on the Jacobi-scaled normal equations,
+Solvers. :func:`fit_lights` solves by variable projection (``projected``): the ambient and
+radiances come from a non-negative least-squares solve at every trial point, and
+Levenberg-Marquardt moves only the 2N direction angles, with Kaufman's Gauss-Newton matrix
+(the Schur complement of the linear block of the system below). :func:`refine_lights`, the
+fixed-iteration polish that ``fit.onnx`` exports, runs Levenberg-Marquardt on all 3 + 5N
+unknowns, as the paper does; both share the stopping rule and the damping schedule.
+
+Step (of :func:`refine_lights`). Levenberg-Marquardt on the Jacobi-scaled normal equations,
 :math:`(\hat H + \lambda I)\,y = -\hat g`, with one damping :math:`\lambda` per panorama.
 Non-negativity by projection with an active set: a radiance at zero whose gradient points
 below zero is held fixed for the step, and every step is clipped at zero. A step is kept if
@@ -549,9 +556,9 @@ def _search_effort(n_lights: int) -> dict[str, int]:
     with more lights the landscape holds many near-equal minima whose order changes late, so
     every start is refined (``keep`` 0 means all)."""
     if n_lights <= 2:
-        return {"n_random": 0, "prune_after": 4, "keep": 2, "max_iterations": 60, "block": 256}
+        return {"n_random": 0, "prune_after": 4, "keep": 2, "max_iterations": 30, "block": 256}
     if n_lights <= 4:
-        return {"n_random": 8, "prune_after": 4, "keep": 4, "max_iterations": 60, "block": 256}
+        return {"n_random": 8, "prune_after": 4, "keep": 4, "max_iterations": 30, "block": 256}
     # Long runs of many starts: small blocks keep their working set in cache.
     return {"n_random": 16, "prune_after": 0, "keep": 0, "max_iterations": 200, "block": 16}
 
