@@ -57,6 +57,7 @@ then the ``keep`` best of each panorama are refined on every point.
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
@@ -617,12 +618,34 @@ def fit_lights(
     # Solve in blocks of panoramas: large enough that the per-operation overhead is shared by
     # many problems, small enough that the working set stays in cache.
     step = tier["block"]
-    parts = []
-    for first in range(0, targets.shape[0], step):
+
+    def solve(first: int) -> LightFit:
         block = slice(first, first + step)
         block_starts = None if starts is None else tuple(x[block] for x in starts)
-        parts.append(_fit_block(targets[block], normals, ka, block_starts, **options))
+        return _fit_block(targets[block], normals, ka, block_starts, **options)
+
+    firsts = range(0, targets.shape[0], step)
+    threads = min(torch.get_num_threads(), len(firsts))
+    if threads > 1:
+        parts = _solve_in_threads(solve, firsts, threads)
+    else:
+        parts = [solve(first) for first in firsts]
     return LightFit(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(LightFit)))
+
+
+def _solve_in_threads(solve: Callable[[int], LightFit], firsts: range, threads: int):
+    """Blocks solved side by side, one Python thread each with one intra-op thread.
+
+    The solver's operations are many and small: one thread's Python and dispatch overhead
+    overlaps another's arithmetic, which beats splitting each operation over the cores.
+    """
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with ThreadPoolExecutor(threads) as pool:
+            return list(pool.map(solve, firsts))
+    finally:
+        torch.set_num_threads(previous)
 
 
 def screening_points(normals: torch.Tensor, count: int) -> torch.Tensor:
