@@ -1,6 +1,6 @@
 # Two entry points, each doing its own set-up on a fresh clone:
 #   make demo   fits the bundled sample panoramas (examples/hdri) and writes out/lights.jsonl
-#   make test   runs the whole test suite
+#   make test   runs the whole test suite (with the ray extra, so tests/test_ray.py runs)
 PYTHON ?= python3
 VENV ?= .venv
 # The CPU build of torch; override (e.g. TORCH_SPEC=torch) where another build is wanted.
@@ -14,7 +14,7 @@ setup: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --disable-pip-version-check "$(TORCH_SPEC)"
-	$(BIN)/python -m pip install -q --disable-pip-version-check -e ".[test]"
+	$(BIN)/python -m pip install -q --disable-pip-version-check -e ".[test,ray]"
 	touch $@
 
 demo: $(VENV)/.installed

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.pipeline import FitOptions, find_work, fit_entries
+from lightfit_torch.ray_engine import connect, fit_entries_on_ray
 from lightfit_torch.records import dumps, resume_output
 
 
@@ -18,7 +19,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "fit",
         help="fit ambient + N directional lights to panoramas, one JSON line per file",
         description="Fit ambient + N directional lights to HDR panoramas (.exr, .hdr). "
-        "Directories are searched recursively. One JSON record per file, in input order.",
+        "Directories are searched recursively. One JSON record per file, in input order "
+        "(with --engine ray, in the order the files are done).",
     )
     parser.add_argument("paths", nargs="+", metavar="PATH", help="panorama files or directories")
     parser.add_argument(
@@ -40,6 +42,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--readers", type=int, default=None, metavar="K",
         help="processes reading files and computing probe radiances (default: one per core)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--engine", choices=("local", "ray"), default="local",
+        help="local: processes of this machine (default); ray: a Ray cluster "
+        "(pip install 'lightfit-torch[ray]')",
+    )  # fmt: skip
+    parser.add_argument(
+        "--ray-address", default=None, metavar="ADDR",
+        help="with --engine ray, the cluster to join (e.g. auto, ray://head:10001; "
+        "default: a local Ray)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--workers", type=int, default=None, metavar="K",
+        help="with --engine ray, fitting actors (default: one per CPU of the cluster)",
     )  # fmt: skip
     parser.add_argument(
         "--resume", action="store_true",
@@ -96,6 +112,13 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--resume and --retry-errors need --out FILE")
     if args.retry_errors and not args.resume:
         raise UsageError("--retry-errors goes with --resume")
+    cluster = None
+    if args.engine == "ray":
+        if args.readers is not None:
+            raise UsageError("--readers goes with --engine local (on Ray the fitting actors read)")
+        cluster = connect(args.ray_address, args.workers)  # before --out is touched
+    elif args.ray_address is not None or args.workers is not None:
+        raise UsageError("--ray-address and --workers go with --engine ray")
     start = time.perf_counter()
     fitted = failed = 0
     skip: set[str] = set()
@@ -116,7 +139,11 @@ def run(args: argparse.Namespace) -> int:
     show = sys.stderr.isatty() if args.progress is None else args.progress
     progress = _Progress(len(entries), show)
     with sink as stream:
-        for record in fit_entries(entries, options):
+        if cluster is None:
+            records = fit_entries(entries, options)
+        else:
+            records = fit_entries_on_ray(entries, options, cluster)
+        for record in records:
             stream.write(dumps(record) + "\n")
             stream.flush()  # every record is on disk before the next is fitted
             progress.step()
