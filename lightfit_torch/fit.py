@@ -616,8 +616,12 @@ def fit_lights(
         prune_after=prune_after, keep=keep, max_iterations=max_iterations, tolerance=tolerance,
     )  # fmt: skip
     # Solve in blocks of panoramas: large enough that the per-operation overhead is shared by
-    # many problems, small enough that the working set stays in cache.
-    step = tier["block"]
+    # many problems, small enough that the working set stays in cache, and at least one per
+    # thread. Each block runs on one intra-op thread, so a panorama's result does not depend
+    # on the thread count or on the batch it came in (reductions split over threads round
+    # differently, and a flat minimum turns that into differences of 1e-4).
+    threads = torch.get_num_threads()
+    step = max(1, min(tier["block"], -(-targets.shape[0] // threads)))
 
     def solve(first: int) -> LightFit:
         block = slice(first, first + step)
@@ -625,11 +629,7 @@ def fit_lights(
         return _fit_block(targets[block], normals, ka, block_starts, **options)
 
     firsts = range(0, targets.shape[0], step)
-    threads = min(torch.get_num_threads(), len(firsts))
-    if threads > 1:
-        parts = _solve_in_threads(solve, firsts, threads)
-    else:
-        parts = [solve(first) for first in firsts]
+    parts = _solve_in_threads(solve, firsts, min(threads, len(firsts)))
     return LightFit(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(LightFit)))
 
 
@@ -637,11 +637,15 @@ def _solve_in_threads(solve: Callable[[int], LightFit], firsts: range, threads: 
     """Blocks solved side by side, one Python thread each with one intra-op thread.
 
     The solver's operations are many and small: one thread's Python and dispatch overhead
-    overlaps another's arithmetic, which beats splitting each operation over the cores.
+    overlaps another's arithmetic, which beats splitting each operation over the cores (and
+    degrades far less when other processes hold a core). The process-wide intra-op thread
+    count is 1 for the duration of the call.
     """
     previous = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
+        if threads <= 1:
+            return [solve(first) for first in firsts]
         with ThreadPoolExecutor(threads) as pool:
             return list(pool.map(solve, firsts))
     finally:
