@@ -572,7 +572,7 @@ def fit_lights(
     *,
     n_starts: int = 8,
     n_random: int | None = None,
-    screen_points: int = 80,
+    screen_points: int = 60,
     prune_after: int | None = None,
     keep: int | None = None,
     max_iterations: int | None = None,
