@@ -561,7 +561,7 @@ def _search_effort(n_lights: int) -> dict[str, int]:
     if n_lights <= 4:
         return {"n_random": 8, "prune_after": 4, "keep": 4, "max_iterations": 30, "block": 256}
     # Long runs of many starts: small blocks keep their working set in cache.
-    return {"n_random": 16, "prune_after": 0, "keep": 0, "max_iterations": 200, "block": 16}
+    return {"n_random": 16, "prune_after": 0, "keep": 0, "max_iterations": 120, "block": 16}
 
 
 def fit_lights(
