@@ -3,7 +3,8 @@
 Builds two directories of 1024 x 512 EXRs (copies of the bundled samples), runs the command on
 each and takes the marginal rate (files per second between the two sizes, so start-up cancels
 out). The reference is the marginal rate at which the same number of processes (one per core)
-only decode the same files. Peak resident memory of the command is read from the OS.
+only decode the same files. Peak resident memory is that of the command's whole process tree
+(itself, its reader processes, their forkserver), sampled from /proc (``_memory.py``).
 
     python bench/library_throughput.py [--small 32] [--large 96]
 
@@ -15,14 +16,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
 from multiprocessing import Pool
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _memory import run_measured  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLES = sorted((ROOT / "examples" / "hdri").glob("*.exr"))
@@ -51,11 +54,11 @@ def _decode_seconds(files: list[Path], processes: int) -> float:
         return time.perf_counter() - start
 
 
-def _fit_seconds(folder: Path, out: Path) -> float:
-    start = time.perf_counter()
+def _fit(folder: Path, out: Path) -> tuple[float, dict]:
+    """Seconds of ``lightfit fit folder`` and the peak memory of its process tree."""
     command = [sys.executable, "-m", "lightfit_torch", "fit", str(folder), "--out", str(out)]
-    subprocess.run([*command, "--no-progress"], check=True, capture_output=True)
-    return time.perf_counter() - start
+    seconds, memory, _ = run_measured([*command, "--no-progress"])
+    return seconds, memory
 
 
 def main() -> int:
@@ -67,9 +70,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as scratch:
         small = _library(Path(scratch) / "small", args.small)
         large = _library(Path(scratch) / "large", args.large)
-        fit_small = _fit_seconds(small[0].parent, Path(scratch) / "small.jsonl")
-        fit_large = _fit_seconds(large[0].parent, Path(scratch) / "large.jsonl")
-        peak_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+        fit_small, _ = _fit(small[0].parent, Path(scratch) / "small.jsonl")
+        fit_large, memory = _fit(large[0].parent, Path(scratch) / "large.jsonl")
         decode_small = _decode_seconds(small, cores)
         decode_large = _decode_seconds(large, cores)
     extra = args.large - args.small
@@ -84,7 +86,7 @@ def main() -> int:
         "fit_marginal_files_per_second": fit_rate,
         "decode_only_marginal_files_per_second": decode_rate,
         "fit_over_decode": fit_rate / decode_rate,
-        "fit_peak_resident_mib": peak_kib / 1024,
+        "fit_memory_large": memory,
     }
     print(json.dumps(report, indent=1))
     return 0

@@ -15,27 +15,215 @@ terminator, ``sum_j L_j omega_j max(0, n . l_j) = max(0, n . m)`` holds exactly 
 that the terminator of n does not cross; only the few cells it crosses carry an error. With
 the default 64 x 128 cells (2.8 degrees each, as fine as the paper's 5120-face scene sphere)
 the result agrees with the exact integral to about 1e-4 (see ``tests/test_ibl.py``).
+
+The moments are sums over pixels, so they can be gathered a block of rows at a time
+(:class:`MomentAccumulator`, fed by ``io.PanoramaReader.blocks``): a panorama of any size is
+reduced in bounded memory, to the same moments as the whole image in one piece
+(:func:`direction_moments`). :func:`probe_radiance_from_moments` takes it from there.
+
+How the moments are taken: the direction separates into a row factor and a column factor,
+``l = (sin(theta) sin(phi), cos(theta), -sin(theta) cos(phi))``, so each cell row's pixel rows
+are first summed with the weights ``omega sin(theta)`` and ``omega cos(theta)`` (one matrix
+product reads every pixel once), then each cell's columns with ``sin(phi)``, 1 and
+``-cos(phi)``. From the moments, the cells wholly lit for a normal form runs along the grid,
+summed from prefix sums; the crossed ones are gathered, dotted and clamped: both are sparse
+products whose pattern depends only on the grid and the normals, built once and cached.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
+from dataclasses import dataclass
+from functools import lru_cache
 
+import numpy as np
 import torch
 
-from lightfit_torch.frames import equirect_directions, equirect_row_solid_angles, uv_to_direction
+from lightfit_torch.frames import equirect_directions, equirect_row_solid_angles
 
-__all__ = ["DEFAULT_CELLS", "direction_moments", "probe_radiance", "probe_radiance_exact"]
+__all__ = [
+    "DEFAULT_CELLS",
+    "MomentAccumulator",
+    "direction_moments",
+    "probe_radiance",
+    "probe_radiance_exact",
+    "probe_radiance_from_moments",
+]
 
 # (rows, columns) of the integration grid; at most the panorama's own size is used.
 DEFAULT_CELLS = (64, 128)
 
+# Panoramas whose moments go through the sparse products at once (bounds the intermediates).
+_BATCH_CHUNK = 64
+# Normals whose terminator is traced at once (bounds the (normals, rows, cols) samples).
+_NORMALS_CHUNK = 16
+# Probe operators kept, keyed by size, grid, normals, dtype and device.
+_OPERATOR_CACHE_SIZE = 16
 
-def _cell_weights(n: int, n_cells: int, values: torch.Tensor) -> torch.Tensor:
-    """(n_cells, n, K): values (n, K) of each pixel placed in the cell holding its centre."""
-    cell = torch.div(torch.arange(n, device=values.device) * n_cells, n, rounding_mode="floor")
-    onehot = cell.unsqueeze(0) == torch.arange(n_cells, device=values.device).unsqueeze(1)
-    return onehot.to(values.dtype).unsqueeze(-1) * values.unsqueeze(0)
+
+def _grid_shape(height: int, width: int, cells: tuple[int, int]) -> tuple[int, int]:
+    """(rows, columns) of the cell grid used for a height x width panorama."""
+    return min(cells[0], height), min(cells[1], width)
+
+
+@dataclass(frozen=True)
+class _Grid:
+    """Which cell each pixel row and column falls in, and their moment weights (float64).
+
+    Pixels fall in the cell that holds their centre: ``cell = floor(i * cells / n)``.
+    """
+
+    row_cell: np.ndarray  # (H,) int64
+    col_cell: np.ndarray  # (W,) int64
+    row_weights: torch.Tensor  # (2, H): omega sin(theta), omega cos(theta)
+    col_weights: torch.Tensor  # (W, 3xyz): sin(phi), 0, -cos(phi)
+    rows_per_cell: int | None  # H / rows when it divides, else None
+    cols_per_cell: int | None
+
+
+@lru_cache(maxsize=16)
+def _grid(height: int, width: int, grid: tuple[int, int]) -> _Grid:
+    rows, cols = grid
+    theta = (torch.arange(height, dtype=torch.float64) + 0.5) * (math.pi / height)
+    phi = ((torch.arange(width, dtype=torch.float64) + 0.5) / width - 0.5) * (2.0 * math.pi)
+    omega = equirect_row_solid_angles(height, width)
+    return _Grid(
+        row_cell=np.arange(height, dtype=np.int64) * rows // height,
+        col_cell=np.arange(width, dtype=np.int64) * cols // width,
+        row_weights=torch.stack((omega * torch.sin(theta), omega * torch.cos(theta))),
+        col_weights=torch.stack((torch.sin(phi), torch.zeros_like(phi), -torch.cos(phi)), -1),
+        rows_per_cell=height // rows if height % rows == 0 else None,
+        cols_per_cell=width // cols if width % cols == 0 else None,
+    )
+
+
+@lru_cache(maxsize=64)
+def _weights(
+    height: int, width: int, grid: tuple[int, int], dtype: torch.dtype
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The row weights (2, H) and column weights (W, 3xyz) of ``_Grid`` in ``dtype``."""
+    geometry = _grid(height, width, grid)
+    return geometry.row_weights.to(dtype), geometry.col_weights.to(dtype)
+
+
+class MomentAccumulator:
+    """Cell moments of panoramas gathered from blocks of their pixels (see :meth:`add`).
+
+    The moments of the whole are those of :func:`direction_moments`, up to float rounding;
+    they are summed in float64.
+
+    Args:
+        height, width: size of the panorama(s) in pixels (equirectangular).
+        cells: (rows, columns) of the grid; clipped to (H, W).
+    """
+
+    def __init__(self, height: int, width: int, cells: tuple[int, int] = DEFAULT_CELLS) -> None:
+        if height < 1 or width < 1:
+            raise ValueError(f"expected a panorama of at least 1 x 1 pixels, got {width}x{height}")
+        self.height, self.width = height, width
+        self.grid = _grid_shape(height, width, cells)
+        self._geometry = _grid(height, width, self.grid)
+        self._sums: torch.Tensor | None = None  # (cols, ..., 3c, rows, 3xyz) float64
+        self._dtype = torch.float32
+
+    def add(self, planes: torch.Tensor | np.ndarray, row: int, col: int = 0) -> None:
+        """Add the moments of a block of pixels.
+
+        Args:
+            planes: (..., 3, n, k) channel planes (R, G, B) of linear radiance, float32 or
+                float64, of the pixels in rows [row, row + n) and columns [col, col + k);
+                any leading dimensions are a batch of panoramas. Not checked: finite, >= 0.
+            row, col: where the block's first pixel sits (row 0 is up, column 0 left).
+        """
+        planes = torch.as_tensor(planes)
+        if planes.dim() < 3 or planes.shape[-3] != 3:
+            raise ValueError(f"expected planes of shape (..., 3, n, k), got {tuple(planes.shape)}")
+        *batch, _, n, k = planes.shape
+        if row < 0 or col < 0 or row + n > self.height or col + k > self.width:
+            raise ValueError(
+                f"a block of {k}x{n} pixels at row {row}, column {col} does not fit in a "
+                f"{self.width}x{self.height} panorama"
+            )
+        if n == 0 or k == 0:
+            return
+        dtype = planes.dtype
+        geometry = self._geometry
+        row_weights, sin_weights = (
+            weights.to(planes.device)
+            for weights in _weights(self.height, self.width, self.grid, dtype)
+        )
+        row_cells = geometry.row_cell[row : row + n]
+        first_row, last_row = int(row_cells[0]), int(row_cells[-1]) + 1
+        per_row = geometry.rows_per_cell
+        if per_row is not None and row % per_row == 0 and n % per_row == 0:
+            # Every cell row whole: one product sums each cell row's pixel rows.
+            weights = row_weights[:, row : row + n].reshape(2, -1, per_row).transpose(0, 1)
+            blocks = planes.reshape(*batch, 3, n // per_row, per_row, k)
+            reduced = torch.matmul(weights, blocks)  # (..., 3c, cell rows, 2, k)
+        else:
+            starts = np.flatnonzero(np.diff(row_cells, prepend=-1))
+            ends = np.append(starts[1:], n)
+            reduced = planes.new_empty(*batch, 3, last_row - first_row, 2, k)
+            for i, (start, end) in enumerate(zip(starts.tolist(), ends.tolist(), strict=True)):
+                weights = row_weights[:, row + start : row + end]
+                reduced[..., i, :, :] = torch.matmul(weights, planes[..., start:end, :])
+        sums, first_col, last_col = self._column_sums(reduced, col, sin_weights)
+        if self._sums is None:
+            rows, cols = self.grid
+            self._sums = planes.new_zeros(cols, *batch, 3, rows, 3, dtype=torch.float64)
+            self._dtype = dtype
+        target = self._sums[first_col:last_col, ..., first_row:last_row, :]
+        target += sums.view(target.shape)
+
+    def _column_sums(
+        self, reduced: torch.Tensor, col: int, sin_weights: torch.Tensor
+    ) -> tuple[torch.Tensor, int, int]:
+        """Sum row-reduced pixels over each cell's columns: x and z from the sine-weighted
+        row sums times sin(phi) and -cos(phi), y from the cosine-weighted ones.
+
+        Args:
+            reduced: (..., 3c, cell rows, 2, k) row sums weighted by omega sin(theta) and
+                omega cos(theta), of columns [col, col + k).
+            sin_weights: (W, 3xyz) (sin(phi), 0, -cos(phi)) of every column.
+
+        Returns:
+            (cell cols, m, 3xyz) sums, m = (..., 3c, cell rows) flattened; the first and
+            last + 1 cell column they fill.
+        """
+        k = reduced.shape[-1]
+        halves = reduced.reshape(-1, 2, k)
+        sin_rows, cos_rows = halves[:, 0], halves[:, 1]  # (m, k) each
+        col_cells = self._geometry.col_cell[col : col + k]
+        first_col, last_col = int(col_cells[0]), int(col_cells[-1]) + 1
+        sin_weights = sin_weights[col : col + k]
+        per_col = self._geometry.cols_per_cell
+        if per_col is not None and col % per_col == 0 and k % per_col == 0:
+            # One small product per cell column; the plain sums by a matrix-vector product.
+            n_cols = k // per_col
+            sines = sin_rows.view(-1, n_cols, per_col).transpose(0, 1)
+            sums = torch.bmm(sines, sin_weights.view(n_cols, per_col, 3))
+            sums[:, :, 1] += (cos_rows.view(-1, n_cols, per_col) @ cos_rows.new_ones(per_col)).T
+            return sums, first_col, last_col
+        terms = sin_rows.unsqueeze(-1) * sin_weights
+        terms[:, :, 1] += cos_rows
+        sums = terms.new_zeros(last_col - first_col, len(terms), 3)
+        index = torch.from_numpy(col_cells - first_col).to(terms.device)
+        return sums.index_add_(0, index, terms.transpose(0, 1)), first_col, last_col
+
+    def moments(self) -> torch.Tensor:
+        """(..., C, 3, 3) moments so far, C = rows * columns, in the dtype of the blocks.
+
+        ``[..., cell, channel] = sum_j L_j omega_j l_j`` over the pixels added, a vector in
+        the world frame.
+        """
+        if self._sums is None:
+            raise ValueError("no pixels were added")
+        cols, *batch, _, rows, _ = self._sums.shape
+        lead = list(range(1, len(batch) + 1))
+        moments = self._sums.new_empty(*batch, rows, cols, 3, 3, dtype=self._dtype)
+        moments.copy_(self._sums.permute(*lead, len(batch) + 2, 0, len(batch) + 1, -1))
+        return moments.view(*batch, rows * cols, 3, 3)
 
 
 def direction_moments(
@@ -50,36 +238,52 @@ def direction_moments(
             fastest: each cell is then a plain block of pixels).
 
     Returns:
-        (B, C, 3, 3) for C = rows * columns cells:
+        (B, C, 3, 3) for C = rows * columns cells, row-major:
         ``[b, cell, channel] = sum_j L_j omega_j l_j``, a vector in the world frame whose
         length is at most the cell's flux in that channel.
     """
-    batch, h, w, _ = panoramas.shape
-    rows, cols = min(cells[0], h), min(cells[1], w)
-    device, dtype = panoramas.device, panoramas.dtype
-    theta = (torch.arange(h, device=device, dtype=torch.float64) + 0.5) * (math.pi / h)
-    phi = ((torch.arange(w, device=device, dtype=torch.float64) + 0.5) / w - 0.5) * (2.0 * math.pi)
-    omega = equirect_row_solid_angles(h, w, device=device)
-    # l = (sin(theta) sin(phi), cos(theta), -sin(theta) cos(phi)) separates into a column
-    # factor (1, sin(phi), cos(phi)) and a row factor omega * (sin(theta), cos(theta)).
-    col_values = torch.stack((torch.ones_like(phi), torch.sin(phi), torch.cos(phi)), dim=-1)
-    row_values = torch.stack((omega * torch.sin(theta), omega * torch.cos(theta)), dim=-1)
-    if w % cols == 0 and h % rows == 0:
-        col_w = col_values.view(cols, w // cols, 3).to(dtype)
-        row_w = row_values.view(rows, h // rows, 2).to(dtype)
-        blocks = panoramas.reshape(batch, h, cols, w // cols, 3)
-        col_sums = torch.einsum("bhckx,ckf->bhcfx", blocks, col_w)  # (B, H, cols, 3f, 3c)
-        col_sums = col_sums.reshape(batch, rows, h // rows, cols, 3, 3)
-        sums = torch.einsum("brkcfx,rkg->brcgfx", col_sums, row_w)  # (B, rows, cols, 2g, 3f, 3c)
-    else:
-        col_w = _cell_weights(w, cols, col_values).to(dtype)  # (cols, W, 3f)
-        row_w = _cell_weights(h, rows, row_values).to(dtype)  # (rows, H, 2g)
-        col_sums = torch.einsum("bhwx,cwf->bhcfx", panoramas, col_w)
-        sums = torch.einsum("bhcfx,rhg->brcgfx", col_sums, row_w)
-    moments = torch.stack(
-        (sums[:, :, :, 0, 1], sums[:, :, :, 1, 0], -sums[:, :, :, 0, 2]), dim=-1
-    )  # (B, rows, cols, 3c, 3xyz)
-    return moments.reshape(batch, rows * cols, 3, 3)
+    _, h, w, _ = panoramas.shape
+    accumulator = MomentAccumulator(h, w, cells)
+    accumulator.add(panoramas.permute(0, 3, 1, 2), row=0)
+    return accumulator.moments()
+
+
+def probe_radiance_from_moments(
+    moments: torch.Tensor,
+    height: int,
+    width: int,
+    normals: torch.Tensor,
+    cells: tuple[int, int] = DEFAULT_CELLS,
+) -> torch.Tensor:
+    """True IBL radiance of the white Lambertian probe from the cell moments of panoramas.
+
+    Per normal n: ``sum over cells of max(0, n . m) / pi``, the cells wholly lit by n summed
+    before the product (exact), the cells its terminator crosses clamped one by one.
+
+    Args:
+        moments: (B, C, 3, 3) cell moments (:func:`direction_moments`,
+            :class:`MomentAccumulator`) of height x width panoramas on the grid ``cells``.
+        height, width: the panoramas' size in pixels.
+        normals: (P, 3) unit probe normals, world frame (e.g. ``frames.probe_normals(320)``).
+        cells: the grid the moments were taken on (clipped to (H, W), as there).
+
+    Returns:
+        (B, P, 3) RGB probe radiance in the dtype of ``moments``.
+    """
+    grid = _grid_shape(height, width, cells)
+    n_cells = grid[0] * grid[1]
+    if moments.dim() != 4 or moments.shape[1:] != (n_cells, 3, 3):
+        raise ValueError(
+            f"expected moments of shape (B, {n_cells}, 3, 3) for a {width}x{height} panorama "
+            f"on {grid[0]} x {grid[1]} cells, got {tuple(moments.shape)}"
+        )
+    if normals.dim() != 2 or normals.shape[1] != 3:
+        raise ValueError(f"expected normals of shape (P, 3), got {tuple(normals.shape)}")
+    operator = _probe_operator(height, width, grid, normals, moments.dtype, moments.device)
+    out = torch.cat(
+        [operator(moments[i : i + _BATCH_CHUNK]) for i in range(0, len(moments), _BATCH_CHUNK)]
+    )
+    return out.to(moments.dtype)
 
 
 def probe_radiance(
@@ -97,25 +301,106 @@ def probe_radiance(
     Returns:
         (B, P, 3) RGB probe radiance; a uniform panorama of radiance c gives c everywhere.
     """
-    batch, h, w, _ = panoramas.shape
-    grid = (min(cells[0], h), min(cells[1], w))
-    moments = direction_moments(panoramas, cells).reshape(batch, -1, 9)  # (B, C, 3c x 3xyz)
-    normals = normals.to(panoramas.dtype)
-    lit, straddling = _terminator_split(h, w, grid, normals)
-    # Cells wholly on the lit side of a normal's terminator add n . m exactly: one product.
-    lit_sum = (lit.to(moments.dtype) @ moments).view(batch, -1, 3, 3)  # (B, P, 3c, 3xyz)
-    out = (lit_sum @ normals.unsqueeze(-1)).squeeze(-1)
-    # Cells the terminator crosses: max(0, n . m), gathered per normal (padding: a zero cell).
-    padded = torch.cat((moments, torch.zeros_like(moments[:, :1])), dim=1)
-    step = max(1, (16 * 1024 * 1024) // max(straddling.numel() * 9, 1))
-    for first in range(0, batch, step):
-        crossed = padded[first : first + step, straddling]  # (b, P, S, 9)
-        crossed = crossed.view(*crossed.shape[:3], 3, 3) @ normals.view(-1, 1, 3, 1)
-        out[first : first + step] += torch.relu(crossed.squeeze(-1)).sum(dim=2)
-    return out / math.pi
+    _, h, w, _ = panoramas.shape
+    moments = direction_moments(panoramas, cells)
+    return probe_radiance_from_moments(moments, h, w, normals.to(panoramas.dtype), cells)
 
 
-_SPLIT_CACHE: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+class _ProbeOperator:
+    """Moments -> probe radiance for one grid and set of normals: two sparse products.
+
+    Lit part: the cells wholly lit for normal p form runs in the row-major cell order, so
+    their moments sum to differences of prefix sums: a (P, (C + 1) * 3) matrix holding
+    -n_p at each run's first cell and +n_p after its last one, times the prefix sums
+    ((C + 1) * 3xyz, channels) in float64. Crossed part: a (K, C * 3) matrix holding n_p at
+    the K (normal, crossed cell) pairs gives every pair's n . m; clamped, a (P, K) matrix of
+    ones sums them per normal.
+    """
+
+    def __init__(self, lit: torch.Tensor, crossed: torch.Tensor, normals: torch.Tensor) -> None:
+        n_normals, n_cells = lit.shape
+        normals64 = normals.double().cpu()
+        # +1 where a run of lit cells starts, -1 just after it ends (prefix index).
+        padding = torch.zeros(n_normals, 1, dtype=torch.int8)
+        edges = torch.diff(torch.cat((padding, lit.to(torch.int8), padding), dim=1), dim=1)
+        normal, prefix = torch.nonzero(edges, as_tuple=True)
+        values = -edges[normal, prefix].double().unsqueeze(-1) * normals64[normal]
+        self.lit = _csr(normal, prefix, values, (n_normals, (n_cells + 1) * 3))
+        normal, cell = torch.nonzero(crossed, as_tuple=True)
+        self.crossed = _csr(
+            torch.arange(len(cell)), cell, normals64[normal], (len(cell), n_cells * 3)
+        )
+        ones = torch.ones(len(cell), 1, dtype=torch.float64)
+        self.gather = _csr(normal, torch.arange(len(cell)), ones, (n_normals, len(cell)))
+
+    def to(self, dtype: torch.dtype, device: torch.device) -> _ProbeOperator:
+        self.lit = self.lit.to(device)
+        self.crossed = self.crossed.to(device=device, dtype=dtype)
+        self.gather = self.gather.to(device=device, dtype=dtype)
+        return self
+
+    def __call__(self, moments: torch.Tensor) -> torch.Tensor:
+        """(B, C, 3c, 3xyz) moments -> (B, P, 3) probe radiance."""
+        batch, n_cells = moments.shape[:2]
+        # Rows (cell, xyz), columns (panorama, channel).
+        columns = moments.permute(1, 3, 0, 2).reshape(n_cells * 3, batch * 3)
+        prefix = columns.new_zeros((n_cells + 1) * 3, batch * 3, dtype=torch.float64)
+        torch.cumsum(
+            columns.view(n_cells, 3, -1),
+            dim=0,
+            dtype=torch.float64,
+            out=prefix[3:].view(n_cells, 3, -1),
+        )
+        radiance = _sparse_product(self.lit, prefix)
+        crossed = torch.relu_(_sparse_product(self.crossed, columns.to(self.crossed.dtype)))
+        radiance += _sparse_product(self.gather, crossed)
+        return (radiance / math.pi).view(-1, batch, 3).transpose(0, 1)
+
+
+def _sparse_product(sparse: torch.Tensor, dense: torch.Tensor) -> torch.Tensor:
+    """``sparse @ dense`` written straight into a new tensor (a third faster than ``@``)."""
+    out = dense.new_empty(sparse.shape[0], dense.shape[1])
+    return torch.addmm(out, sparse, dense, beta=0, out=out)
+
+
+def _csr(
+    rows: torch.Tensor, first_col: torch.Tensor, values: torch.Tensor, shape: tuple[int, int]
+) -> torch.Tensor:
+    """A CSR matrix with ``values[i, x]`` at (rows[i], first_col[i] * width + x).
+
+    ``rows`` must be sorted and the columns ascending within a row (nonzero's order does it).
+    """
+    width = values.shape[1]
+    cols = (first_col.unsqueeze(-1) * width + torch.arange(width)).reshape(-1)
+    counts = torch.bincount(rows, minlength=shape[0]) * width
+    crow = torch.zeros(shape[0] + 1, dtype=torch.int64)
+    torch.cumsum(counts, dim=0, out=crow[1:])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "sparse CSR support is in beta"
+        # int32 indices: with int64 ones, every product would convert them first.
+        return torch.sparse_csr_tensor(
+            crow.int(), cols.int(), values.reshape(-1), shape, check_invariants=False
+        )
+
+
+_OPERATOR_CACHE: dict[tuple, _ProbeOperator] = {}
+
+
+def _probe_operator(
+    h: int,
+    w: int,
+    grid: tuple[int, int],
+    normals: torch.Tensor,
+    dtype: torch.dtype,
+    device: torch.device,
+) -> _ProbeOperator:
+    key = (h, w, grid, dtype, device, normals.detach().cpu().double().numpy().tobytes())
+    if key not in _OPERATOR_CACHE:
+        if len(_OPERATOR_CACHE) >= _OPERATOR_CACHE_SIZE:
+            _OPERATOR_CACHE.clear()
+        lit, crossed = _terminator_split(h, w, grid, normals)
+        _OPERATOR_CACHE[key] = _ProbeOperator(lit, crossed, normals).to(dtype, device)
+    return _OPERATOR_CACHE[key]
 
 
 def _terminator_split(
@@ -125,40 +410,40 @@ def _terminator_split(
 
     Each cell is sampled on a 5 x 5 grid over its extent, edges included; a cell whose samples
     all face the normal is lit, one whose samples all face away is dark, any other crossed.
+    Since ``n . l = sin(theta) a(phi) + n_y cos(theta)`` with ``a = n_x sin(phi) - n_z cos(phi)``
+    and sin(theta) >= 0, a cell's smallest (largest) sample on each sampled latitude is the one
+    with the cell's smallest (largest) a: only those are evaluated.
 
     Returns:
-        lit (P, C) bool, and crossed (P, S) int64 cell indices, padded with C (a zero cell).
+        lit (P, C) bool and crossed (P, C) bool, cells in row-major order.
     """
-    key = (h, w, grid, normals.dtype, normals.device, normals.cpu().numpy().tobytes())
-    if key in _SPLIT_CACHE:
-        return _SPLIT_CACHE[key]
     rows, cols = grid
 
-    def extents(n: int, n_cells: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def extents(n: int, n_cells: int) -> torch.Tensor:
         cell = torch.div(torch.arange(n) * n_cells, n, rounding_mode="floor")
         first = torch.searchsorted(cell, torch.arange(n_cells))
         last = torch.searchsorted(cell, torch.arange(n_cells), right=True)
-        return first.double() / n, last.double() / n  # cell edges as fractions of the image
+        samples = torch.linspace(0.0, 1.0, 5, dtype=torch.float64)
+        return (first.double()[:, None] + (last - first).double()[:, None] * samples) / n
 
-    samples = torch.linspace(0.0, 1.0, 5, dtype=torch.float64)
-    v0, v1 = extents(h, rows)
-    u0, u1 = extents(w, cols)
-    v = v0[:, None] + (v1 - v0)[:, None] * samples  # (rows, 5)
-    u = u0[:, None] + (u1 - u0)[:, None] * samples  # (cols, 5)
-    uv = torch.stack(torch.broadcast_tensors(u[None, :, None, :], v[:, None, :, None]), dim=-1)
-    directions = uv_to_direction(uv).reshape(rows * cols, 25, 3)  # (C, 25, 3)
-    dots = torch.einsum("pk,csk->pcs", normals.double().cpu(), directions)
-    lit = (dots > 0).all(dim=-1)
-    crossed = ~lit & (dots > 0).any(dim=-1)
-    width = max(int(crossed.sum(dim=1).max()), 1)
-    # Stable sort puts each normal's crossed cells first, in cell order; the rest is padding.
-    order = torch.argsort((~crossed).to(torch.int8), dim=1, stable=True)[:, :width]
-    index = torch.where(crossed.gather(1, order), order, rows * cols)
-    result = (lit.to(normals.device), index.to(normals.device))
-    if len(_SPLIT_CACHE) > 16:
-        _SPLIT_CACHE.clear()
-    _SPLIT_CACHE[key] = result
-    return result
+    theta = math.pi * extents(h, rows)
+    phi = 2.0 * math.pi * (extents(w, cols) - 0.5)
+    sin_phi, cos_phi = torch.sin(phi), torch.cos(phi)
+    normals64 = normals.detach().double().cpu()
+    lit, crossed = [], []
+    for chunk in normals64.split(_NORMALS_CHUNK):
+        horizontal = chunk[:, 0, None, None] * sin_phi - chunk[:, 2, None, None] * cos_phi
+        low, high = horizontal.amin(-1)[:, None, :], horizontal.amax(-1)[:, None, :]
+        lowest = highest = None
+        for sample in range(theta.shape[1]):  # running extremes over the sampled latitudes
+            sin_theta = torch.sin(theta[:, sample, None])  # (rows, 1)
+            vertical = chunk[:, 1, None, None] * torch.cos(theta[:, sample, None])
+            at_low, at_high = sin_theta * low + vertical, sin_theta * high + vertical
+            lowest = at_low if lowest is None else torch.minimum(lowest, at_low, out=lowest)
+            highest = at_high if highest is None else torch.maximum(highest, at_high, out=highest)
+        lit.append((lowest > 0).reshape(len(chunk), -1))
+        crossed.append(((lowest <= 0) & (highest > 0)).reshape(len(chunk), -1))
+    return torch.cat(lit), torch.cat(crossed)
 
 
 def probe_radiance_exact(

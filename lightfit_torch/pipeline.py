@@ -24,8 +24,8 @@ import torch
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.fit import fit_lights
 from lightfit_torch.frames import probe_normals
-from lightfit_torch.ibl import probe_radiance
-from lightfit_torch.io import Panorama, find_panoramas, read_panorama
+from lightfit_torch.ibl import MomentAccumulator, probe_radiance, probe_radiance_from_moments
+from lightfit_torch.io import Panorama, find_panoramas, open_panorama
 from lightfit_torch.records import error_record, fit_record
 
 __all__ = [
@@ -100,17 +100,24 @@ class Prepared:
 def prepare(path: str, probe_faces: int = 320) -> Prepared | dict:
     """Read one file and compute its probe radiances, or its error record.
 
-    Runs in the reader processes: only the (P, 3) targets travel back, never the pixels.
+    Runs in the reader processes: only the (P, 3) targets travel back, never the pixels. The
+    file is streamed a block of rows at a time into its cell moments, so memory stays bounded
+    whatever its size (``io.BLOCK_PIXELS``).
     """
     try:
-        panorama = read_panorama(path)
+        with open_panorama(path) as reader:
+            moments = MomentAccumulator(reader.height, reader.width)
+            for block in reader.blocks():
+                moments.add(block.planes, block.row, block.col)
+                del block  # not alive while the next one is read: one block in memory
     except LightfitError as error:
         return error_record(path, str(error))
     except MemoryError:
         return error_record(path, f"{path}: not enough memory to read this panorama")
-    targets = probe_radiance(panorama.pixels[None], probe_normals(probe_faces))[0]
-    height, width = panorama.pixels.shape[:2]
-    return Prepared(path, width, height, targets, panorama.warnings)
+    normals = probe_normals(probe_faces)
+    height, width = reader.height, reader.width
+    targets = probe_radiance_from_moments(moments.moments()[None], height, width, normals)[0]
+    return Prepared(path, width, height, targets, reader.warnings)
 
 
 def fit_panoramas(

@@ -9,8 +9,16 @@ from synthetic import (
     sh_panorama,
 )
 
-from lightfit_torch.frames import fibonacci_sphere, probe_normals
-from lightfit_torch.ibl import probe_radiance, probe_radiance_exact
+from lightfit_torch import ibl
+from lightfit_torch.frames import fibonacci_sphere, probe_normals, uv_to_direction
+from lightfit_torch.ibl import (
+    DEFAULT_CELLS,
+    MomentAccumulator,
+    direction_moments,
+    probe_radiance,
+    probe_radiance_exact,
+    probe_radiance_from_moments,
+)
 from lightfit_torch.io import load_panorama
 
 
@@ -73,3 +81,106 @@ def test_batch_and_odd_sizes() -> None:
     for i in range(3):
         torch.testing.assert_close(batched[i], probe_radiance(panos[i : i + 1], normals)[0])
     assert _rel(batched, probe_radiance_exact(panos, normals)) < 5e-3
+
+
+def _hdr_panorama(shape: tuple[int, int], seed: int = 1) -> torch.Tensor:
+    """(1, H, W, 3) radiance over five decades."""
+    g = torch.Generator().manual_seed(seed)
+    return 10.0 ** (5.0 * torch.rand(1, *shape, 3, generator=g) - 2.0)
+
+
+def _assert_same_moments(got: torch.Tensor, expected: torch.Tensor) -> None:
+    """Equal to float rounding: the sums are only grouped differently."""
+    scale = float(expected.abs().max())
+    torch.testing.assert_close(got, expected, rtol=2e-6, atol=2e-6 * scale)
+
+
+@pytest.mark.parametrize(
+    ("shape", "cells"),
+    [((256, 512), DEFAULT_CELLS), ((50, 100), DEFAULT_CELLS), ((48, 96), (20, 30))],
+    ids=["cells-divide", "cells-are-pixels", "cells-do-not-divide"],
+)
+@pytest.mark.parametrize("block_rows", [1, 32, 37, 10_000])
+def test_moments_of_row_blocks_equal_the_whole_image(shape, cells, block_rows) -> None:
+    pano = _hdr_panorama(shape)
+    accumulator = MomentAccumulator(*shape, cells)
+    planes = pano[0].permute(2, 0, 1)
+    for top in range(0, shape[0], block_rows):
+        accumulator.add(planes[:, top : top + block_rows].numpy(), top)
+    _assert_same_moments(accumulator.moments()[None], direction_moments(pano, cells))
+
+
+@pytest.mark.parametrize("cells", [DEFAULT_CELLS, (20, 30)])
+def test_moments_of_column_blocks_in_any_order_equal_the_whole_image(cells) -> None:
+    pano = _hdr_panorama((48, 96), seed=2)
+    accumulator = MomentAccumulator(48, 96, cells)
+    planes = pano[0].permute(2, 0, 1).contiguous()
+    for left in reversed(range(0, 96, 13)):
+        accumulator.add(planes[:, :, left : left + 13], 0, left)
+    _assert_same_moments(accumulator.moments()[None], direction_moments(pano, cells))
+
+
+def test_moments_of_a_batch_and_in_float64() -> None:
+    panos = torch.cat([_hdr_panorama((32, 64), seed) for seed in range(3)]).double()
+    batched = direction_moments(panos)
+    assert batched.dtype == torch.float64 and batched.shape == (3, 32 * 64, 3, 3)
+    for i in range(3):
+        torch.testing.assert_close(batched[i], direction_moments(panos[i : i + 1])[0])
+
+
+def test_moments_are_flux_weighted_directions() -> None:
+    """One lit pixel: its cell's moment is L omega l, every other cell's is zero."""
+    pano = torch.zeros(1, 64, 128, 3)
+    pano[0, 20, 77] = torch.tensor([1.0, 2.0, 3.0])
+    moments = direction_moments(pano, (16, 32))[0]  # cells of 4 x 4 pixels
+    omega = float(ibl.equirect_row_solid_angles(64, 128)[20])
+    direction = uv_to_direction(torch.tensor([(77.5) / 128, 20.5 / 64], dtype=torch.float64))
+    cell = (20 // 4) * 32 + 77 // 4
+    expected = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)[:, None] * omega * direction
+    torch.testing.assert_close(moments[cell].double(), expected, rtol=1e-6, atol=0)
+    assert torch.nonzero(moments.abs().sum(dim=(1, 2))).flatten().tolist() == [cell]
+
+
+def test_probe_radiance_from_streamed_moments_equals_the_whole_image() -> None:
+    pano = _hdr_panorama((256, 512), seed=4)
+    accumulator = MomentAccumulator(256, 512)
+    planes = pano[0].permute(2, 0, 1)
+    for top in range(0, 256, 37):
+        accumulator.add(planes[:, top : top + 37], top)
+    normals = probe_normals(320)
+    streamed = probe_radiance_from_moments(accumulator.moments()[None], 256, 512, normals)
+    torch.testing.assert_close(streamed, probe_radiance(pano, normals), rtol=1e-6, atol=0)
+
+
+def test_probe_radiance_from_moments_checks_shapes() -> None:
+    moments = direction_moments(_hdr_panorama((32, 64)))
+    with pytest.raises(ValueError, match=r"expected moments of shape \(B, 8192, 3, 3\)"):
+        probe_radiance_from_moments(moments, 64, 128, probe_normals(20))
+    with pytest.raises(ValueError, match=r"expected normals of shape \(P, 3\)"):
+        probe_radiance_from_moments(moments, 32, 64, torch.ones(20, 4))
+
+
+def test_terminator_split_matches_sampling_every_cell() -> None:
+    """Lit: all 5 x 5 samples of the cell face the normal; crossed: some do, some do not."""
+    h, w, grid = 24, 48, (8, 16)
+    g = torch.Generator().manual_seed(5)
+    normals = torch.nn.functional.normalize(torch.randn(40, 3, generator=g), dim=-1)
+    lit, crossed = ibl._terminator_split(h, w, grid, normals)
+    edges = torch.linspace(0.0, 1.0, 5, dtype=torch.float64)
+    v = (torch.arange(grid[0], dtype=torch.float64)[:, None] + edges) / grid[0]  # (rows, 5)
+    u = (torch.arange(grid[1], dtype=torch.float64)[:, None] + edges) / grid[1]  # (cols, 5)
+    uv = torch.stack(torch.broadcast_tensors(u[None, :, None, :], v[:, None, :, None]), dim=-1)
+    samples = uv_to_direction(uv).reshape(grid[0] * grid[1], 25, 3)
+    dots = torch.einsum("pk,csk->pcs", normals.double(), samples)
+    assert torch.equal(lit, (dots > 0).all(-1))
+    assert torch.equal(crossed, ~lit & (dots > 0).any(-1))
+
+
+def test_accumulator_checks_blocks() -> None:
+    accumulator = MomentAccumulator(32, 64)
+    with pytest.raises(ValueError, match="does not fit"):
+        accumulator.add(torch.ones(3, 8, 64), row=30)
+    with pytest.raises(ValueError, match=r"expected planes of shape \(\.\.\., 3, n, k\)"):
+        accumulator.add(torch.ones(8, 64, 3), row=0)
+    with pytest.raises(ValueError, match="no pixels"):
+        accumulator.moments()

@@ -185,20 +185,11 @@ def test_exr_without_colour_channels_is_an_error(tmp_path: Path) -> None:
     assert "no R, G, B or Y channels" in read_error(path)
 
 
-@pytest.mark.parametrize("channels", ["RGB", "RGBA"])
-def test_exr_interleaved_and_separate_channels_agree(tmp_path: Path, channels: str) -> None:
-    """The bindings hand back R, G, B (, A) either as one (H, W, C) array or as planes."""
+def test_exr_layer_prefixed_rgba_drops_alpha(tmp_path: Path) -> None:
     image = np.concatenate((hdr_image(), smooth_image()[:, :, :1]), axis=-1)
     path = tmp_path / "pano.exr"
-    names = [f"beauty.{c}" for c in channels]
-    lio.write_exr(path, image[:, :, : len(channels)], channels=names)
-    grouped = OpenEXR.File(str(path), separate_channels=False).channels()
-    assert any(channel.pixels.ndim == 3 for channel in grouped.values())
-    from_grouped = lio._split_interleaved({k: v.pixels for k, v in grouped.items()})
-    separate = OpenEXR.File(str(path), separate_channels=True).channels()
-    assert sorted(from_grouped) == sorted(separate) == sorted(names)
-    for name in names:
-        np.testing.assert_array_equal(from_grouped[name], separate[name].pixels)
+    lio.write_exr(path, image, channels=[f"beauty.{c}" for c in "RGBA"])
+    np.testing.assert_array_equal(lio.load_panorama(path).numpy(), image[:, :, :3])
 
 
 def test_exr_multi_part_reads_first_part(tmp_path: Path) -> None:
@@ -634,3 +625,223 @@ def test_find_panoramas_keeps_order_and_duplicates(tmp_path: Path) -> None:
         (tmp_path / name).write_bytes(b"")
     args = [str(tmp_path / "b.exr"), str(tmp_path / "a.exr"), str(tmp_path / "b.exr")]
     assert lio.find_panoramas(args) == [(arg, None) for arg in args]
+
+
+# --- streaming: open_panorama / PanoramaReader.blocks ----------------------------------
+
+
+def streamed(path: Path, max_pixels: int) -> tuple[np.ndarray, list[lio.PixelBlock], list[str]]:
+    """The image gathered from ``blocks(max_pixels)``, the blocks, and the warnings."""
+    with lio.open_panorama(path) as reader:
+        blocks = list(reader.blocks(max_pixels))
+        image = np.full((reader.height, reader.width, 3), np.nan, dtype=np.float32)
+        covered = np.zeros((reader.height, reader.width), dtype=np.int64)
+        for block in blocks:
+            assert block.planes.dtype == np.float32 and block.planes.shape[0] == 3
+            rows, cols = block.planes.shape[1:]
+            image[block.row : block.row + rows, block.col : block.col + cols] = (
+                block.planes.transpose(1, 2, 0)
+            )
+            covered[block.row : block.row + rows, block.col : block.col + cols] += 1
+        assert (covered == 1).all()  # every pixel exactly once
+        return image, blocks, reader.warnings
+
+
+def exr_tiled(path: Path, image: np.ndarray, tile: tuple[int, int], half: bool = False) -> None:
+    tiles = OpenEXR.TileDescription()
+    tiles.xSize, tiles.ySize, tiles.mode = *tile, OpenEXR.ONE_LEVEL
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.tiledimage, "tiles": tiles}
+    dtype = np.float16 if half else np.float32
+    planes = {c: np.ascontiguousarray(image[:, :, i], dtype) for i, c in enumerate("RGB")}
+    OpenEXR.File(header, planes).write(str(path))
+
+
+class _CountingDecoder:
+    """Stands in for the bindings' reader, noting every range of rows asked of it."""
+
+    def __init__(self, decoder: OpenEXR.InputFile) -> None:
+        self.decoder, self.ranges = decoder, []
+
+    def channels(self, names, pixel_type, first, last):
+        self.ranges.append((first, last))
+        return self.decoder.channels(names, pixel_type, first, last)
+
+    def close(self) -> None:
+        self.decoder.close()
+
+
+def streamed_exr(path: Path, max_pixels: int) -> tuple[np.ndarray, list, list]:
+    """Like ``streamed``, and the ranges of rows the bindings were asked to decode."""
+    opened = lio.open_panorama
+
+    def counting(name):
+        reader = opened(name)
+        reader._source._file = counting.decoder = _CountingDecoder(reader._source._file)
+        return reader
+
+    lio.open_panorama = counting
+    try:
+        gathered, blocks, _ = streamed(path, max_pixels)
+    finally:
+        lio.open_panorama = opened
+    return gathered, blocks, counting.decoder.ranges
+
+
+@pytest.mark.parametrize(
+    ("compression", "half", "chunk_rows"),
+    [("none", False, 1), ("zip", True, 16), ("piz", True, 32), ("dwab", False, 256)],
+)
+@pytest.mark.parametrize("block_rows", [1, 40, 10_000])
+def test_exr_is_decoded_in_whole_chunks_and_handed_out_in_blocks(
+    tmp_path: Path, compression: str, half: bool, chunk_rows: int, block_rows: int
+) -> None:
+    image = smooth_image(256, 512) * hdr_image(256, 512)
+    path = tmp_path / "pano.exr"
+    lio.write_exr(path, image, half=half, compression=compression)
+    gathered, blocks, ranges = streamed_exr(path, 512 * block_rows)
+    # The bindings' whole-part reader agrees sample for sample, lossy codecs included.
+    part = OpenEXR.File(str(path), separate_channels=True).parts[0]
+    whole = np.stack([part.channels[c].pixels for c in "RGB"], axis=-1).astype(np.float32)
+    np.testing.assert_array_equal(gathered, np.maximum(whole, 0))
+    decoded = [last - first + 1 for first, last in ranges]
+    unit = min(max(block_rows // chunk_rows, 1) * chunk_rows, 256)
+    assert max(block.planes.shape[1] for block in blocks) == min(block_rows, unit)
+    assert decoded[:-1] == [unit] * (len(decoded) - 1) and sum(decoded) == 256
+    assert all(first % chunk_rows == 0 for first, _ in ranges)
+
+
+@pytest.mark.parametrize("tile", [(16, 16), (64, 24), (512, 1)])
+def test_exr_tiled_streams_by_rows_of_tiles(tmp_path: Path, tile: tuple[int, int]) -> None:
+    image = hdr_image(128, 256)
+    path = tmp_path / "tiled.exr"
+    exr_tiled(path, image, tile, half=True)
+    gathered, blocks, _ = streamed(path, 256 * 30)
+    np.testing.assert_array_equal(gathered, image.astype(np.float16).astype(np.float32))
+    assert all(block.planes.shape[1] % tile[1] == 0 or block is blocks[-1] for block in blocks)
+    assert max(block.planes.shape[1] for block in blocks) <= max(30 // tile[1], 1) * tile[1]
+
+
+def test_exr_streams_from_a_data_window_and_a_multi_part_file(tmp_path: Path) -> None:
+    image = hdr_image(64, 128)
+    planes = {c: np.ascontiguousarray(image[:, :, i]) for i, c in enumerate("RGB")}
+    header = {
+        "compression": OpenEXR.PIZ_COMPRESSION,
+        "dataWindow": (np.array([-7, 33], np.int32), np.array([-7 + 127, 33 + 63], np.int32)),
+        "displayWindow": (np.array([0, 0], np.int32), np.array([9, 9], np.int32)),
+    }
+    other = {c: np.ascontiguousarray(2 * image[:, :, i]) for i, c in enumerate("RGB")}
+    second = {"displayWindow": header["displayWindow"]}  # parts must share the display window
+    parts = [OpenEXR.Part(header, planes, "beauty"), OpenEXR.Part(second, other, "other")]
+    OpenEXR.File(parts).write(str(tmp_path / "multi.exr"))
+    gathered, blocks, _ = streamed(tmp_path / "multi.exr", 128 * 32)
+    np.testing.assert_array_equal(gathered, image)
+    assert [block.row for block in blocks] == [0, 32]
+
+
+def test_exr_header_and_chunk_table_beyond_the_first_bytes(tmp_path: Path, monkeypatch) -> None:
+    """Files larger than the bytes read first: the header grows, chunk sizes are read apart."""
+    image = hdr_image(64, 128)
+    lio.write_exr(tmp_path / "pano.exr", image, compression="none")
+    data = (tmp_path / "pano.exr").read_bytes()
+    monkeypatch.setattr(lio, "_HEAD_BYTES", 24)
+    np.testing.assert_array_equal(lio.load_panorama(tmp_path / "pano.exr").numpy(), image)
+    (tmp_path / "cut.exr").write_bytes(data[: len(data) - 100])
+    assert "truncated" in read_error(tmp_path / "cut.exr")
+    (tmp_path / "header_cut.exr").write_bytes(data[:200])
+    assert "truncated" in read_error(tmp_path / "header_cut.exr")
+
+
+def test_exr_grey_streams_replicated(tmp_path: Path) -> None:
+    grey = smooth_image(32, 64)[:, :, 1:2]
+    lio.write_exr(tmp_path / "grey.exr", grey, channels="Y", half=True, compression="zip")
+    gathered, _, _ = streamed(tmp_path / "grey.exr", 64 * 16)
+    expected = np.repeat(grey.astype(np.float16).astype(np.float32), 3, axis=-1)
+    np.testing.assert_array_equal(gathered, expected)
+
+
+@pytest.mark.parametrize("orientation", ORIENTATIONS)
+@pytest.mark.parametrize("rle", [True, False])
+def test_hdr_streams_in_scanline_blocks(
+    tmp_path: Path, monkeypatch, orientation: str, rle: bool
+) -> None:
+    """Column-major files stream in blocks of columns; tiny reads split scanlines."""
+    image = hdr_image(32, 64)
+    path = tmp_path / "pano.hdr"
+    lio.write_hdr(path, image, rle=rle, orientation=orientation)
+    whole = lio.load_panorama(path).numpy()
+    monkeypatch.setattr(lio, "_READ_BYTES", 61)
+    monkeypatch.setattr(lio, "_RLE_EXPAND_SAMPLES", 4 * 64 * 3)
+    gathered, blocks, _ = streamed(path, 64 * 5)
+    np.testing.assert_array_equal(gathered, whole)
+    column_major = orientation.startswith(("+X", "-X"))
+    assert len(blocks) == (-(-64 // 10) if column_major else -(-32 // 5))
+    assert all((block.row == 0) if column_major else (block.col == 0) for block in blocks)
+
+
+def test_hdr_old_style_repeats_stream_across_blocks_and_reads(tmp_path: Path, monkeypatch) -> None:
+    """A repeat run longer than a block, split across reads, still expands to the image."""
+    first, second = (200, 150, 100, 130), (180, 20, 130, 125)
+    body = bytes((*first, 1, 1, 1, 255, 1, 1, 1, 3, *second, 1, 1, 1, 255, 1, 1, 1, 3))
+    path = tmp_path / "old.hdr"
+    path.write_bytes(hdr_bytes("-Y 32 +X 64", body))
+    stored = np.array([first] * 1024 + [second] * 1024, dtype=np.uint8).reshape(32, 64, 4)
+    monkeypatch.setattr(lio, "_READ_BYTES", 8)
+    for max_pixels in (64, 64 * 3, 64 * 32):
+        gathered, _, _ = streamed(path, max_pixels)
+        np.testing.assert_array_equal(gathered, rgbe_to_float(stored))
+
+
+def test_hdr_mixed_rle_and_flat_scanlines_stream(tmp_path: Path, monkeypatch) -> None:
+    stored = random_rgbe((H, W))
+    per_line = [lio._rle_encode(stored[i : i + 1]) for i in range(H)]
+    per_line[5] = stored[5].tobytes()
+    path = tmp_path / "mixed.hdr"
+    path.write_bytes(hdr_bytes(f"-Y {H} +X {W}", b"".join(per_line)))
+    monkeypatch.setattr(lio, "_READ_BYTES", 50)
+    gathered, _, _ = streamed(path, W * 3)
+    np.testing.assert_array_equal(gathered, rgbe_to_float(stored))
+
+
+@pytest.mark.parametrize("rle", [True, False])
+def test_hdr_truncated_while_streaming(tmp_path: Path, monkeypatch, rle: bool) -> None:
+    lio.write_hdr(tmp_path / "whole.hdr", hdr_image(32, 64), rle=rle)
+    data = (tmp_path / "whole.hdr").read_bytes()
+    monkeypatch.setattr(lio, "_READ_BYTES", 100)
+    for cut in np.linspace(len(data) // 3, len(data) - 1, 5).astype(int):
+        (tmp_path / "cut.hdr").write_bytes(data[:cut])
+        with pytest.raises(LightfitError) as excinfo, lio.open_panorama(tmp_path / "cut.hdr") as r:
+            list(r.blocks(64 * 4))
+        assert "truncated" in assert_one_line_error(excinfo, tmp_path / "cut.hdr")
+
+
+def test_bad_values_are_counted_over_every_block(tmp_path: Path) -> None:
+    image = hdr_image(64, 128)
+    image[3, 5, 0] = image[40, 7] = np.nan
+    image[60, 100, 2] = np.inf
+    lio.write_exr(tmp_path / "bad.exr", image, compression="zip")
+    with lio.open_panorama(tmp_path / "bad.exr") as reader:
+        handed_out = []
+        with pytest.raises(LightfitError, match=r"2 NaN and 1 infinite pixels \(of 8192\)"):
+            for block in reader.blocks(128 * 16):
+                handed_out.append(block.row)
+    assert handed_out == []  # the first block already held a NaN
+
+
+def test_negatives_are_clamped_and_counted_over_every_block(tmp_path: Path) -> None:
+    image = hdr_image(64, 128)
+    image[2, :7, 1] = image[50, 3:5] = -1.5
+    image[63, 0, 2] = -0.0  # the sign bit alone is not negative
+    lio.write_exr(tmp_path / "neg.exr", image, compression="zip")
+    gathered, _, warnings = streamed(tmp_path / "neg.exr", 128 * 16)
+    assert warnings == ["clamped 13 negative pixel values to zero"]
+    np.testing.assert_array_equal(gathered, np.maximum(image, 0))
+
+
+def test_open_panorama_checks_before_any_pixel(tmp_path: Path) -> None:
+    lio.write_exr(tmp_path / "wide.exr", hdr_image(16, 48))
+    with pytest.raises(LightfitError, match="W = 2 H"):
+        lio.open_panorama(tmp_path / "wide.exr")
+    lio.write_hdr(tmp_path / "pano.exr", hdr_image(16, 32), orientation="+X -Y")
+    with lio.open_panorama(tmp_path / "pano.exr") as reader:
+        assert (reader.height, reader.width) == (16, 32)
+        assert "Radiance" in reader.warnings[0]

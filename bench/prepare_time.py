@@ -1,0 +1,117 @@
+"""Per-file cost of step 1 on one thread: decoding a 1024 x 512 panorama against reducing it.
+
+``pipeline.prepare`` streams a file through ``io.PanoramaReader.blocks`` (decode and
+validation) into ``ibl.MomentAccumulator`` (cell moments), then
+``ibl.probe_radiance_from_moments`` (the probe step's end). Each part is timed on its own, as
+is the whole ``prepare`` and the whole-image API (``read_panorama`` + ``probe_radiance``), on
+the bundled samples (float DWAB) and on half-float ZIP and PIZ copies of them. Times are the
+best of ``--repeats`` runs per file (the machine may be shared), averaged over the files, in
+milliseconds, with ``torch.set_num_threads(1)`` as in the reader processes.
+
+    python bench/prepare_time.py [--repeats 15]
+
+Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from lightfit_torch.frames import probe_normals  # noqa: E402
+from lightfit_torch.ibl import (  # noqa: E402
+    MomentAccumulator,
+    probe_radiance,
+    probe_radiance_from_moments,
+)
+from lightfit_torch.io import load_panorama, open_panorama, read_panorama, write_exr  # noqa: E402
+from lightfit_torch.pipeline import prepare  # noqa: E402
+
+SAMPLES = sorted((ROOT / "examples" / "hdri").glob("*.exr"))
+
+
+def _best_ms(work: Callable[[Path], object], files: list[Path], repeats: int) -> float:
+    """Mean over files of the best of ``repeats`` wall-clock times of ``work(file)``."""
+    best = []
+    for path in files:
+        work(path)  # warm caches (operator, file pages)
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            work(path)
+            times.append(time.perf_counter() - start)
+        best.append(min(times))
+    return 1e3 * statistics.mean(best)
+
+
+def _decode(path: Path) -> None:
+    """Decode and validate, dropping each block as ``prepare`` does."""
+    with open_panorama(path) as reader:
+        for block in reader.blocks():
+            del block
+
+
+def _decoded(path: Path) -> list:
+    with open_panorama(path) as reader:
+        return list(reader.blocks())
+
+
+def _moments(blocks: list, height: int, width: int) -> torch.Tensor:
+    accumulator = MomentAccumulator(height, width)
+    for block in blocks:
+        accumulator.add(block.planes, block.row, block.col)
+    return accumulator.moments()[None]
+
+
+def _measure(files: list[Path], repeats: int) -> dict[str, float]:
+    normals = probe_normals(320)
+    decoded = {path: _decoded(path) for path in files}
+    size = {path: read_panorama(path).pixels.shape[:2] for path in files}
+    moments = {path: _moments(decoded[path], *size[path]) for path in files}
+    pixels = {path: load_panorama(path)[None] for path in files}
+    parts = {
+        "decode_ms": _decode,
+        "moments_ms": lambda p: _moments(decoded[p], *size[p]),
+        "from_moments_ms": lambda p: probe_radiance_from_moments(moments[p], *size[p], normals),
+        "prepare_ms": lambda p: prepare(str(p)),
+        "read_panorama_ms": lambda p: read_panorama(p),
+        "probe_radiance_ms": lambda p: probe_radiance(pixels[p], normals),
+    }
+    report = {name: _best_ms(work, files, repeats) for name, work in parts.items()}
+    report["probe_step_ms"] = report["moments_ms"] + report["from_moments_ms"]
+    return report
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=15)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    report: dict[str, object] = {"benchmark": "prepare_time", "torch_threads": 1}
+    with tempfile.TemporaryDirectory() as scratch:
+        sets = {"float_dwab": SAMPLES}
+        for compression in ("zip", "piz"):
+            copies = []
+            for path in SAMPLES:
+                copies.append(Path(scratch) / f"{path.stem}_{compression}.exr")
+                write_exr(copies[-1], load_panorama(path), half=True, compression=compression)
+            sets[f"half_{compression}"] = copies
+        for name, files in sets.items():
+            report[name] = _measure(files, args.repeats)
+    print(json.dumps(report, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
