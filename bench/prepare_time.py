@@ -5,8 +5,9 @@ validation) into ``ibl.MomentAccumulator`` (cell moments), then
 ``ibl.probe_radiance_from_moments`` (the probe step's end). Each part is timed on its own, as
 is the whole ``prepare`` and the whole-image API (``read_panorama`` + ``probe_radiance``), on
 the bundled samples (float DWAB) and on half-float ZIP and PIZ copies of them. Times are the
-best of ``--repeats`` runs per file (the machine may be shared), averaged over the files, in
-milliseconds, with ``torch.set_num_threads(1)`` as in the reader processes.
+best of ``--repeats`` runs per file, the parts taking turns (the machine may be shared),
+averaged over the files, in milliseconds, with ``torch.set_num_threads(1)`` as in the reader
+processes.
 
     python bench/prepare_time.py [--repeats 15]
 
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import sys
 import tempfile
@@ -41,18 +43,25 @@ from lightfit_torch.pipeline import prepare  # noqa: E402
 SAMPLES = sorted((ROOT / "examples" / "hdri").glob("*.exr"))
 
 
-def _best_ms(work: Callable[[Path], object], files: list[Path], repeats: int) -> float:
-    """Mean over files of the best of ``repeats`` wall-clock times of ``work(file)``."""
-    best = []
+def _best_ms(parts: dict[str, Callable[[Path], object]], files: list[Path], repeats: int):
+    """Per part, the mean over files of the best of ``repeats`` wall-clock times.
+
+    The parts take turns within each repeat, so that all see the same machine (clock
+    frequency, caches, other load).
+    """
+    best: dict[str, list[float]] = {name: [] for name in parts}
     for path in files:
-        work(path)  # warm caches (operator, file pages)
-        times = []
+        times = {name: math.inf for name in parts}
+        for work in parts.values():
+            work(path)  # warm caches (operator, file pages)
         for _ in range(repeats):
-            start = time.perf_counter()
-            work(path)
-            times.append(time.perf_counter() - start)
-        best.append(min(times))
-    return 1e3 * statistics.mean(best)
+            for name, work in parts.items():
+                start = time.perf_counter()
+                work(path)
+                times[name] = min(times[name], time.perf_counter() - start)
+        for name in parts:
+            best[name].append(times[name])
+    return {name: 1e3 * statistics.mean(values) for name, values in best.items()}
 
 
 def _decode(path: Path) -> None:
@@ -88,7 +97,7 @@ def _measure(files: list[Path], repeats: int) -> dict[str, float]:
         "read_panorama_ms": lambda p: read_panorama(p),
         "probe_radiance_ms": lambda p: probe_radiance(pixels[p], normals),
     }
-    report = {name: _best_ms(work, files, repeats) for name, work in parts.items()}
+    report = _best_ms(parts, files, repeats)
     report["probe_step_ms"] = report["moments_ms"] + report["from_moments_ms"]
     return report
 

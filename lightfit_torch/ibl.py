@@ -215,15 +215,19 @@ class MomentAccumulator:
         """(..., C, 3, 3) moments so far, C = rows * columns, in the dtype of the blocks.
 
         ``[..., cell, channel] = sum_j L_j omega_j l_j`` over the pixels added, a vector in
-        the world frame.
+        the world frame. (A view, not contiguous: laid out as :func:`probe_radiance_from_moments`
+        reads it.)
         """
         if self._sums is None:
             raise ValueError("no pixels were added")
         cols, *batch, _, rows, _ = self._sums.shape
-        lead = list(range(1, len(batch) + 1))
-        moments = self._sums.new_empty(*batch, rows, cols, 3, 3, dtype=self._dtype)
-        moments.copy_(self._sums.permute(*lead, len(batch) + 2, 0, len(batch) + 1, -1))
-        return moments.view(*batch, rows * cols, 3, 3)
+        lead = len(batch)
+        # One copy, into the layout the probe operator reads: (cell, xyz) rows, (..., channel)
+        # columns; the moments are a view of it.
+        moments = self._sums.new_empty(rows, cols, 3, *batch, 3, dtype=self._dtype)
+        moments.copy_(self._sums.permute(lead + 2, 0, lead + 3, *range(1, lead + 1), lead + 1))
+        moments = moments.view(rows * cols, 3, *batch, 3)
+        return moments.permute(*range(2, 2 + lead), 0, lead + 2, 1)
 
 
 def direction_moments(
@@ -342,9 +346,10 @@ class _ProbeOperator:
     def __call__(self, moments: torch.Tensor) -> torch.Tensor:
         """(B, C, 3c, 3xyz) moments -> (B, P, 3) probe radiance."""
         batch, n_cells = moments.shape[:2]
-        # Rows (cell, xyz), columns (panorama, channel).
+        # Rows (cell, xyz), columns (panorama, channel): a view of MomentAccumulator.moments.
         columns = moments.permute(1, 3, 0, 2).reshape(n_cells * 3, batch * 3)
-        prefix = columns.new_zeros((n_cells + 1) * 3, batch * 3, dtype=torch.float64)
+        prefix = columns.new_empty((n_cells + 1) * 3, batch * 3, dtype=torch.float64)
+        prefix[:3] = 0.0
         torch.cumsum(
             columns.view(n_cells, 3, -1),
             dim=0,

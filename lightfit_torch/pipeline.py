@@ -18,6 +18,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import torch
 
@@ -97,6 +98,12 @@ class Prepared:
     warnings: list[str] = field(default_factory=list)
 
 
+@lru_cache(maxsize=4)
+def _probe_normals(probe_faces: int) -> torch.Tensor:
+    """``frames.probe_normals``, made once per reader process (not once per file)."""
+    return probe_normals(probe_faces)
+
+
 def prepare(path: str, probe_faces: int = 320) -> Prepared | dict:
     """Read one file and compute its probe radiances, or its error record.
 
@@ -114,7 +121,7 @@ def prepare(path: str, probe_faces: int = 320) -> Prepared | dict:
         return error_record(path, str(error))
     except MemoryError:
         return error_record(path, f"{path}: not enough memory to read this panorama")
-    normals = probe_normals(probe_faces)
+    normals = _probe_normals(probe_faces)
     height, width = reader.height, reader.width
     targets = probe_radiance_from_moments(moments.moments()[None], height, width, normals)[0]
     return Prepared(path, width, height, targets, reader.warnings)
