@@ -2,11 +2,17 @@
 
 Builds two directories of 1024 x 512 EXRs (copies of the bundled samples), runs the command on
 each and takes the marginal rate (files per second between the two sizes, so start-up cancels
-out). The reference is the marginal rate at which the same number of processes (one per core)
-only decode the same files. Peak resident memory is that of the command's whole process tree
-(itself, its reader processes, their forkserver), sampled from /proc (``_memory.py``).
+out). The reference is the marginal rate at which the same number of processes (one per core,
+one torch thread each, as the command's readers) only decode the same files
+(``io.load_panorama``: pixels read and validated, nothing computed from them). Peak resident
+memory is that of the command's whole process tree (itself, its reader processes, their
+forkserver), sampled from /proc (``_memory.py``).
 
-    python bench/library_throughput.py [--small 32] [--large 96]
+    python bench/library_throughput.py [--small 64] [--large 256] [--repeats 3]
+
+Each of the four timings is the best of ``--repeats`` runs, taken in turns (fit small, fit
+large, decode small, decode large, again), so a machine shared with other work disturbs the
+two rates alike and the best run is the least disturbed one.
 
 Prints one JSON object.
 """
@@ -46,8 +52,15 @@ def _decode(path: Path) -> tuple[int, ...]:
     return tuple(load_panorama(path).shape)
 
 
+def _one_thread() -> None:
+    # As in the command's reader processes: the processes already fill the cores.
+    import torch
+
+    torch.set_num_threads(1)
+
+
 def _decode_seconds(files: list[Path], processes: int) -> float:
-    with Pool(processes) as pool:
+    with Pool(processes, initializer=_one_thread) as pool:
         pool.map(_decode, files[:processes])  # warm the workers' imports
         start = time.perf_counter()
         pool.map(_decode, files, chunksize=1)
@@ -63,17 +76,24 @@ def _fit(folder: Path, out: Path) -> tuple[float, dict]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--small", type=int, default=32)
-    parser.add_argument("--large", type=int, default=96)
+    parser.add_argument("--small", type=int, default=64)
+    parser.add_argument("--large", type=int, default=256)
+    parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     cores = os.cpu_count() or 1
+    runs: dict[str, list[float]] = {
+        "fit_small": [], "fit_large": [], "decode_small": [], "decode_large": []
+    }  # fmt: skip
     with tempfile.TemporaryDirectory() as scratch:
         small = _library(Path(scratch) / "small", args.small)
         large = _library(Path(scratch) / "large", args.large)
-        fit_small, _ = _fit(small[0].parent, Path(scratch) / "small.jsonl")
-        fit_large, memory = _fit(large[0].parent, Path(scratch) / "large.jsonl")
-        decode_small = _decode_seconds(small, cores)
-        decode_large = _decode_seconds(large, cores)
+        for _ in range(args.repeats):
+            runs["fit_small"].append(_fit(small[0].parent, Path(scratch) / "small.jsonl")[0])
+            seconds, memory = _fit(large[0].parent, Path(scratch) / "large.jsonl")
+            runs["fit_large"].append(seconds)
+            runs["decode_small"].append(_decode_seconds(small, cores))
+            runs["decode_large"].append(_decode_seconds(large, cores))
+    fit_small, fit_large, decode_small, decode_large = (min(v) for v in runs.values())
     extra = args.large - args.small
     fit_rate = extra / max(fit_large - fit_small, 1e-9)
     decode_rate = extra / max(decode_large - decode_small, 1e-9)
@@ -87,6 +107,7 @@ def main() -> int:
         "decode_only_marginal_files_per_second": decode_rate,
         "fit_over_decode": fit_rate / decode_rate,
         "fit_memory_large": memory,
+        "runs_seconds": runs,
     }
     print(json.dumps(report, indent=1))
     return 0
