@@ -66,15 +66,7 @@ import torch
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.frames import icosphere, luminance, tangent_basis
 from lightfit_torch.model import shade
-from lightfit_torch.projected import (
-    DAMPING_CONVERGED,
-    DAMPING_DOWN,
-    DAMPING_MAX,
-    DAMPING_MIN,
-    DAMPING_START,
-    DAMPING_UP,
-    Problems,
-)
+from lightfit_torch.projected import DAMPING_START, Problems, decide
 from lightfit_torch.projected import rotate as _rotate
 from lightfit_torch.projected import run as _run_projected
 from lightfit_torch.projected import start as _start_projected
@@ -326,32 +318,10 @@ def _iterate(
         targets, normals, trial_ambient, trial_directions, trial_radiance, ka
     )
 
-    finite = torch.isfinite(step).all(dim=-1) & torch.isfinite(t_cost)
-    accept = finite & (t_cost < state.cost) & ~state.converged
-    # Gain the quadratic model predicts for the step: when even that is negligible, the cost
-    # cannot fall further in this precision, however the step is damped.
-    h_step = (hessian @ torch.nan_to_num(step).unsqueeze(-1)).squeeze(-1)
-    predicted = -(torch.nan_to_num(step) * (gradient + 0.5 * h_step)).sum(dim=-1)
-    negligible = finite & (predicted <= tolerance * state.cost)
-    # A small gain only means convergence for a nearly undamped (Gauss-Newton) step: a
-    # heavily damped step gains little however far the optimum is.
-    small_gain = ((state.cost - t_cost) <= tolerance * state.cost) & (
-        state.damping <= DAMPING_CONVERGED
-    )
-    damping = torch.where(
-        accept,
-        (state.damping * DAMPING_DOWN).clamp_min(DAMPING_MIN),
-        (state.damping * DAMPING_UP).clamp_max(DAMPING_MAX),
-    )
-    damping = torch.where(state.converged, state.damping, damping)
-    cost = torch.where(accept, t_cost, state.cost)
-    converged = (
-        state.converged
-        | (accept & small_gain)
-        | (~accept & negligible)
-        | (cost <= target_cost)
-        | (damping >= DAMPING_MAX)
-    )
+    accept, cost, damping, converged = decide(
+        step, t_cost, state.cost, gradient, hessian, state.damping, state.converged,
+        target_cost, tolerance,
+    )  # fmt: skip
 
     def pick(new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
         return torch.where(accept.view((batch,) + (1,) * (new.dim() - 1)), new, old)

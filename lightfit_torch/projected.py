@@ -35,7 +35,7 @@ import torch
 
 from lightfit_torch.frames import tangent_basis
 
-__all__ = ["Problems", "Projected", "evaluate", "iterate", "run"]
+__all__ = ["Problems", "Projected", "decide", "evaluate", "iterate", "run"]
 
 DAMPING_START = 1e-3
 DAMPING_DOWN = 0.2
@@ -312,6 +312,56 @@ def rotate(directions: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
     return moved / moved.norm(dim=-1, keepdim=True)
 
 
+def decide(
+    step: torch.Tensor,
+    trial_cost: torch.Tensor,
+    cost: torch.Tensor,
+    gradient: torch.Tensor,
+    hessian: torch.Tensor,
+    damping: torch.Tensor,
+    converged: torch.Tensor,
+    goal: torch.Tensor,
+    tolerance: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Levenberg-Marquardt bookkeeping after a trial step, the same for both solvers.
+
+    Args:
+        step: (B, n) the step tried (non-finite where its solve failed).
+        trial_cost: (B,) the cost there; cost, damping, converged: (B,) the state's.
+        gradient: (B, n) and hessian (B, n, n) of the quadratic model at the state.
+        goal: (B,) cost below which a fit counts as exact.
+
+    Returns:
+        accept (B,) bool, and the new cost, damping and converged (stopping rule of ``fit``).
+    """
+    finite = torch.isfinite(step).all(dim=-1) & torch.isfinite(trial_cost)
+    accept = finite & (trial_cost < cost) & ~converged
+    # Gain the quadratic model predicts for the step: when even that is negligible, the cost
+    # cannot fall further in this precision, however the step is damped.
+    clean = torch.nan_to_num(step)
+    h_step = (hessian * clean.unsqueeze(-2)).sum(dim=-1)
+    predicted = -(clean * (gradient + 0.5 * h_step)).sum(dim=-1)
+    negligible = finite & (predicted <= tolerance * cost)
+    # A small gain only means convergence for a nearly undamped (Gauss-Newton) step: a
+    # heavily damped step gains little however far the optimum is.
+    small_gain = ((cost - trial_cost) <= tolerance * cost) & (damping <= DAMPING_CONVERGED)
+    new_damping = torch.where(
+        accept,
+        (damping * DAMPING_DOWN).clamp_min(DAMPING_MIN),
+        (damping * DAMPING_UP).clamp_max(DAMPING_MAX),
+    )
+    new_damping = torch.where(converged, damping, new_damping)
+    new_cost = torch.where(accept, trial_cost, cost)
+    new_converged = (
+        converged
+        | (accept & small_gain)
+        | (~accept & negligible)
+        | (new_cost <= goal)
+        | (new_damping >= DAMPING_MAX)
+    )
+    return accept, new_cost, new_damping, new_converged
+
+
 def iterate(
     state: Projected, problems: Problems, fixed: torch.Tensor, tolerance: float
 ) -> Projected:
@@ -338,29 +388,10 @@ def iterate(
     trial_directions = rotate(state.directions, step.reshape(batch, 2, n_lights))
     t_linear, t_cost, t_gradient, t_hessian = evaluate(trial_directions, problems, fixed)
 
-    finite = torch.isfinite(step).all(dim=-1) & torch.isfinite(t_cost)
-    accept = finite & (t_cost < state.cost) & ~state.converged
-    clean = torch.nan_to_num(step)
-    h_step = (hessian * clean.unsqueeze(-2)).sum(dim=-1)
-    predicted = -(clean * (gradient + 0.5 * h_step)).sum(dim=-1)
-    negligible = finite & (predicted <= tolerance * state.cost)
-    small_gain = ((state.cost - t_cost) <= tolerance * state.cost) & (
-        state.damping <= DAMPING_CONVERGED
-    )
-    damping = torch.where(
-        accept,
-        (state.damping * DAMPING_DOWN).clamp_min(DAMPING_MIN),
-        (state.damping * DAMPING_UP).clamp_max(DAMPING_MAX),
-    )
-    damping = torch.where(state.converged, state.damping, damping)
-    cost = torch.where(accept, t_cost, state.cost)
-    converged = (
-        state.converged
-        | (accept & small_gain)
-        | (~accept & negligible)
-        | (cost <= problems.goal)
-        | (damping >= DAMPING_MAX)
-    )
+    accept, cost, damping, converged = decide(
+        step, t_cost, state.cost, gradient, hessian, state.damping, state.converged,
+        problems.goal, tolerance,
+    )  # fmt: skip
 
     def pick(new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
         return torch.where(accept.view((batch,) + (1,) * (new.dim() - 1)), new, old)
