@@ -31,5 +31,7 @@ lint: $(VENV)/.installed
 bench: $(VENV)/.installed
 	$(BIN)/python bench/fit_quality.py
 	$(BIN)/python bench/fit_throughput.py
+	$(BIN)/python bench/library_throughput.py
+	$(BIN)/python bench/prepare_time.py
 	$(BIN)/python bench/onnx_throughput.py
 	$(BIN)/python bench/render_fps.py
