@@ -87,6 +87,7 @@ Solver = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 START_DICTIONARY_SUBDIVISIONS = 3
 START_SEPARATION_COS = 0.906  # cos(25 degrees)
 ALIVE_FRACTION = 2.0
+_SMALLEST_BLOCK = 64  # panoramas
 
 
 @dataclass
@@ -586,12 +587,15 @@ def fit_lights(
         prune_after=prune_after, keep=keep, max_iterations=max_iterations, tolerance=tolerance,
     )  # fmt: skip
     # Solve in blocks of panoramas: large enough that the per-operation overhead is shared by
-    # many problems, small enough that the working set stays in cache, and at least one per
-    # thread. Each block runs on one intra-op thread, so a panorama's result does not depend
-    # on the thread count or on the batch it came in (reductions split over threads round
-    # differently, and a flat minimum turns that into differences of 1e-4).
+    # many problems, small enough that the working set stays in cache, and one per thread
+    # where the batch allows. Each block runs on one intra-op thread, so a panorama's result
+    # does not depend on the thread count (reductions split over threads round differently,
+    # and a flat minimum turns that into differences of 1e-4).
+    # A block under about 64 panoramas is bound by Python and dispatch overhead, which threads
+    # cannot share (the GIL): small batches stay one block.
     threads = torch.get_num_threads()
-    step = max(1, min(tier["block"], -(-targets.shape[0] // threads)))
+    smallest = min(_SMALLEST_BLOCK, tier["block"])
+    step = max(smallest, min(tier["block"], -(-targets.shape[0] // threads)))
 
     def solve(first: int) -> LightFit:
         block = slice(first, first + step)
