@@ -159,15 +159,16 @@ def _sweep_inverse(matrices: torch.Tensor) -> torch.Tensor:
     """
     size = matrices.shape[0]
     work = matrices
-    positive = torch.ones_like(matrices[0, 0], dtype=torch.bool)
+    pivots = []
     for k in range(size):
         pivot = work[k, k]
-        positive = positive & (pivot > 0)
+        pivots.append(pivot)
         row = work[k] / pivot  # (m, ...): row k over the pivot (= column k, by symmetry)
         work = work - work[:, k : k + 1] * row.unsqueeze(0)
         work[k] = row
         work[:, k] = row
         work[k, k] = -1.0 / pivot
+    positive = (torch.stack(pivots) > 0).all(dim=0)
     return torch.where(positive, -work, torch.nan)
 
 
