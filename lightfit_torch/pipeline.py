@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import threading
+import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -191,15 +193,38 @@ def _fit_or_explain(
         return [record for p in prepared for record in _fit_or_explain([p], options, normals)]
 
 
-def _start_reader() -> None:
+def _start_reader(owner: int) -> None:
     # One thread per reader process: the processes already fill the cores.
     torch.set_num_threads(1)
+    threading.Thread(target=_exit_without, args=(owner,), daemon=True).start()
+
+
+def _exit_without(owner: int) -> None:
+    """End this reader once the process that owns the pool is gone (killed, say).
+
+    A reader blocks on the pool's queue, whose pipe it holds both ends of, so it would wait
+    for work forever; and the forkserver that made it waits for every reader to close its
+    copy of the alive pipe. Polling the owner lets both end within a second or so of it.
+    """
+    while True:
+        time.sleep(_OWNER_POLL_SECONDS)
+        try:
+            os.kill(owner, 0)
+        except ProcessLookupError:
+            os._exit(1)
+        except PermissionError:
+            pass  # it exists, under another user: not ours, but not gone either
+
+
+_OWNER_POLL_SECONDS = 0.5
 
 
 def _reader_pool(workers: int) -> ProcessPoolExecutor:
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(["lightfit_torch.pipeline"])
-    return ProcessPoolExecutor(workers, mp_context=context, initializer=_start_reader)
+    return ProcessPoolExecutor(
+        workers, mp_context=context, initializer=_start_reader, initargs=(os.getpid(),)
+    )
 
 
 def prepared_in_order(

@@ -53,6 +53,34 @@ def _same_lights(a: dict, b: dict) -> None:
         np.testing.assert_allclose(la["direction"], lb["direction"], atol=1e-5)
 
 
+def _children(pid: int) -> list[int]:
+    """Every process descended from ``pid`` (Linux /proc)."""
+    parents: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            parents[int(entry.name)] = int(fields[1])
+    found, frontier = [], [pid]
+    while frontier:
+        parent = frontier.pop()
+        for child, its_parent in parents.items():
+            if its_parent == parent:
+                found.append(child)
+                frontier.append(child)
+    return found
+
+
+def _running(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
 @pytest.mark.parametrize("kill_after_records", [1, 5])
 def test_sigkill_then_resume_gives_one_record_per_file(
     tmp_path: Path, kill_after_records: int
@@ -74,8 +102,14 @@ def test_sigkill_then_resume_gives_one_record_per_file(
         if out.exists() and out.read_bytes().count(b"\n") >= kill_after_records:
             break
         time.sleep(0.01)
+    readers = _children(process.pid)
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
+    # Its reader processes (and their forkserver) do not outlive it.
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(_running(pid) for pid in readers):
+        time.sleep(0.1)
+    assert not [pid for pid in readers if _running(pid)], "reader processes outlived the run"
     with out.open("ab") as stream:  # as if killed in the middle of writing a record
         stream.write(b'{"file": "torn')
     before = out.read_bytes().count(b"\n")
