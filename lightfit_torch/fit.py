@@ -87,7 +87,7 @@ Solver = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 START_DICTIONARY_SUBDIVISIONS = 3
 START_SEPARATION_COS = 0.906  # cos(25 degrees)
 ALIVE_FRACTION = 2.0
-_SMALLEST_BLOCK = 64  # panoramas
+_SMALLEST_BLOCK = 32  # panoramas
 
 
 @dataclass
