@@ -8,11 +8,12 @@ one torch thread each, as the command's readers) only decode the same files
 memory is that of the command's whole process tree (itself, its reader processes, their
 forkserver), sampled from /proc (``_memory.py``).
 
-    python bench/library_throughput.py [--small 64] [--large 256] [--repeats 3]
+    python bench/library_throughput.py [--small 64] [--large 512] [--repeats 3]
 
-Each of the four timings is the best of ``--repeats`` runs, taken in turns (fit small, fit
+Each of the four timings is the median of ``--repeats`` runs, taken in turns (fit small, fit
 large, decode small, decode large, again), so a machine shared with other work disturbs the
-two rates alike and the best run is the least disturbed one.
+two rates alike; the command's start-up varies by a second or so from run to run, which the
+median of each size absorbs better than its best (rates from the best runs are printed too).
 
 Prints one JSON object.
 """
@@ -23,6 +24,7 @@ import argparse
 import json
 import os
 import shutil
+import statistics
 import sys
 import tempfile
 import time
@@ -77,7 +79,7 @@ def _fit(folder: Path, out: Path) -> tuple[float, dict]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--small", type=int, default=64)
-    parser.add_argument("--large", type=int, default=256)
+    parser.add_argument("--large", type=int, default=512)
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     cores = os.cpu_count() or 1
@@ -93,19 +95,27 @@ def main() -> int:
             runs["fit_large"].append(seconds)
             runs["decode_small"].append(_decode_seconds(small, cores))
             runs["decode_large"].append(_decode_seconds(large, cores))
-    fit_small, fit_large, decode_small, decode_large = (min(v) for v in runs.values())
     extra = args.large - args.small
-    fit_rate = extra / max(fit_large - fit_small, 1e-9)
-    decode_rate = extra / max(decode_large - decode_small, 1e-9)
+
+    def rates(pick) -> tuple[float, float]:
+        fit_small, fit_large, decode_small, decode_large = (pick(v) for v in runs.values())
+        fit = extra / max(fit_large - fit_small, 1e-9)
+        return fit, extra / max(decode_large - decode_small, 1e-9)
+
+    fit_rate, decode_rate = rates(statistics.median)
+    best_fit, best_decode = rates(min)
     report = {
         "benchmark": "library_throughput",
         "cores": cores,
         "files": [args.small, args.large],
-        "fit_seconds": [fit_small, fit_large],
-        "decode_seconds": [decode_small, decode_large],
         "fit_marginal_files_per_second": fit_rate,
         "decode_only_marginal_files_per_second": decode_rate,
         "fit_over_decode": fit_rate / decode_rate,
+        "from_best_runs": {
+            "fit_marginal_files_per_second": best_fit,
+            "decode_only_marginal_files_per_second": best_decode,
+            "fit_over_decode": best_fit / best_decode,
+        },
         "fit_memory_large": memory,
         "runs_seconds": runs,
     }

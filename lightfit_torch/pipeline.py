@@ -11,6 +11,7 @@ A file that cannot be read or fitted yields an error record in its place; the ru
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing
 import os
 import threading
@@ -253,21 +254,41 @@ def prepared_in_order(
                 while queue or pending:
                     while queue and len(pending) < window:
                         path = queue.popleft()
-                        pending.append((path, pool.submit(work, path, probe_faces)))
+                        pending.append(
+                            (path, pool.submit(_portable, work, path, probe_faces))
+                        )
                     result = pending[0][1].result()
                     pending.popleft()
-                    yield result
+                    yield _from_portable(result)
             except BrokenProcessPool:
                 pass  # what is still pending was in flight when the pool broke
         for path, _ in pending:
             yield _isolated(path, probe_faces, work)
 
 
+def _portable(work: Callable, path: str, probe_faces: int) -> Prepared | dict:
+    """``work`` in a reader, its targets sent back as a plain array.
+
+    A torch tensor crosses processes through shared memory, a segment and a passed file
+    descriptor per tensor: for (P, 3) floats that costs more than the array itself.
+    """
+    result = work(path, probe_faces)
+    if isinstance(result, Prepared):
+        return dataclasses.replace(result, targets=result.targets.numpy())
+    return result
+
+
+def _from_portable(result: Prepared | dict) -> Prepared | dict:
+    if isinstance(result, Prepared):
+        return dataclasses.replace(result, targets=torch.from_numpy(result.targets))
+    return result
+
+
 def _isolated(path: str, probe_faces: int, work: Callable) -> Prepared | dict:
     """Prepare one file in a process of its own: a crash there costs only this file."""
     with _reader_pool(1) as pool:
         try:
-            return pool.submit(work, path, probe_faces).result()
+            return _from_portable(pool.submit(_portable, work, path, probe_faces).result())
         except BrokenProcessPool:
             return error_record(path, f"{path}: the reader process died on this file")
 
