@@ -249,18 +249,6 @@ class _State:
     converged: torch.Tensor  # (B,) bool
     iterations: torch.Tensor  # (B,) int
 
-    def select(self, index: torch.Tensor) -> _State:
-        return _State(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
-
-    def update(self, index: torch.Tensor, part: _State) -> _State:
-        """This state with the problems at ``index`` replaced by those of ``part``."""
-        return _State(
-            **{
-                f.name: getattr(self, f.name).index_copy(0, index, getattr(part, f.name))
-                for f in fields(self)
-            }
-        )
-
 
 def _start_state(targets, normals, ambient, directions, radiance, ka) -> _State:
     """State at a start; targets (B, 3, P) and normals (3, P) transposed, ka (1, 1)."""
@@ -672,24 +660,25 @@ def _fit_block(
     fixed[0] = bool(ka.item() == 0)
 
     # Screening: every start for a few iterations on an even subset of the probe points.
-    coarse = Problems.of(coarse_targets.repeat_interleave(n_starts, dim=0), coarse_normals, ka,
-                         tolerance)  # fmt: skip
+    panorama = torch.arange(batch, device=targets.device)
+    coarse = Problems.of(coarse_targets, coarse_normals, ka, tolerance)
+    coarse = coarse.select(panorama.repeat_interleave(n_starts))
     state = _start_projected(flat, coarse, fixed)
     state = _run_projected(state, coarse, fixed, min(prune_after, max_iterations), tolerance)
     n_alive = min(keep, n_starts)
     best = torch.topk(state.cost.view(batch, n_starts), n_alive, dim=1, largest=False).indices
-    index = (best + n_starts * torch.arange(batch, device=targets.device).unsqueeze(1)).reshape(-1)
+    index = (best + n_starts * panorama.unsqueeze(1)).reshape(-1)
     screened = state.select(index)
 
     # Refinement: the best starts on every probe point, until converged.
-    full = Problems.of(targets.repeat_interleave(n_alive, dim=0), normals, ka, tolerance)
+    full = Problems.of(targets, normals, ka, tolerance).select(panorama.repeat_interleave(n_alive))
     state = _start_projected(screened.directions, full, fixed)
     state.damping, state.iterations = screened.damping, screened.iterations
     remaining = max_iterations - int(screened.iterations.max())
     state = _run_projected(state, full, fixed, max(remaining, 0), tolerance)
 
     winner = state.cost.view(batch, n_alive).argmin(dim=1)
-    best = state.select(winner + n_alive * torch.arange(batch, device=targets.device))
+    best = state.select(winner + n_alive * panorama)
     ambient, radiance = best.linear[:, 0], best.linear[:, 1:]
     prediction = shade(normals, ambient, best.directions, radiance, ka)
     return LightFit(
