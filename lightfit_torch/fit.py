@@ -66,7 +66,13 @@ import torch
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.frames import icosphere, luminance, tangent_basis
 from lightfit_torch.model import shade
-from lightfit_torch.projected import DAMPING_START, Problems, decide
+from lightfit_torch.projected import (
+    DAMPING_START,
+    Problems,
+    decide,
+    jacobi_scale,
+    where_accepted,
+)
 from lightfit_torch.projected import rotate as _rotate
 from lightfit_torch.projected import run as _run_projected
 from lightfit_torch.projected import start as _start_projected
@@ -291,10 +297,7 @@ def _iterate(
     free_f = free.to(dtype)
     eye = torch.eye(hessian.shape[-1], dtype=dtype, device=targets.device)
 
-    # Jacobi scaling keeps float32 well conditioned when radiances span many decades.
-    diag = torch.diagonal(hessian, dim1=-2, dim2=-1)
-    floor = diag.amax(dim=-1, keepdim=True) * 1e-12 + torch.finfo(dtype).tiny
-    scale = torch.rsqrt(torch.maximum(diag, floor)) * free_f
+    scale = jacobi_scale(hessian) * free_f
     scaled = hessian * scale.unsqueeze(-1) * scale.unsqueeze(-2)
     system = scaled + eye * (state.damping.view(batch, 1, 1) + (1.0 - free_f).unsqueeze(-1))
     step = -scale * solve(system, scale * gradient)
@@ -312,15 +315,12 @@ def _iterate(
         target_cost, tolerance,
     )  # fmt: skip
 
-    def pick(new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
-        return torch.where(accept.view((batch,) + (1,) * (new.dim() - 1)), new, old)
-
     return _State(
-        ambient=pick(trial_ambient, state.ambient),
-        directions=pick(trial_directions, state.directions),
-        radiance=pick(trial_radiance, state.radiance),
-        hessian=pick(t_hessian, hessian),
-        gradient=pick(t_gradient, gradient),
+        ambient=where_accepted(accept, trial_ambient, state.ambient),
+        directions=where_accepted(accept, trial_directions, state.directions),
+        radiance=where_accepted(accept, trial_radiance, state.radiance),
+        hessian=where_accepted(accept, t_hessian, hessian),
+        gradient=where_accepted(accept, t_gradient, gradient),
         cost=cost,
         damping=damping,
         converged=converged,

@@ -35,7 +35,16 @@ import torch
 
 from lightfit_torch.frames import tangent_basis
 
-__all__ = ["Problems", "Projected", "decide", "evaluate", "iterate", "run"]
+__all__ = [
+    "Problems",
+    "Projected",
+    "decide",
+    "evaluate",
+    "iterate",
+    "jacobi_scale",
+    "run",
+    "where_accepted",
+]
 
 DAMPING_START = 1e-3
 DAMPING_DOWN = 0.2
@@ -313,6 +322,19 @@ def rotate(directions: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
     return moved / moved.norm(dim=-1, keepdim=True)
 
 
+def jacobi_scale(hessian: torch.Tensor) -> torch.Tensor:
+    """(B, n) 1 / sqrt(diag H), floored: Jacobi scaling keeps float32 well conditioned when
+    radiances span many decades (both solvers scale their damped systems by it)."""
+    diag = torch.diagonal(hessian, dim1=-2, dim2=-1)
+    floor = diag.amax(dim=-1, keepdim=True) * 1e-12 + torch.finfo(hessian.dtype).tiny
+    return torch.rsqrt(torch.maximum(diag, floor))
+
+
+def where_accepted(accept: torch.Tensor, new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
+    """``new`` for the problems whose step was accepted (B,), ``old`` for the others."""
+    return torch.where(accept.view((-1,) + (1,) * (new.dim() - 1)), new, old)
+
+
 def decide(
     step: torch.Tensor,
     trial_cost: torch.Tensor,
@@ -375,10 +397,7 @@ def iterate(
     hessian, gradient = state.hessian, state.gradient
     n = hessian.shape[-1]
     eye = torch.eye(n, dtype=dtype, device=hessian.device)
-    # Jacobi scaling keeps float32 well conditioned when radiances span many decades.
-    diag = torch.diagonal(hessian, dim1=-2, dim2=-1)
-    floor = diag.amax(dim=-1, keepdim=True) * 1e-12 + torch.finfo(dtype).tiny
-    scale = torch.rsqrt(torch.maximum(diag, floor))
+    scale = jacobi_scale(hessian)
     system = hessian * scale.unsqueeze(-1) * scale.unsqueeze(-2) + eye * state.damping.view(
         batch, 1, 1
     )
@@ -394,14 +413,11 @@ def iterate(
         problems.goal, tolerance,
     )  # fmt: skip
 
-    def pick(new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
-        return torch.where(accept.view((batch,) + (1,) * (new.dim() - 1)), new, old)
-
     return Projected(
-        directions=pick(trial_directions, state.directions),
-        linear=pick(t_linear, state.linear),
-        hessian=pick(t_hessian, hessian),
-        gradient=pick(t_gradient, gradient),
+        directions=where_accepted(accept, trial_directions, state.directions),
+        linear=where_accepted(accept, t_linear, state.linear),
+        hessian=where_accepted(accept, t_hessian, hessian),
+        gradient=where_accepted(accept, t_gradient, gradient),
         cost=cost,
         damping=damping,
         converged=converged,
