@@ -194,6 +194,9 @@ def _fit_or_explain(
         return [record for p in prepared for record in _fit_or_explain([p], options, normals)]
 
 
+_OWNER_POLL_SECONDS = 0.5  # how often a reader checks that its owner still runs
+
+
 def _start_reader(owner: int) -> None:
     # One thread per reader process: the processes already fill the cores.
     torch.set_num_threads(1)
@@ -216,8 +219,6 @@ def _exit_without(owner: int) -> None:
         except PermissionError:
             pass  # it exists, under another user: not ours, but not gone either
 
-
-_OWNER_POLL_SECONDS = 0.5
 
 
 def _reader_pool(workers: int) -> ProcessPoolExecutor:
