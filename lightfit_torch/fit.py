@@ -63,6 +63,7 @@ from typing import NamedTuple
 
 import torch
 
+from lightfit_torch import native
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.frames import icosphere, luminance, tangent_basis
 from lightfit_torch.model import shade
@@ -432,67 +433,16 @@ def initial_lights(
     Returns:
         ambient (B, S, 3), directions (B, S, N, 3), radiance (B, S, N, 3).
     """
-    dtype, device = targets.dtype, targets.device
-    batch, n_points, _ = targets.shape
     ka = _ka_tensor(ka, targets)
-    candidates, _ = icosphere(START_DICTIONARY_SUBDIVISIONS, dtype=dtype)
-    candidates = candidates.to(device)
-    lobes = torch.relu(normals @ candidates.T)  # (P, Q)
-    ones = ka * torch.ones(n_points, 1, dtype=dtype, device=device)
-    lum = luminance(targets).unsqueeze(-1)  # (B, P, 1)
-    with_ambient = bool(ka.item() > 0)
-
-    def unexplained(chosen: list[torch.Tensor]) -> torch.Tensor:
-        """Luminance residual after NNLS on [ambient, lobes of chosen] for each problem."""
-        columns = [ones.expand(lum_rep.shape[0], -1, -1)] if with_ambient else []
-        columns += [lobes.T[c].unsqueeze(-1) for c in chosen]
-        if not columns:
-            return lum_rep[..., 0]
-        design = torch.cat(columns, dim=-1)
-        coeff = _nonnegative_least_squares(design, lum_rep)
-        return (lum_rep - design @ coeff)[..., 0]
-
-    def scores(residual: torch.Tensor) -> torch.Tensor:
-        basis = lobes - lobes.mean(dim=0, keepdim=True) if with_ambient else lobes
-        return (residual @ basis) / basis.norm(dim=0).clamp_min(1e-12)  # (b, Q)
-
-    # First lights: the strongest lobes, kept apart.
-    lum_rep = lum
-    first_scores = scores(unexplained([]))
-    firsts = []
-    masked = first_scores.clone()
-    for _ in range(n_starts):
-        best = masked.argmax(dim=-1)  # (B,)
-        firsts.append(best)
-        near = (candidates[best] @ candidates.T) > START_SEPARATION_COS  # (B, Q)
-        masked = masked.masked_fill(near, float("-inf"))
-        # If everything is masked, argmax returns 0: starts then repeat, which is harmless.
-    chosen = [torch.stack(firsts, dim=1).reshape(batch * n_starts)]
-    lum_rep = lum.repeat_interleave(n_starts, dim=0)
-    for _ in range(1, n_lights):
-        residual = unexplained(chosen)
-        s = scores(residual)
-        for c in chosen:
-            s = s.scatter(1, c.unsqueeze(1), float("-inf"))
-        chosen.append(s.argmax(dim=-1))
-    index = torch.stack(chosen, dim=1)  # (B*S, N)
-    directions = candidates[index]
-    if n_random:
-        # The same scattered directions for every panorama: a panorama's fit does not depend
-        # on the batch it is in.
-        generator = torch.Generator().manual_seed(seed)
-        scattered = torch.randn(1, n_random, n_lights, 3, generator=generator, dtype=dtype)
-        scattered = (scattered / scattered.norm(dim=-1, keepdim=True)).to(device)
-        scattered = scattered.expand(batch, -1, -1, -1)
-        directions = torch.cat(
-            (directions.reshape(batch, n_starts, n_lights, 3), scattered), dim=1
-        ).reshape(-1, n_lights, 3)
-        n_starts += n_random
+    directions = start_directions(targets, normals, n_lights, ka, n_starts, n_random, seed)
+    batch, n_points, _ = targets.shape
+    n_starts = directions.shape[1]
+    directions = directions.reshape(batch * n_starts, n_lights, 3)
     rgb = targets.repeat_interleave(n_starts, dim=0)
     cos = torch.relu(normals @ directions.transpose(-1, -2))  # (B*S, P, N)
-    design = (
-        torch.cat((ones.expand(batch * n_starts, -1, -1), cos), dim=-1) if with_ambient else cos
-    )
+    with_ambient = bool(ka.item() > 0)
+    ones = ka * torch.ones_like(rgb[..., :1])
+    design = torch.cat((ones, cos), dim=-1) if with_ambient else cos
     coeff = _nonnegative_least_squares(design, rgb)
     if with_ambient:
         ambient, radiance = coeff[:, 0], coeff[:, 1:]
@@ -507,6 +457,114 @@ def initial_lights(
         directions.reshape(batch, n_starts, n_lights, 3),
         radiance.reshape(batch, n_starts, n_lights, 3),
     )
+
+
+_LOBES: dict[tuple, tuple[torch.Tensor, ...]] = {}
+
+
+def _lobe_tables(normals: torch.Tensor, ka: torch.Tensor, with_ambient: bool):
+    """The start dictionary on these normals (cached): candidates (Q, 3), the scoring basis
+    (P, Q), the lobes (P, Q), the scores of every lobe (Q, Q) and of the ambient column (Q,)
+    against the basis, and the lobes' Gram matrix (Q, Q) and sums (Q,)."""
+    key = (normals.cpu().numpy().tobytes(), normals.dtype, normals.device, float(ka.item()))
+    if key not in _LOBES:
+        candidates, _ = icosphere(START_DICTIONARY_SUBDIVISIONS, dtype=normals.dtype)
+        candidates = candidates.to(normals.device)
+        lobes = torch.relu(normals @ candidates.T)  # (P, Q)
+        basis = lobes - lobes.mean(dim=0, keepdim=True) if with_ambient else lobes
+        basis = basis / basis.norm(dim=0).clamp_min(1e-12)
+        _LOBES[key] = (
+            candidates, basis, lobes, lobes.T @ basis, ka * basis.sum(dim=0),
+            lobes.T @ lobes, lobes.sum(dim=0),
+        )  # fmt: skip
+        if len(_LOBES) > 16:
+            _LOBES.pop(next(iter(_LOBES)))
+    return _LOBES[key]
+
+
+def start_directions(
+    targets: torch.Tensor,
+    normals: torch.Tensor,
+    n_lights: int,
+    ka: torch.Tensor,
+    n_starts: int,
+    n_random: int = 0,
+    seed: int = 0,
+) -> torch.Tensor:
+    """The start directions of :func:`initial_lights` alone, (B, S + n_random, N, 3).
+
+    The score of lobe q against what a least-squares fit leaves unexplained is linear in the
+    residual, so it is the score against the targets less the fitted coefficients times the
+    scores of the fitted columns themselves (a Q x Q table of the dictionary): each greedy
+    step costs one pass over the candidates, not a product with the P targets.
+    """
+    dtype, device = targets.dtype, targets.device
+    batch, n_points, _ = targets.shape
+    with_ambient = bool(ka.item() > 0)
+    tables = _lobe_tables(normals, ka, with_ambient)
+    candidates, basis, lobes, lobe_scores, ambient_scores, lobe_gram, lobe_sums = tables
+    lum = luminance(targets).unsqueeze(-1)  # (B, P, 1)
+    # The residual of the ambient alone is orthogonal to the centred basis: the first scores
+    # are those of the targets.
+    first_scores = lum[..., 0] @ basis  # (B, Q)
+
+    masked = first_scores.clone()
+    firsts = []
+    for _ in range(n_starts):
+        best = masked.max(dim=-1).indices  # (B,)
+        firsts.append(best)
+        near = (candidates[best] @ candidates.T) > START_SEPARATION_COS  # (B, Q)
+        masked = masked.masked_fill(near, float("-inf"))
+        # If everything is masked, the first candidate wins: starts then repeat, harmlessly.
+    chosen = torch.stack(firsts, dim=1).reshape(batch * n_starts, 1)
+    if n_lights > 1:
+        greedy = _greedy_native if native.available() else _greedy_torch
+        chosen = greedy(chosen, lum, first_scores, tables, n_lights, ka, n_starts)
+    directions = candidates[chosen].reshape(batch, n_starts, n_lights, 3)
+    if n_random:
+        # The same scattered directions for every panorama: a panorama's fit does not depend
+        # on the batch it is in.
+        generator = torch.Generator().manual_seed(seed)
+        scattered = torch.randn(1, n_random, n_lights, 3, generator=generator, dtype=dtype)
+        scattered = (scattered / scattered.norm(dim=-1, keepdim=True)).to(device)
+        directions = torch.cat((directions, scattered.expand(batch, -1, -1, -1)), dim=1)
+    return directions
+
+
+def _greedy_torch(chosen, lum, first_scores, tables, n_lights, ka, n_starts) -> torch.Tensor:
+    """Greedy steps of :func:`start_directions`, batched: (B*S, 1) first lobes -> (B*S, N)."""
+    _, _, lobes, lobe_scores, ambient_scores, _, _ = tables
+    with_ambient = bool(ka.item() > 0)
+    lum_rep = lum.repeat_interleave(n_starts, dim=0)  # (B*S, P, 1)
+    base_scores = first_scores.repeat_interleave(n_starts, dim=0)  # (B*S, Q)
+    ones = ka * torch.ones_like(lum_rep)
+    for _ in range(1, n_lights):
+        columns = lobes.T[chosen].transpose(-1, -2)  # (B*S, P, k)
+        design = torch.cat((ones, columns), dim=-1) if with_ambient else columns
+        coeff = _nonnegative_least_squares(design, lum_rep)[..., 0]  # (B*S, [1 +] k)
+        scores = base_scores
+        if with_ambient:
+            scores = scores - coeff[:, :1] * ambient_scores
+            coeff = coeff[:, 1:]
+        scores = scores - (coeff.unsqueeze(1) @ lobe_scores[chosen]).squeeze(1)
+        scores.scatter_(1, chosen, float("-inf"))
+        chosen = torch.cat((chosen, scores.max(dim=-1).indices.unsqueeze(1)), dim=1)
+    return chosen
+
+
+def _greedy_native(chosen, lum, first_scores, tables, n_lights, ka, n_starts) -> torch.Tensor:
+    """:func:`_greedy_torch` by the compiled kernel, start by start."""
+    _, _, lobes, lobe_scores, ambient_scores, lobe_gram, lobe_sums = tables
+    batch, n_points, _ = lum.shape
+    lights = torch.zeros(chosen.shape[0], n_lights, dtype=torch.int64)
+    lights[:, :1] = chosen
+    panorama = torch.arange(batch).repeat_interleave(n_starts)
+    lights = native.greedy(
+        lights, panorama, (lobe_gram, lobe_sums, lobe_scores, ambient_scores),
+        (lum[..., 0] @ lobes, lum[..., 0].sum(dim=-1), first_scores),
+        float(ka.item()), bool(ka.item() > 0), n_points,
+    )  # fmt: skip
+    return lights.to(chosen.device)
 
 
 def _search_effort(n_lights: int) -> dict[str, int]:
@@ -652,20 +710,64 @@ def _fit_block(
     subset = screening_points(normals, screen_points)
     coarse_targets, coarse_normals = targets[:, subset], normals[subset]
     if starts is None:
-        starts = initial_lights(coarse_targets, coarse_normals, n_lights, ka, n_starts, n_random)
-    directions = starts[1]
+        directions = start_directions(
+            coarse_targets, coarse_normals, n_lights, ka, n_starts, n_random
+        )
+    else:
+        directions = starts[1]
     n_starts = directions.shape[1]
     flat = directions.reshape(batch * n_starts, n_lights, 3)
+    n_alive = min(keep, n_starts)
+    panorama = torch.arange(batch, device=targets.device)
+    search = _search_native if native.available() else _search_torch
+    state = search(
+        targets, normals, coarse_targets, coarse_normals, ka, flat, n_starts, n_alive,
+        prune_after, max_iterations, tolerance,
+    )  # fmt: skip
+    winner = state.cost.view(batch, n_alive).argmin(dim=1)
+    best = state.select(winner + n_alive * panorama)
+    dtype = targets.dtype
+    ambient, radiance = best.linear[:, 0].to(dtype), best.linear[:, 1:].to(dtype)
+    directions = best.directions.to(dtype)
+    prediction = shade(normals, ambient, directions, radiance, ka)
+    return LightFit(
+        ambient=ambient,
+        directions=directions,
+        radiance=radiance,
+        rel_rmse=rel_rmse(prediction, targets),
+        iterations=best.iterations,
+        converged=best.converged,
+    )
+
+
+class _Searched(NamedTuple):
+    """Refined starts of a block, ``n_alive`` per panorama (panorama-major)."""
+
+    directions: torch.Tensor  # (B * n_alive, N, 3)
+    linear: torch.Tensor  # (B * n_alive, 1 + N, 3)
+    cost: torch.Tensor  # (B * n_alive,)
+    iterations: torch.Tensor
+    converged: torch.Tensor
+
+    def select(self, index: torch.Tensor) -> _Searched:
+        return _Searched(*(x[index] for x in self))
+
+
+def _search_torch(
+    targets, normals, coarse_targets, coarse_normals, ka, flat, n_starts, n_alive,
+    prune_after, max_iterations, tolerance,
+) -> _Searched:  # fmt: skip
+    """Screening and refinement by the torch solver (``projected``), all starts batched."""
+    batch, n_lights = targets.shape[0], flat.shape[1]
     fixed = torch.zeros(1 + n_lights, dtype=torch.bool, device=targets.device)
     fixed[0] = bool(ka.item() == 0)
+    panorama = torch.arange(batch, device=targets.device)
 
     # Screening: every start for a few iterations on an even subset of the probe points.
-    panorama = torch.arange(batch, device=targets.device)
     coarse = Problems.of(coarse_targets, coarse_normals, ka, tolerance)
     coarse = coarse.select(panorama.repeat_interleave(n_starts))
     state = _start_projected(flat, coarse, fixed)
     state = _run_projected(state, coarse, fixed, min(prune_after, max_iterations), tolerance)
-    n_alive = min(keep, n_starts)
     best = torch.topk(state.cost.view(batch, n_starts), n_alive, dim=1, largest=False).indices
     index = (best + n_starts * panorama.unsqueeze(1)).reshape(-1)
     screened = state.select(index)
@@ -677,15 +779,39 @@ def _fit_block(
     remaining = max_iterations - int(screened.iterations.max())
     state = _run_projected(state, full, fixed, max(remaining, 0), tolerance)
 
-    winner = state.cost.view(batch, n_alive).argmin(dim=1)
-    best = state.select(winner + n_alive * panorama)
-    ambient, radiance = best.linear[:, 0], best.linear[:, 1:]
-    prediction = shade(normals, ambient, best.directions, radiance, ka)
-    return LightFit(
-        ambient=ambient,
-        directions=best.directions,
-        radiance=radiance,
-        rel_rmse=rel_rmse(prediction, targets),
-        iterations=best.iterations,
-        converged=best.converged,
+    return _Searched(
+        state.directions, state.linear, state.cost, state.iterations, state.converged
     )
+
+
+def _search_native(
+    targets, normals, coarse_targets, coarse_normals, ka, flat, n_starts, n_alive,
+    prune_after, max_iterations, tolerance,
+) -> _Searched:  # fmt: skip
+    """Screening and refinement by the compiled kernel (``native``), problem by problem.
+
+    The same two stages as :func:`_search_torch`; a start's iteration budget is its own
+    (``max_iterations`` less its screening iterations), not the block's.
+    """
+    batch = targets.shape[0]
+    ka_value, hold = float(ka.item()), bool(ka.item() == 0)
+    panorama = torch.arange(batch)
+    which = panorama.repeat_interleave(n_starts)
+    damping = torch.full((which.shape[0],), DAMPING_START, dtype=torch.float64)
+    iterations = torch.zeros(which.shape[0], dtype=torch.int64)
+    screened = native.solve(
+        coarse_normals, coarse_targets, which, flat, damping, iterations, ka_value, hold,
+        min(prune_after, max_iterations), tolerance,
+    )  # fmt: skip
+    cost = screened[2]
+    best = torch.topk(cost.view(batch, n_starts), n_alive, dim=1, largest=False).indices
+    index = (best + n_starts * panorama.unsqueeze(1)).reshape(-1)
+    directions, _, _, damping, iterations, _ = (x[index] for x in screened)
+    which = panorama.repeat_interleave(n_alive)
+    refined = native.solve(
+        normals, targets, which, directions, damping, iterations, ka_value, hold,
+        max_iterations, tolerance,
+    )  # fmt: skip
+    directions, linear, cost, _, iterations, converged = refined
+    device = targets.device
+    return _Searched(*(x.to(device) for x in (directions, linear, cost, iterations, converged)))

@@ -1,0 +1,274 @@
+"""The fused solver kernel (``projected.c``), compiled on first use and cached per machine.
+
+``projected.c`` is :mod:`lightfit_torch.projected` written out for one problem at a time, in
+double precision: the same variable-projection Levenberg-Marquardt (non-negative linear
+solve, Kaufman's Gauss-Newton matrix, the ``decide`` rule), with a problem's working set kept
+in cache instead of passed through ~1500 tensor operations per iteration. The torch solver
+stays the reference; ``tests/test_native.py`` checks the two against each other.
+
+The source is compiled with the system C compiler (``$CC``, else ``cc``) into
+``$LIGHTFIT_CACHE`` (default ``~/.cache/lightfit``), once per source, compiler flags and CPU
+(the code is tuned to the CPU it is built on), then loaded with :mod:`ctypes`, which releases
+the GIL during the call: Python threads solve their blocks side by side. Where no compiler
+works, or with ``LIGHTFIT_NATIVE=0``, :func:`available` is false and ``fit_lights`` uses the
+torch solver (a one-line warning says why, once).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+
+import torch
+
+__all__ = ["available", "evaluate", "greedy", "solve"]
+
+SOURCE = Path(__file__).with_name("projected.c")
+# Reassociation lets the compiler vectorise the dot products; NaN and infinity keep their IEEE
+# meaning (no -ffinite-math-only): failed solves are detected by their NaNs.
+FLAGS = (
+    "-O3", "-std=c99", "-shared", "-fPIC", "-march=native",
+    "-fno-math-errno", "-fno-trapping-math", "-fno-signed-zeros", "-fassociative-math",
+)  # fmt: skip
+
+_lock = threading.Lock()
+_loaded: dict[str, object] = {}
+
+
+def _cpu_signature() -> str:
+    """What the compiled code depends on: machine, and on Linux the CPU's feature flags."""
+    signature = platform.machine() + platform.processor()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as info:
+            for line in info:
+                if line.startswith(("flags", "Features", "model name")):
+                    signature += line
+                    if line.startswith(("flags", "Features")):
+                        break
+    except OSError:
+        pass
+    return signature
+
+
+def _cache_dir() -> Path:
+    if os.environ.get("LIGHTFIT_CACHE"):
+        return Path(os.environ["LIGHTFIT_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "lightfit"
+
+
+def _build() -> ctypes.CDLL:
+    """Compile (unless cached) and load the kernel; raises OSError or RuntimeError."""
+    compiler = os.environ.get("CC") or "cc"
+    if shutil.which(compiler) is None:
+        raise RuntimeError(f"no C compiler ({compiler!r} not found)")
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(
+        source + repr((compiler, FLAGS, _cpu_signature())).encode()
+    ).hexdigest()[:16]
+    directory = _cache_dir()
+    target = directory / f"projected-{key}.so"
+    if not target.exists():
+        directory.mkdir(parents=True, exist_ok=True)
+        # Built under a temporary name and renamed: processes building at once never load a
+        # half-written library.
+        handle, temporary = tempfile.mkstemp(suffix=".so", dir=directory)
+        os.close(handle)
+        try:
+            command = [compiler, *FLAGS, str(SOURCE), "-o", temporary, "-lm"]
+            done = subprocess.run(command, capture_output=True, text=True, timeout=120)
+            if done.returncode != 0:
+                reason = (done.stderr.strip().splitlines() or ["failed"])[-1]
+                raise RuntimeError(f"{compiler} failed: {reason}")
+            os.replace(temporary, target)
+        finally:
+            if os.path.exists(temporary):
+                os.unlink(temporary)
+    library = ctypes.CDLL(str(target))
+    pointer = ctypes.c_void_p
+    library.lf_solve.restype = ctypes.c_int
+    library.lf_solve.argtypes = [
+        ctypes.c_int64, ctypes.c_int32, ctypes.c_int32, pointer, pointer, pointer,
+        ctypes.c_double, ctypes.c_int32, ctypes.c_int32, ctypes.c_double,
+        pointer, pointer, pointer, pointer, pointer, pointer,
+    ]  # fmt: skip
+    library.lf_evaluate.restype = ctypes.c_int
+    library.lf_evaluate.argtypes = [
+        ctypes.c_int64, ctypes.c_int32, ctypes.c_int32, pointer, pointer, pointer,
+        ctypes.c_double, ctypes.c_int32, pointer, pointer, pointer, pointer, pointer,
+    ]  # fmt: skip
+    library.lf_greedy.restype = ctypes.c_int
+    library.lf_greedy.argtypes = [
+        ctypes.c_int64, ctypes.c_int32, ctypes.c_int32, ctypes.c_int32, ctypes.c_double,
+        ctypes.c_int32, *[pointer] * 9,
+    ]  # fmt: skip
+    return library
+
+
+def _library() -> ctypes.CDLL | None:
+    with _lock:
+        if "library" not in _loaded:
+            library = None
+            if os.environ.get("LIGHTFIT_NATIVE", "1") != "0":
+                try:
+                    library = _build()
+                except (OSError, RuntimeError, subprocess.SubprocessError) as error:
+                    message = str(error).splitlines()[0] if str(error) else type(error).__name__
+                    warnings.warn(
+                        f"lightfit: compiled solver unavailable ({message}); using the torch "
+                        "solver, which is several times slower",
+                        RuntimeWarning,
+                        stacklevel=3,
+                    )
+            _loaded["library"] = library
+        return _loaded["library"]
+
+
+def available() -> bool:
+    """Whether the compiled solver can be used (built and loaded now if need be)."""
+    return _library() is not None
+
+
+def _arguments(normals, targets, which, directions):
+    """The library and the arguments as contiguous float64 / int64 CPU copies, checked."""
+    library = _library()
+    if library is None:
+        raise RuntimeError("the compiled solver is not available")
+    cpu = torch.device("cpu")
+    normals = normals.to(cpu, torch.float64).contiguous()
+    targets = targets.to(cpu, torch.float64).contiguous()
+    which = which.to(cpu, torch.int64).contiguous()
+    directions = directions.to(cpu, torch.float64).clone(memory_format=torch.contiguous_format)
+    count = directions.shape[0]
+    if directions.dim() != 3 or directions.shape[-1] != 3 or which.shape != (count,):
+        raise ValueError("native: directions must be (count, N, 3) and which (count,)")
+    if targets.dim() != 3 or targets.shape[1:] != (normals.shape[0], 3):
+        raise ValueError("native: targets must be (T, P, 3) for normals (P, 3)")
+    if count and not (0 <= int(which.min()) and int(which.max()) < targets.shape[0]):
+        raise ValueError("native: which indexes past the targets")
+    return library, normals, targets, which, directions
+
+
+def evaluate(
+    normals: torch.Tensor,
+    targets: torch.Tensor,
+    which: torch.Tensor,
+    directions: torch.Tensor,
+    ka: float,
+    hold_ambient: bool,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``projected.evaluate`` by the compiled kernel (shapes as :func:`solve`).
+
+    Returns:
+        float64: linear (count, 1 + N, 3), cost (count,), gradient (count, 2N) and Kaufman's
+        Gauss-Newton matrix (count, 2N, 2N).
+    """
+    library, normals, targets, which, directions = _arguments(normals, targets, which, directions)
+    count, n_lights, _ = directions.shape
+    linear = torch.empty(count, 1 + n_lights, 3, dtype=torch.float64)
+    cost = torch.empty(count, dtype=torch.float64)
+    gradient = torch.empty(count, 2 * n_lights, dtype=torch.float64)
+    hessian = torch.empty(count, 2 * n_lights, 2 * n_lights, dtype=torch.float64)
+    status = library.lf_evaluate(
+        count, n_lights, normals.shape[0], normals.data_ptr(), targets.data_ptr(),
+        which.data_ptr(), float(ka), int(bool(hold_ambient)), directions.data_ptr(),
+        linear.data_ptr(), cost.data_ptr(), gradient.data_ptr(), hessian.data_ptr(),
+    )  # fmt: skip
+    if status != 0:
+        raise MemoryError("the compiled solver ran out of memory")
+    return linear, cost, gradient, hessian
+
+
+def solve(
+    normals: torch.Tensor,
+    targets: torch.Tensor,
+    which: torch.Tensor,
+    directions: torch.Tensor,
+    damping: torch.Tensor,
+    iterations: torch.Tensor,
+    ka: float,
+    hold_ambient: bool,
+    until: int,
+    tolerance: float,
+) -> tuple[torch.Tensor, ...]:
+    """Variable-projection LM on ``count`` problems, each to convergence or ``until`` iterations.
+
+    Args:
+        normals: (P, 3) unit probe normals; targets: (T, P, 3) probe radiances.
+        which: (count,) int, the target row of each problem.
+        directions: (count, N, 3) unit start directions.
+        damping: (count,) start damping; iterations: (count,) iterations already run (they
+            count towards ``until``).
+        ka: ambient coefficient; hold_ambient: ambient held at zero (ka = 0).
+
+    Returns:
+        float64 / int64 / bool CPU tensors: directions (count, N, 3), linear (count, 1 + N, 3)
+        (ambient row, then radiances), cost (count,), damping (count,), iterations (count,)
+        and converged (count,).
+    """
+    library, normals, targets, which, directions = _arguments(normals, targets, which, directions)
+    damping = damping.to(torch.device("cpu"), torch.float64).clone()
+    iterations = iterations.to(torch.device("cpu"), torch.int64).clone()
+    count, n_lights, _ = directions.shape
+    n_points = normals.shape[0]
+    linear = torch.empty(count, 1 + n_lights, 3, dtype=torch.float64)
+    cost = torch.empty(count, dtype=torch.float64)
+    converged = torch.empty(count, dtype=torch.uint8)
+    status = library.lf_solve(
+        count, n_lights, n_points, normals.data_ptr(), targets.data_ptr(), which.data_ptr(),
+        float(ka), int(bool(hold_ambient)), int(until), float(tolerance),
+        directions.data_ptr(), linear.data_ptr(), cost.data_ptr(), damping.data_ptr(),
+        iterations.data_ptr(), converged.data_ptr(),
+    )  # fmt: skip
+    if status != 0:
+        raise MemoryError("the compiled solver ran out of memory")
+    return directions, linear, cost, damping, iterations, converged.bool()
+
+
+def greedy(
+    chosen: torch.Tensor,
+    panorama: torch.Tensor,
+    tables: tuple[torch.Tensor, ...],
+    targets: tuple[torch.Tensor, ...],
+    ka: float,
+    with_ambient: bool,
+    n_points: int,
+) -> torch.Tensor:
+    """The greedy steps of ``fit.start_directions`` by the compiled kernel.
+
+    Args:
+        chosen: (count, N) int, each start's first lobe in column 0.
+        panorama: (count,) int, the panorama of each start.
+        tables: lobe_gram (Q, Q), lobe_sums (Q,), lobe_scores (Q, Q), ambient_scores (Q,).
+        targets: target_lobes (B, Q), target_sums (B,), target_scores (B, Q).
+        n_points: P, the screening normals the tables were made on.
+
+    Returns:
+        (count, N) int64 lobe indices of every light.
+    """
+    library = _library()
+    if library is None:
+        raise RuntimeError("the compiled solver is not available")
+    cpu = torch.device("cpu")
+    chosen = chosen.to(cpu, torch.int64).clone(memory_format=torch.contiguous_format)
+    panorama = panorama.to(cpu, torch.int64).contiguous()
+    arrays = [x.to(cpu, torch.float64).contiguous() for x in (*tables, *targets)]
+    count, n_lights = chosen.shape
+    n_lobes = arrays[0].shape[0]
+    if panorama.shape != (count,) or (count and int(panorama.max()) >= arrays[4].shape[0]):
+        raise ValueError("greedy: panorama must be (count,) and index the targets")
+    status = library.lf_greedy(
+        count, n_lights, n_lobes, n_points, float(ka), int(bool(with_ambient)),
+        panorama.data_ptr(), *[x.data_ptr() for x in arrays], chosen.data_ptr(),
+    )  # fmt: skip
+    if status != 0:
+        raise MemoryError("the compiled solver ran out of memory")
+    return chosen
