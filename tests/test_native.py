@@ -57,11 +57,13 @@ def test_evaluate_matches_the_torch_solver(n_lights: int, ka: float) -> None:
     fixed[0] = ka == 0
     reference = evaluate(directions, Problems.of(targets, NORMALS, ka_t, 1e-6).select(which), fixed)
     ours = native.evaluate(NORMALS, targets, which, directions, ka, ka == 0)
+    # The linear part and the cost come from double-precision products; the products with the
+    # tangent rows (gradient and Gauss-Newton matrix: steps, never decisions) from float ones.
     names = ("linear", "cost", "gradient", "hessian")
-    for name, a, b in zip(names, ours, reference, strict=True):
+    for name, a, b, bound in zip(names, ours, reference, (1e-9, 1e-9, 1e-5, 1e-5), strict=True):
         scale = b.abs().reshape(60, -1).amax(dim=-1).clamp_min(1e-12)
         error = ((a - b).abs().reshape(60, -1).amax(dim=-1) / scale).max()
-        assert error < 1e-9, f"{name}: {error}"
+        assert error < bound, f"{name}: {error}"
     if ka == 0:
         assert (ours[0][:, 0] == 0).all()
     assert (ours[0] >= 0).all()

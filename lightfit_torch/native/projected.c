@@ -7,11 +7,14 @@
  * projected.py is the reference: tests/test_native.py checks this file against it.
  *
  * Why a second copy: the torch solver runs ~1500 small tensor operations per iteration, each a
- * pass over memory. Here every product an evaluation needs is an entry of one Gram matrix,
- * X X^T with the rows X = [C; G1; G2; L_R; L_G; L_B; 1] (3N + 4 of them, P long): one
- * register-tiled pass over a working set that stays in cache. The cost and the gradient come
- * from the same entries (||Phi x - L||^2 = x^T Phi^T Phi x - 2 x^T Phi^T L + L^T L), which
- * double precision affords: everything here is double.
+ * pass over memory. Here every product an evaluation needs is an entry of the Gram matrix of the
+ * rows X = [C; G1; G2; L_R; L_G; L_B; 1] (3N + 4 of them, P long), made by register-tiled passes
+ * over a working set that stays in cache. The cost comes from the same entries,
+ * ||Phi x - L||^2 = x^T Phi^T Phi x - 2 x^T Phi^T L + L^T L, so the rows [C; L; 1] that it and
+ * the linear solve need are multiplied in double precision. The products with the tangent rows
+ * G only make the gradient and the Gauss-Newton matrix, which choose a step but never decide on
+ * one (accept, converge): those are multiplied in single precision, twice the lanes per
+ * instruction (relative error ~1e-6, as in the float32 torch solver). All else is double.
  *
  * Layout: normals (P, 3), targets (T, P, 3), directions (count, N, 3), linear (count, 1 + N, 3)
  * (ambient row first), all row-major and contiguous. Angle unknowns are ordered as in
@@ -36,18 +39,27 @@
 #endif
 typedef double vec __attribute__((vector_size(LANES * sizeof(double))));
 typedef int64_t mask __attribute__((vector_size(LANES * sizeof(double))));
+typedef float vecf __attribute__((vector_size(LANES * sizeof(double)))); /* 2 LANES floats */
+#define LANES_F (2 * LANES)
+typedef float halff __attribute__((vector_size(LANES * sizeof(float)))); /* LANES floats */
 #define TILE 4 /* rows per register tile of the Gram product (gram_of_rows is written for 4) */
 
 typedef struct {
     int n_lights, n_points, m, n;
-    int padded, rows, stride;        /* P rounded up to LANES; rows of X (a multiple of TILE) */
+    int padded;                      /* P rounded up to LANES_F */
     const double *nx, *ny, *nz;      /* (padded,) normals by component, zero past P */
-    double *x;                       /* (rows, stride): C, G1, G2, L_R, L_G, L_B, 1, zeros */
-    double *xx;                      /* (rows, rows) = X X^T */
+    const float *nxf, *nyf, *nzf;
+    /* X in two parts. Double: [L_R, L_G, L_B, 1, C, zeros] (d_rows), for Phi^T Phi, Phi^T L
+     * and the cost. Float: [G1, G2, zeros, C, zeros, L_R, L_G, L_B, 1] (f_rows), whose products
+     * with G only make the gradient and the Gauss-Newton matrix (steps, never decisions). */
+    int d_rows, f_rows, g_rows, c_rows; /* g_rows, c_rows: 2N and N rounded up to TILE */
+    double *xd;                      /* (d_rows, padded) */
+    float *xf;                       /* (f_rows, padded) */
+    double *dd, *ff;                 /* (d_rows, d_rows) and (g_rows, f_rows) products */
     double ka, goal;
     int hold_ambient;
     double *t1, *t2;                 /* (N, 3) */
-    double *gram, *inv0, *work, *rhs, *first; /* (m, m), (m, m), (m, m), (m, 3), (m, 3) */
+    double *gram, *factor, *work, *rhs, *first; /* (m, m) each, then (m, 3), (m, 3) */
     double *kla, *solved;            /* (m, n) */
 } Problem;
 
@@ -65,41 +77,56 @@ static inline vec load(const double *p) {
     return v;
 }
 
-static inline double lanes_sum(vec v) {
-    double total = 0.0;
-    for (int l = 0; l < LANES; l++) total += v[l];
-    return total;
+/* The 4 x 4 tile out[r][c] = x_(ib + r) . x_(jb + c) of the rows of x (stride apart), in
+ * register accumulators: each step loads eight vectors for sixteen multiply-adds. Written once
+ * for double and once for float rows (summed in double at the end). */
+#define DEFINE_TILE(name, type, load_fn, lanes)                                                 \
+    static void name(const type *x, size_t stride, int length, int ib, int jb, double *out) {  \
+        const type *a0 = x + ib * stride, *a1 = a0 + stride, *a2 = a1 + stride,                \
+                   *a3 = a2 + stride;                                                          \
+        const type *b0 = x + jb * stride, *b1 = b0 + stride, *b2 = b1 + stride,                \
+                   *b3 = b2 + stride;                                                          \
+        vec##type##_t zero = {0};                                                              \
+        vec##type##_t c00 = zero, c01 = zero, c02 = zero, c03 = zero, c10 = zero, c11 = zero,  \
+                      c12 = zero, c13 = zero, c20 = zero, c21 = zero, c22 = zero, c23 = zero,  \
+                      c30 = zero, c31 = zero, c32 = zero, c33 = zero;                          \
+        for (int v = 0; v < length; v += lanes) {                                              \
+            vec##type##_t u0 = load_fn(a0 + v), u1 = load_fn(a1 + v), u2 = load_fn(a2 + v),    \
+                          u3 = load_fn(a3 + v);                                                \
+            vec##type##_t w0 = load_fn(b0 + v), w1 = load_fn(b1 + v), w2 = load_fn(b2 + v),    \
+                          w3 = load_fn(b3 + v);                                                \
+            c00 += u0 * w0; c01 += u0 * w1; c02 += u0 * w2; c03 += u0 * w3;                    \
+            c10 += u1 * w0; c11 += u1 * w1; c12 += u1 * w2; c13 += u1 * w3;                    \
+            c20 += u2 * w0; c21 += u2 * w1; c22 += u2 * w2; c23 += u2 * w3;                    \
+            c30 += u3 * w0; c31 += u3 * w1; c32 += u3 * w2; c33 += u3 * w3;                    \
+        }                                                                                      \
+        vec##type##_t tile[16] = {c00, c01, c02, c03, c10, c11, c12, c13,                      \
+                                  c20, c21, c22, c23, c30, c31, c32, c33};                     \
+        for (int t = 0; t < 16; t++) {                                                         \
+            double total = 0.0;                                                                \
+            for (int l = 0; l < lanes; l++) total += tile[t][l];                               \
+            out[t] = total;                                                                    \
+        }                                                                                      \
+    }
+typedef vec vecdouble_t;
+typedef vecf vecfloat_t;
+
+static inline vecf loadf(const float *p) {
+    vecf v;
+    memcpy(&v, p, sizeof(vecf));
+    return v;
 }
 
-/* xx = X X^T (rows x rows, symmetric) by 4 x 4 register tiles over the upper triangle: each
- * step loads eight vectors for sixteen multiply-adds. */
-static void gram_of_rows(const double *x, int rows, int stride, int vectors, double *xx) {
-    for (int ib = 0; ib < rows; ib += TILE)
-        for (int jb = ib; jb < rows; jb += TILE) {
-            const double *a0 = x + (size_t)ib * stride, *a1 = a0 + stride, *a2 = a1 + stride,
-                         *a3 = a2 + stride;
-            const double *b0 = x + (size_t)jb * stride, *b1 = b0 + stride, *b2 = b1 + stride,
-                         *b3 = b2 + stride;
-            vec zero = {0};
-            vec c00 = zero, c01 = zero, c02 = zero, c03 = zero, c10 = zero, c11 = zero,
-                c12 = zero, c13 = zero, c20 = zero, c21 = zero, c22 = zero, c23 = zero,
-                c30 = zero, c31 = zero, c32 = zero, c33 = zero;
-            for (int v = 0; v < vectors * LANES; v += LANES) {
-                vec u0 = load(a0 + v), u1 = load(a1 + v), u2 = load(a2 + v), u3 = load(a3 + v);
-                vec w0 = load(b0 + v), w1 = load(b1 + v), w2 = load(b2 + v), w3 = load(b3 + v);
-                c00 += u0 * w0; c01 += u0 * w1; c02 += u0 * w2; c03 += u0 * w3;
-                c10 += u1 * w0; c11 += u1 * w1; c12 += u1 * w2; c13 += u1 * w3;
-                c20 += u2 * w0; c21 += u2 * w1; c22 += u2 * w2; c23 += u2 * w3;
-                c30 += u3 * w0; c31 += u3 * w1; c32 += u3 * w2; c33 += u3 * w3;
-            }
-            vec tile[TILE][TILE] = {{c00, c01, c02, c03}, {c10, c11, c12, c13},
-                                    {c20, c21, c22, c23}, {c30, c31, c32, c33}};
-            for (int r = 0; r < TILE; r++)
-                for (int c = 0; c < TILE; c++) {
-                    double total = lanes_sum(tile[r][c]);
-                    xx[(ib + r) * rows + jb + c] = total;
-                    xx[(jb + c) * rows + ib + r] = total;
-                }
+DEFINE_TILE(tile_double, double, load, LANES)
+DEFINE_TILE(tile_float, float, loadf, LANES_F)
+
+/* The tiles (ib, jb) of rows x rows into the symmetric (n_out, n_out) `out`; ib and jb tile
+ * indices (rows / TILE). */
+static void put_tile(const double *tile, int ib, int jb, double *out, int n_out) {
+    for (int r = 0; r < TILE; r++)
+        for (int c = 0; c < TILE; c++) {
+            out[(ib * TILE + r) * n_out + jb * TILE + c] = tile[r * TILE + c];
+            out[(jb * TILE + c) * n_out + ib * TILE + r] = tile[r * TILE + c];
         }
 }
 
@@ -166,30 +193,68 @@ static void tangents(const double *d, double *t1, double *t2) {
     t2[2] = d[0] * t1[1] - d[1] * t1[0];
 }
 
-/* projected._solve_linear for one problem: linear (m, 3) >= 0 and inv0 (m, m). */
-static void solve_linear(Problem *q, double *linear) {
-    int m = q->m;
-    double *gram = q->gram, *inv0 = q->inv0, *work = q->work, *rhs = q->rhs, *first = q->first;
-    double column[64 + 1];
-    double *col = m <= 64 ? column : (double *)malloc(sizeof(double) * m);
-    int hold = q->hold_ambient;
-    for (int i = 0; i < m; i++)
-        for (int j = 0; j < m; j++) {
-            int fixed = hold && (i == 0 || j == 0);
-            inv0[i * m + j] = fixed ? (i == j ? 1.0 : 0.0) : gram[i * m + j];
+/* Lower Cholesky factor l (size, size) of the trailing block of the (m, m) matrix a that starts
+ * at row and column `offset`; 0 when a pivot is not positive. */
+static int cholesky_block(const double *a, int m, int offset, double *l) {
+    const int size = m - offset;
+    for (int j = 0; j < size; j++) {
+        double pivot = a[(offset + j) * m + offset + j];
+        for (int k = 0; k < j; k++) pivot -= l[j * size + k] * l[j * size + k];
+        if (!(pivot > 0.0)) return 0;
+        double root = sqrt(pivot), inverse = 1.0 / root;
+        l[j * size + j] = root;
+        for (int i = j + 1; i < size; i++) {
+            double total = a[(offset + i) * m + offset + j];
+            for (int k = 0; k < j; k++) total -= l[i * size + k] * l[j * size + k];
+            l[i * size + j] = total * inverse;
         }
-    sweep_inverse(inv0, m, col);
-    if (hold)
-        for (int i = 0; i < m; i++) {
-            inv0[i] *= 0.0; /* NaN stays NaN, as torch's product with the mask */
-            if (i) inv0[i * m] *= 0.0;
+    }
+    return 1;
+}
+
+/* y <- L^-1 y for `count` right-hand sides, columns of y (size, count) with leading dim ld. */
+static void forward(const double *l, int size, double *y, int count, int ld) {
+    for (int i = 0; i < size; i++) {
+        double *restrict yi = y + (size_t)i * ld;
+        for (int k = 0; k < i; k++) {
+            const double lik = l[i * size + k], *restrict yk = y + (size_t)k * ld;
+            for (int c = 0; c < count; c++) yi[c] -= lik * yk[c];
         }
-    for (int i = 0; i < m; i++)
-        for (int c = 0; c < 3; c++) {
-            double total = 0.0;
-            for (int j = 0; j < m; j++) total += inv0[i * m + j] * rhs[j * 3 + c];
-            first[i * 3 + c] = total;
+        const double inverse = 1.0 / l[i * size + i];
+        for (int c = 0; c < count; c++) yi[c] *= inverse;
+    }
+}
+
+/* y <- L^-T y, as forward. */
+static void backward(const double *l, int size, double *y, int count, int ld) {
+    for (int i = size - 1; i >= 0; i--) {
+        double *yi = y + (size_t)i * ld;
+        for (int k = i + 1; k < size; k++) {
+            const double lki = l[k * size + i], *yk = y + (size_t)k * ld;
+            for (int c = 0; c < count; c++) yi[c] -= lki * yk[c];
         }
+        const double inverse = 1.0 / l[i * size + i];
+        for (int c = 0; c < count; c++) yi[c] *= inverse;
+    }
+}
+
+/* projected._solve_linear for one problem: linear (m, 3) >= 0, and q->factor, the Cholesky
+ * factor of Phi^T Phi with only the held ambient removed (for Kaufman's matrix). Returns 0 (all
+ * NaN) where Phi^T Phi is not positive definite. */
+static int solve_linear(Problem *q, double *linear) {
+    const int m = q->m, hold = q->hold_ambient, size = m - hold;
+    double *gram = q->gram, *work = q->work, *rhs = q->rhs, *first = q->first;
+    if (!cholesky_block(gram, m, hold, q->factor)) {
+        for (int i = 0; i < 3 * m; i++) linear[i] = NAN;
+        return 0;
+    }
+    /* The unconstrained solve of every channel. */
+    memcpy(first, rhs, sizeof(double) * 3 * m);
+    if (hold) first[0] = first[1] = first[2] = 0.0;
+    forward(q->factor, size, first + 3 * hold, 3, 3);
+    backward(q->factor, size, first + 3 * hold, 3, 3);
+    double column[64 * 64];
+    double *col = m <= 64 ? column : (double *)malloc(sizeof(double) * m * m);
     for (int c = 0; c < 3; c++) {
         int free_[m], held = 0;
         for (int i = 0; i < m; i++) {
@@ -200,35 +265,43 @@ static void solve_linear(Problem *q, double *linear) {
             for (int i = 0; i < m; i++) linear[i * 3 + c] = first[i * 3 + c];
             continue;
         }
+        /* One active-set exchange: the negative ones held at zero, the rest solved again. */
+        int index[m], count = 0;
         for (int i = 0; i < m; i++)
-            for (int j = 0; j < m; j++)
-                work[i * m + j] = (free_[i] && free_[j]) ? gram[i * m + j] : (i == j ? 1.0 : 0.0);
-        sweep_inverse(work, m, col);
-        for (int i = 0; i < m; i++) {
-            double total = 0.0;
-            for (int j = 0; j < m; j++) {
-                double w = work[i * m + j] * ((free_[i] && free_[j]) ? 1.0 : 0.0);
-                total += w * rhs[j * 3 + c];
-            }
-            linear[i * 3 + c] = total < 0.0 ? 0.0 : total; /* NaN stays NaN */
+            if (free_[i]) index[count++] = i;
+        for (int i = 0; i < count; i++)
+            for (int j = 0; j < count; j++) work[i * count + j] = gram[index[i] * m + index[j]];
+        double *l = col, solution[m];
+        int ok = cholesky_block(work, count, 0, l);
+        for (int i = 0; i < count; i++) solution[i] = rhs[index[i] * 3 + c];
+        if (ok) {
+            forward(l, count, solution, 1, 1);
+            backward(l, count, solution, 1, 1);
+        }
+        for (int i = 0; i < m; i++) linear[i * 3 + c] = 0.0;
+        for (int i = 0; i < count; i++) {
+            double x = ok ? solution[i] : NAN;
+            linear[index[i] * 3 + c] = x < 0.0 ? 0.0 : x; /* clipped; NaN stays NaN */
         }
     }
     if (col != column) free(col);
+    return 1;
 }
 
 /* projected.evaluate for one problem at at->directions: fills linear, cost, gradient, hessian. */
 static void evaluate(Problem *q, Point *at) {
-    const int N = q->n_lights, P = q->padded, m = q->m, n = q->n, R = q->rows;
+    const int N = q->n_lights, P = q->padded, m = q->m, n = q->n;
     const double ka = q->ka;
     const double *nx = q->nx, *ny = q->ny, *nz = q->nz;
-    double *x = q->x;
-    const size_t stride = (size_t)q->stride;
+    const size_t stride = (size_t)P;
+    const int C0 = 4, FC0 = q->g_rows, FL0 = q->g_rows + q->c_rows; /* first rows of C, L */
     for (int k = 0; k < N; k++) {
         const double *d = at->directions + 3 * k;
         double *t1 = q->t1 + 3 * k, *t2 = q->t2 + 3 * k;
         tangents(d, t1, t2);
-        double *restrict ck = x + k * stride, *restrict g1 = x + (N + k) * stride,
-                         *restrict g2 = x + (2 * N + k) * stride;
+        double *restrict ck = q->xd + (C0 + k) * stride;
+        float *restrict g1 = q->xf + k * stride, *restrict g2 = q->xf + (N + k) * stride,
+                        *restrict cf = q->xf + (FC0 + k) * stride;
         const double d0 = d[0], d1 = d[1], d2 = d[2], u0 = t1[0], u1 = t1[1], u2 = t1[2],
                      w0 = t2[0], w1 = t2[1], w2 = t2[2];
         const vec zero = {0};
@@ -236,33 +309,59 @@ static void evaluate(Problem *q, Point *at) {
             vec ux = load(nx + p), uy = load(ny + p), uz = load(nz + p);
             vec c = ux * d0 + uy * d1 + uz * d2;
             mask lit = c > zero; /* all ones where lit: the products keep only lit points */
-            vec masked[3] = {
-                (vec)((mask)c & lit),
-                (vec)((mask)(ux * u0 + uy * u1 + uz * u2) & lit),
-                (vec)((mask)(ux * w0 + uy * w1 + uz * w2) & lit),
+            vec cosine = (vec)((mask)c & lit);
+            memcpy(ck + p, &cosine, sizeof(vec));
+            halff rows[3] = {
+                __builtin_convertvector(cosine, halff),
+                __builtin_convertvector((vec)((mask)(ux * u0 + uy * u1 + uz * u2) & lit), halff),
+                __builtin_convertvector((vec)((mask)(ux * w0 + uy * w1 + uz * w2) & lit), halff),
             };
-            memcpy(ck + p, &masked[0], sizeof(vec));
-            memcpy(g1 + p, &masked[1], sizeof(vec));
-            memcpy(g2 + p, &masked[2], sizeof(vec));
+            memcpy(cf + p, &rows[0], sizeof(halff));
+            memcpy(g1 + p, &rows[1], sizeof(halff));
+            memcpy(g2 + p, &rows[2], sizeof(halff));
         }
     }
-    double *xx = q->xx;
-    gram_of_rows(x, R, q->stride, P / LANES, xx);
-#define XX(i, j) xx[(i) * R + (j)]
-    const int L0 = 3 * N, ONE = 3 * N + 3; /* rows of the targets and of the ones */
+    /* Products: the double rows' (the [L, 1] tile is the target's, made once), then G's with
+     * every float row. */
+    double tile[TILE * TILE];
+    const int dt = q->d_rows / TILE, gt = q->g_rows / TILE, ft = q->f_rows / TILE;
+    for (int ib = 0; ib < dt; ib++)
+        for (int jb = ib ? ib : 1; jb < dt; jb++) {
+            tile_double(q->xd, stride, P, ib * TILE, jb * TILE, tile);
+            put_tile(tile, ib, jb, q->dd, q->d_rows);
+        }
+    for (int ib = 0; ib < gt; ib++)
+        for (int jb = ib; jb < ft; jb++) {
+            tile_float(q->xf, stride, P, ib * TILE, jb * TILE, tile);
+            for (int r = 0; r < TILE; r++)
+                for (int c = 0; c < TILE; c++) {
+                    q->ff[(ib * TILE + r) * q->f_rows + jb * TILE + c] = tile[r * TILE + c];
+                    if (jb < gt)
+                        q->ff[(jb * TILE + c) * q->f_rows + ib * TILE + r] = tile[r * TILE + c];
+                }
+        }
+    /* Entries by row: C_k is d-row C0 + k and f-row FC0 + k, L_c d-row c and f-row FL0 + c, the
+     * ones d-row 3 and f-row FL0 + 3, G_i f-row i. */
+#define DD(i, j) q->dd[(i) * q->d_rows + (j)]
+#define FF(i, j) q->ff[(i) * q->f_rows + (j)]
     /* Phi^T Phi and Phi^T L, Phi = [ka 1, C]. */
     double *gram = q->gram, *rhs = q->rhs;
-    gram[0] = ka * ka * XX(ONE, ONE);
+    gram[0] = ka * ka * DD(3, 3);
     for (int k = 0; k < N; k++) {
-        gram[1 + k] = gram[(1 + k) * m] = ka * XX(k, ONE);
-        for (int j = 0; j < N; j++) gram[(1 + k) * m + 1 + j] = XX(k, j);
+        gram[1 + k] = gram[(1 + k) * m] = ka * DD(C0 + k, 3);
+        for (int j = 0; j < N; j++) gram[(1 + k) * m + 1 + j] = DD(C0 + k, C0 + j);
     }
     for (int c = 0; c < 3; c++) {
-        rhs[c] = ka * XX(L0 + c, ONE);
-        for (int k = 0; k < N; k++) rhs[(1 + k) * 3 + c] = XX(k, L0 + c);
+        rhs[c] = ka * DD(c, 3);
+        for (int k = 0; k < N; k++) rhs[(1 + k) * 3 + c] = DD(C0 + k, c);
     }
     double *linear = at->linear;
-    solve_linear(q, linear);
+    if (!solve_linear(q, linear)) { /* not positive definite: a failed trial */
+        at->cost = NAN;
+        for (int i = 0; i < n; i++) at->gradient[i] = NAN;
+        for (int i = 0; i < n * n; i++) at->hessian[i] = NAN;
+        return;
+    }
 
     /* cost = 1/2 sum_c (x_c^T Phi^T Phi x_c - 2 x_c^T Phi^T L_c + L_c^T L_c). */
     double cost = 0.0;
@@ -274,48 +373,52 @@ static void evaluate(Problem *q, Point *at) {
             quadratic += xi * row;
             cross += xi * rhs[i * 3 + c];
         }
-        cost += quadratic - 2.0 * cross + XX(L0 + c, L0 + c);
+        cost += quadratic - 2.0 * cross + DD(c, c);
     }
     cost *= 0.5;
     at->cost = cost < 0.0 ? 0.0 : cost; /* rounding below an exact fit; NaN stays NaN */
     /* Angle gradient: G_i^T r_c = ka A_c G_i.1 + sum_j S_jc G_i.C_j - G_i.L_c, weighted by S. */
     for (int i = 0; i < n; i++) {
-        const int gi = N + i;
         const double *s = linear + 3 * (1 + i % N);
         double total = 0.0;
         for (int c = 0; c < 3; c++) {
-            double r = ka * linear[c] * XX(gi, ONE) - XX(gi, L0 + c);
-            for (int j = 0; j < N; j++) r += linear[(1 + j) * 3 + c] * XX(gi, j);
+            double r = ka * linear[c] * FF(i, FL0 + 3) - FF(i, FL0 + c);
+            for (int j = 0; j < N; j++) r += linear[(1 + j) * 3 + c] * FF(i, FC0 + j);
             total += r * s[c];
         }
         at->gradient[i] = total;
     }
     /* Phi^T G (m, n), then Kaufman's matrix (G^T G - G^T Phi (Phi^T Phi)^-1 Phi^T G) o S S^T,
-     * with the inverse of only the held ambient (every radiance free). */
+     * with only the held ambient removed (every radiance free). */
     double *kla = q->kla, *solved = q->solved;
     for (int i = 0; i < n; i++) {
-        kla[i] = ka * XX(N + i, ONE);
-        for (int j = 0; j < N; j++) kla[(1 + j) * n + i] = XX(j, N + i);
+        kla[i] = ka * FF(i, FL0 + 3);
+        for (int j = 0; j < N; j++) kla[(1 + j) * n + i] = FF(i, FC0 + j);
     }
-    for (int a = 0; a < m; a++)
+    /* (Phi^T G)^T (Phi^T Phi)^-1 (Phi^T G) = Y^T Y with Y = L^-1 Phi^T G (held ambient out). */
+    const int hold = q->hold_ambient, size = m - hold;
+    memcpy(solved, kla + hold * n, sizeof(double) * size * n);
+    forward(q->factor, size, solved, n, n);
+    double *restrict h = at->hessian;
+    for (int i = 0; i < n; i++)
+        for (int j = 0; j < n; j++) h[i * n + j] = FF(i, j);
+    for (int a = 0; a < size; a++) {
+        const double *restrict y = solved + a * n;
         for (int i = 0; i < n; i++) {
-            double total = 0.0;
-            for (int b = 0; b < m; b++) total += q->inv0[a * m + b] * kla[b * n + i];
-            solved[a * n + i] = total;
+            double *restrict row = h + i * n;
+            const double yi = y[i];
+            for (int j = 0; j < n; j++) row[j] -= yi * y[j];
         }
+    }
     for (int i = 0; i < n; i++) {
         const double *si = linear + 3 * (1 + i % N);
-        for (int j = 0; j <= i; j++) {
+        for (int j = 0; j < n; j++) {
             const double *sj = linear + 3 * (1 + j % N);
-            double projected = 0.0;
-            for (int a = 0; a < m; a++) projected += kla[a * n + i] * solved[a * n + j];
-            double h = (XX(N + i, N + j) - projected)
-                       * (si[0] * sj[0] + si[1] * sj[1] + si[2] * sj[2]);
-            at->hessian[i * n + j] = h;
-            at->hessian[j * n + i] = h;
+            h[i * n + j] *= si[0] * sj[0] + si[1] * sj[1] + si[2] * sj[2];
         }
     }
-#undef XX
+#undef DD
+#undef FF
 }
 
 /* projected.rotate for one problem: exponential map by tangent steps (2, N). */
@@ -351,10 +454,13 @@ typedef struct {
 static int open_workspace(Workspace *w, int N, int P, const double *normals,
                           const double *targets, double ka, int hold_ambient) {
     const int m = 1 + N, n = 2 * N;
-    const int padded = (P + LANES - 1) / LANES * LANES;
-    const int rows = (3 * N + 4 + TILE - 1) / TILE * TILE;
-    size_t doubles = 3 * (size_t)padded + (size_t)rows * padded + (size_t)rows * rows + 6 * N
-                     + 3 * (size_t)m * m + 6 * (size_t)m + 2 * (size_t)m * n
+    const int padded = (P + LANES_F - 1) / LANES_F * LANES_F;
+    const int c_rows = (N + TILE - 1) / TILE * TILE, g_rows = (2 * N + TILE - 1) / TILE * TILE;
+    const int d_rows = 4 + c_rows, f_rows = g_rows + c_rows + 4;
+    size_t doubles = 3 * (size_t)padded + (size_t)d_rows * padded
+                     + ((size_t)f_rows * padded + 3 * (size_t)padded) / 2 + 1
+                     + (size_t)d_rows * d_rows + (size_t)g_rows * f_rows
+                     + 6 * N + 3 * (size_t)m * m + 6 * (size_t)m + 2 * (size_t)m * n
                      + 2 * (3 * N + 3 * m + n * n + n) + (size_t)n * n + 3 * n;
     w->memory = (double *)calloc(doubles, sizeof(double)); /* loads are unaligned (memcpy) */
     if (!w->memory) return -1;
@@ -363,17 +469,26 @@ static int open_workspace(Workspace *w, int N, int P, const double *normals,
     Problem *q = &w->q;
     q->n_lights = N; q->n_points = P; q->m = m; q->n = n; q->ka = ka;
     q->hold_ambient = hold_ambient;
-    q->padded = padded; q->rows = rows; q->stride = padded;
-    q->x = TAKE((size_t)rows * padded);
+    q->padded = padded;
+    q->d_rows = d_rows; q->f_rows = f_rows; q->g_rows = g_rows; q->c_rows = c_rows;
+    q->xd = TAKE((size_t)d_rows * padded);
     double *nx = TAKE(padded), *ny = TAKE(padded), *nz = TAKE(padded);
+    float *floats = (float *)TAKE(((size_t)f_rows * padded + 3 * (size_t)padded) / 2 + 1);
+    q->xf = floats;
+    float *nxf = floats + (size_t)f_rows * padded, *nyf = nxf + padded, *nzf = nyf + padded;
+    const int ones_f = g_rows + c_rows + 3;
     for (int p = 0; p < P; p++) {
         nx[p] = normals[3 * p]; ny[p] = normals[3 * p + 1]; nz[p] = normals[3 * p + 2];
-        q->x[(size_t)(3 * N + 3) * padded + p] = 1.0; /* the ones row; zero past P */
+        nxf[p] = (float)nx[p]; nyf[p] = (float)ny[p]; nzf[p] = (float)nz[p];
+        q->xd[3 * (size_t)padded + p] = 1.0; /* the ones rows; zero past P */
+        q->xf[ones_f * (size_t)padded + p] = 1.0f;
     }
     q->nx = nx; q->ny = ny; q->nz = nz;
-    q->xx = TAKE((size_t)rows * rows);
+    q->nxf = nxf; q->nyf = nyf; q->nzf = nzf;
+    q->dd = TAKE((size_t)d_rows * d_rows);
+    q->ff = TAKE((size_t)g_rows * f_rows);
     q->t1 = TAKE(3 * N); q->t2 = TAKE(3 * N);
-    q->gram = TAKE(m * m); q->inv0 = TAKE(m * m); q->work = TAKE(m * m);
+    q->gram = TAKE(m * m); q->factor = TAKE(m * m); q->work = TAKE(m * m);
     q->rhs = TAKE(3 * m); q->first = TAKE(3 * m);
     q->kla = TAKE(m * n); q->solved = TAKE(m * n);
     Point *points[2] = {&w->here, &w->trial};
@@ -388,20 +503,26 @@ static int open_workspace(Workspace *w, int N, int P, const double *normals,
     return 0;
 }
 
-/* Make target row `row` (P, 3) the current problem's: its rows of X and exact-fit goal. */
+/* Make target row `row` (P, 3) the current problem's: its rows of X, the products of its [L, 1]
+ * rows (the same for every direction) and its exact-fit goal. */
 static void load_target(Workspace *w, int64_t row, double tolerance) {
     if (row == w->loaded) return;
     Problem *q = &w->q;
-    const int P = q->n_points, N = q->n_lights;
+    const int P = q->n_points, stride = q->padded;
     const double *t = w->targets + (size_t)row * P * 3;
     double squares = 0.0;
     for (int c = 0; c < 3; c++) {
-        double *l = q->x + (size_t)(3 * N + c) * q->stride;
+        double *l = q->xd + (size_t)c * stride;
+        float *lf = q->xf + (size_t)(q->g_rows + q->c_rows + c) * stride;
         for (int p = 0; p < P; p++) {
             l[p] = t[3 * p + c];
+            lf[p] = (float)l[p];
             squares += l[p] * l[p];
         }
     }
+    double tile[TILE * TILE];
+    tile_double(q->xd, (size_t)stride, stride, 0, 0, tile);
+    put_tile(tile, 0, 0, q->dd, q->d_rows);
     q->goal = 0.5 * tolerance * tolerance * squares;
     w->loaded = row;
 }
