@@ -572,13 +572,15 @@ def _search_effort(n_lights: int) -> dict[str, int]:
     48-start reference (see the README): one or two lights find their optimum from the greedy
     starts alone; three or four need scattered starts too and four survivors of the screening;
     with more lights the landscape holds many near-equal minima whose order changes late, so
-    every start is refined (``keep`` 0 means all)."""
+    every start of many is refined (``keep`` 0 means all)."""
     if n_lights <= 2:
         return {"n_random": 0, "prune_after": 4, "keep": 2, "max_iterations": 30, "block": 256}
     if n_lights <= 4:
         return {"n_random": 8, "prune_after": 4, "keep": 4, "max_iterations": 30, "block": 256}
-    # Long runs of many starts: small blocks keep their working set in cache.
-    return {"n_random": 16, "prune_after": 0, "keep": 0, "max_iterations": 120, "block": 16}
+    # Long runs of many starts: small blocks keep their working set in cache (torch solver).
+    # 32 scattered starts, not 16, since the compiled solver made them cheap: on rotated
+    # samples at N = 8 the worst ratio to scipy's best of 8 fell from 1.30 to 1.16.
+    return {"n_random": 32, "prune_after": 0, "keep": 0, "max_iterations": 120, "block": 16}
 
 
 def fit_lights(
