@@ -459,13 +459,25 @@ def initial_lights(
     )
 
 
-_LOBES: dict[tuple, tuple[torch.Tensor, ...]] = {}
+class _Dictionary(NamedTuple):
+    """The start dictionary on a set of normals (see :func:`_lobe_tables`)."""
+
+    candidates: torch.Tensor  # (Q, 3) unit directions
+    basis: torch.Tensor  # (P, Q) lobes, centred (with an ambient) and normalised: the scores
+    lobes: torch.Tensor  # (P, Q) max(0, n . c_q)
+    lobe_scores: torch.Tensor  # (Q, Q) score of every lobe against the basis
+    ambient_scores: torch.Tensor  # (Q,) score of the ambient column
+    lobe_gram: torch.Tensor  # (Q, Q) lobes^T lobes
+    lobe_sums: torch.Tensor  # (Q,)
+    near: torch.Tensor  # (Q, Q) bool, within the start separation of each other
+    native: tuple[torch.Tensor, ...]  # float64 lobe_gram, lobe_sums, lobe_scores, ambient_scores
 
 
-def _lobe_tables(normals: torch.Tensor, ka: torch.Tensor, with_ambient: bool):
-    """The start dictionary on these normals (cached): candidates (Q, 3), the scoring basis
-    (P, Q), the lobes (P, Q), the scores of every lobe (Q, Q) and of the ambient column (Q,)
-    against the basis, and the lobes' Gram matrix (Q, Q) and sums (Q,)."""
+_LOBES: dict[tuple, _Dictionary] = {}
+
+
+def _lobe_tables(normals: torch.Tensor, ka: torch.Tensor, with_ambient: bool) -> _Dictionary:
+    """The start dictionary on these normals (cached by their values)."""
     key = (normals.cpu().numpy().tobytes(), normals.dtype, normals.device, float(ka.item()))
     if key not in _LOBES:
         candidates, _ = icosphere(START_DICTIONARY_SUBDIVISIONS, dtype=normals.dtype)
@@ -473,9 +485,12 @@ def _lobe_tables(normals: torch.Tensor, ka: torch.Tensor, with_ambient: bool):
         lobes = torch.relu(normals @ candidates.T)  # (P, Q)
         basis = lobes - lobes.mean(dim=0, keepdim=True) if with_ambient else lobes
         basis = basis / basis.norm(dim=0).clamp_min(1e-12)
-        _LOBES[key] = (
-            candidates, basis, lobes, lobes.T @ basis, ka * basis.sum(dim=0),
-            lobes.T @ lobes, lobes.sum(dim=0),
+        lobe_scores, ambient_scores = lobes.T @ basis, ka * basis.sum(dim=0)
+        lobe_gram, lobe_sums = lobes.T @ lobes, lobes.sum(dim=0)
+        _LOBES[key] = _Dictionary(
+            candidates, basis, lobes, lobe_scores, ambient_scores, lobe_gram, lobe_sums,
+            (candidates @ candidates.T) > START_SEPARATION_COS,
+            tuple(x.double() for x in (lobe_gram, lobe_sums, lobe_scores, ambient_scores)),
         )  # fmt: skip
         if len(_LOBES) > 16:
             _LOBES.pop(next(iter(_LOBES)))
@@ -502,7 +517,7 @@ def start_directions(
     batch, n_points, _ = targets.shape
     with_ambient = bool(ka.item() > 0)
     tables = _lobe_tables(normals, ka, with_ambient)
-    candidates, basis, lobes, lobe_scores, ambient_scores, lobe_gram, lobe_sums = tables
+    candidates, basis, near = tables.candidates, tables.basis, tables.near
     lum = luminance(targets).unsqueeze(-1)  # (B, P, 1)
     # The residual of the ambient alone is orthogonal to the centred basis: the first scores
     # are those of the targets.
@@ -513,8 +528,7 @@ def start_directions(
     for _ in range(n_starts):
         best = masked.max(dim=-1).indices  # (B,)
         firsts.append(best)
-        near = (candidates[best] @ candidates.T) > START_SEPARATION_COS  # (B, Q)
-        masked = masked.masked_fill(near, float("-inf"))
+        masked.masked_fill_(near[best], float("-inf"))
         # If everything is masked, the first candidate wins: starts then repeat, harmlessly.
     chosen = torch.stack(firsts, dim=1).reshape(batch * n_starts, 1)
     if n_lights > 1:
@@ -533,7 +547,7 @@ def start_directions(
 
 def _greedy_torch(chosen, lum, first_scores, tables, n_lights, ka, n_starts) -> torch.Tensor:
     """Greedy steps of :func:`start_directions`, batched: (B*S, 1) first lobes -> (B*S, N)."""
-    _, _, lobes, lobe_scores, ambient_scores, _, _ = tables
+    lobes, lobe_scores, ambient_scores = tables.lobes, tables.lobe_scores, tables.ambient_scores
     with_ambient = bool(ka.item() > 0)
     lum_rep = lum.repeat_interleave(n_starts, dim=0)  # (B*S, P, 1)
     base_scores = first_scores.repeat_interleave(n_starts, dim=0)  # (B*S, Q)
@@ -554,14 +568,13 @@ def _greedy_torch(chosen, lum, first_scores, tables, n_lights, ka, n_starts) -> 
 
 def _greedy_native(chosen, lum, first_scores, tables, n_lights, ka, n_starts) -> torch.Tensor:
     """:func:`_greedy_torch` by the compiled kernel, start by start."""
-    _, _, lobes, lobe_scores, ambient_scores, lobe_gram, lobe_sums = tables
+    lobes, tables64 = tables.lobes, tables.native
     batch, n_points, _ = lum.shape
     lights = torch.zeros(chosen.shape[0], n_lights, dtype=torch.int64)
     lights[:, :1] = chosen
     panorama = torch.arange(batch).repeat_interleave(n_starts)
     lights = native.greedy(
-        lights, panorama, (lobe_gram, lobe_sums, lobe_scores, ambient_scores),
-        (lum[..., 0] @ lobes, lum[..., 0].sum(dim=-1), first_scores),
+        lights, panorama, tables64, (lum[..., 0] @ lobes, lum[..., 0].sum(dim=-1), first_scores),
         float(ka.item()), bool(ka.item() > 0), n_points,
     )  # fmt: skip
     return lights.to(chosen.device)

@@ -160,8 +160,9 @@ def test_greedy_starts_match_the_torch_version() -> None:
         ka = _ka_tensor(ka_value, coarse)
         tables = _lobe_tables(coarse_normals, ka, ka_value > 0)
         lum = luminance(coarse).unsqueeze(-1)
-        first_scores = lum[..., 0] @ tables[1]
-        firsts = torch.randint(0, tables[0].shape[0], (64 * 3, 1), generator=torch.Generator())
+        first_scores = lum[..., 0] @ tables.basis
+        n_lobes = tables.candidates.shape[0]
+        firsts = torch.randint(0, n_lobes, (64 * 3, 1), generator=torch.Generator().manual_seed(2))
         a = _greedy_torch(firsts, lum, first_scores, tables, 4, ka, 3)
         b = _greedy_native(firsts, lum, first_scores, tables, 4, ka, 3)
         assert a.shape == b.shape == (64 * 3, 4)

@@ -654,7 +654,7 @@ int lf_greedy(int64_t count, int32_t n_lights, int32_t n_lobes, int32_t n_points
     const int N = n_lights, Q = n_lobes, a = with_ambient ? 1 : 0, most = a + N;
     double *memory = (double *)malloc(sizeof(double) * ((size_t)Q + 3 * (size_t)most * most + 2 * most));
     if (!memory) return -1;
-    double *scores = memory, *gram = scores + Q, *work = gram + most * most,
+    double *restrict scores = memory, *gram = scores + Q, *work = gram + most * most,
            *column = work + most * most, *rhs = column + most * most, *coeff = rhs + most;
     for (int64_t s = 0; s < count; s++) {
         const int64_t b = panorama[s];
@@ -687,18 +687,19 @@ int lf_greedy(int64_t count, int32_t n_lights, int32_t n_lobes, int32_t n_points
                 coeff[i] = total < 0.0 ? 0.0 : total;
             }
             /* Scores against what the refit leaves unexplained; the best unchosen lobe wins. */
-            const double *base = target_scores + (size_t)b * Q;
-            for (int q = 0; q < Q; q++) scores[q] = base[q];
-            if (a)
-                for (int q = 0; q < Q; q++) scores[q] -= coeff[0] * ambient_scores[q];
+            const double *restrict base = target_scores + (size_t)b * Q;
+            const double ambient = a ? coeff[0] : 0.0;
+            for (int q = 0; q < Q; q++) scores[q] = base[q] - ambient * ambient_scores[q];
             for (int j = 0; j < k; j++) {
-                const double *row = lobe_scores + (size_t)lights[j] * Q, c = coeff[a + j];
+                const double *restrict row = lobe_scores + (size_t)lights[j] * Q;
+                const double c = coeff[a + j];
                 for (int q = 0; q < Q; q++) scores[q] -= c * row[q];
             }
             for (int j = 0; j < k; j++) scores[lights[j]] = -INFINITY;
+            double top = -INFINITY;
+            for (int q = 0; q < Q; q++) top = fmax(top, scores[q]); /* vectorised max */
             int best = 0;
-            for (int q = 1; q < Q; q++)
-                if (scores[q] > scores[best]) best = q;
+            while (best < Q - 1 && !(scores[best] == top)) best++; /* its first index */
             lights[k] = best;
         }
     }
