@@ -470,7 +470,7 @@ class _Dictionary(NamedTuple):
     lobe_gram: torch.Tensor  # (Q, Q) lobes^T lobes
     lobe_sums: torch.Tensor  # (Q,)
     near: torch.Tensor  # (Q, Q) bool, within the start separation of each other
-    native: tuple[torch.Tensor, ...]  # float64 lobe_gram, lobe_sums, lobe_scores, ambient_scores
+    native: tuple[torch.Tensor, ...]  # float64 lobe_gram, lobe_sums; float32 the two scores
 
 
 _LOBES: dict[tuple, _Dictionary] = {}
@@ -490,7 +490,7 @@ def _lobe_tables(normals: torch.Tensor, ka: torch.Tensor, with_ambient: bool) ->
         _LOBES[key] = _Dictionary(
             candidates, basis, lobes, lobe_scores, ambient_scores, lobe_gram, lobe_sums,
             (candidates @ candidates.T) > START_SEPARATION_COS,
-            tuple(x.double() for x in (lobe_gram, lobe_sums, lobe_scores, ambient_scores)),
+            (lobe_gram.double(), lobe_sums.double(), lobe_scores.float(), ambient_scores.float()),
         )  # fmt: skip
         if len(_LOBES) > 16:
             _LOBES.pop(next(iter(_LOBES)))

@@ -249,6 +249,7 @@ def greedy(
         panorama: (count,) int, the panorama of each start.
         tables: lobe_gram (Q, Q), lobe_sums (Q,), lobe_scores (Q, Q), ambient_scores (Q,).
         targets: target_lobes (B, Q), target_sums (B,), target_scores (B, Q).
+        (The score arrays are used in float32, the others in float64.)
         n_points: P, the screening normals the tables were made on.
 
     Returns:
@@ -260,7 +261,11 @@ def greedy(
     cpu = torch.device("cpu")
     chosen = chosen.to(cpu, torch.int64).clone(memory_format=torch.contiguous_format)
     panorama = panorama.to(cpu, torch.int64).contiguous()
-    arrays = [x.to(cpu, torch.float64).contiguous() for x in (*tables, *targets)]
+    f64, f32 = torch.float64, torch.float32
+    kinds = (f64, f64, f32, f32, f64, f64, f32)
+    arrays = [
+        x.to(cpu, kind).contiguous() for x, kind in zip((*tables, *targets), kinds, strict=True)
+    ]
     count, n_lights = chosen.shape
     n_lobes = arrays[0].shape[0]
     if panorama.shape != (count,) or (count and int(panorama.max()) >= arrays[4].shape[0]):

@@ -640,7 +640,8 @@ int lf_evaluate(int64_t count, int32_t n_lights, int32_t n_points, const double 
  * the start dictionary (Q lobes on the P screening normals) instead of the targets.
  *
  * count starts; panorama (count,): the target of each; chosen (count, N) holds each start's
- * first lobe in column 0 and receives the others. Tables: lobe_gram (Q, Q) lobes^T lobes,
+ * first lobe in column 0 and receives the others. Scores are float, as in the torch version
+ * (its float32 tables: 1.6 MB for Q = 642, where double ones would not stay in cache). Tables: lobe_gram (Q, Q) lobes^T lobes,
  * lobe_sums (Q,), lobe_scores (Q, Q) and ambient_scores (Q,) (scores of each column against the
  * centred, normalised basis); per panorama: target_lobes (B, Q) lobes^T lum, target_sums (B,)
  * and target_scores (B, Q). The refit of [ambient, chosen lobes] to the luminance is
@@ -648,13 +649,14 @@ int lf_evaluate(int64_t count, int32_t n_lights, int32_t n_points, const double 
  * Returns 0, or -1 when memory runs out. */
 int lf_greedy(int64_t count, int32_t n_lights, int32_t n_lobes, int32_t n_points, double ka,
               int32_t with_ambient, const int64_t *panorama, const double *lobe_gram,
-              const double *lobe_sums, const double *lobe_scores, const double *ambient_scores,
+              const double *lobe_sums, const float *lobe_scores, const float *ambient_scores,
               const double *target_lobes, const double *target_sums,
-              const double *target_scores, int64_t *chosen) {
+              const float *target_scores, int64_t *chosen) {
     const int N = n_lights, Q = n_lobes, a = with_ambient ? 1 : 0, most = a + N;
     double *memory = (double *)malloc(sizeof(double) * ((size_t)Q + 3 * (size_t)most * most + 2 * most));
     if (!memory) return -1;
-    double *restrict scores = memory, *gram = scores + Q, *work = gram + most * most,
+    float *restrict scores = (float *)memory;
+    double *gram = memory + Q, *work = gram + most * most,
            *column = work + most * most, *rhs = column + most * most, *coeff = rhs + most;
     for (int64_t s = 0; s < count; s++) {
         const int64_t b = panorama[s];
@@ -687,17 +689,17 @@ int lf_greedy(int64_t count, int32_t n_lights, int32_t n_lobes, int32_t n_points
                 coeff[i] = total < 0.0 ? 0.0 : total;
             }
             /* Scores against what the refit leaves unexplained; the best unchosen lobe wins. */
-            const double *restrict base = target_scores + (size_t)b * Q;
-            const double ambient = a ? coeff[0] : 0.0;
+            const float *restrict base = target_scores + (size_t)b * Q;
+            const float ambient = a ? (float)coeff[0] : 0.0f;
             for (int q = 0; q < Q; q++) scores[q] = base[q] - ambient * ambient_scores[q];
             for (int j = 0; j < k; j++) {
-                const double *restrict row = lobe_scores + (size_t)lights[j] * Q;
-                const double c = coeff[a + j];
+                const float *restrict row = lobe_scores + (size_t)lights[j] * Q;
+                const float c = (float)coeff[a + j];
                 for (int q = 0; q < Q; q++) scores[q] -= c * row[q];
             }
             for (int j = 0; j < k; j++) scores[lights[j]] = -INFINITY;
-            double top = -INFINITY;
-            for (int q = 0; q < Q; q++) top = fmax(top, scores[q]); /* vectorised max */
+            float top = -INFINITY;
+            for (int q = 0; q < Q; q++) top = fmaxf(top, scores[q]); /* vectorised max */
             int best = 0;
             while (best < Q - 1 && !(scores[best] == top)) best++; /* its first index */
             lights[k] = best;
