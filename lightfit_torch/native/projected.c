@@ -25,6 +25,9 @@
 #include <stdlib.h>
 #include <string.h>
 
+/* Inlined into every light count's copy of evaluate (see evaluate's dispatch). */
+#define INLINE static inline __attribute__((always_inline))
+
 #define DAMPING_DOWN 0.2
 #define DAMPING_UP 5.0
 #define DAMPING_MIN 1e-9
@@ -153,7 +156,7 @@ static int sweep_inverse(double *a, int m, double *column) {
 /* Solve a x = b in place (b <- x) for a symmetric positive definite (n, n) matrix (destroyed)
  * by Cholesky; x is NaN when a pivot is not positive (what the sweep inverse of
  * projected.iterate gives, for a third of the work). */
-static void cholesky_solve(double *a, int n, double *b) {
+INLINE void cholesky_solve(double *a, int n, double *b) {
     for (int j = 0; j < n; j++) {
         double pivot = a[j * n + j];
         for (int k = 0; k < j; k++) pivot -= a[j * n + k] * a[j * n + k];
@@ -195,7 +198,7 @@ static void tangents(const double *d, double *t1, double *t2) {
 
 /* Lower Cholesky factor l (size, size) of the trailing block of the (m, m) matrix a that starts
  * at row and column `offset`; 0 when a pivot is not positive. */
-static int cholesky_block(const double *a, int m, int offset, double *l) {
+INLINE int cholesky_block(const double *a, int m, int offset, double *l) {
     const int size = m - offset;
     for (int j = 0; j < size; j++) {
         double pivot = a[(offset + j) * m + offset + j];
@@ -213,7 +216,7 @@ static int cholesky_block(const double *a, int m, int offset, double *l) {
 }
 
 /* y <- L^-1 y for `count` right-hand sides, columns of y (size, count) with leading dim ld. */
-static void forward(const double *l, int size, double *y, int count, int ld) {
+INLINE void forward(const double *l, int size, double *y, int count, int ld) {
     for (int i = 0; i < size; i++) {
         double *restrict yi = y + (size_t)i * ld;
         for (int k = 0; k < i; k++) {
@@ -226,7 +229,7 @@ static void forward(const double *l, int size, double *y, int count, int ld) {
 }
 
 /* y <- L^-T y, as forward. */
-static void backward(const double *l, int size, double *y, int count, int ld) {
+INLINE void backward(const double *l, int size, double *y, int count, int ld) {
     for (int i = size - 1; i >= 0; i--) {
         double *yi = y + (size_t)i * ld;
         for (int k = i + 1; k < size; k++) {
@@ -241,8 +244,8 @@ static void backward(const double *l, int size, double *y, int count, int ld) {
 /* projected._solve_linear for one problem: linear (m, 3) >= 0, and q->factor, the Cholesky
  * factor of Phi^T Phi with only the held ambient removed (for Kaufman's matrix). Returns 0 (all
  * NaN) where Phi^T Phi is not positive definite. */
-static int solve_linear(Problem *q, double *linear) {
-    const int m = q->m, hold = q->hold_ambient, size = m - hold;
+INLINE int solve_linear(Problem *q, double *linear, const int m) {
+    const int hold = q->hold_ambient, size = m - hold;
     double *gram = q->gram, *work = q->work, *rhs = q->rhs, *first = q->first;
     if (!cholesky_block(gram, m, hold, q->factor)) {
         for (int i = 0; i < 3 * m; i++) linear[i] = NAN;
@@ -288,9 +291,11 @@ static int solve_linear(Problem *q, double *linear) {
     return 1;
 }
 
-/* projected.evaluate for one problem at at->directions: fills linear, cost, gradient, hessian. */
-static void evaluate(Problem *q, Point *at) {
-    const int N = q->n_lights, P = q->padded, m = q->m, n = q->n;
+/* projected.evaluate for one problem at at->directions: fills linear, cost, gradient, hessian.
+ * N is a parameter so that evaluate can make a copy for each common light count, where every
+ * small loop has a fixed length. */
+INLINE void evaluate_lights(Problem *q, Point *at, const int N) {
+    const int P = q->padded, m = N + 1, n = 2 * N;
     const double ka = q->ka;
     const double *nx = q->nx, *ny = q->ny, *nz = q->nz;
     const size_t stride = (size_t)P;
@@ -356,7 +361,7 @@ static void evaluate(Problem *q, Point *at) {
         for (int k = 0; k < N; k++) rhs[(1 + k) * 3 + c] = DD(C0 + k, c);
     }
     double *linear = at->linear;
-    if (!solve_linear(q, linear)) { /* not positive definite: a failed trial */
+    if (!solve_linear(q, linear, m)) { /* not positive definite: a failed trial */
         at->cost = NAN;
         for (int i = 0; i < n; i++) at->gradient[i] = NAN;
         for (int i = 0; i < n * n; i++) at->hessian[i] = NAN;
@@ -421,8 +426,21 @@ static void evaluate(Problem *q, Point *at) {
 #undef FF
 }
 
+static void evaluate(Problem *q, Point *at) {
+    switch (q->n_lights) {
+#define LIGHTS(count)                                                                          \
+    case count:                                                                                \
+        evaluate_lights(q, at, count);                                                         \
+        return;
+        LIGHTS(1) LIGHTS(2) LIGHTS(3) LIGHTS(4) LIGHTS(5) LIGHTS(6) LIGHTS(8)
+#undef LIGHTS
+    default:
+        evaluate_lights(q, at, q->n_lights);
+    }
+}
+
 /* projected.rotate for one problem: exponential map by tangent steps (2, N). */
-static void rotate(Problem *q, const double *directions, const double *step, double *moved) {
+INLINE void rotate(Problem *q, const double *directions, const double *step, double *moved) {
     const int N = q->n_lights;
     for (int k = 0; k < N; k++) {
         const double *d = directions + 3 * k;
@@ -534,19 +552,18 @@ static void load_target(Workspace *w, int64_t row, double tolerance) {
  * directions (count, N, 3) in (start) and out; linear (count, 1 + N, 3), cost (count,) and
  * converged (count,) out; damping (count,) and iterations (count,) in and out.
  * Returns 0, or -1 when memory runs out. */
-int lf_solve(int64_t count, int32_t n_lights, int32_t n_points, const double *normals,
-             const double *targets, const int64_t *which, double ka, int32_t hold_ambient,
-             int32_t until, double tolerance, double *directions, double *linear, double *cost,
-             double *damping, int64_t *iterations, uint8_t *converged) {
-    const int N = n_lights, m = 1 + N, n = 2 * N;
-    Workspace w;
-    if (open_workspace(&w, N, n_points, normals, targets, ka, hold_ambient)) return -1;
-    Problem *q = &w.q;
-    Point here = w.here, trial = w.trial;
-    double *system = w.system, *scale = w.scale, *step = w.step, *column = w.column;
+/* The problems of lf_solve, one after another; N a parameter as in evaluate_lights. */
+INLINE void solve_problems(Workspace *w, int64_t count, const int64_t *which, int32_t until,
+                           double tolerance, double *directions, double *linear, double *cost,
+                           double *damping, int64_t *iterations, uint8_t *converged,
+                           const int N) {
+    const int m = 1 + N, n = 2 * N;
+    Problem *q = &w->q;
+    Point here = w->here, trial = w->trial;
+    double *system = w->system, *scale = w->scale, *step = w->step, *column = w->column;
 
     for (int64_t b = 0; b < count; b++) {
-        load_target(&w, which[b], tolerance);
+        load_target(w, which[b], tolerance);
         memcpy(here.directions, directions + (size_t)b * 3 * N, sizeof(double) * 3 * N);
         evaluate(q, &here);
         double lambda = damping[b];
@@ -609,10 +626,29 @@ int lf_solve(int64_t count, int32_t n_lights, int32_t n_points, const double *no
         iterations[b] = done;
         converged[b] = (uint8_t)is_converged;
     }
+}
+
+int lf_solve(int64_t count, int32_t n_lights, int32_t n_points, const double *normals,
+             const double *targets, const int64_t *which, double ka, int32_t hold_ambient,
+             int32_t until, double tolerance, double *directions, double *linear, double *cost,
+             double *damping, int64_t *iterations, uint8_t *converged) {
+    Workspace w;
+    if (open_workspace(&w, n_lights, n_points, normals, targets, ka, hold_ambient)) return -1;
+    switch (n_lights) {
+#define LIGHTS(lights)                                                                         \
+    case lights:                                                                               \
+        solve_problems(&w, count, which, until, tolerance, directions, linear, cost, damping,  \
+                       iterations, converged, lights);                                         \
+        break;
+        LIGHTS(1) LIGHTS(2) LIGHTS(3) LIGHTS(4) LIGHTS(5) LIGHTS(6) LIGHTS(8)
+#undef LIGHTS
+    default:
+        solve_problems(&w, count, which, until, tolerance, directions, linear, cost, damping,
+                       iterations, converged, n_lights);
+    }
     free(w.memory);
     return 0;
 }
-
 
 /* One evaluation per problem (for tests): linear (count, 1 + N, 3), cost (count,), gradient
  * (count, 2N) and hessian (count, 2N, 2N) at directions (count, N, 3); layout as lf_solve. */
