@@ -69,14 +69,12 @@ from lightfit_torch.frames import icosphere, luminance, tangent_basis
 from lightfit_torch.model import shade
 from lightfit_torch.projected import (
     DAMPING_START,
-    Problems,
     decide,
     jacobi_scale,
     where_accepted,
 )
 from lightfit_torch.projected import rotate as _rotate
-from lightfit_torch.projected import run as _run_projected
-from lightfit_torch.projected import start as _start_projected
+from lightfit_torch.projected import solve as projected_solve
 
 __all__ = [
     "LightFit",
@@ -586,14 +584,19 @@ def _search_effort(n_lights: int) -> dict[str, int]:
     starts alone; three or four need scattered starts too and four survivors of the screening;
     with more lights the landscape holds many near-equal minima whose order changes late, so
     every start of many is refined (``keep`` 0 means all)."""
+    # Screening halves the starts after 2 of its 4 iterations: 10 % fewer evaluations, the same
+    # quality (after 1 iteration, a start that only wins late is lost in one sample case).
     if n_lights <= 2:
-        return {"n_random": 0, "prune_after": 4, "keep": 2, "max_iterations": 30, "block": 256}
+        return {"n_random": 0, "halve_after": 2, "prune_after": 4, "keep": 2,
+                "max_iterations": 30, "block": 256}  # fmt: skip
     if n_lights <= 4:
-        return {"n_random": 8, "prune_after": 4, "keep": 4, "max_iterations": 30, "block": 256}
+        return {"n_random": 8, "halve_after": 2, "prune_after": 4, "keep": 4,
+                "max_iterations": 30, "block": 256}  # fmt: skip
     # Long runs of many starts: small blocks keep their working set in cache (torch solver).
     # 32 scattered starts, not 16, since the compiled solver made them cheap: on rotated
     # samples at N = 8 the worst ratio to scipy's best of 8 fell from 1.30 to 1.16.
-    return {"n_random": 32, "prune_after": 0, "keep": 0, "max_iterations": 120, "block": 16}
+    return {"n_random": 32, "halve_after": 0, "prune_after": 0, "keep": 0,
+            "max_iterations": 120, "block": 16}  # fmt: skip
 
 
 def fit_lights(
@@ -605,6 +608,7 @@ def fit_lights(
     n_starts: int = 8,
     n_random: int | None = None,
     screen_points: int = 60,
+    halve_after: int | None = None,
     prune_after: int | None = None,
     keep: int | None = None,
     max_iterations: int | None = None,
@@ -621,6 +625,8 @@ def fit_lights(
         n_starts: greedy starts per panorama (see the module docstring).
         n_random: scattered starts per panorama (default by N, see ``_search_effort``).
         screen_points: probe points (an even subset) on which all starts are screened.
+        halve_after: screening iterations after which only the better half of the starts
+            (twice ``keep``) go on screening; 0 screens all of them throughout.
         prune_after: screening iterations, after which only the ``keep`` best starts go on,
             on every probe point.
         keep: starts kept per panorama after screening.
@@ -639,13 +645,15 @@ def fit_lights(
     ka = _ka_tensor(ka, targets)
     tier = _search_effort(n_lights)
     n_random = tier["n_random"] if n_random is None else n_random
+    halve_after = tier["halve_after"] if halve_after is None else halve_after
     prune_after = tier["prune_after"] if prune_after is None else prune_after
     keep = (tier["keep"] or n_starts + n_random) if keep is None else keep
     max_iterations = tier["max_iterations"] if max_iterations is None else max_iterations
     normals = normals.to(targets.dtype)
     options = dict(
         n_lights=n_lights, n_starts=n_starts, n_random=n_random, screen_points=screen_points,
-        prune_after=prune_after, keep=keep, max_iterations=max_iterations, tolerance=tolerance,
+        halve_after=halve_after, prune_after=prune_after, keep=keep,
+        max_iterations=max_iterations, tolerance=tolerance,
     )  # fmt: skip
     # Solve in blocks of panoramas: large enough that the per-operation overhead is shared by
     # many problems, small enough that the working set stays in cache, and one per thread
@@ -716,6 +724,7 @@ def _fit_block(
     n_starts: int,
     n_random: int,
     screen_points: int,
+    halve_after: int,
     prune_after: int,
     keep: int,
     max_iterations: int,
@@ -734,10 +743,9 @@ def _fit_block(
     flat = directions.reshape(batch * n_starts, n_lights, 3)
     n_alive = min(keep, n_starts)
     panorama = torch.arange(batch, device=targets.device)
-    search = _search_native if native.available() else _search_torch
-    state = search(
+    state = _search(
         targets, normals, coarse_targets, coarse_normals, ka, flat, n_starts, n_alive,
-        prune_after, max_iterations, tolerance,
+        prune_after, halve_after, max_iterations, tolerance,
     )  # fmt: skip
     winner = state.cost.view(batch, n_alive).argmin(dim=1)
     best = state.select(winner + n_alive * panorama)
@@ -768,65 +776,44 @@ class _Searched(NamedTuple):
         return _Searched(*(x[index] for x in self))
 
 
-def _search_torch(
+def _search(
     targets, normals, coarse_targets, coarse_normals, ka, flat, n_starts, n_alive,
-    prune_after, max_iterations, tolerance,
+    prune_after, halve_after, max_iterations, tolerance,
 ) -> _Searched:  # fmt: skip
-    """Screening and refinement by the torch solver (``projected``), all starts batched."""
-    batch, n_lights = targets.shape[0], flat.shape[1]
-    fixed = torch.zeros(1 + n_lights, dtype=torch.bool, device=targets.device)
-    fixed[0] = bool(ka.item() == 0)
-    panorama = torch.arange(batch, device=targets.device)
+    """Screening, then refinement, of every start of a block (panorama-major in ``flat``).
 
-    # Screening: every start for a few iterations on an even subset of the probe points.
-    coarse = Problems.of(coarse_targets, coarse_normals, ka, tolerance)
-    coarse = coarse.select(panorama.repeat_interleave(n_starts))
-    state = _start_projected(flat, coarse, fixed)
-    state = _run_projected(state, coarse, fixed, min(prune_after, max_iterations), tolerance)
-    best = torch.topk(state.cost.view(batch, n_starts), n_alive, dim=1, largest=False).indices
-    index = (best + n_starts * panorama.unsqueeze(1)).reshape(-1)
-    screened = state.select(index)
-
-    # Refinement: the best starts on every probe point, until converged.
-    full = Problems.of(targets, normals, ka, tolerance).select(panorama.repeat_interleave(n_alive))
-    state = _start_projected(screened.directions, full, fixed)
-    state.damping, state.iterations = screened.damping, screened.iterations
-    remaining = max_iterations - int(screened.iterations.max())
-    state = _run_projected(state, full, fixed, max(remaining, 0), tolerance)
-
-    return _Searched(
-        state.directions, state.linear, state.cost, state.iterations, state.converged
-    )
-
-
-def _search_native(
-    targets, normals, coarse_targets, coarse_normals, ka, flat, n_starts, n_alive,
-    prune_after, max_iterations, tolerance,
-) -> _Searched:  # fmt: skip
-    """Screening and refinement by the compiled kernel (``native``), problem by problem.
-
-    The same two stages as :func:`_search_torch`; a start's iteration budget is its own
-    (``max_iterations`` less its screening iterations), not the block's.
+    Screening runs on the coarse points: all starts until ``halve_after`` iterations (when
+    more than twice ``n_alive`` starts), the better half of them until ``prune_after``; then
+    the ``n_alive`` best of each panorama are refined on every point until ``max_iterations``
+    (screening included, counted per start). One solver does it all: the compiled kernel
+    (``native.solve``) where it is available, else the torch one (``projected.solve``).
     """
-    batch = targets.shape[0]
+    solve = native.solve if native.available() else projected_solve
+    batch, device = targets.shape[0], targets.device
     ka_value, hold = float(ka.item()), bool(ka.item() == 0)
-    panorama = torch.arange(batch)
-    which = panorama.repeat_interleave(n_starts)
-    damping = torch.full((which.shape[0],), DAMPING_START, dtype=torch.float64)
-    iterations = torch.zeros(which.shape[0], dtype=torch.int64)
-    screened = native.solve(
-        coarse_normals, coarse_targets, which, flat, damping, iterations, ka_value, hold,
-        min(prune_after, max_iterations), tolerance,
-    )  # fmt: skip
-    cost = screened[2]
-    best = torch.topk(cost.view(batch, n_starts), n_alive, dim=1, largest=False).indices
-    index = (best + n_starts * panorama.unsqueeze(1)).reshape(-1)
-    directions, _, _, damping, iterations, _ = (x[index] for x in screened)
-    which = panorama.repeat_interleave(n_alive)
-    refined = native.solve(
-        normals, targets, which, directions, damping, iterations, ka_value, hold,
-        max_iterations, tolerance,
+    panorama = torch.arange(batch, device=device)
+    directions = flat
+    damping = torch.full((flat.shape[0],), DAMPING_START, dtype=torch.float64, device=device)
+    iterations = torch.zeros(flat.shape[0], dtype=torch.int64, device=device)
+    stages = [(min(prune_after, max_iterations), n_alive)]
+    if 0 < halve_after < stages[0][0] and n_starts > 2 * n_alive:
+        stages.insert(0, (halve_after, 2 * n_alive))
+    count = n_starts
+    for until, survivors in stages:
+        if until == 0 and survivors >= count:
+            break  # nothing to screen
+        out = solve(
+            coarse_normals, coarse_targets, panorama.repeat_interleave(count), directions,
+            damping, iterations, ka_value, hold, until, tolerance,
+        )  # fmt: skip
+        cost = out[2].to(device).view(batch, count)
+        best = torch.topk(cost, survivors, dim=1, largest=False).indices
+        index = (best + count * panorama.unsqueeze(1)).reshape(-1)
+        directions, damping, iterations = (out[i].to(device)[index] for i in (0, 3, 4))
+        count = survivors
+    refined = solve(
+        normals, targets, panorama.repeat_interleave(count), directions, damping, iterations,
+        ka_value, hold, max_iterations, tolerance,
     )  # fmt: skip
     directions, linear, cost, _, iterations, converged = refined
-    device = targets.device
     return _Searched(*(x.to(device) for x in (directions, linear, cost, iterations, converged)))

@@ -43,6 +43,7 @@ __all__ = [
     "iterate",
     "jacobi_scale",
     "run",
+    "solve",
     "where_accepted",
 ]
 
@@ -426,16 +427,24 @@ def iterate(
 
 
 def run(
-    state: Projected, problems: Problems, fixed: torch.Tensor, until: int, tolerance: float
+    state: Projected,
+    problems: Problems,
+    fixed: torch.Tensor,
+    until: int,
+    tolerance: float,
+    cap: torch.Tensor | None = None,
 ) -> Projected:
     """Iterate until every problem has converged or ``until`` iterations have run.
 
     Converged problems are dropped from the working batch as they accumulate, so the cost of
-    an iteration follows the problems still moving.
+    an iteration follows the problems still moving. ``cap`` (B,) optionally stops each problem
+    once its iteration count (``state.iterations``, earlier runs included) reaches it; such a
+    problem is held, not marked converged.
     """
     full, active = state, None
     for _ in range(until):
-        done = state.converged
+        capped = None if cap is None else state.iterations >= cap
+        done = state.converged if capped is None else state.converged | capped
         if bool(done.all()):
             break
         if int(done.sum()) * 4 >= done.numel():  # compact once a quarter has finished
@@ -447,5 +456,46 @@ def run(
                 active = active[keep_index]
             state = state.select(keep_index)
             problems = problems.select(keep_index)
-        state = iterate(state, problems, fixed, tolerance)
+            cap = None if cap is None else cap[keep_index]
+            capped = None if capped is None else capped[keep_index]
+        if capped is None or not bool(capped.any()):
+            state = iterate(state, problems, fixed, tolerance)
+        else:
+            really = state.converged
+            state.converged = really | capped  # held for this step
+            state = iterate(state, problems, fixed, tolerance)
+            state.converged = state.converged & ~(capped & ~really)
     return state if active is None else full.update(active, state)
+
+
+def solve(
+    normals: torch.Tensor,
+    targets: torch.Tensor,
+    which: torch.Tensor,
+    directions: torch.Tensor,
+    damping: torch.Tensor,
+    iterations: torch.Tensor,
+    ka: float,
+    hold_ambient: bool,
+    until: int,
+    tolerance: float,
+) -> tuple[torch.Tensor, ...]:
+    """``native.solve`` by this module's batched solver, in the targets' dtype: the same
+    arguments and results (start evaluated, then each problem run to convergence or until its
+    iteration count, earlier iterations included, reaches ``until``)."""
+    dtype, device = targets.dtype, targets.device
+    n_lights = directions.shape[1]
+    fixed = torch.zeros(1 + n_lights, dtype=torch.bool, device=device)
+    fixed[0] = bool(hold_ambient)
+    ka_t = torch.as_tensor(ka, dtype=dtype, device=device)
+    problems = Problems.of(targets, normals.to(dtype), ka_t, tolerance).select(which.to(device))
+    state = start(directions.to(device, dtype), problems, fixed)
+    state.damping = damping.to(device, dtype)
+    state.iterations = iterations.to(device, torch.int64).clone()
+    remaining = until - int(state.iterations.min()) if state.iterations.numel() else 0
+    cap = torch.full_like(state.iterations, until)
+    state = run(state, problems, fixed, max(remaining, 0), tolerance, cap)
+    return (
+        state.directions, state.linear, state.cost, state.damping, state.iterations,
+        state.converged,
+    )  # fmt: skip
