@@ -6,11 +6,13 @@ thread and its rate is multiplied by the core count (as if one scipy process ran
 core). scipy solves a subset of the same problems from three kinds of start: the paper's
 (radiances 0.5 x the mean target, directions spread evenly), lightfit's own first start, and
 the best of 8 (the paper's and 7 random ones: what scipy needs to reach lightfit's error).
-Errors are rel_rmse on the probe points; medians are over the same subset.
+Both rates are the best of ``--repeats`` timed passes. Errors are rel_rmse on the probe
+points; medians are over the same subset.
 
     python bench/fit_throughput.py [--lights 4] [--batches 1024] [--scipy-problems 32]
 
-Prints one JSON object.
+``LIGHTFIT_NATIVE=0`` measures the torch solver instead of the compiled kernel (the report's
+"solver" says which ran). Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -30,11 +32,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _reference  # noqa: E402
 import _targets  # noqa: E402
 
+from lightfit_torch import native  # noqa: E402
 from lightfit_torch.fit import fit_lights, initial_lights, rel_rmse  # noqa: E402
 from lightfit_torch.model import shade  # noqa: E402
 
 
-def scipy_run(targets, normals, n_lights, ka, start_kind):
+def scipy_run(targets, normals, n_lights, ka, start_kind, repeats=1):
+    """scipy's rate (problems per second, the best of ``repeats`` passes) and its errors."""
+    rates = []
+    for _ in range(repeats):
+        rate, errors = _scipy_pass(targets, normals, n_lights, ka, start_kind)
+        rates.append(rate)
+    return max(rates), errors
+
+
+def _scipy_pass(targets, normals, n_lights, ka, start_kind):
     errors, start = [], time.perf_counter()
     t64, n64 = targets.double(), normals.double()
     with threadpool_limits(1):
@@ -69,7 +81,9 @@ def main() -> int:
         "--threads", type=int, default=2, help="torch threads = cores counted for scipy"
     )
     parser.add_argument("--scipy-problems", type=int, default=32)
-    parser.add_argument("--repeats", type=int, default=3, help="timed torch runs (best is kept)")
+    parser.add_argument(
+        "--repeats", type=int, default=3, help="timed runs of each solver (the best is kept)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     light_counts = [int(x) for x in args.lights.split(",")]
@@ -82,7 +96,7 @@ def main() -> int:
         subset = all_targets[: args.scipy_problems]
         scipy = {}
         for kind in ("paper", "lightfit_start", "best_of_8"):
-            rate, errors = scipy_run(subset, normals, n_lights, args.ka, kind)
+            rate, errors = scipy_run(subset, normals, n_lights, args.ka, kind, args.repeats)
             scipy[kind] = {
                 "panoramas_per_second_one_core": rate,
                 "panoramas_per_second_all_cores": rate * args.threads,
@@ -124,6 +138,8 @@ def main() -> int:
         "threads": args.threads,
         "cpu_count": os.cpu_count(),
         "torch": torch.__version__,
+        # The compiled kernel, or the torch solver (LIGHTFIT_NATIVE=0, or no C compiler).
+        "solver": "native" if native.available() else "torch",
         "probe_points": int(normals.shape[0]),
         "scipy_problems": args.scipy_problems,
         "results": results,
