@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import warnings
@@ -236,3 +237,22 @@ def test_the_library_is_built_once_into_the_cache(tmp_path, monkeypatch) -> None
     monkeypatch.setenv("LIGHTFIT_NATIVE", "0")
     monkeypatch.setattr(native, "_loaded", {})
     assert not native.available()
+
+
+def test_an_unwritable_cache_falls_back_to_a_temporary_directory(tmp_path) -> None:
+    blocked = tmp_path / "a-file"
+    blocked.write_text("not a directory")
+    code = (
+        "import warnings\n"
+        "warnings.simplefilter('error')\n"
+        "from lightfit_torch import native\n"
+        "assert native.available()\n"
+    )
+    env = dict(os.environ, XDG_CACHE_HOME=str(blocked / "cache"), TMPDIR=str(tmp_path / "tmp"))
+    env.pop("LIGHTFIT_CACHE", None)
+    (tmp_path / "tmp").mkdir()
+    done = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr
+    assert len(list((tmp_path / "tmp").glob("lightfit-*/projected-*.so"))) == 1

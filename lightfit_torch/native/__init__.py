@@ -6,10 +6,11 @@ solve, Kaufman's Gauss-Newton matrix, the ``decide`` rule), with a problem's wor
 in cache instead of passed through ~1500 tensor operations per iteration. The torch solver
 stays the reference; ``tests/test_native.py`` checks the two against each other.
 
-The source is compiled with the system C compiler (``$CC``, else ``cc``) into
-``$LIGHTFIT_CACHE`` (default ``~/.cache/lightfit``), once per source, compiler flags and CPU
-(the code is tuned to the CPU it is built on), then loaded with :mod:`ctypes`, which releases
-the GIL during the call: Python threads solve their blocks side by side. Where no compiler
+The source is compiled with the system C compiler (``$CC``, else ``cc``; about 10 s) into
+``$LIGHTFIT_CACHE`` (default ``~/.cache/lightfit``, else a per-user temporary directory), once
+per source, compiler flags and CPU (the code is tuned to the CPU it is built on), then loaded
+with :mod:`ctypes`, which releases the GIL during the call: Python threads solve their blocks
+side by side. Where no compiler
 works, or with ``LIGHTFIT_NATIVE=0``, :func:`available` is false and ``fit_lights`` uses the
 torch solver (a one-line warning says why, once).
 """
@@ -58,40 +59,59 @@ def _cpu_signature() -> str:
     return signature
 
 
-def _cache_dir() -> Path:
+def _cache_dirs() -> list[Path]:
+    """Where the library is built, in order: $LIGHTFIT_CACHE, else the user's cache directory,
+    then a per-user temporary one (for a read-only home)."""
     if os.environ.get("LIGHTFIT_CACHE"):
-        return Path(os.environ["LIGHTFIT_CACHE"])
+        return [Path(os.environ["LIGHTFIT_CACHE"])]
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "lightfit"
+    user = getattr(os, "getuid", lambda: "user")()
+    return [Path(base) / "lightfit", Path(tempfile.gettempdir()) / f"lightfit-{user}"]
+
+
+def _compile(compiler: str, directory: Path, target: Path) -> None:
+    """Compile the source into ``target``, under a temporary name then renamed: processes
+    building at once never load a half-written library."""
+    handle, temporary = tempfile.mkstemp(suffix=".so", dir=directory)
+    os.close(handle)
+    try:
+        command = [compiler, *FLAGS, str(SOURCE), "-o", temporary, "-lm"]
+        done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+        if done.returncode != 0:
+            reason = (done.stderr.strip().splitlines() or ["failed"])[-1]
+            raise RuntimeError(f"{compiler} failed: {reason}")
+        os.replace(temporary, target)
+    finally:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
 
 
 def _build() -> ctypes.CDLL:
     """Compile (unless cached) and load the kernel; raises OSError or RuntimeError."""
     compiler = os.environ.get("CC") or "cc"
-    if shutil.which(compiler) is None:
-        raise RuntimeError(f"no C compiler ({compiler!r} not found)")
     source = SOURCE.read_bytes()
     key = hashlib.sha256(
         source + repr((compiler, FLAGS, _cpu_signature())).encode()
     ).hexdigest()[:16]
-    directory = _cache_dir()
-    target = directory / f"projected-{key}.so"
-    if not target.exists():
-        directory.mkdir(parents=True, exist_ok=True)
-        # Built under a temporary name and renamed: processes building at once never load a
-        # half-written library.
-        handle, temporary = tempfile.mkstemp(suffix=".so", dir=directory)
-        os.close(handle)
-        try:
-            command = [compiler, *FLAGS, str(SOURCE), "-o", temporary, "-lm"]
-            done = subprocess.run(command, capture_output=True, text=True, timeout=120)
-            if done.returncode != 0:
-                reason = (done.stderr.strip().splitlines() or ["failed"])[-1]
-                raise RuntimeError(f"{compiler} failed: {reason}")
-            os.replace(temporary, target)
-        finally:
-            if os.path.exists(temporary):
-                os.unlink(temporary)
+    name = f"projected-{key}.so"
+    directories = _cache_dirs()
+    built = [d / name for d in directories if (d / name).exists()]
+    if built:  # built before, here or by another machine of the same CPU sharing the cache
+        target = built[0]
+    else:
+        if shutil.which(compiler) is None:
+            raise RuntimeError(f"no C compiler ({compiler!r} not found)")
+        target, failure = None, None
+        for directory in directories:
+            try:
+                directory.mkdir(parents=True, exist_ok=True)
+                _compile(compiler, directory, directory / name)
+                target = directory / name
+                break
+            except OSError as error:  # not writable: try the next directory
+                failure = error
+        if target is None:
+            raise OSError(f"cannot write the compiled solver: {failure}")
     library = ctypes.CDLL(str(target))
     pointer = ctypes.c_void_p
     library.lf_solve.restype = ctypes.c_int
