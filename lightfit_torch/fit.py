@@ -92,7 +92,8 @@ Solver = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 START_DICTIONARY_SUBDIVISIONS = 3
 START_SEPARATION_COS = 0.906  # cos(25 degrees)
 ALIVE_FRACTION = 2.0
-_SMALLEST_BLOCK = 32  # panoramas
+_SMALLEST_BLOCK = 32  # panoramas (torch solver)
+_NATIVE_BLOCK = 256  # panoramas (compiled solver): bounds the starts' (B, Q) score tables
 
 
 @dataclass
@@ -579,24 +580,25 @@ def _greedy_native(chosen, lum, first_scores, tables, n_lights, ka, n_starts) ->
 
 
 def _search_effort(n_lights: int) -> dict[str, int]:
-    """Default search effort by light count, measured on rotated sample panoramas against a
-    48-start reference (see the README): one or two lights find their optimum from the greedy
-    starts alone; three or four need scattered starts too and four survivors of the screening;
+    """Default search effort by light count (and block sizes, see ``fit_lights``), measured on
+    rotated sample panoramas against scipy's best of 8 (see the README): one or two lights
+    find their optimum from the greedy starts alone; three or four need scattered starts too
+    and four survivors of the screening;
     with more lights the landscape holds many near-equal minima whose order changes late, so
     every start of many is refined (``keep`` 0 means all)."""
     # Screening halves the starts after 2 of its 4 iterations: 10 % fewer evaluations, the same
     # quality (after 1 iteration, a start that only wins late is lost in one sample case).
     if n_lights <= 2:
         return {"n_random": 0, "halve_after": 2, "prune_after": 4, "keep": 2,
-                "max_iterations": 30, "block": 256}  # fmt: skip
+                "max_iterations": 30, "block": 256, "native_block": 16}  # fmt: skip
     if n_lights <= 4:
         return {"n_random": 8, "halve_after": 2, "prune_after": 4, "keep": 4,
-                "max_iterations": 30, "block": 256}  # fmt: skip
+                "max_iterations": 30, "block": 256, "native_block": 16}  # fmt: skip
     # Long runs of many starts: small blocks keep their working set in cache (torch solver).
     # 32 scattered starts, not 16, since the compiled solver made them cheap: on rotated
     # samples at N = 8 the worst ratio to scipy's best of 8 fell from 1.30 to 1.16.
     return {"n_random": 32, "halve_after": 0, "prune_after": 0, "keep": 0,
-            "max_iterations": 120, "block": 16}  # fmt: skip
+            "max_iterations": 120, "block": 16, "native_block": 1}  # fmt: skip
 
 
 def fit_lights(
@@ -662,9 +664,15 @@ def fit_lights(
     # and a flat minimum turns that into differences of 1e-4).
     # A block under about 64 panoramas is bound by Python and dispatch overhead, which threads
     # cannot share (the GIL): small batches stay one block.
+    # The compiled solver has far less (a block is a few calls that release the GIL): blocks
+    # of at least tier["native_block"] panoramas (16 where a panorama is cheap, 1 where it is
+    # not), of at most _NATIVE_BLOCK.
     threads = torch.get_num_threads()
-    smallest = min(_SMALLEST_BLOCK, tier["block"])
-    step = max(smallest, min(tier["block"], -(-targets.shape[0] // threads)))
+    if native.available():
+        smallest, largest = tier["native_block"], _NATIVE_BLOCK
+    else:
+        smallest, largest = min(_SMALLEST_BLOCK, tier["block"]), tier["block"]
+    step = max(smallest, min(largest, -(-targets.shape[0] // threads)))
 
     def solve(first: int) -> LightFit:
         block = slice(first, first + step)
@@ -695,6 +703,9 @@ def _solve_in_threads(solve: Callable[[int], LightFit], firsts: range, threads: 
         torch.set_num_threads(previous)
 
 
+_SCREENING: dict[tuple, torch.Tensor] = {}
+
+
 def screening_points(normals: torch.Tensor, count: int) -> torch.Tensor:
     """Indices of ``count`` of the normals spread evenly (farthest-point sampling from the first).
 
@@ -705,6 +716,15 @@ def screening_points(normals: torch.Tensor, count: int) -> torch.Tensor:
         (min(count, P),) int64 indices.
     """
     count = min(count, normals.shape[0])
+    key = (normals.cpu().numpy().tobytes(), normals.dtype, normals.device, count)
+    if key not in _SCREENING:
+        if len(_SCREENING) > 16:
+            _SCREENING.pop(next(iter(_SCREENING)))
+        _SCREENING[key] = _farthest_points(normals, count)
+    return _SCREENING[key]
+
+
+def _farthest_points(normals: torch.Tensor, count: int) -> torch.Tensor:
     chosen = [0]
     nearest = normals @ normals[0]  # cosine to the nearest chosen point
     for _ in range(count - 1):
