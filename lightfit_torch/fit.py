@@ -25,9 +25,12 @@ never formed (:func:`normal_equations`; ``tests/test_fit.py`` checks it against
 Solvers. :func:`fit_lights` solves by variable projection (``projected``): the ambient and
 radiances come from a non-negative least-squares solve at every trial point, and
 Levenberg-Marquardt moves only the 2N direction angles, with Kaufman's Gauss-Newton matrix
-(the Schur complement of the linear block of the system below). :func:`refine_lights`, the
-fixed-iteration polish that ``fit.onnx`` exports, runs Levenberg-Marquardt on all 3 + 5N
-unknowns, as the paper does; both share the stopping rule and the damping schedule.
+(the Schur complement of the linear block of the system below). It runs as a compiled kernel
+(``native``: the same solver problem by problem, several times faster) where a C compiler is
+at hand, else batched in torch (``projected.solve``, the reference the kernel is tested
+against). :func:`refine_lights`, the fixed-iteration polish that ``fit.onnx`` exports, runs
+Levenberg-Marquardt on all 3 + 5N unknowns, as the paper does; all share the stopping rule
+and the damping schedule.
 
 Step (of :func:`refine_lights`). Levenberg-Marquardt on the Jacobi-scaled normal equations,
 :math:`(\hat H + \lambda I)\,y = -\hat g`, with one damping :math:`\lambda` per panorama.
@@ -49,9 +52,9 @@ the targets themselves by a greedy matching pursuit over a dictionary of clamped
 lobes (642 candidate directions): start s takes the s-th strongest lobe (at least 25 degrees
 from the lobes of earlier starts) as its first light and adds the others greedily; more starts
 scatter their directions at random (seeded). Every light starts with some radiance, or it
-would have no direction gradient. All starts of all panoramas are solved together in one
-batch: first screened for ``prune_after`` iterations on an even subset of the probe points,
-then the ``keep`` best of each panorama are refined on every point.
+would have no direction gradient. The starts are screened for ``prune_after`` iterations on
+an even subset of the probe points (only the better half after ``halve_after``), then the
+``keep`` best of each panorama are refined on every point (:func:`_search`).
 """
 
 from __future__ import annotations

@@ -12,9 +12,10 @@
  * over a working set that stays in cache. The cost comes from the same entries,
  * ||Phi x - L||^2 = x^T Phi^T Phi x - 2 x^T Phi^T L + L^T L, so the rows [C; L; 1] that it and
  * the linear solve need are multiplied in double precision. The products with the tangent rows
- * G only make the gradient and the Gauss-Newton matrix, which choose a step but never decide on
- * one (accept, converge): those are multiplied in single precision, twice the lanes per
- * instruction (relative error ~1e-6, as in the float32 torch solver). All else is double.
+ * G only make the gradient and the Gauss-Newton matrix, which choose a step and predict its
+ * gain but never judge a trial (the cost decides whether a step is kept): those are
+ * multiplied in single precision, twice the lanes per instruction (relative error ~1e-6, as
+ * in the float32 torch solver). All else is double.
  *
  * Layout: normals (P, 3), targets (T, P, 3), directions (count, N, 3), linear (count, 1 + N, 3)
  * (ambient row first), all row-major and contiguous. Angle unknowns are ordered as in
