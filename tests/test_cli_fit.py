@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -13,6 +14,7 @@ import pytest
 import torch
 from synthetic import SAMPLE_FILES
 
+from lightfit_torch import native
 from lightfit_torch.frames import direction_to_uv
 from lightfit_torch.io import write_exr, write_hdr
 from lightfit_torch.records import luminance
@@ -162,3 +164,18 @@ def test_bad_arguments_exit_2_without_traceback(args: list[str], tmp_path: Path)
     result = run_fit(*paths, *args)
     assert result.returncode == 2
     assert "Traceback" not in result.stderr and result.stderr.strip()
+
+
+def test_says_when_it_builds_the_compiled_solver(tmp_path: Path) -> None:
+    if not native.available():
+        pytest.skip("no C compiler here")
+    env = dict(os.environ, LIGHTFIT_CACHE=str(tmp_path / "cache"))
+    command = [sys.executable, "-m", "lightfit_torch", "fit", str(SAMPLE_FILES[0]),
+               "--lights", "2", "--out", str(tmp_path / "a.jsonl")]  # fmt: skip
+    first = subprocess.run(command, capture_output=True, text=True, env=env, timeout=300)
+    assert first.returncode == 0, first.stderr
+    assert "building the compiled solver (once per machine)" in first.stderr
+    assert len(list((tmp_path / "cache").glob("projected-*.so"))) == 1
+    again = subprocess.run(command, capture_output=True, text=True, env=env, timeout=300)
+    assert again.returncode == 0 and "building" not in again.stderr
+    assert "1 fitted, 0 failed" in again.stderr

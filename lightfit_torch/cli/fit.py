@@ -8,6 +8,7 @@ import time
 from contextlib import nullcontext
 from pathlib import Path
 
+from lightfit_torch import native
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.pipeline import FitOptions, find_work, fit_entries
 from lightfit_torch.ray_engine import connect, fit_entries_on_ray
@@ -138,6 +139,9 @@ def run(args: argparse.Namespace) -> int:
     entries = find_work(args.paths, skip)
     show = sys.stderr.isatty() if args.progress is None else args.progress
     progress = _Progress(len(entries), show)
+    if cluster is None and entries and native.needs_build():
+        print("lightfit fit: building the compiled solver (once per machine)", file=sys.stderr)
+        native.available()
     with sink as stream:
         if cluster is None:
             records = fit_entries(entries, options)

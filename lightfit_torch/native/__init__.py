@@ -30,7 +30,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["available", "evaluate", "greedy", "solve"]
+__all__ = ["available", "evaluate", "greedy", "needs_build", "solve"]
 
 SOURCE = Path(__file__).with_name("projected.c")
 # Reassociation lets the compiler vectorise the dot products; NaN and infinity keep their IEEE
@@ -86,14 +86,28 @@ def _compile(compiler: str, directory: Path, target: Path) -> None:
             os.unlink(temporary)
 
 
+def _compiler() -> str:
+    return os.environ.get("CC") or "cc"
+
+
+def _library_name() -> str:
+    """The library's file name: a digest of the source, the compiler, its flags and the CPU."""
+    key = repr((_compiler(), FLAGS, _cpu_signature())).encode()
+    return f"projected-{hashlib.sha256(SOURCE.read_bytes() + key).hexdigest()[:16]}.so"
+
+
+def needs_build() -> bool:
+    """Whether the next use will compile the library (none loaded, none cached, not disabled):
+    the command line says so before the ~10 s that takes."""
+    if "library" in _loaded or os.environ.get("LIGHTFIT_NATIVE", "1") == "0":
+        return False
+    name = _library_name()
+    return not any((d / name).exists() for d in _cache_dirs())
+
+
 def _build() -> ctypes.CDLL:
     """Compile (unless cached) and load the kernel; raises OSError or RuntimeError."""
-    compiler = os.environ.get("CC") or "cc"
-    source = SOURCE.read_bytes()
-    key = hashlib.sha256(
-        source + repr((compiler, FLAGS, _cpu_signature())).encode()
-    ).hexdigest()[:16]
-    name = f"projected-{key}.so"
+    compiler, name = _compiler(), _library_name()
     directories = _cache_dirs()
     built = [d / name for d in directories if (d / name).exists()]
     if built:  # built before, here or by another machine of the same CPU sharing the cache
