@@ -61,7 +61,7 @@ def test_evaluate_matches_the_torch_solver(n_lights: int, ka: float) -> None:
     # The linear part and the cost come from double-precision products; the products with the
     # tangent rows (gradient and Gauss-Newton matrix: steps, never decisions) from float ones.
     names = ("linear", "cost", "gradient", "hessian")
-    for name, a, b, bound in zip(names, ours, reference, (1e-9, 1e-9, 1e-5, 1e-5), strict=True):
+    for name, a, b, bound in zip(names, ours, reference, (1e-9, 1e-9, 5e-5, 5e-5), strict=True):
         scale = b.abs().reshape(60, -1).amax(dim=-1).clamp_min(1e-12)
         error = ((a - b).abs().reshape(60, -1).amax(dim=-1) / scale).max()
         assert error < bound, f"{name}: {error}"

@@ -33,10 +33,11 @@ import torch
 __all__ = ["available", "evaluate", "greedy", "needs_build", "solve"]
 
 SOURCE = Path(__file__).with_name("projected.c")
-# Reassociation lets the compiler vectorise the dot products; NaN and infinity keep their IEEE
-# meaning (no -ffinite-math-only): failed solves are detected by their NaNs.
+# Reassociation lets the compiler vectorise the dot products, and contraction fuse their
+# multiply-adds (which ISO C mode leaves apart: 25 % of an evaluation); NaN and infinity keep
+# their IEEE meaning (no -ffinite-math-only): failed solves are detected by their NaNs.
 FLAGS = (
-    "-O3", "-std=c99", "-shared", "-fPIC", "-march=native",
+    "-O3", "-std=c99", "-shared", "-fPIC", "-march=native", "-ffp-contract=fast",
     "-fno-math-errno", "-fno-trapping-math", "-fno-signed-zeros", "-fassociative-math",
 )  # fmt: skip
 
@@ -75,11 +76,18 @@ def _compile(compiler: str, directory: Path, target: Path) -> None:
     handle, temporary = tempfile.mkstemp(suffix=".so", dir=directory)
     os.close(handle)
     try:
-        command = [compiler, *FLAGS, str(SOURCE), "-o", temporary, "-lm"]
-        done = subprocess.run(command, capture_output=True, text=True, timeout=300)
-        if done.returncode != 0:
-            reason = (done.stderr.strip().splitlines() or ["failed"])[-1]
-            raise RuntimeError(f"{compiler} failed: {reason}")
+        # Without -march=native where the compiler refuses it (some clang builds): the
+        # baseline vector width of the architecture, the same solver.
+        portable = tuple(flag for flag in FLAGS if flag != "-march=native")
+        reasons = []
+        for flags in (FLAGS, portable):
+            command = [compiler, *flags, str(SOURCE), "-o", temporary, "-lm"]
+            done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+            if done.returncode == 0:
+                break
+            reasons.append((done.stderr.strip().splitlines() or ["failed"])[-1])
+        else:
+            raise RuntimeError(f"{compiler} failed: {reasons[0]}")
         os.replace(temporary, target)
     finally:
         if os.path.exists(temporary):
