@@ -256,3 +256,33 @@ def test_an_unwritable_cache_falls_back_to_a_temporary_directory(tmp_path) -> No
     )
     assert done.returncode == 0, done.stderr
     assert len(list((tmp_path / "tmp").glob("lightfit-*/projected-*.so"))) == 1
+
+
+def test_a_compiler_that_refuses_the_tuning_still_builds_it(tmp_path) -> None:
+    """Some compilers reject -march=native: the build is retried without the tuning flags."""
+    fake = tmp_path / "picky-cc"
+    fake.write_text(
+        "#!/bin/sh\n"
+        'for a in "$@"; do\n'
+        '  [ "$a" = "-march=native" ] && { echo "unsupported" >&2; exit 1; }\n'
+        "done\n"
+        'exec cc "$@"\n'
+    )
+    fake.chmod(0o755)
+    code = (
+        "import warnings\n"
+        "warnings.simplefilter('error')\n"
+        "import torch\n"
+        "from lightfit_torch import native\n"
+        "from lightfit_torch.fit import fit_lights\n"
+        "from lightfit_torch.frames import probe_normals\n"
+        "assert native.available()\n"
+        "fit = fit_lights(torch.rand(4, 320, 3), probe_normals(320), 2)\n"
+        "assert torch.isfinite(fit.rel_rmse).all()\n"
+    )
+    env = dict(os.environ, CC=str(fake), LIGHTFIT_CACHE=str(tmp_path / "cache"))
+    done = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr
+    assert len(list((tmp_path / "cache").glob("projected-*.so"))) == 1

@@ -37,9 +37,14 @@ SOURCE = Path(__file__).with_name("projected.c")
 # multiply-adds (which ISO C mode leaves apart: 25 % of an evaluation); NaN and infinity keep
 # their IEEE meaning (no -ffinite-math-only): failed solves are detected by their NaNs.
 FLAGS = (
-    "-O3", "-std=c99", "-shared", "-fPIC", "-march=native", "-ffp-contract=fast",
+    "-O3", "-std=c99", "-shared", "-fPIC", "-ffp-contract=fast",
     "-fno-math-errno", "-fno-trapping-math", "-fno-signed-zeros", "-fassociative-math",
 )  # fmt: skip
+# Tuned to the CPU it is built on; on x86-64 also the widest vectors the CPU has (GCC keeps
+# auto-vectorised loops to 256 bits by default: 8 % of an evaluation on AVX-512).
+TUNING = ("-march=native",) + (
+    ("-mprefer-vector-width=512",) if platform.machine().lower() in ("x86_64", "amd64") else ()
+)
 
 _lock = threading.Lock()
 _loaded: dict[str, object] = {}
@@ -76,11 +81,10 @@ def _compile(compiler: str, directory: Path, target: Path) -> None:
     handle, temporary = tempfile.mkstemp(suffix=".so", dir=directory)
     os.close(handle)
     try:
-        # Without -march=native where the compiler refuses it (some clang builds): the
-        # baseline vector width of the architecture, the same solver.
-        portable = tuple(flag for flag in FLAGS if flag != "-march=native")
+        # Without the tuning where the compiler refuses it (some clang builds): the baseline
+        # vectors of the architecture, the same solver.
         reasons = []
-        for flags in (FLAGS, portable):
+        for flags in (FLAGS + TUNING, FLAGS):
             command = [compiler, *flags, str(SOURCE), "-o", temporary, "-lm"]
             done = subprocess.run(command, capture_output=True, text=True, timeout=300)
             if done.returncode == 0:
@@ -100,7 +104,7 @@ def _compiler() -> str:
 
 def _library_name() -> str:
     """The library's file name: a digest of the source, the compiler, its flags and the CPU."""
-    key = repr((_compiler(), FLAGS, _cpu_signature())).encode()
+    key = repr((_compiler(), FLAGS, TUNING, _cpu_signature())).encode()
     return f"projected-{hashlib.sha256(SOURCE.read_bytes() + key).hexdigest()[:16]}.so"
 
 
