@@ -475,28 +475,41 @@ class _Dictionary(NamedTuple):
     native: tuple[torch.Tensor, ...]  # float64 lobe_gram, lobe_sums; float32 the two scores
 
 
+def _cached(cache: dict, key: tuple, build: Callable[[], object]):
+    """``cache[key]``, built on first use; the oldest of more than 16 entries is dropped."""
+    if key not in cache:
+        if len(cache) >= 16:
+            cache.pop(next(iter(cache)))
+        cache[key] = build()
+    return cache[key]
+
+
+def _by_value(normals: torch.Tensor, *rest) -> tuple:
+    """A cache key for a set of normals by their values (blocks slice fresh tensors)."""
+    return (normals.cpu().numpy().tobytes(), normals.dtype, normals.device, *rest)
+
+
 _LOBES: dict[tuple, _Dictionary] = {}
 
 
-def _lobe_tables(normals: torch.Tensor, ka: torch.Tensor, with_ambient: bool) -> _Dictionary:
+def _lobe_tables(normals: torch.Tensor, ka: torch.Tensor) -> _Dictionary:
     """The start dictionary on these normals (cached by their values)."""
-    key = (normals.cpu().numpy().tobytes(), normals.dtype, normals.device, float(ka.item()))
-    if key not in _LOBES:
+
+    def build() -> _Dictionary:
         candidates, _ = icosphere(START_DICTIONARY_SUBDIVISIONS, dtype=normals.dtype)
         candidates = candidates.to(normals.device)
         lobes = torch.relu(normals @ candidates.T)  # (P, Q)
-        basis = lobes - lobes.mean(dim=0, keepdim=True) if with_ambient else lobes
+        basis = lobes - lobes.mean(dim=0, keepdim=True) if ka.item() > 0 else lobes
         basis = basis / basis.norm(dim=0).clamp_min(1e-12)
         lobe_scores, ambient_scores = lobes.T @ basis, ka * basis.sum(dim=0)
         lobe_gram, lobe_sums = lobes.T @ lobes, lobes.sum(dim=0)
-        _LOBES[key] = _Dictionary(
+        return _Dictionary(
             candidates, basis, lobes, lobe_scores, ambient_scores, lobe_gram, lobe_sums,
             (candidates @ candidates.T) > START_SEPARATION_COS,
             (lobe_gram.double(), lobe_sums.double(), lobe_scores.float(), ambient_scores.float()),
         )  # fmt: skip
-        if len(_LOBES) > 16:
-            _LOBES.pop(next(iter(_LOBES)))
-    return _LOBES[key]
+
+    return _cached(_LOBES, _by_value(normals, float(ka.item())), build)
 
 
 def start_directions(
@@ -517,8 +530,7 @@ def start_directions(
     """
     dtype, device = targets.dtype, targets.device
     batch, n_points, _ = targets.shape
-    with_ambient = bool(ka.item() > 0)
-    tables = _lobe_tables(normals, ka, with_ambient)
+    tables = _lobe_tables(normals, ka)
     candidates, basis, near = tables.candidates, tables.basis, tables.near
     lum = luminance(targets).unsqueeze(-1)  # (B, P, 1)
     # The residual of the ambient alone is orthogonal to the centred basis: the first scores
@@ -719,12 +731,7 @@ def screening_points(normals: torch.Tensor, count: int) -> torch.Tensor:
         (min(count, P),) int64 indices.
     """
     count = min(count, normals.shape[0])
-    key = (normals.cpu().numpy().tobytes(), normals.dtype, normals.device, count)
-    if key not in _SCREENING:
-        if len(_SCREENING) > 16:
-            _SCREENING.pop(next(iter(_SCREENING)))
-        _SCREENING[key] = _farthest_points(normals, count)
-    return _SCREENING[key]
+    return _cached(_SCREENING, _by_value(normals, count), lambda: _farthest_points(normals, count))
 
 
 def _farthest_points(normals: torch.Tensor, count: int) -> torch.Tensor:

@@ -159,7 +159,7 @@ def test_greedy_starts_match_the_torch_version() -> None:
     coarse, coarse_normals = targets[:, subset], normals[subset]
     for ka_value in (1.0, 0.0):
         ka = _ka_tensor(ka_value, coarse)
-        tables = _lobe_tables(coarse_normals, ka, ka_value > 0)
+        tables = _lobe_tables(coarse_normals, ka)
         lum = luminance(coarse).unsqueeze(-1)
         first_scores = lum[..., 0] @ tables.basis
         n_lobes = tables.candidates.shape[0]

@@ -1,18 +1,19 @@
 """The fused solver kernel (``projected.c``), compiled on first use and cached per machine.
 
-``projected.c`` is :mod:`lightfit_torch.projected` written out for one problem at a time, in
-double precision: the same variable-projection Levenberg-Marquardt (non-negative linear
-solve, Kaufman's Gauss-Newton matrix, the ``decide`` rule), with a problem's working set kept
-in cache instead of passed through ~1500 tensor operations per iteration. The torch solver
-stays the reference; ``tests/test_native.py`` checks the two against each other.
+``projected.c`` is :mod:`lightfit_torch.projected` written out for one problem at a time: the
+same variable-projection Levenberg-Marquardt (non-negative linear solve, Kaufman's
+Gauss-Newton matrix, the ``decide`` rule), with a problem's working set kept in cache instead
+of passed through ~1500 tensor operations per iteration. The cost and the linear solve are
+double precision; the products that only make the gradient and the Gauss-Newton matrix are
+single (the head of ``projected.c`` says why). The torch solver stays the reference;
+``tests/test_native.py`` checks the two against each other.
 
 The source is compiled with the system C compiler (``$CC``, else ``cc``; about 10 s) into
 ``$LIGHTFIT_CACHE`` (default ``~/.cache/lightfit``, else a per-user temporary directory), once
 per source, compiler flags and CPU (the code is tuned to the CPU it is built on), then loaded
 with :mod:`ctypes`, which releases the GIL during the call: Python threads solve their blocks
-side by side. Where no compiler
-works, or with ``LIGHTFIT_NATIVE=0``, :func:`available` is false and ``fit_lights`` uses the
-torch solver (a one-line warning says why, once).
+side by side. Where no compiler works, or with ``LIGHTFIT_NATIVE=0``, :func:`available` is
+false and ``fit_lights`` uses the torch solver (a one-line warning says why, once).
 """
 
 from __future__ import annotations
@@ -108,10 +109,14 @@ def _library_name() -> str:
     return f"projected-{hashlib.sha256(SOURCE.read_bytes() + key).hexdigest()[:16]}.so"
 
 
+def _disabled() -> bool:
+    return os.environ.get("LIGHTFIT_NATIVE", "1") == "0"
+
+
 def needs_build() -> bool:
     """Whether the next use will compile the library (none loaded, none cached, not disabled):
     the command line says so before the ~10 s that takes."""
-    if "library" in _loaded or os.environ.get("LIGHTFIT_NATIVE", "1") == "0":
+    if "library" in _loaded or _disabled():
         return False
     name = _library_name()
     return not any((d / name).exists() for d in _cache_dirs())
@@ -163,7 +168,7 @@ def _library() -> ctypes.CDLL | None:
     with _lock:
         if "library" not in _loaded:
             library = None
-            if os.environ.get("LIGHTFIT_NATIVE", "1") != "0":
+            if not _disabled():
                 try:
                     library = _build()
                 except (OSError, RuntimeError, subprocess.SubprocessError) as error:
@@ -183,11 +188,21 @@ def available() -> bool:
     return _library() is not None
 
 
-def _arguments(normals, targets, which, directions):
-    """The library and the arguments as contiguous float64 / int64 CPU copies, checked."""
+def _required() -> ctypes.CDLL:
     library = _library()
     if library is None:
         raise RuntimeError("the compiled solver is not available")
+    return library
+
+
+def _check(status: int) -> None:
+    if status != 0:
+        raise MemoryError("the compiled solver ran out of memory")
+
+
+def _arguments(normals, targets, which, directions):
+    """The library and the arguments as contiguous float64 / int64 CPU copies, checked."""
+    library = _required()
     cpu = torch.device("cpu")
     normals = normals.to(cpu, torch.float64).contiguous()
     targets = targets.to(cpu, torch.float64).contiguous()
@@ -223,13 +238,11 @@ def evaluate(
     cost = torch.empty(count, dtype=torch.float64)
     gradient = torch.empty(count, 2 * n_lights, dtype=torch.float64)
     hessian = torch.empty(count, 2 * n_lights, 2 * n_lights, dtype=torch.float64)
-    status = library.lf_evaluate(
+    _check(library.lf_evaluate(
         count, n_lights, normals.shape[0], normals.data_ptr(), targets.data_ptr(),
         which.data_ptr(), float(ka), int(bool(hold_ambient)), directions.data_ptr(),
         linear.data_ptr(), cost.data_ptr(), gradient.data_ptr(), hessian.data_ptr(),
-    )  # fmt: skip
-    if status != 0:
-        raise MemoryError("the compiled solver ran out of memory")
+    ))  # fmt: skip
     return linear, cost, gradient, hessian
 
 
@@ -268,14 +281,12 @@ def solve(
     linear = torch.empty(count, 1 + n_lights, 3, dtype=torch.float64)
     cost = torch.empty(count, dtype=torch.float64)
     converged = torch.empty(count, dtype=torch.uint8)
-    status = library.lf_solve(
+    _check(library.lf_solve(
         count, n_lights, n_points, normals.data_ptr(), targets.data_ptr(), which.data_ptr(),
         float(ka), int(bool(hold_ambient)), int(until), float(tolerance),
         directions.data_ptr(), linear.data_ptr(), cost.data_ptr(), damping.data_ptr(),
         iterations.data_ptr(), converged.data_ptr(),
-    )  # fmt: skip
-    if status != 0:
-        raise MemoryError("the compiled solver ran out of memory")
+    ))  # fmt: skip
     return directions, linear, cost, damping, iterations, converged.bool()
 
 
@@ -301,9 +312,7 @@ def greedy(
     Returns:
         (count, N) int64 lobe indices of every light.
     """
-    library = _library()
-    if library is None:
-        raise RuntimeError("the compiled solver is not available")
+    library = _required()
     cpu = torch.device("cpu")
     chosen = chosen.to(cpu, torch.int64).clone(memory_format=torch.contiguous_format)
     panorama = panorama.to(cpu, torch.int64).contiguous()
@@ -316,10 +325,8 @@ def greedy(
     n_lobes = arrays[0].shape[0]
     if panorama.shape != (count,) or (count and int(panorama.max()) >= arrays[4].shape[0]):
         raise ValueError("greedy: panorama must be (count,) and index the targets")
-    status = library.lf_greedy(
+    _check(library.lf_greedy(
         count, n_lights, n_lobes, n_points, float(ka), int(bool(with_ambient)),
         panorama.data_ptr(), *[x.data_ptr() for x in arrays], chosen.data_ptr(),
-    )  # fmt: skip
-    if status != 0:
-        raise MemoryError("the compiled solver ran out of memory")
+    ))  # fmt: skip
     return chosen

@@ -46,16 +46,16 @@ typedef int64_t mask __attribute__((vector_size(LANES * sizeof(double))));
 typedef float vecf __attribute__((vector_size(LANES * sizeof(double)))); /* 2 LANES floats */
 #define LANES_F (2 * LANES)
 typedef float halff __attribute__((vector_size(LANES * sizeof(float)))); /* LANES floats */
-#define TILE 4 /* rows per register tile of the Gram product (gram_of_rows is written for 4) */
+#define TILE 4 /* rows per register tile of the Gram product (DEFINE_TILE is written for 4) */
 
 typedef struct {
-    int n_lights, n_points, m, n;
+    int n_lights, n_points;
     int padded;                      /* P rounded up to LANES_F */
     const double *nx, *ny, *nz;      /* (padded,) normals by component, zero past P */
-    const float *nxf, *nyf, *nzf;
     /* X in two parts. Double: [L_R, L_G, L_B, 1, C, zeros] (d_rows), for Phi^T Phi, Phi^T L
      * and the cost. Float: [G1, G2, zeros, C, zeros, L_R, L_G, L_B, 1] (f_rows), whose products
-     * with G only make the gradient and the Gauss-Newton matrix (steps, never decisions). */
+     * with G only make the gradient and the Gauss-Newton matrix (they choose steps; the cost
+     * judges them). */
     int d_rows, f_rows, g_rows, c_rows; /* g_rows, c_rows: 2N and N rounded up to TILE */
     double *xd;                      /* (d_rows, padded) */
     float *xf;                       /* (f_rows, padded) */
@@ -477,7 +477,7 @@ static int open_workspace(Workspace *w, int N, int P, const double *normals,
     const int c_rows = (N + TILE - 1) / TILE * TILE, g_rows = (2 * N + TILE - 1) / TILE * TILE;
     const int d_rows = 4 + c_rows, f_rows = g_rows + c_rows + 4;
     size_t doubles = 3 * (size_t)padded + (size_t)d_rows * padded
-                     + ((size_t)f_rows * padded + 3 * (size_t)padded) / 2 + 1
+                     + ((size_t)f_rows * padded + 1) / 2
                      + (size_t)d_rows * d_rows + (size_t)g_rows * f_rows
                      + 6 * N + 3 * (size_t)m * m + 6 * (size_t)m + 2 * (size_t)m * n
                      + 2 * (3 * N + 3 * m + n * n + n) + (size_t)n * n + 3 * n;
@@ -486,24 +486,20 @@ static int open_workspace(Workspace *w, int N, int P, const double *normals,
     double *cursor = w->memory;
 #define TAKE(size) (cursor += (size), cursor - (size))
     Problem *q = &w->q;
-    q->n_lights = N; q->n_points = P; q->m = m; q->n = n; q->ka = ka;
+    q->n_lights = N; q->n_points = P; q->ka = ka;
     q->hold_ambient = hold_ambient;
     q->padded = padded;
     q->d_rows = d_rows; q->f_rows = f_rows; q->g_rows = g_rows; q->c_rows = c_rows;
     q->xd = TAKE((size_t)d_rows * padded);
     double *nx = TAKE(padded), *ny = TAKE(padded), *nz = TAKE(padded);
-    float *floats = (float *)TAKE(((size_t)f_rows * padded + 3 * (size_t)padded) / 2 + 1);
-    q->xf = floats;
-    float *nxf = floats + (size_t)f_rows * padded, *nyf = nxf + padded, *nzf = nyf + padded;
+    q->xf = (float *)TAKE(((size_t)f_rows * padded + 1) / 2);
     const int ones_f = g_rows + c_rows + 3;
     for (int p = 0; p < P; p++) {
         nx[p] = normals[3 * p]; ny[p] = normals[3 * p + 1]; nz[p] = normals[3 * p + 2];
-        nxf[p] = (float)nx[p]; nyf[p] = (float)ny[p]; nzf[p] = (float)nz[p];
         q->xd[3 * (size_t)padded + p] = 1.0; /* the ones rows; zero past P */
         q->xf[ones_f * (size_t)padded + p] = 1.0f;
     }
     q->nx = nx; q->ny = ny; q->nz = nz;
-    q->nxf = nxf; q->nyf = nyf; q->nzf = nzf;
     q->dd = TAKE((size_t)d_rows * d_rows);
     q->ff = TAKE((size_t)g_rows * f_rows);
     q->t1 = TAKE(3 * N); q->t2 = TAKE(3 * N);
