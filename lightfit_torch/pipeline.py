@@ -181,17 +181,34 @@ def fit_prepared(
     ]
 
 
+_FIT_FAULTS = (LightfitError, RuntimeError, MemoryError)  # what a fit may raise on bad input
+
+
 def _fit_or_explain(
-    prepared: Sequence[Prepared], options: FitOptions, normals: torch.Tensor
+    prepared: Sequence[Prepared],
+    options: FitOptions,
+    normals: torch.Tensor,
+    any_fault: bool = False,
 ) -> list[dict]:
-    """Fit a batch; should it fail, fit one by one so only the culprit gets an error record."""
+    """Fit a batch; should it fail, fit one by one so only the culprit gets an error record.
+
+    With ``any_fault`` (the Ray engine: on a cluster nothing may cost a batch its records) an
+    exception of any other kind is split the same way, and the culprit's record names it.
+    """
     try:
         return fit_prepared(prepared, options, normals)
-    except (LightfitError, RuntimeError, MemoryError):
-        if len(prepared) == 1:
-            path = prepared[0].path
-            return [error_record(path, f"{path}: the fit failed on this panorama")]
-        return [record for p in prepared for record in _fit_or_explain([p], options, normals)]
+    except Exception as error:
+        expected = isinstance(error, _FIT_FAULTS)
+        if not (expected or any_fault):
+            raise
+        if len(prepared) > 1:
+            return [
+                record for p in prepared
+                for record in _fit_or_explain([p], options, normals, any_fault)
+            ]  # fmt: skip
+        path = prepared[0].path
+        reason = "" if expected else f" ({type(error).__name__}: {error})"
+        return [error_record(path, f"{path}: the fit failed on this panorama{reason}")]
 
 
 _OWNER_POLL_SECONDS = 0.5  # how often a reader checks that its owner still runs

@@ -80,21 +80,14 @@ class _Fitter:
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         items = [_read(str(path), self.options.probe_faces, self.work) for path in batch["path"]]
-        fitted = iter(self._fit([item for item in items if isinstance(item, Prepared)]))
+        fitted = iter(
+            _fit_or_explain(
+                [item for item in items if isinstance(item, Prepared)],
+                self.options, self.normals, any_fault=True,
+            )
+        )  # fmt: skip
         records = [item if isinstance(item, dict) else next(fitted) for item in items]
         return {"record": np.array([dumps(record) for record in records], dtype=object)}
-
-    def _fit(self, prepared: list[Prepared]) -> list[dict]:
-        """``pipeline._fit_or_explain``, and for a fault it does not expect, the same split:
-        the batch fitted file by file, the culprit's record naming the exception."""
-        try:
-            return _fit_or_explain(prepared, self.options, self.normals)
-        except Exception as error:
-            if len(prepared) > 1:
-                return [record for p in prepared for record in self._fit([p])]
-            path = prepared[0].path
-            reason = f"{type(error).__name__}: {error}"
-            return [error_record(path, f"{path}: the fit failed on this panorama ({reason})")]
 
 
 @contextmanager

@@ -1,11 +1,20 @@
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 from crashing_reader import prepare_or_die
 
+from lightfit_torch import pipeline
+from lightfit_torch.frames import probe_normals
 from lightfit_torch.io import write_exr
-from lightfit_torch.pipeline import Prepared, prepare, prepared_in_order
+from lightfit_torch.pipeline import (
+    FitOptions,
+    Prepared,
+    _fit_or_explain,
+    prepare,
+    prepared_in_order,
+)
 
 
 def _files(folder: Path, names: list[str]) -> list[str]:
@@ -34,3 +43,27 @@ def test_a_reader_that_dies_costs_only_its_file(tmp_path: Path) -> None:
     hostile = got[2]
     assert isinstance(hostile, dict) and "died" in hostile["error"] and paths[2] in hostile["error"]
     assert all(isinstance(item, Prepared) for i, item in enumerate(got) if i != 2)
+
+
+def test_a_failing_fit_costs_only_its_culprit(monkeypatch) -> None:
+    """The batch is split until the failing panorama is alone; an unexpected exception is
+    raised locally, but on Ray (``any_fault``) it becomes the culprit's record, named."""
+    normals = probe_normals(320)
+    g = torch.Generator().manual_seed(0)
+    targets = torch.rand(4, 320, 3, generator=g)
+    prepared = [Prepared(f"p{i}.exr", 64, 32, targets[i], []) for i in range(4)]
+    real = pipeline.fit_prepared
+
+    def fit_or_fail(batch, options, normals):
+        if any(p.path == "p2.exr" for p in batch):
+            raise ValueError("hostile")
+        return real(batch, options, normals)
+
+    monkeypatch.setattr(pipeline, "fit_prepared", fit_or_fail)
+    options = FitOptions(n_lights=2)
+    with pytest.raises(ValueError):
+        _fit_or_explain(prepared, options, normals)
+    records = _fit_or_explain(prepared, options, normals, any_fault=True)
+    assert [r["file"] for r in records] == ["p0.exr", "p1.exr", "p2.exr", "p3.exr"]
+    assert records[2]["error"] == "p2.exr: the fit failed on this panorama (ValueError: hostile)"
+    assert all("error" not in r for i, r in enumerate(records) if i != 2)
