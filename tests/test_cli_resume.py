@@ -24,7 +24,7 @@ def _library(folder: Path, count: int) -> list[Path]:
         image = rng.uniform(0.05, 0.3, (32, 64, 3)).astype(np.float32)
         y, x = rng.integers(4, 28), rng.integers(0, 62)
         image[y : y + 2, x : x + 2] = rng.uniform(50, 200)
-        files.append(folder / f"pano_{i:02d}.exr")
+        files.append(folder / f"pano_{i:03d}.exr")
         write_exr(files[-1], image)
     (folder / "broken.exr").write_bytes(b"not an exr")
     return files
@@ -81,18 +81,28 @@ def _running(pid: int) -> bool:
     return state != "Z"
 
 
-@pytest.mark.parametrize("kill_after_records", [1, 5])
-def test_sigkill_then_resume_gives_one_record_per_file(
-    tmp_path: Path, kill_after_records: int
-) -> None:
-    folder = tmp_path / "library"
+@pytest.fixture(scope="module")
+def library(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, dict]]:
+    """A library large enough that the run cannot finish between a poll and the kill.
+
+    The fit of a 64 x 32 file costs far less than its reading, so a small library finishes
+    within one poll of the output: 300 files take over a second here.
+    """
+    folder = tmp_path_factory.mktemp("resume") / "library"
     folder.mkdir()
-    files = _library(folder, 14)
-    reference = tmp_path / "reference.jsonl"
+    files = _library(folder, 300)
+    reference = folder.parent / "reference.jsonl"
     subprocess.run(_command(folder, reference), capture_output=True, timeout=300)
     expected = _records(reference)
     assert len(expected) == len(files) + 1
+    return folder, expected
 
+
+@pytest.mark.parametrize("kill_after_records", [1, 5, 100])
+def test_sigkill_then_resume_gives_one_record_per_file(
+    tmp_path: Path, library: tuple[Path, dict[str, dict]], kill_after_records: int
+) -> None:
+    folder, expected = library
     out = tmp_path / "lights.jsonl"
     process = subprocess.Popen(
         _command(folder, out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
