@@ -237,7 +237,6 @@ def _exit_without(owner: int) -> None:
             pass  # it exists, under another user: not ours, but not gone either
 
 
-
 def _reader_pool(workers: int) -> ProcessPoolExecutor:
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(["lightfit_torch.pipeline"])
@@ -271,10 +270,9 @@ def prepared_in_order(
             try:
                 while queue or pending:
                     while queue and len(pending) < window:
-                        path = queue.popleft()
-                        pending.append(
-                            (path, pool.submit(_portable, work, path, probe_faces))
-                        )
+                        # A pool already broken refuses the submission: the path stays queued.
+                        future = pool.submit(_portable, work, queue[0], probe_faces)
+                        pending.append((queue.popleft(), future))
                     result = pending[0][1].result()
                     pending.popleft()
                     yield _from_portable(result)

@@ -148,9 +148,7 @@ def _pairs(n_lights: int, device: torch.device) -> tuple[torch.Tensor, list[int]
         first = [0]
         for k in range(n_lights):
             first.append(first[-1] + n_lights - k)
-        index = [
-            first[min(k, m)] + abs(k - m) for k in range(n_lights) for m in range(n_lights)
-        ]
+        index = [first[min(k, m)] + abs(k - m) for k in range(n_lights) for m in range(n_lights)]
         _PAIRS[key] = (torch.tensor(index, device=device), first)
     return _PAIRS[key]
 

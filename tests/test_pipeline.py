@@ -1,3 +1,4 @@
+import time
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +44,19 @@ def test_a_reader_that_dies_costs_only_its_file(tmp_path: Path) -> None:
     hostile = got[2]
     assert isinstance(hostile, dict) and "died" in hostile["error"] and paths[2] in hostile["error"]
     assert all(isinstance(item, Prepared) for i, item in enumerate(got) if i != 2)
+
+
+def test_a_pool_that_breaks_between_reads_loses_no_file(tmp_path: Path) -> None:
+    """The reader dies while the consumer holds the first result: the next submission meets a
+    broken pool, and its file must still be read (it was once dropped)."""
+    paths = _files(tmp_path, ["a.exr", "b_hostile.exr", "c.exr", "d.exr", "e.exr"])
+    reads = prepared_in_order(paths, 20, workers=2, window=2, work=prepare_or_die)
+    got = [next(reads)]
+    time.sleep(2.0)  # long enough for the pool to notice its dead reader
+    got += list(reads)
+    assert [item.path if isinstance(item, Prepared) else item["file"] for item in got] == paths
+    assert isinstance(got[1], dict) and "died" in got[1]["error"]
+    assert all(isinstance(item, Prepared) for i, item in enumerate(got) if i != 1)
 
 
 def test_a_failing_fit_costs_only_its_culprit(monkeypatch) -> None:
