@@ -158,6 +158,7 @@ static int sweep_inverse(double *a, int m, double *column) {
  * by Cholesky; x is NaN when a pivot is not positive (what the sweep inverse of
  * projected.iterate gives, for a third of the work). */
 INLINE void cholesky_solve(double *a, int n, double *b) {
+    double inverse[n]; /* of the factor's diagonal: one division a column */
     for (int j = 0; j < n; j++) {
         double pivot = a[j * n + j];
         for (int k = 0; k < j; k++) pivot -= a[j * n + k] * a[j * n + k];
@@ -165,33 +166,33 @@ INLINE void cholesky_solve(double *a, int n, double *b) {
             for (int i = 0; i < n; i++) b[i] = NAN;
             return;
         }
-        double root = sqrt(pivot);
-        a[j * n + j] = root;
+        inverse[j] = 1.0 / sqrt(pivot);
         for (int i = j + 1; i < n; i++) {
             double total = a[i * n + j];
             for (int k = 0; k < j; k++) total -= a[i * n + k] * a[j * n + k];
-            a[i * n + j] = total / root;
+            a[i * n + j] = total * inverse[j];
         }
     }
     for (int i = 0; i < n; i++) { /* L y = b */
         double total = b[i];
         for (int k = 0; k < i; k++) total -= a[i * n + k] * b[k];
-        b[i] = total / a[i * n + i];
+        b[i] = total * inverse[i];
     }
     for (int i = n - 1; i >= 0; i--) { /* L^T x = y */
         double total = b[i];
         for (int k = i + 1; k < n; k++) total -= a[k * n + i] * b[k];
-        b[i] = total / a[i * n + i];
+        b[i] = total * inverse[i];
     }
 }
 
-static void tangents(const double *d, double *t1, double *t2) {
+INLINE void tangents(const double *d, double *t1, double *t2) {
     /* frames.tangent_basis: cross with whichever of Y or X is least aligned. */
     double hx = 0.0, hy = 1.0, hz = 0.0;
     if (!(fabs(d[1]) < 0.9)) { hx = 1.0; hy = 0.0; }
     double ax = hy * d[2] - hz * d[1], ay = hz * d[0] - hx * d[2], az = hx * d[1] - hy * d[0];
     double norm = sqrt(ax * ax + ay * ay + az * az);
-    t1[0] = ax / norm; t1[1] = ay / norm; t1[2] = az / norm;
+    const double inverse = 1.0 / norm;
+    t1[0] = ax * inverse; t1[1] = ay * inverse; t1[2] = az * inverse;
     t2[0] = d[1] * t1[2] - d[2] * t1[1];
     t2[1] = d[2] * t1[0] - d[0] * t1[2];
     t2[2] = d[0] * t1[1] - d[1] * t1[0];
@@ -292,64 +293,39 @@ INLINE int solve_linear(Problem *q, double *linear, const int m) {
     return 1;
 }
 
-/* projected.evaluate for one problem at at->directions: fills linear, cost, gradient, hessian.
- * N is a parameter so that evaluate can make a copy for each common light count, where every
- * small loop has a fixed length. */
-INLINE void evaluate_lights(Problem *q, Point *at, const int N) {
-    const int P = q->padded, m = N + 1, n = 2 * N;
+/* projected.evaluate for one problem at at->directions, in two parts: evaluate_cost fills
+ * linear and cost, evaluate_slopes then the gradient and hessian. A trial point needs only the
+ * first until it is kept: a rejected trial, or the last point of a call, never pays for the
+ * tangent products. N is a parameter so that evaluate can make a copy for each common light
+ * count, where every small loop has a fixed length. */
+INLINE void evaluate_cost(Problem *q, Point *at, const int N) {
+    const int P = q->padded, m = N + 1;
     const double ka = q->ka;
     const double *nx = q->nx, *ny = q->ny, *nz = q->nz;
     const size_t stride = (size_t)P;
-    const int C0 = 4, FC0 = q->g_rows, FL0 = q->g_rows + q->c_rows; /* first rows of C, L */
+    const int C0 = 4;
     for (int k = 0; k < N; k++) {
         const double *d = at->directions + 3 * k;
-        double *t1 = q->t1 + 3 * k, *t2 = q->t2 + 3 * k;
-        tangents(d, t1, t2);
         double *restrict ck = q->xd + (C0 + k) * stride;
-        float *restrict g1 = q->xf + k * stride, *restrict g2 = q->xf + (N + k) * stride,
-                        *restrict cf = q->xf + (FC0 + k) * stride;
-        const double d0 = d[0], d1 = d[1], d2 = d[2], u0 = t1[0], u1 = t1[1], u2 = t1[2],
-                     w0 = t2[0], w1 = t2[1], w2 = t2[2];
+        const double d0 = d[0], d1 = d[1], d2 = d[2];
         const vec zero = {0};
         for (int p = 0; p < P; p += LANES) {
-            vec ux = load(nx + p), uy = load(ny + p), uz = load(nz + p);
-            vec c = ux * d0 + uy * d1 + uz * d2;
-            mask lit = c > zero; /* all ones where lit: the products keep only lit points */
-            vec cosine = (vec)((mask)c & lit);
+            vec c = load(nx + p) * d0 + load(ny + p) * d1 + load(nz + p) * d2;
+            vec cosine = (vec)((mask)c & (c > zero));
             memcpy(ck + p, &cosine, sizeof(vec));
-            halff rows[3] = {
-                __builtin_convertvector(cosine, halff),
-                __builtin_convertvector((vec)((mask)(ux * u0 + uy * u1 + uz * u2) & lit), halff),
-                __builtin_convertvector((vec)((mask)(ux * w0 + uy * w1 + uz * w2) & lit), halff),
-            };
-            memcpy(cf + p, &rows[0], sizeof(halff));
-            memcpy(g1 + p, &rows[1], sizeof(halff));
-            memcpy(g2 + p, &rows[2], sizeof(halff));
         }
     }
-    /* Products: the double rows' (the [L, 1] tile is the target's, made once), then G's with
-     * every float row. */
+    /* Products of the double rows (the [L, 1] tile is the target's, made once). */
     double tile[TILE * TILE];
-    const int dt = q->d_rows / TILE, gt = q->g_rows / TILE, ft = q->f_rows / TILE;
+    const int dt = q->d_rows / TILE;
     for (int ib = 0; ib < dt; ib++)
         for (int jb = ib ? ib : 1; jb < dt; jb++) {
             tile_double(q->xd, stride, P, ib * TILE, jb * TILE, tile);
             put_tile(tile, ib, jb, q->dd, q->d_rows);
         }
-    for (int ib = 0; ib < gt; ib++)
-        for (int jb = ib; jb < ft; jb++) {
-            tile_float(q->xf, stride, P, ib * TILE, jb * TILE, tile);
-            for (int r = 0; r < TILE; r++)
-                for (int c = 0; c < TILE; c++) {
-                    q->ff[(ib * TILE + r) * q->f_rows + jb * TILE + c] = tile[r * TILE + c];
-                    if (jb < gt)
-                        q->ff[(jb * TILE + c) * q->f_rows + ib * TILE + r] = tile[r * TILE + c];
-                }
-        }
     /* Entries by row: C_k is d-row C0 + k and f-row FC0 + k, L_c d-row c and f-row FL0 + c, the
      * ones d-row 3 and f-row FL0 + 3, G_i f-row i. */
 #define DD(i, j) q->dd[(i) * q->d_rows + (j)]
-#define FF(i, j) q->ff[(i) * q->f_rows + (j)]
     /* Phi^T Phi and Phi^T L, Phi = [ka 1, C]. */
     double *gram = q->gram, *rhs = q->rhs;
     gram[0] = ka * ka * DD(3, 3);
@@ -364,8 +340,6 @@ INLINE void evaluate_lights(Problem *q, Point *at, const int N) {
     double *linear = at->linear;
     if (!solve_linear(q, linear, m)) { /* not positive definite: a failed trial */
         at->cost = NAN;
-        for (int i = 0; i < n; i++) at->gradient[i] = NAN;
-        for (int i = 0; i < n * n; i++) at->hessian[i] = NAN;
         return;
     }
 
@@ -383,6 +357,55 @@ INLINE void evaluate_lights(Problem *q, Point *at, const int N) {
     }
     cost *= 0.5;
     at->cost = cost < 0.0 ? 0.0 : cost; /* rounding below an exact fit; NaN stays NaN */
+#undef DD
+}
+
+/* The gradient and Gauss-Newton matrix at the point evaluate_cost was last called for (its
+ * rows, linear solve and factor are still in q); leaves the point's tangents in q (rotate). */
+INLINE void evaluate_slopes(Problem *q, Point *at, const int N) {
+    const int P = q->padded, m = N + 1, n = 2 * N;
+    const double ka = q->ka;
+    const double *nx = q->nx, *ny = q->ny, *nz = q->nz;
+    const size_t stride = (size_t)P;
+    const int C0 = 4, FC0 = q->g_rows, FL0 = q->g_rows + q->c_rows; /* first rows of C, L */
+    for (int k = 0; k < N; k++) {
+        const double *d = at->directions + 3 * k;
+        double *t1 = q->t1 + 3 * k, *t2 = q->t2 + 3 * k;
+        tangents(d, t1, t2);
+        const double *restrict ck = q->xd + (C0 + k) * stride;
+        float *restrict g1 = q->xf + k * stride, *restrict g2 = q->xf + (N + k) * stride,
+                        *restrict cf = q->xf + (FC0 + k) * stride;
+        const double u0 = t1[0], u1 = t1[1], u2 = t1[2], w0 = t2[0], w1 = t2[1], w2 = t2[2];
+        const vec zero = {0};
+        for (int p = 0; p < P; p += LANES) {
+            vec ux = load(nx + p), uy = load(ny + p), uz = load(nz + p);
+            vec cosine = load(ck + p);
+            mask lit = cosine > zero; /* all ones where lit: the products keep only lit points */
+            halff rows[3] = {
+                __builtin_convertvector(cosine, halff),
+                __builtin_convertvector((vec)((mask)(ux * u0 + uy * u1 + uz * u2) & lit), halff),
+                __builtin_convertvector((vec)((mask)(ux * w0 + uy * w1 + uz * w2) & lit), halff),
+            };
+            memcpy(cf + p, &rows[0], sizeof(halff));
+            memcpy(g1 + p, &rows[1], sizeof(halff));
+            memcpy(g2 + p, &rows[2], sizeof(halff));
+        }
+    }
+    /* Products of G with every float row. */
+    double tile[TILE * TILE];
+    const int gt = q->g_rows / TILE, ft = q->f_rows / TILE;
+    for (int ib = 0; ib < gt; ib++)
+        for (int jb = ib; jb < ft; jb++) {
+            tile_float(q->xf, stride, P, ib * TILE, jb * TILE, tile);
+            for (int r = 0; r < TILE; r++)
+                for (int c = 0; c < TILE; c++) {
+                    q->ff[(ib * TILE + r) * q->f_rows + jb * TILE + c] = tile[r * TILE + c];
+                    if (jb < gt)
+                        q->ff[(jb * TILE + c) * q->f_rows + ib * TILE + r] = tile[r * TILE + c];
+                }
+        }
+#define FF(i, j) q->ff[(i) * q->f_rows + (j)]
+    const double *linear = at->linear;
     /* Angle gradient: G_i^T r_c = ka A_c G_i.1 + sum_j S_jc G_i.C_j - G_i.L_c, weighted by S. */
     for (int i = 0; i < n; i++) {
         const double *s = linear + 3 * (1 + i % N);
@@ -405,26 +428,39 @@ INLINE void evaluate_lights(Problem *q, Point *at, const int N) {
     const int hold = q->hold_ambient, size = m - hold;
     memcpy(solved, kla + hold * n, sizeof(double) * size * n);
     forward(q->factor, size, solved, n, n);
+    double radiances[N * N]; /* s_k . s_l */
+    for (int k = 0; k < N; k++) {
+        const double *sk = linear + 3 * (1 + k);
+        for (int l = 0; l < N; l++) {
+            const double *sl = linear + 3 * (1 + l);
+            radiances[k * N + l] = sk[0] * sl[0] + sk[1] * sl[1] + sk[2] * sl[2];
+        }
+    }
+    /* A row at a time, in registers: G^T G - Y^T Y, times S S^T. */
     double *restrict h = at->hessian;
-    for (int i = 0; i < n; i++)
-        for (int j = 0; j < n; j++) h[i * n + j] = FF(i, j);
-    for (int a = 0; a < size; a++) {
-        const double *restrict y = solved + a * n;
-        for (int i = 0; i < n; i++) {
-            double *restrict row = h + i * n;
+    for (int i = 0; i < n; i++) {
+        double row[n];
+        for (int j = 0; j < n; j++) row[j] = FF(i, j);
+        for (int a = 0; a < size; a++) {
+            const double *restrict y = solved + a * n;
             const double yi = y[i];
             for (int j = 0; j < n; j++) row[j] -= yi * y[j];
         }
+        const double *restrict weight = radiances + (i % N) * N;
+        for (int j = 0; j < n; j++) h[i * n + j] = row[j] * weight[j % N];
     }
-    for (int i = 0; i < n; i++) {
-        const double *si = linear + 3 * (1 + i % N);
-        for (int j = 0; j < n; j++) {
-            const double *sj = linear + 3 * (1 + j % N);
-            h[i * n + j] *= si[0] * sj[0] + si[1] * sj[1] + si[2] * sj[2];
-        }
-    }
-#undef DD
 #undef FF
+}
+
+/* Cost, linear part, gradient and matrix at at->directions (NaN where the linear solve fails). */
+INLINE void evaluate_lights(Problem *q, Point *at, const int N) {
+    evaluate_cost(q, at, N);
+    if (isfinite(at->cost)) {
+        evaluate_slopes(q, at, N);
+    } else {
+        for (int i = 0; i < 2 * N; i++) at->gradient[i] = NAN;
+        for (int i = 0; i < 4 * N * N; i++) at->hessian[i] = NAN;
+    }
 }
 
 static void evaluate(Problem *q, Point *at) {
@@ -444,9 +480,9 @@ static void evaluate(Problem *q, Point *at) {
 INLINE void rotate(Problem *q, const double *directions, const double *step, double *moved) {
     const int N = q->n_lights;
     for (int k = 0; k < N; k++) {
-        const double *d = directions + 3 * k;
-        double t1[3], t2[3], tangent[3], out[3];
-        tangents(d, t1, t2);
+        /* The tangents of these directions are q's: evaluate_slopes made them there last. */
+        const double *d = directions + 3 * k, *t1 = q->t1 + 3 * k, *t2 = q->t2 + 3 * k;
+        double tangent[3], out[3];
         for (int i = 0; i < 3; i++) tangent[i] = step[k] * t1[i] + step[N + k] * t2[i];
         double angle = sqrt(tangent[0] * tangent[0] + tangent[1] * tangent[1] + tangent[2] * tangent[2]);
         if (angle > 1e-12) {
@@ -455,8 +491,8 @@ INLINE void rotate(Problem *q, const double *directions, const double *step, dou
         } else {
             for (int i = 0; i < 3; i++) out[i] = d[i] + tangent[i];
         }
-        double norm = sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2]);
-        for (int i = 0; i < 3; i++) moved[3 * k + i] = out[i] / norm;
+        double inverse = 1.0 / sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2]);
+        for (int i = 0; i < 3; i++) moved[3 * k + i] = out[i] * inverse;
     }
 }
 
@@ -562,7 +598,7 @@ INLINE void solve_problems(Workspace *w, int64_t count, const int64_t *which, in
     for (int64_t b = 0; b < count; b++) {
         load_target(w, which[b], tolerance);
         memcpy(here.directions, directions + (size_t)b * 3 * N, sizeof(double) * 3 * N);
-        evaluate(q, &here);
+        evaluate_lights(q, &here, N);
         double lambda = damping[b];
         int64_t done = iterations[b];
         int is_converged = 0;
@@ -588,7 +624,7 @@ INLINE void solve_problems(Workspace *w, int64_t count, const int64_t *which, in
             }
             if (finite) {
                 rotate(q, here.directions, step, trial.directions);
-                evaluate(q, &trial);
+                evaluate_cost(q, &trial, N); /* the slopes only if it is kept (below) */
                 finite = isfinite(trial.cost);
             }
             /* projected.decide */
@@ -615,6 +651,7 @@ INLINE void solve_problems(Workspace *w, int64_t count, const int64_t *which, in
             done += 1;
             is_converged = (accept && small_gain) || (!accept && negligible)
                            || here.cost <= q->goal || lambda >= DAMPING_MAX;
+            if (accept && !is_converged && done < until) evaluate_slopes(q, &here, N);
         }
         memcpy(directions + (size_t)b * 3 * N, here.directions, sizeof(double) * 3 * N);
         memcpy(linear + (size_t)b * 3 * m, here.linear, sizeof(double) * 3 * m);
@@ -669,6 +706,36 @@ int lf_evaluate(int64_t count, int32_t n_lights, int32_t n_points, const double 
     return 0;
 }
 
+typedef int32_t maskf __attribute__((vector_size(LANES * sizeof(double)))); /* per float */
+
+/* The first index of the largest of x (length a multiple of LANES_F; NaN never the largest,
+ * 0 where all are -inf or NaN): every lane keeps its largest and where it first saw it. */
+static int first_largest(const float *x, int length) {
+    vecf top, value;
+    maskf where, index;
+    for (int l = 0; l < LANES_F; l++) {
+        top[l] = -INFINITY;
+        where[l] = index[l] = l;
+    }
+    const maskf lanes = index - index + LANES_F;
+    for (int q = 0; q < length; q += LANES_F) {
+        value = loadf(x + q);
+        maskf larger = value > top;
+        top = (vecf)(((maskf)value & larger) | ((maskf)top & ~larger));
+        where = (index & larger) | (where & ~larger);
+        index += lanes;
+    }
+    float best = -INFINITY;
+    int first = 0;
+    for (int l = 0; l < LANES_F; l++) {
+        if (top[l] > best || (top[l] == best && where[l] < first)) {
+            best = top[l];
+            first = where[l];
+        }
+    }
+    return first;
+}
+
 /* The greedy steps of fit.start_directions: every further light of each start, from tables of
  * the start dictionary (Q lobes on the P screening normals) instead of the targets.
  *
@@ -686,35 +753,40 @@ int lf_greedy(int64_t count, int32_t n_lights, int32_t n_lobes, int32_t n_points
               const double *target_lobes, const double *target_sums,
               const float *target_scores, int64_t *chosen) {
     const int N = n_lights, Q = n_lobes, a = with_ambient ? 1 : 0, most = a + N;
-    double *memory = (double *)malloc(sizeof(double) * ((size_t)Q + 3 * (size_t)most * most + 2 * most));
+    const int padded = (Q + LANES_F - 1) / LANES_F * LANES_F;
+    double *memory = (double *)malloc(
+        sizeof(double) * ((size_t)padded / 2 + 3 * (size_t)most * most + 2 * most));
     if (!memory) return -1;
     float *restrict scores = (float *)memory;
-    double *gram = memory + Q, *work = gram + most * most,
+    double *gram = memory + padded / 2, *work = gram + most * most,
            *column = work + most * most, *rhs = column + most * most, *coeff = rhs + most;
+    for (int q = Q; q < padded; q++) scores[q] = -INFINITY; /* never the best */
     for (int64_t s = 0; s < count; s++) {
         const int64_t b = panorama[s];
         int64_t *lights = chosen + (size_t)s * N;
         for (int k = 1; k < N; k++) {
-            /* Ridge least squares on the columns [ka 1, lobes of lights 0..k-1]. */
+            /* Ridge least squares on the columns [ka 1, lobes of lights 0..k-1]; the Gram
+             * matrix (leading dimension `most`) gains one row and column a step. */
             const int size = a + k;
-            for (int i = 0; i < size; i++) {
+            for (int i = k == 1 ? 0 : size - 1; i < size; i++) {
                 int64_t ci = i < a ? -1 : lights[i - a];
                 rhs[i] = ci < 0 ? ka * target_sums[b] : target_lobes[(size_t)b * Q + ci];
-                for (int j = 0; j < size; j++) {
+                for (int j = 0; j <= i; j++) {
                     int64_t cj = j < a ? -1 : lights[j - a];
                     double g;
                     if (ci < 0 && cj < 0) g = ka * ka * n_points;
                     else if (ci < 0) g = ka * lobe_sums[cj];
                     else if (cj < 0) g = ka * lobe_sums[ci];
                     else g = lobe_gram[(size_t)ci * Q + cj];
-                    gram[i * size + j] = g;
+                    gram[i * most + j] = gram[j * most + i] = g;
                 }
             }
             double ridge = 0.0;
-            for (int i = 0; i < size; i++) ridge += gram[i * size + i];
+            for (int i = 0; i < size; i++) ridge += gram[i * most + i];
             ridge = 1e-6 * fmax(ridge / size, 1e-30);
-            for (int i = 0; i < size; i++) gram[i * size + i] += ridge;
-            memcpy(work, gram, sizeof(double) * size * size);
+            for (int i = 0; i < size; i++)
+                for (int j = 0; j < size; j++)
+                    work[i * size + j] = gram[i * most + j] + (i == j ? ridge : 0.0);
             sweep_inverse(work, size, column);
             for (int i = 0; i < size; i++) {
                 double total = 0.0;
@@ -731,11 +803,7 @@ int lf_greedy(int64_t count, int32_t n_lights, int32_t n_lobes, int32_t n_points
                 for (int q = 0; q < Q; q++) scores[q] -= c * row[q];
             }
             for (int j = 0; j < k; j++) scores[lights[j]] = -INFINITY;
-            float top = -INFINITY;
-            for (int q = 0; q < Q; q++) top = fmaxf(top, scores[q]); /* vectorised max */
-            int best = 0;
-            while (best < Q - 1 && !(scores[best] == top)) best++; /* its first index */
-            lights[k] = best;
+            lights[k] = first_largest(scores, padded);
         }
     }
     free(memory);
