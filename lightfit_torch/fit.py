@@ -59,8 +59,9 @@ an even subset of the probe points (only the better half after ``halve_after``),
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
@@ -340,7 +341,8 @@ def _check_problem(targets: torch.Tensor, normals: torch.Tensor, n_lights: int) 
         )
     if not isinstance(n_lights, int) or n_lights < 1:
         raise LightfitError(f"expected n_lights >= 1, got {n_lights}")
-    if not torch.isfinite(targets).all():
+    # Extremes, not an elementwise mask: NaN propagates through both, and a tenth of the cost.
+    if targets.numel() and not (torch.isfinite(targets.amax()) & torch.isfinite(targets.amin())):
         raise LightfitError("targets hold NaN or infinite values")
 
 
@@ -658,64 +660,75 @@ def fit_lights(
     Raises:
         LightfitError: shapes, light count or ka out of range, or non-finite targets.
     """
-    _check_problem(targets, normals, n_lights)
-    ka = _ka_tensor(ka, targets)
-    tier = _search_effort(n_lights)
-    n_random = tier["n_random"] if n_random is None else n_random
-    halve_after = tier["halve_after"] if halve_after is None else halve_after
-    prune_after = tier["prune_after"] if prune_after is None else prune_after
-    keep = (tier["keep"] or n_starts + n_random) if keep is None else keep
-    max_iterations = tier["max_iterations"] if max_iterations is None else max_iterations
-    normals = normals.to(targets.dtype)
-    options = dict(
-        n_lights=n_lights, n_starts=n_starts, n_random=n_random, screen_points=screen_points,
-        halve_after=halve_after, prune_after=prune_after, keep=keep,
-        max_iterations=max_iterations, tolerance=tolerance,
-    )  # fmt: skip
-    # Solve in blocks of panoramas: large enough that the per-operation overhead is shared by
-    # many problems, small enough that the working set stays in cache, and one per thread
-    # where the batch allows. Each block runs on one intra-op thread, so a panorama's result
-    # does not depend on the thread count (reductions split over threads round differently,
-    # and a flat minimum turns that into differences of 1e-4).
-    # A block under about 64 panoramas is bound by Python and dispatch overhead, which threads
-    # cannot share (the GIL): small batches stay one block.
-    # The compiled solver has far less (a block is a few calls that release the GIL): blocks
-    # of at least tier["native_block"] panoramas (16 where a panorama is cheap, 1 where it is
-    # not), of at most _NATIVE_BLOCK.
+    # Every operation of the call on one intra-op thread (the blocks are shared among Python
+    # threads instead): a parallel region would leave OpenMP threads spinning on the cores
+    # the blocks need (4 % of a two-thread fit, the check of the targets alone).
     threads = torch.get_num_threads()
-    if native.available():
-        smallest, largest = tier["native_block"], _NATIVE_BLOCK
-    else:
-        smallest, largest = min(_SMALLEST_BLOCK, tier["block"]), tier["block"]
-    step = max(smallest, min(largest, -(-targets.shape[0] // threads)))
+    with _one_intra_op_thread():
+        _check_problem(targets, normals, n_lights)
+        ka = _ka_tensor(ka, targets)
+        tier = _search_effort(n_lights)
+        n_random = tier["n_random"] if n_random is None else n_random
+        halve_after = tier["halve_after"] if halve_after is None else halve_after
+        prune_after = tier["prune_after"] if prune_after is None else prune_after
+        keep = (tier["keep"] or n_starts + n_random) if keep is None else keep
+        max_iterations = tier["max_iterations"] if max_iterations is None else max_iterations
+        normals = normals.to(targets.dtype)
+        options = dict(
+            n_lights=n_lights, n_starts=n_starts, n_random=n_random,
+            screen_points=screen_points,
+            halve_after=halve_after, prune_after=prune_after, keep=keep,
+            max_iterations=max_iterations, tolerance=tolerance,
+        )  # fmt: skip
+        # Solve in blocks of panoramas: large enough that the per-operation overhead is shared
+        # by many problems, small enough that the working set stays in cache, and one per
+        # thread where the batch allows. Each block runs on one intra-op thread, so a
+        # panorama's result does not depend on the thread count (reductions split over threads
+        # round differently, and a flat minimum turns that into differences of 1e-4).
+        # A block under about 64 panoramas is bound by Python and dispatch overhead, which
+        # threads cannot share (the GIL): small batches stay one block.
+        # The compiled solver has far less (a block is a few calls that release the GIL):
+        # blocks of at least tier["native_block"] panoramas (16 where a panorama is cheap, 1
+        # where it is not), of at most _NATIVE_BLOCK.
+        if native.available():
+            smallest, largest = tier["native_block"], _NATIVE_BLOCK
+        else:
+            smallest, largest = min(_SMALLEST_BLOCK, tier["block"]), tier["block"]
+        step = max(smallest, min(largest, -(-targets.shape[0] // threads)))
 
-    def solve(first: int) -> LightFit:
-        block = slice(first, first + step)
-        block_starts = None if starts is None else tuple(x[block] for x in starts)
-        return _fit_block(targets[block], normals, ka, block_starts, **options)
+        def solve(first: int) -> LightFit:
+            block = slice(first, first + step)
+            block_starts = None if starts is None else tuple(x[block] for x in starts)
+            return _fit_block(targets[block], normals, ka, block_starts, **options)
 
-    firsts = range(0, targets.shape[0], step)
-    parts = _solve_in_threads(solve, firsts, min(threads, len(firsts)))
-    return LightFit(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(LightFit)))
+        firsts = range(0, targets.shape[0], step)
+        parts = _solve_in_threads(solve, firsts, min(threads, len(firsts)))
+        merged = (torch.cat([getattr(p, f.name) for p in parts]) for f in fields(LightFit))
+        return LightFit(*merged)
 
 
-def _solve_in_threads(solve: Callable[[int], LightFit], firsts: range, threads: int):
-    """Blocks solved side by side, one Python thread each with one intra-op thread.
-
-    The solver's operations are many and small: one thread's Python and dispatch overhead
-    overlaps another's arithmetic, which beats splitting each operation over the cores (and
-    degrades far less when other processes hold a core). The process-wide intra-op thread
-    count is 1 for the duration of the call.
-    """
+@contextmanager
+def _one_intra_op_thread() -> Iterator[None]:
+    """The process-wide intra-op thread count is 1 inside, and restored after."""
     previous = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        if threads <= 1:
-            return [solve(first) for first in firsts]
-        with ThreadPoolExecutor(threads) as pool:
-            return list(pool.map(solve, firsts))
+        yield
     finally:
         torch.set_num_threads(previous)
+
+
+def _solve_in_threads(solve: Callable[[int], LightFit], firsts: range, threads: int):
+    """Blocks solved side by side, one Python thread each (with one intra-op thread).
+
+    The solver's operations are many and small: one thread's Python and dispatch overhead
+    overlaps another's arithmetic, which beats splitting each operation over the cores (and
+    degrades far less when other processes hold a core).
+    """
+    if threads <= 1:
+        return [solve(first) for first in firsts]
+    with ThreadPoolExecutor(threads) as pool:
+        return list(pool.map(solve, firsts))
 
 
 _SCREENING: dict[tuple, torch.Tensor] = {}
@@ -782,12 +795,17 @@ def _fit_block(
     dtype = targets.dtype
     ambient, radiance = best.linear[:, 0].to(dtype), best.linear[:, 1:].to(dtype)
     directions = best.directions.to(dtype)
-    prediction = shade(normals, ambient, directions, radiance, ka)
+    # The solver's cost is half the squared residual on every point, in double precision: the
+    # error without shading the panoramas again (the lights' rounding to dtype aside).
+    error = (2.0 * best.cost.double()).clamp_min(0.0).sqrt()
+    scale = targets.double().square().sum(dim=(-1, -2)).sqrt()
+    tiny = torch.finfo(dtype).tiny
+    relative = torch.where(scale > tiny, error / scale.clamp_min(tiny), error)
     return LightFit(
         ambient=ambient,
         directions=directions,
         radiance=radiance,
-        rel_rmse=rel_rmse(prediction, targets),
+        rel_rmse=relative.to(dtype),
         iterations=best.iterations,
         converged=best.converged,
     )
