@@ -539,14 +539,11 @@ def start_directions(
     # are those of the targets.
     first_scores = lum[..., 0] @ basis  # (B, Q)
 
-    masked = first_scores.clone()
-    firsts = []
-    for _ in range(n_starts):
-        best = masked.max(dim=-1).indices  # (B,)
-        firsts.append(best)
-        masked.masked_fill_(near[best], float("-inf"))
-        # If everything is masked, the first candidate wins: starts then repeat, harmlessly.
-    chosen = torch.stack(firsts, dim=1).reshape(batch * n_starts, 1)
+    if native.available():
+        chosen = native.firsts(first_scores, near, n_starts).to(device)
+    else:
+        chosen = _firsts_torch(first_scores, near, n_starts)
+    chosen = chosen.reshape(batch * n_starts, 1)
     if n_lights > 1:
         greedy = _greedy_native if native.available() else _greedy_torch
         chosen = greedy(chosen, lum, first_scores, tables, n_lights, ka, n_starts)
@@ -559,6 +556,19 @@ def start_directions(
         scattered = (scattered / scattered.norm(dim=-1, keepdim=True)).to(device)
         directions = torch.cat((directions, scattered.expand(batch, -1, -1, -1)), dim=1)
     return directions
+
+
+def _firsts_torch(first_scores: torch.Tensor, near: torch.Tensor, n_starts: int) -> torch.Tensor:
+    """First lobes of :func:`start_directions`, (B, n_starts): the best lobe, then the best
+    not near one chosen before."""
+    masked = first_scores.clone()
+    firsts = []
+    for _ in range(n_starts):
+        best = masked.max(dim=-1).indices  # (B,)
+        firsts.append(best)
+        masked.masked_fill_(near[best], float("-inf"))
+        # If everything is masked, the first candidate wins: starts then repeat, harmlessly.
+    return torch.stack(firsts, dim=1)
 
 
 def _greedy_torch(chosen, lum, first_scores, tables, n_lights, ka, n_starts) -> torch.Tensor:

@@ -12,6 +12,7 @@ import torch
 
 from lightfit_torch import native
 from lightfit_torch.fit import (
+    _firsts_torch,
     _greedy_native,
     _greedy_torch,
     _ka_tensor,
@@ -169,6 +170,24 @@ def test_greedy_starts_match_the_torch_version() -> None:
         assert a.shape == b.shape == (64 * 3, 4)
         # Equal but where two lobes score within rounding of each other.
         assert (a == b).all(dim=1).double().mean() > 0.98
+
+
+def test_first_lobes_match_the_torch_version() -> None:
+    targets = _targets(64, 4, seed=12).float()
+    normals = NORMALS.float()
+    subset = screening_points(normals, 60)
+    ka = _ka_tensor(1.0, targets)
+    tables = _lobe_tables(normals[subset], ka)
+    first_scores = luminance(targets[:, subset]) @ tables.basis  # (64, Q)
+    for n_starts in (1, 8):
+        a = _firsts_torch(first_scores, tables.near, n_starts)
+        b = native.firsts(first_scores, tables.near, n_starts)
+        assert b.shape == (64, n_starts) and torch.equal(a, b)
+    # Ties go to the first lobe, and once everything is ruled out the first lobe wins.
+    flat = torch.zeros(2, 5)
+    everything = torch.ones(5, 5, dtype=torch.bool)
+    assert native.firsts(flat, everything, 3).tolist() == [[0, 0, 0], [0, 0, 0]]
+    assert _firsts_torch(flat, everything, 3).tolist() == [[0, 0, 0], [0, 0, 0]]
 
 
 @pytest.mark.parametrize("n_lights", [2, 4])

@@ -156,6 +156,8 @@ def _build() -> ctypes.CDLL:
         ctypes.c_int64, ctypes.c_int32, ctypes.c_int32, pointer, pointer, pointer,
         ctypes.c_double, ctypes.c_int32, pointer, pointer, pointer, pointer, pointer,
     ]  # fmt: skip
+    library.lf_firsts.restype = ctypes.c_int
+    library.lf_firsts.argtypes = [ctypes.c_int64, ctypes.c_int32, ctypes.c_int32, *[pointer] * 3]
     library.lf_greedy.restype = ctypes.c_int
     library.lf_greedy.argtypes = [
         ctypes.c_int64, ctypes.c_int32, ctypes.c_int32, ctypes.c_int32, ctypes.c_double,
@@ -288,6 +290,31 @@ def solve(
         iterations.data_ptr(), converged.data_ptr(),
     ))  # fmt: skip
     return directions, linear, cost, damping, iterations, converged.bool()
+
+
+def firsts(first_scores: torch.Tensor, near: torch.Tensor, n_starts: int) -> torch.Tensor:
+    """The first lobes of ``fit.start_directions`` by the compiled kernel.
+
+    Args:
+        first_scores: (B, Q) score of every lobe for every panorama (used in float32).
+        near: (Q, Q) bool, the lobes a chosen lobe rules out.
+
+    Returns:
+        (B, n_starts) int64 lobe indices: the best lobe, then the best not ruled out, ...
+    """
+    library = _required()
+    cpu = torch.device("cpu")
+    scores = first_scores.to(cpu, torch.float32).contiguous()
+    near = near.to(cpu).contiguous()
+    near = near.view(torch.uint8) if near.dtype == torch.bool else near.to(torch.uint8)
+    count, n_lobes = scores.shape
+    if near.shape != (n_lobes, n_lobes):
+        raise ValueError("firsts: near must be (Q, Q) for scores (B, Q)")
+    chosen = torch.empty(count, n_starts, dtype=torch.int64)
+    _check(library.lf_firsts(
+        count, n_starts, n_lobes, scores.data_ptr(), near.data_ptr(), chosen.data_ptr()
+    ))  # fmt: skip
+    return chosen
 
 
 def greedy(

@@ -736,6 +736,29 @@ static int first_largest(const float *x, int length) {
     return first;
 }
 
+/* The first lobes of fit.start_directions: for each of `count` panoramas, `n_starts` times
+ * the best lobe by its score (first_scores (count, Q), float), every lobe near it (near (Q, Q),
+ * bytes) then ruled out; all ruled out, the first lobe wins (starts repeat, harmlessly).
+ * chosen (count, n_starts) out. Returns 0, or -1 when memory runs out. */
+int lf_firsts(int64_t count, int32_t n_starts, int32_t n_lobes, const float *first_scores,
+              const uint8_t *near, int64_t *chosen) {
+    const int Q = n_lobes, padded = (Q + LANES_F - 1) / LANES_F * LANES_F;
+    float *scores = (float *)malloc(sizeof(float) * (size_t)padded);
+    if (!scores) return -1;
+    for (int q = Q; q < padded; q++) scores[q] = -INFINITY;
+    for (int64_t b = 0; b < count; b++) {
+        memcpy(scores, first_scores + (size_t)b * Q, sizeof(float) * Q);
+        for (int s = 0; s < n_starts; s++) {
+            const int best = first_largest(scores, padded);
+            chosen[(size_t)b * n_starts + s] = best;
+            const uint8_t *rule = near + (size_t)best * Q;
+            for (int q = 0; q < Q; q++) scores[q] = rule[q] ? -INFINITY : scores[q];
+        }
+    }
+    free(scores);
+    return 0;
+}
+
 /* The greedy steps of fit.start_directions: every further light of each start, from tables of
  * the start dictionary (Q lobes on the P screening normals) instead of the targets.
  *
