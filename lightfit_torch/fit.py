@@ -139,8 +139,13 @@ def rel_rmse(prediction: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     Returns:
         (...) relative RMS error.
     """
-    error = (prediction - targets).square().sum(dim=(-1, -2)).sqrt()
-    scale = targets.square().sum(dim=(-1, -2)).sqrt()
+    return _relative((prediction - targets).square().sum(dim=(-1, -2)).sqrt(), targets)
+
+
+def _relative(error: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """error / ||targets|| (norms over the last two dims, in error's dtype); error where the
+    targets are 0."""
+    scale = targets.to(error.dtype).square().sum(dim=(-1, -2)).sqrt()
     tiny = torch.finfo(targets.dtype).tiny
     return torch.where(scale > tiny, error / scale.clamp_min(tiny), error)
 
@@ -539,13 +544,14 @@ def start_directions(
     # are those of the targets.
     first_scores = lum[..., 0] @ basis  # (B, Q)
 
-    if native.available():
+    compiled = native.available()
+    if compiled:
         chosen = native.firsts(first_scores, near, n_starts).to(device)
     else:
         chosen = _firsts_torch(first_scores, near, n_starts)
     chosen = chosen.reshape(batch * n_starts, 1)
     if n_lights > 1:
-        greedy = _greedy_native if native.available() else _greedy_torch
+        greedy = _greedy_native if compiled else _greedy_torch
         chosen = greedy(chosen, lum, first_scores, tables, n_lights, ka, n_starts)
     directions = candidates[chosen].reshape(batch, n_starts, n_lights, 3)
     if n_random:
@@ -808,14 +814,11 @@ def _fit_block(
     # The solver's cost is half the squared residual on every point, in double precision: the
     # error without shading the panoramas again (the lights' rounding to dtype aside).
     error = (2.0 * best.cost.double()).clamp_min(0.0).sqrt()
-    scale = targets.double().square().sum(dim=(-1, -2)).sqrt()
-    tiny = torch.finfo(dtype).tiny
-    relative = torch.where(scale > tiny, error / scale.clamp_min(tiny), error)
     return LightFit(
         ambient=ambient,
         directions=directions,
         radiance=radiance,
-        rel_rmse=relative.to(dtype),
+        rel_rmse=_relative(error, targets).to(dtype),
         iterations=best.iterations,
         converged=best.converged,
     )
