@@ -7,12 +7,15 @@ core). scipy solves a subset of the same problems from three kinds of start: the
 (radiances 0.5 x the mean target, directions spread evenly), lightfit's own first start, and
 the best of 8 (the paper's and 7 random ones: what scipy needs to reach lightfit's error).
 Both rates are the best of ``--repeats`` timed passes. Errors are rel_rmse on the probe
-points; medians are over the same subset.
+points; medians are over the same subset. Every backend of ``fit_lights`` is timed on the same
+problems in the same run (``--backends``; ``native`` is skipped where the kernel cannot be
+built), and their records are compared: the largest relative difference of the rel_rmse and
+the share of panoramas whose lights agree within 1e-4 relative.
 
     python bench/fit_throughput.py [--lights 4] [--batches 1024] [--scipy-problems 32]
+        [--backends native,torch]
 
-``LIGHTFIT_NATIVE=0`` measures the torch solver instead of the compiled kernel (the report's
-"solver" says which ran). Prints one JSON object.
+Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -72,6 +75,39 @@ def _scipy_pass(targets, normals, n_lights, ka, start_kind):
     return targets.shape[0] / seconds, errors
 
 
+def _agreement(first, second) -> dict:
+    """How far two fits of the same panoramas are apart: the rel_rmse's largest relative
+    difference, and the share of panoramas whose ambient, radiances and directions all agree
+    within 1e-4 relative (directions: 1e-4 rad)."""
+    a, b = first.rel_rmse.double(), second.rel_rmse.double()
+    rel = ((a - b).abs() / torch.maximum(a, b).clamp_min(1e-12)).max()
+
+    def close(x, y):
+        scale = torch.maximum(x.abs(), y.abs()).flatten(1).amax(1).clamp_min(1e-12)
+        return ((x - y).abs().flatten(1).amax(1) / scale) <= 1e-4
+
+    order_a = _order(first)
+    order_b = _order(second)
+    same = close(first.ambient.double(), second.ambient.double())
+    same &= close(_take(first.radiance, order_a), _take(second.radiance, order_b))
+    cos = (_take(first.directions, order_a) * _take(second.directions, order_b)).sum(-1)
+    same &= cos.clamp(max=1.0).acos().amax(1) <= 1e-4
+    return {
+        "max_relative_rel_rmse_difference": float(rel),
+        "share_of_records_within_1e-4": float(same.double().mean()),
+        "share_with_lower_rel_rmse_second": float((b < a).double().mean()),
+    }
+
+
+def _order(fit):
+    return (fit.radiance.double() @ torch.tensor([0.2126, 0.7152, 0.0722], dtype=torch.float64)
+            ).argsort(dim=1, descending=True)  # fmt: skip
+
+
+def _take(x, order):
+    return torch.gather(x.double(), 1, order.unsqueeze(-1).expand(-1, -1, 3))
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--lights", default="4", help="comma-separated light counts")
@@ -84,6 +120,7 @@ def main() -> int:
     parser.add_argument(
         "--repeats", type=int, default=3, help="timed runs of each solver (the best is kept)"
     )
+    parser.add_argument("--backends", default="native,torch", help="comma-separated backends")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     light_counts = [int(x) for x in args.lights.split(",")]
@@ -102,44 +139,48 @@ def main() -> int:
                 "panoramas_per_second_all_cores": rate * args.threads,
                 "median_rel_rmse": statistics.median(errors),
             }
+        backends = [b for b in args.backends.split(",") if b != "native" or native.available()]
         for batch in batches:
             targets = all_targets[:batch]
-            best = float("inf")
-            for _ in range(args.repeats):
-                start = time.perf_counter()
-                fit = fit_lights(targets, normals, n_lights, args.ka)
-                best = min(best, time.perf_counter() - start)
-            rate = batch / best
-            sub = fit.rel_rmse[: args.scipy_problems]
-            row = {
-                "lights": n_lights,
-                "batch": batch,
-                "torch_panoramas_per_second": rate,
-                "torch_seconds": best,
-                "torch_median_rel_rmse": float(fit.rel_rmse.median()),
-                "torch_median_rel_rmse_on_scipy_subset": float(sub.median()),
-                "torch_mean_iterations": float(fit.iterations.double().mean()),
-                "scipy": scipy,
-            }
-            for kind, s in scipy.items():
-                row[f"speedup_vs_scipy_{kind}"] = rate / s["panoramas_per_second_all_cores"]
-                row[f"error_equal_or_better_than_scipy_{kind}"] = bool(
-                    float(sub.median()) <= s["median_rel_rmse"] * (1 + 1e-6)
+            row = {"lights": n_lights, "batch": batch, "scipy": scipy, "backends": {}}
+            fits = {}
+            for backend in backends:
+                fit_lights(all_targets[:8], normals, n_lights, args.ka, backend=backend)
+                best = float("inf")
+                for _ in range(args.repeats):
+                    start = time.perf_counter()
+                    fit = fit_lights(targets, normals, n_lights, args.ka, backend=backend)
+                    best = min(best, time.perf_counter() - start)
+                fits[backend] = fit
+                rate = batch / best
+                sub = fit.rel_rmse[: args.scipy_problems]
+                entry = {
+                    "panoramas_per_second": rate,
+                    "seconds": best,
+                    "median_rel_rmse": float(fit.rel_rmse.median()),
+                    "median_rel_rmse_on_scipy_subset": float(sub.median()),
+                    "mean_iterations": float(fit.iterations.double().mean()),
+                }
+                for kind, s in scipy.items():
+                    entry[f"speedup_vs_scipy_{kind}"] = rate / s["panoramas_per_second_all_cores"]
+                    entry[f"error_equal_or_better_than_scipy_{kind}"] = bool(
+                        float(sub.median()) <= s["median_rel_rmse"] * (1 + 1e-6)
+                    )
+                row["backends"][backend] = entry
+                print(
+                    f"N={n_lights} B={batch} {backend}: {rate:.0f}/s, "
+                    f"{entry['speedup_vs_scipy_lightfit_start']:.1f}x scipy (lightfit start)",
+                    file=sys.stderr,
                 )
+            if len(fits) > 1:
+                row["agreement"] = _agreement(*fits.values())
             results.append(row)
-            print(
-                f"N={n_lights} B={batch}: torch {rate:.0f}/s, scipy(paper) "
-                f"{scipy['paper']['panoramas_per_second_all_cores']:.1f}/s, scipy(lightfit start) "
-                f"{scipy['lightfit_start']['panoramas_per_second_all_cores']:.1f}/s",
-                file=sys.stderr,
-            )
     report = {
         "benchmark": "fit_throughput",
         "threads": args.threads,
         "cpu_count": os.cpu_count(),
         "torch": torch.__version__,
-        # The compiled kernel, or the torch solver (LIGHTFIT_NATIVE=0, or no C compiler).
-        "solver": "native" if native.available() else "torch",
+        "native_available": native.available(),
         "probe_points": int(normals.shape[0]),
         "scipy_problems": args.scipy_problems,
         "results": results,

@@ -25,6 +25,7 @@ from functools import lru_cache
 
 import torch
 
+from lightfit_torch.backends import BACKENDS
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.fit import fit_lights
 from lightfit_torch.frames import probe_normals
@@ -56,6 +57,7 @@ class FitOptions:
         batch_size: panoramas fitted together in one batch.
         readers: processes reading files and computing their probe radiances ahead of the
             fit (default: the CPU count; 1 reads in this process).
+        solver: the fit's backend, ``auto``, ``torch`` or ``native`` (``fit.fit_lights``).
     """
 
     n_lights: int = 4
@@ -63,8 +65,11 @@ class FitOptions:
     probe_faces: int = 320
     batch_size: int = 64
     readers: int | None = None
+    solver: str = "auto"
 
     def __post_init__(self) -> None:
+        if self.solver not in BACKENDS:
+            raise UsageError(f"--solver must be one of {', '.join(BACKENDS)}, got {self.solver!r}")
         if (
             isinstance(self.n_lights, bool)
             or not isinstance(self.n_lights, int)
@@ -162,7 +167,7 @@ def fit_prepared(
         return []
     normals = probe_normals(options.probe_faces) if normals is None else normals
     targets = torch.stack([p.targets for p in prepared])
-    fit = fit_lights(targets, normals, options.n_lights, options.ka)
+    fit = fit_lights(targets, normals, options.n_lights, options.ka, backend=options.solver)
     return [
         fit_record(
             p.path,

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from lightfit_torch import native
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.pipeline import FitOptions, Prepared, _fit_or_explain, prepare
@@ -74,9 +75,17 @@ class _Fitter:
     def __init__(
         self, options: FitOptions, threads: int, work: Callable[[str, int], Prepared | dict]
     ) -> None:
-        torch.set_num_threads(threads)
+        torch.set_num_threads(threads)  # this actor's own process, sized by the cluster
         self.options, self.work = options, work
         self.normals = probe_normals(options.probe_faces)
+        # A worker without the compiled solver fits with the torch backend: said once, on the
+        # command line (see ``fit_entries_on_ray``'s ``notify``).
+        self.notice = ""
+        if options.solver == "auto" and not native.available():
+            self.notice = (
+                f"compiled solver unavailable on a Ray worker ({native.unavailable_reason()}); "
+                "it fits with the torch backend"
+            )
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         items = [_read(str(path), self.options.probe_faces, self.work) for path in batch["path"]]
@@ -87,7 +96,10 @@ class _Fitter:
             )
         )  # fmt: skip
         records = [item if isinstance(item, dict) else next(fitted) for item in items]
-        return {"record": np.array([dumps(record) for record in records], dtype=object)}
+        return {
+            "record": np.array([dumps(record) for record in records], dtype=object),
+            "notice": np.array([self.notice] * len(records), dtype=object),
+        }
 
 
 @contextmanager
@@ -129,6 +141,7 @@ def _run(
     batch_size: int,
     retries: int,
     work: Callable[[str, int], Prepared | dict],
+    notify: Callable[[str], None] | None = None,
 ) -> Iterator[dict]:
     """One Ray Data run over ``paths``: the records as the actors return them.
 
@@ -153,6 +166,8 @@ def _run(
             max_task_retries=retries,
         )
         for row in dataset.iter_rows():
+            if row["notice"] and notify is not None:
+                notify(row["notice"])
             yield json.loads(row["record"])
 
 
@@ -217,6 +232,7 @@ def fit_entries_on_ray(
     options: FitOptions,
     cluster: RayCluster | None = None,
     work: Callable[[str, int], Prepared | dict] = prepare,
+    notify: Callable[[str], None] | None = None,
 ) -> Iterator[dict]:
     """Records for the entries of ``pipeline.find_work``, fitted on a Ray cluster.
 
@@ -225,6 +241,8 @@ def fit_entries_on_ray(
         options: what to fit (``options.readers`` is not used: the actors read).
         cluster: from :func:`connect` (default: ``connect()``, a local Ray or the one running).
         work: what reads a file (``pipeline.prepare``; tests substitute a crashing reader).
+        notify: called with each notice of a worker (a fallback to the torch backend), as
+            often as its records arrive; the caller says it once.
 
     Yields:
         one record per entry (see ``records``) in the order they are done: the error records
@@ -242,7 +260,7 @@ def fit_entries_on_ray(
     batch_size = max(1, min(options.batch_size, math.ceil(len(paths) / cluster.workers)))
     missing = set(paths)
     # No retries here: the batch of a dead actor is fitted again below, one file to a batch.
-    for record in _run(ray, paths, options, cluster, batch_size, 0, work):
+    for record in _run(ray, paths, options, cluster, batch_size, 0, work, notify):
         missing.discard(record["file"])
         yield record
     lost = [path for path in paths if path in missing]
@@ -250,7 +268,7 @@ def fit_entries_on_ray(
         return
     # An actor died on one of these files: one file to a batch, so the next death is the
     # culprit's alone.
-    for record in _run(ray, lost, options, cluster, 1, _WORKER_RETRIES, work):
+    for record in _run(ray, lost, options, cluster, 1, _WORKER_RETRIES, work, notify):
         missing.discard(record["file"])
         yield record
     for path in lost:

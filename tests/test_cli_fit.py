@@ -179,3 +179,24 @@ def test_says_when_it_builds_the_compiled_solver(tmp_path: Path) -> None:
     again = subprocess.run(command, capture_output=True, text=True, env=env, timeout=300)
     assert again.returncode == 0 and "building" not in again.stderr
     assert "1 fitted, 0 failed" in again.stderr
+
+
+def test_without_a_compiler_it_says_so_once_and_fits_with_torch(tmp_path: Path) -> None:
+    env = dict(os.environ, LIGHTFIT_CACHE=str(tmp_path / "cache"), CC=str(tmp_path / "no-cc"))
+    command = [sys.executable, "-m", "lightfit_torch", "fit", str(SAMPLE_FILES[0]),
+               str(SAMPLE_FILES[1]), "--lights", "2", "--readers", "1",
+               "--out", str(tmp_path / "a.jsonl")]  # fmt: skip
+    done = subprocess.run(command, capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr
+    lines = [line for line in done.stderr.splitlines() if "compiled solver unavailable" in line]
+    assert len(lines) == 1 and "fitting with the torch backend" in lines[0], done.stderr
+    assert "Traceback" not in done.stderr and "RuntimeWarning" not in done.stderr
+    assert len((tmp_path / "a.jsonl").read_text().splitlines()) == 2
+    strict = subprocess.run(
+        [*command[:-2], "--solver", "native", "--out", str(tmp_path / "b.jsonl")],
+        capture_output=True, text=True, env=env, timeout=300,
+    )  # fmt: skip
+    assert strict.returncode == 1 and "--solver native: the compiled solver is unavailable" in (
+        strict.stderr
+    )
+    assert "Traceback" not in strict.stderr

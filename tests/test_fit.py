@@ -4,13 +4,28 @@ import pytest
 import torch
 from synthetic import disc_panorama, spread_directions
 
+from lightfit_torch import native
 from lightfit_torch.errors import LightfitError
-from lightfit_torch.fit import _rotate, cholesky_solve, fit_lights, normal_equations, refine_lights
+from lightfit_torch.fit import fit_lights, refine_lights
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import probe_radiance
+from lightfit_torch.linalg import spd_solve
 from lightfit_torch.model import shade
+from lightfit_torch.projection import rotate as _rotate
+from lightfit_torch.refine import normal_equations
 
 NORMALS = probe_normals(320)
+
+# Both backends where the kernel builds; the torch backend alone where it does not.
+BACKENDS = [
+    "torch",
+    pytest.param(
+        "native",
+        marks=pytest.mark.skipif(
+            not native.available(), reason=f"no compiled kernel: {native.unavailable_reason()}"
+        ),
+    ),
+]
 
 
 def _random_lights(batch: int, n_lights: int, seed: int, dtype=torch.float32):
@@ -47,11 +62,13 @@ def test_structured_normal_equations_match_jacfwd(n_lights: int, ka: float) -> N
         torch.testing.assert_close(cost[b], 0.5 * r @ r)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("n_lights", [1, 2, 4])
-def test_exact_model_targets_are_recovered(n_lights: int) -> None:
+def test_exact_model_targets_are_recovered(n_lights: int, backend: str) -> None:
     ambient, directions, radiance = _random_lights(32, n_lights, seed=10 + n_lights)
     targets = shade(NORMALS, ambient, directions, radiance)
-    fit = fit_lights(targets, NORMALS, n_lights)
+    fit = fit_lights(targets, NORMALS, n_lights, backend=backend)
+    assert fit.backend == backend
     assert fit.ambient.shape == (32, 3) and fit.directions.shape == (32, n_lights, 3)
     assert fit.radiance.shape == (32, n_lights, 3) and fit.rel_rmse.shape == (32,)
     assert fit.iterations.shape == (32,) and fit.converged.dtype == torch.bool
@@ -61,15 +78,16 @@ def test_exact_model_targets_are_recovered(n_lights: int) -> None:
     assert (fit.radiance >= 0).all() and (fit.ambient >= 0).all()
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("n_discs", [1, 2, 3, 4])
-def test_small_bright_discs_are_found(n_discs: int) -> None:
+def test_small_bright_discs_are_found(n_discs: int, backend: str) -> None:
     g = torch.Generator().manual_seed(100 + n_discs)
     centres = spread_directions(n_discs, 40.0, g).float()
     disc_radiance = 200.0 + 400.0 * torch.rand(n_discs, 3, generator=g)
     background = torch.tensor([0.20, 0.25, 0.30])
     pano, omega = disc_panorama(256, centres, 2.0, disc_radiance, background)
     targets = probe_radiance(pano[None], NORMALS)
-    fit = fit_lights(targets, NORMALS, n_discs)
+    fit = fit_lights(targets, NORMALS, n_discs, backend=backend)
     irradiance = disc_radiance.double() * omega.unsqueeze(-1) / math.pi
     for k in range(n_discs):
         cosines = fit.directions[0].double() @ centres[k].double()
@@ -80,29 +98,32 @@ def test_small_bright_discs_are_found(n_discs: int) -> None:
     assert float(((fit.ambient[0] - background).abs() / background).max()) < 0.05
 
 
-def test_uniform_environment_is_all_ambient() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_uniform_environment_is_all_ambient(backend: str) -> None:
     targets = torch.full((2, 320, 3), 0.7)
-    fit = fit_lights(targets, NORMALS, 3)
+    fit = fit_lights(targets, NORMALS, 3, backend=backend)
     torch.testing.assert_close(fit.ambient, torch.full((2, 3), 0.7), rtol=1e-3, atol=1e-4)
     assert float(fit.radiance.max()) < 1e-3
 
 
-def test_black_panorama_fits_to_zero_without_nan() -> None:
-    fit = fit_lights(torch.zeros(2, 320, 3), NORMALS, 4)
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_black_panorama_fits_to_zero_without_nan(backend: str) -> None:
+    fit = fit_lights(torch.zeros(2, 320, 3), NORMALS, 4, backend=backend)
     for value in (fit.ambient, fit.radiance, fit.rel_rmse):
         assert torch.isfinite(value).all() and float(value.abs().max()) == 0.0
     assert torch.isfinite(fit.directions).all() and fit.converged.all()
 
 
-def test_ka_zero_fits_lights_only_and_ka_scales_the_ambient() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_ka_zero_fits_lights_only_and_ka_scales_the_ambient(backend: str) -> None:
     ambient, directions, radiance = _random_lights(8, 2, seed=5)
     for ka in (0.5, 2.0):
         targets = shade(NORMALS, ambient, directions, radiance, ka)
-        fit = fit_lights(targets, NORMALS, 2, ka)
+        fit = fit_lights(targets, NORMALS, 2, ka, backend=backend)
         assert float(fit.rel_rmse.median()) < 1e-4
         torch.testing.assert_close(fit.ambient * ka, ambient * ka, rtol=1e-2, atol=1e-3)
     targets = shade(NORMALS, ambient, directions, radiance, 1.0)
-    fit = fit_lights(targets, NORMALS, 2, ka=0.0)
+    fit = fit_lights(targets, NORMALS, 2, ka=0.0, backend=backend)
     assert float(fit.ambient.abs().max()) == 0.0
     assert (fit.rel_rmse > 0).all()  # the lights must carry the ambient now, imperfectly
     assert float(fit.radiance.sum()) > float(radiance.sum())
@@ -118,10 +139,11 @@ def test_batch_results_do_not_depend_on_the_company() -> None:
     torch.testing.assert_close(together.rel_rmse[2:3], alone.rel_rmse, rtol=1e-4, atol=1e-6)
 
 
-def test_float64_works() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_float64_works(backend: str) -> None:
     ambient, directions, radiance = _random_lights(4, 2, seed=8, dtype=torch.float64)
     targets = shade(NORMALS.double(), ambient, directions, radiance)
-    fit = fit_lights(targets, NORMALS.double(), 2)
+    fit = fit_lights(targets, NORMALS.double(), 2, backend=backend)
     assert fit.ambient.dtype == torch.float64 and float(fit.rel_rmse.max()) < 1e-6
 
 
@@ -137,10 +159,10 @@ def test_refine_lights_from_a_near_start_converges() -> None:
     assert float(result.rel_rmse.median()) < 1e-3
 
 
-def test_cholesky_solve_flags_failures_with_nan() -> None:
+def test_spd_solve_flags_failures_with_nan() -> None:
     spd = torch.eye(3).expand(2, 3, 3).clone()
     spd[1] = -spd[1]
-    x = cholesky_solve(spd, torch.ones(2, 3))
+    x = spd_solve(spd, torch.ones(2, 3))
     torch.testing.assert_close(x[0], torch.ones(3))
     assert torch.isnan(x[1]).all()
 
@@ -153,8 +175,16 @@ def test_cholesky_solve_flags_failures_with_nan() -> None:
         (torch.zeros(2, 320, 3), NORMALS, 0, 1.0, "n_lights >= 1"),
         (torch.zeros(2, 320, 3), NORMALS, 2, -1.0, "ka"),
         (torch.full((2, 320, 3), float("nan")), NORMALS, 2, 1.0, "NaN"),
+        (torch.zeros(2, 320, 3, dtype=torch.int32), NORMALS, 2, 1.0, "floating-point"),
     ],
 )
 def test_bad_arguments_raise_clear_errors(targets, normals, n_lights, ka, message) -> None:
     with pytest.raises(LightfitError, match=message):
         fit_lights(targets, normals, n_lights, ka)
+
+
+def test_unknown_backend_and_effort_fields_are_refused() -> None:
+    with pytest.raises(LightfitError, match="unknown backend"):
+        fit_lights(torch.zeros(1, 320, 3), NORMALS, 2, backend="fortran")
+    with pytest.raises(LightfitError, match="keeep"):
+        fit_lights(torch.zeros(1, 320, 3), NORMALS, 2, keeep=3)

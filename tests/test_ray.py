@@ -168,3 +168,18 @@ def test_actors_share_the_cpus_of_each_node() -> None:
     assert _threads_per_actor([8, 8], 2) == 8
     assert _threads_per_actor([8, 8], 3) == 4  # 5 CPUs each would fit only one per node
     assert _threads_per_actor([8, 4], 12) == 1
+
+
+def test_a_worker_without_the_compiled_solver_says_so(monkeypatch) -> None:
+    from lightfit_torch import native, ray_engine
+    from lightfit_torch.pipeline import prepare
+
+    monkeypatch.setattr(native, "available", lambda: False)
+    monkeypatch.setattr(native, "unavailable_reason", lambda: "no C compiler ('cc' not found)")
+    fitter = ray_engine._Fitter(FitOptions(n_lights=1), torch.get_num_threads(), prepare)
+    out = fitter({"path": np.array([str(SAMPLE_FILES[0])], dtype=object)})
+    assert json.loads(out["record"][0])["lights"]
+    assert out["notice"][0] == (
+        "compiled solver unavailable on a Ray worker (no C compiler ('cc' not found)); "
+        "it fits with the torch backend"
+    )

@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
 from contextlib import nullcontext
 from pathlib import Path
 
 from lightfit_torch import native
+from lightfit_torch.backends import BACKENDS
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.pipeline import FitOptions, find_work, fit_entries
 from lightfit_torch.ray_engine import connect, fit_entries_on_ray
@@ -40,6 +42,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--batch-size", type=int, default=64, help="panoramas fitted together (default 64)"
     )
+    parser.add_argument(
+        "--solver", choices=BACKENDS, default="auto",
+        help="auto: the compiled kernel where it builds (CPU), else torch (default); torch: "
+        "the PyTorch backend (torch.func derivatives; runs where the data is); native: the "
+        "compiled kernel, an error where it cannot be built",
+    )  # fmt: skip
     parser.add_argument(
         "--readers", type=int, default=None, metavar="K",
         help="processes reading files and computing probe radiances (default: one per core)",
@@ -108,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
         probe_faces=args.probe_faces,
         batch_size=args.batch_size,
         readers=args.readers,
+        solver=args.solver,
     )
     if (args.resume or args.retry_errors) and args.out == "-":
         raise UsageError("--resume and --retry-errors need --out FILE")
@@ -139,14 +148,35 @@ def run(args: argparse.Namespace) -> int:
     entries = find_work(args.paths, skip)
     show = sys.stderr.isatty() if args.progress is None else args.progress
     progress = _Progress(len(entries), show)
-    if cluster is None and entries and native.needs_build():
-        print("lightfit fit: building the compiled solver (once per machine)", file=sys.stderr)
-        native.available()
+    if cluster is None and entries and args.solver != "torch":
+        if native.needs_build():
+            print("lightfit fit: building the compiled solver (once per machine)", file=sys.stderr)
+        with warnings.catch_warnings():  # said below, in one line
+            warnings.simplefilter("ignore", RuntimeWarning)
+            usable = native.available()
+        if not usable:
+            if args.solver == "native":
+                raise LightfitError(
+                    f"--solver native: the compiled solver is unavailable "
+                    f"({native.unavailable_reason()})"
+                )
+            print(
+                f"lightfit fit: compiled solver unavailable ({native.unavailable_reason()}); "
+                "fitting with the torch backend",
+                file=sys.stderr,
+            )
     with sink as stream:
         if cluster is None:
             records = fit_entries(entries, options)
         else:
-            records = fit_entries_on_ray(entries, options, cluster)
+            said: set[str] = set()
+
+            def notify(notice: str) -> None:
+                if notice not in said:
+                    said.add(notice)
+                    print(f"lightfit fit: {notice}", file=sys.stderr)
+
+            records = fit_entries_on_ray(entries, options, cluster, notify=notify)
         for record in records:
             stream.write(dumps(record) + "\n")
             stream.flush()  # every record is on disk before the next is fitted

@@ -1,4 +1,6 @@
-"""The variable-projection solver: its cost, gradient and Gauss-Newton matrix against torch.func."""
+"""The variable-projection problem: its cost, gradient and Gauss-Newton matrix against a
+reference written independently with torch.func on the whole residual, for the default model
+and for a model with shape parameters."""
 
 from __future__ import annotations
 
@@ -7,8 +9,9 @@ import torch
 from torch.func import grad, jacfwd
 
 from lightfit_torch.frames import fibonacci_sphere
+from lightfit_torch.linalg import sweep_inverse as _sweep_inverse
 from lightfit_torch.model import shade
-from lightfit_torch.projected import Problems, _sweep_inverse, evaluate, rotate
+from lightfit_torch.projection import Projected, rotate
 
 
 def _problem(n_lights: int, ka: float, seed: int):
@@ -27,6 +30,13 @@ def _problem(n_lights: int, ka: float, seed: int):
     return normals, targets, directions
 
 
+def _linearize(normals, targets, directions, ka):
+    problems = Projected.of(targets, normals, ka, 1e-6)
+    shape = directions.new_zeros(directions.shape[:-1] + (0,))
+    lin = problems.linearize((directions, shape, None))
+    return lin.point[2], lin.cost, lin.gradient, lin.hessian
+
+
 def _design(normals: torch.Tensor, directions: torch.Tensor, ka: float) -> torch.Tensor:
     cosines = torch.relu(normals @ directions.T)  # (P, N)
     return torch.cat((torch.full_like(cosines[:, :1], ka), cosines), dim=1)
@@ -35,10 +45,7 @@ def _design(normals: torch.Tensor, directions: torch.Tensor, ka: float) -> torch
 @pytest.mark.parametrize(("n_lights", "ka"), [(1, 1.0), (3, 1.0), (5, 0.5)])
 def test_evaluate_matches_torch_func(n_lights: int, ka: float) -> None:
     normals, targets, directions = _problem(n_lights, ka, seed=10 + n_lights % 5)
-    ka_t = torch.tensor([ka], dtype=torch.float64)
-    problems = Problems.of(targets, normals, ka_t, 1e-6)
-    fixed = torch.zeros(1 + n_lights, dtype=torch.bool)
-    linear, cost, gradient, hessian = evaluate(directions, problems, fixed)
+    linear, cost, gradient, hessian = _linearize(normals, targets, directions, ka)
     assert (linear > 0).all()  # nothing held: the projected problem is the unconstrained one
 
     def reduced_cost(step: torch.Tensor) -> torch.Tensor:
@@ -72,9 +79,7 @@ def test_held_radiance_stays_at_zero_and_ka_zero_has_no_ambient() -> None:
     normals, targets, directions = _problem(2, 0.0, seed=7)
     targets = targets.clone()
     targets[..., 2] = 0.0  # no blue at all: every blue radiance is held at zero
-    problems = Problems.of(targets, normals, torch.tensor([0.0], dtype=torch.float64), 1e-6)
-    fixed = torch.tensor([True, False, False])
-    linear, cost, _, _ = evaluate(directions, problems, fixed)
+    linear, cost, _, _ = _linearize(normals, targets, directions, 0.0)
     assert torch.equal(linear[0, 0], torch.zeros(3, dtype=torch.float64))
     assert torch.equal(linear[0, 1:, 2], torch.zeros(2, dtype=torch.float64))
     assert (linear[0, 1:, :2] >= 0).all() and torch.isfinite(cost).all()

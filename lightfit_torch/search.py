@@ -1,0 +1,194 @@
+"""The search over starts: screening, then refinement, of every start of every panorama.
+
+Per block of panoramas: the starts (``starts``) are screened for ``prune_after`` iterations on
+an even subset of the probe points (all of them until ``halve_after`` iterations, when there
+are more than twice ``keep``; the better half after), then the ``keep`` best of each panorama
+are refined on every point until ``max_iterations`` (screening included, counted per start,
+each start keeping its damping); the lowest cost wins. Every stage is one call of the
+driver (``backends.run_lm``) on all the block's problems at once.
+
+Blocks: the compiled kernel releases the GIL, so its blocks run side by side in as many Python
+threads as torch has intra-op threads (read, never set); the torch backend runs its blocks
+one after another, each as large as a bound on its working set allows, and lets torch spread
+every operation over its threads (or the GPU).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+
+from lightfit_torch import driver
+from lightfit_torch.backends import Solved, run_lm
+from lightfit_torch.model import LightModel
+from lightfit_torch.starts import screening_points, start_directions
+
+__all__ = ["Effort", "Found", "search", "search_effort"]
+
+# Panoramas per block of the compiled kernel: bounds the starts' (B, Q) score tables.
+NATIVE_LARGEST_BLOCK = 256
+# Elements of the torch backend's largest tensor (the rows of ``projection``) per block.
+TORCH_BLOCK_ELEMENTS = 1 << 23
+
+
+@dataclass(frozen=True)
+class Effort:
+    """How hard the search works (see the module docstring).
+
+    Attributes:
+        n_starts: greedy starts per panorama; n_random: scattered starts per panorama.
+        screen_points: probe points (an even subset) on which the starts are screened.
+        halve_after: screening iterations after which only the better half of the starts go
+            on (0: all of them throughout); prune_after: screening iterations in all.
+        keep: starts refined per panorama (0: all of them).
+        max_iterations: iteration limit per start, screening included.
+        tolerance: the driver's stopping tolerance.
+        native_block: smallest block of the compiled kernel (panoramas).
+    """
+
+    n_starts: int = 8
+    n_random: int = 0
+    screen_points: int = 60
+    halve_after: int = 2
+    prune_after: int = 4
+    keep: int = 2
+    max_iterations: int = 30
+    tolerance: float = 1e-6
+    native_block: int = 16
+
+
+def search_effort(n_lights: int) -> Effort:
+    """Default search effort by light count, measured on rotated sample panoramas against
+    scipy's best of 8 (see the README): one or two lights find their optimum from the greedy
+    starts alone; three or four need scattered starts too and four survivors of the screening;
+    with more lights the landscape holds many near-equal minima whose order changes late, so
+    every start of many is refined."""
+    # Screening halves the starts after 2 of its 4 iterations: 10 % fewer evaluations, the same
+    # quality (after 1 iteration, a start that only wins late is lost in one sample case).
+    if n_lights <= 2:
+        return Effort()
+    if n_lights <= 4:
+        return Effort(n_random=8, keep=4)
+    # 32 scattered starts, not 16: on rotated samples at N = 8 the worst ratio to scipy's best
+    # of 8 fell from 1.30 to 1.16. Long runs of many starts: the kernel's blocks are single
+    # panoramas, which share out evenly among threads.
+    return Effort(
+        n_random=32, halve_after=0, prune_after=0, keep=0, max_iterations=120, native_block=1
+    )
+
+
+class Found(NamedTuple):
+    """The best start of each panorama of a batch: directions (B, N, 3), shape (B, N, E),
+    linear (B, 1 + N, 3), cost (B,), iterations (B,), converged (B,)."""
+
+    directions: torch.Tensor
+    shape: torch.Tensor
+    linear: torch.Tensor
+    cost: torch.Tensor
+    iterations: torch.Tensor
+    converged: torch.Tensor
+
+
+def search(
+    backend: str,
+    targets: torch.Tensor,
+    normals: torch.Tensor,
+    n_lights: int,
+    ka: torch.Tensor,
+    effort: Effort,
+    model: LightModel,
+    starts: torch.Tensor | None = None,
+) -> Found:
+    """The search on B panoramas, in blocks (module docstring).
+
+    Args:
+        backend: ``torch`` or ``native``; targets: (B, P, 3); normals: (P, 3), same dtype.
+        ka: (1,) ambient coefficient.
+        starts: optional explicit start directions (B, S, N, 3) instead of ``starts``'s.
+
+    Returns:
+        :class:`Found`, on the targets' device.
+    """
+    batch = targets.shape[0]
+    if backend == "native":
+        threads = max(1, torch.get_num_threads())
+        size = max(effort.native_block, min(NATIVE_LARGEST_BLOCK, -(-batch // threads)))
+    else:
+        threads = 1
+        n_starts = effort.n_starts + effort.n_random if starts is None else starts.shape[1]
+        kept = min(effort.keep or n_starts, n_starts)
+        rows = (3 + model.shape_size) * n_lights * normals.shape[0]
+        size = max(1, TORCH_BLOCK_ELEMENTS // (rows * kept))
+
+    def one_block(first: int) -> Found:
+        block = slice(first, first + size)
+        block_starts = None if starts is None else starts[block]
+        return _search_block(
+            backend, targets[block], normals, n_lights, ka, effort, model, block_starts
+        )
+
+    firsts = range(0, batch, size)
+    parts = _in_threads(one_block, firsts, min(threads, len(firsts)))
+    return Found(*(torch.cat(column) for column in zip(*parts, strict=True)))
+
+
+def _in_threads(work: Callable[[int], Found], firsts: range, threads: int) -> list[Found]:
+    """Blocks solved side by side, one Python thread each (the kernel releases the GIL)."""
+    if threads <= 1:
+        return [work(first) for first in firsts]
+    with ThreadPoolExecutor(threads) as pool:
+        return list(pool.map(work, firsts))
+
+
+def _search_block(backend, targets, normals, n_lights, ka, effort, model, starts) -> Found:
+    batch, device = targets.shape[0], targets.device
+    subset = screening_points(normals, effort.screen_points)
+    coarse_targets, coarse_normals = targets[:, subset], normals[subset]
+    if starts is None:
+        starts = start_directions(
+            coarse_targets, coarse_normals, n_lights, ka, effort.n_starts, effort.n_random,
+            compiled=backend == "native",
+        )  # fmt: skip
+    n_starts = starts.shape[1]
+    count = batch * n_starts
+    n_alive = min(effort.keep or n_starts, n_starts)
+    panorama = torch.arange(batch, device=device)
+    dtype = torch.float64 if backend == "native" else targets.dtype
+    directions = starts.reshape(count, n_lights, 3)
+    shape = torch.tensor(model.shape_start, dtype=dtype, device=device).expand(
+        count, n_lights, model.shape_size
+    )
+    damping = torch.full((count,), driver.LM.damping_start, dtype=dtype, device=device)
+    iterations = torch.zeros(count, dtype=torch.int64, device=device)
+    ka_value = float(ka.item())
+
+    stages = [(min(effort.prune_after, effort.max_iterations), n_alive)]
+    if 0 < effort.halve_after < stages[0][0] and n_starts > 2 * n_alive:
+        stages.insert(0, (effort.halve_after, 2 * n_alive))
+    alive = n_starts
+    for until, survivors in stages:
+        if until == 0 and survivors >= alive:
+            break  # nothing to screen
+        screened = run_lm(
+            backend, coarse_normals, coarse_targets, panorama.repeat_interleave(alive),
+            directions, shape, damping, iterations, ka_value, until, effort.tolerance, model,
+        )  # fmt: skip
+        best = torch.topk(screened.cost.view(batch, alive), survivors, dim=1, largest=False)
+        index = (best.indices + alive * panorama.unsqueeze(1)).reshape(-1)
+        chosen = screened.select(index)
+        directions, shape = chosen.directions, chosen.shape
+        damping, iterations = chosen.damping, chosen.iterations
+        alive = survivors
+    refined: Solved = run_lm(
+        backend, normals, targets, panorama.repeat_interleave(alive), directions, shape,
+        damping, iterations, ka_value, effort.max_iterations, effort.tolerance, model,
+    )  # fmt: skip
+    winner = refined.cost.view(batch, alive).argmin(dim=1) + alive * panorama
+    best = refined.select(winner)
+    return Found(
+        best.directions, best.shape, best.linear, best.cost, best.iterations, best.converged
+    )
