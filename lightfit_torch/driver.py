@@ -37,7 +37,7 @@ from typing import NamedTuple, Protocol
 
 import torch
 
-from lightfit_torch.linalg import spd_solve
+from lightfit_torch.linalg import cholesky_solve
 
 __all__ = [
     "LM",
@@ -240,7 +240,7 @@ def step(
     state: State,
     problem: Problem,
     tolerance: float,
-    solve: LinearSolve = spd_solve,
+    solve: LinearSolve = cholesky_solve,
     constants: Constants = LM,
 ) -> State:
     """One Levenberg-Marquardt iteration for every problem; converged problems stay put.
@@ -249,7 +249,7 @@ def step(
         state: the B problems' state; problem: their data.
         tolerance: relative cost decrease below which a problem has converged.
         solve: ``solve(A (B, n, n), rhs (B, n)) -> x (B, n)`` for SPD A, non-finite where it
-            fails (default :func:`lightfit_torch.linalg.spd_solve`).
+            fails (default :func:`lightfit_torch.linalg.cholesky_solve`).
     """
     hessian, gradient = state.hessian, state.gradient
     batch, n = gradient.shape
@@ -289,7 +289,7 @@ def run(
     problem: Problem,
     until: int,
     tolerance: float,
-    solve: LinearSolve = spd_solve,
+    solve: LinearSolve = cholesky_solve,
     constants: Constants = LM,
 ) -> State:
     """Iterate until every problem has converged or taken ``until`` steps in all.

@@ -34,7 +34,7 @@ import torch
 from lightfit_torch import driver
 from lightfit_torch.backends import choose
 from lightfit_torch.errors import LightfitError
-from lightfit_torch.linalg import spd_solve
+from lightfit_torch.linalg import cholesky_solve
 from lightfit_torch.model import DIRECTIONAL, LightModel, shade
 from lightfit_torch.refine import FullProblem
 from lightfit_torch.search import Effort, search, search_effort
@@ -207,12 +207,12 @@ def refine_lights(
         ka: ambient coefficient, a float or a (1,) tensor.
         iterations: number of iterations.
         solve: ``solve(A (B, n, n), rhs (B, n)) -> x (B, n)`` for SPD A, non-finite where
-            it fails; default :func:`lightfit_torch.linalg.spd_solve`.
+            it fails; default :func:`lightfit_torch.linalg.cholesky_solve`.
 
     Returns:
         the refined lights and their rel_rmse (B,).
     """
-    solve = spd_solve if solve is None else solve
+    solve = cholesky_solve if solve is None else solve
     ka = torch.as_tensor(ka, dtype=targets.dtype, device=targets.device).reshape(1, 1)
     targets_t = targets.transpose(-1, -2)
     problem = FullProblem(targets_t, normals.T, ka, torch.zeros_like(targets_t[:, 0, 0]))

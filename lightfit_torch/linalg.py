@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["cholesky_solve_unrolled", "cholesky_unrolled", "spd_solve", "sweep_inverse"]
+__all__ = ["cholesky_solve", "cholesky_solve_unrolled", "cholesky_unrolled"]
 
 
 def _static_size(size: int | torch.Tensor) -> int:
@@ -109,37 +109,12 @@ def cholesky_solve_unrolled(matrices: torch.Tensor, rhs: torch.Tensor) -> torch.
     return torch.cat(solution[::-1], dim=-1).squeeze(-2)
 
 
-def sweep_inverse(matrices: torch.Tensor) -> torch.Tensor:
-    """Inverses of small symmetric positive definite matrices, batch last: (m, m, ...).
-
-    The sweep operator (Goodnight 1979) on every pivot in turn leaves -A^-1. Written over
-    the batch as the innermost dimension, each of its few elementwise operations runs over
-    every problem at once: on thousands of 5 x 5 or 8 x 8 matrices this is many times faster
-    than batched LAPACK calls, which pay their overhead per matrix. Without pivoting it is
-    as stable as Cholesky on positive definite matrices.
+def cholesky_solve(matrices: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+    """Solve symmetric positive definite systems (..., n, n) x = (..., n) by batched Cholesky.
 
     Returns:
-        (m, m, ...) inverses; NaN where a pivot is not positive (not positive definite).
+        (..., n); NaN where a matrix is not positive definite (the driver drops such a step).
     """
-    size = matrices.shape[0]
-    work = matrices
-    positive = None
-    for k in range(size):
-        pivot = work[k, k]
-        positive = pivot > 0 if positive is None else positive & (pivot > 0)
-        row = work[k] / pivot  # (m, ...): row k over the pivot (= column k, by symmetry)
-        work = work - work[:, k : k + 1] * row.unsqueeze(0)
-        work[k] = row
-        work[:, k] = row
-        work[k, k] = -1.0 / pivot
-    return torch.where(positive, -work, torch.nan)
-
-
-def spd_solve(matrices: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
-    """Solve symmetric positive definite systems (B, n, n) x = (B, n) by :func:`sweep_inverse`.
-
-    Returns:
-        (B, n); NaN where a matrix is not positive definite (the driver drops such a step).
-    """
-    inverse = sweep_inverse(matrices.permute(1, 2, 0))  # (n, n, B)
-    return (inverse * rhs.T.unsqueeze(0)).sum(dim=1).T
+    factor, info = torch.linalg.cholesky_ex(matrices)
+    x = torch.cholesky_solve(rhs.unsqueeze(-1), factor).squeeze(-1)
+    return torch.where((info == 0).unsqueeze(-1), x, torch.nan)

@@ -44,7 +44,6 @@ from torch.func import jvp
 
 from lightfit_torch.driver import Linearization
 from lightfit_torch.frames import tangent_basis
-from lightfit_torch.linalg import sweep_inverse
 from lightfit_torch.model import DIRECTIONAL, LightModel
 
 __all__ = ["Projected", "nonnegative_linear", "rotate"]
@@ -64,29 +63,28 @@ def rotate(directions: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
 def nonnegative_linear(
     gram: torch.Tensor, rhs: torch.Tensor, fixed: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Non-negative least squares for the ambient and radiances of every channel (batch last).
+    """Non-negative least squares for the ambient and radiances of every channel.
 
     Args:
-        gram: (m, m, B) = Phi^T Phi, shared by the channels; rhs: (m, 3, B) = Phi^T L.
+        gram: (B, m, m) = Phi^T Phi, shared by the channels; rhs: (B, m, 3) = Phi^T L.
         fixed: (m,) bool, unknowns held at zero for every problem (the ambient when ka = 0).
 
     Returns:
-        linear (m, 3, B) >= 0, and the inverse of the Gram matrix with only the ``fixed``
-        unknowns held (m, m, B), from which the Gauss-Newton matrix is made.
+        linear (B, m, 3) >= 0 (NaN where the Gram matrix is singular), and the Cholesky factor
+        (B, m, m) of the Gram matrix with only the ``fixed`` unknowns held (identity rows),
+        from which the Gauss-Newton matrix is made.
     """
-    m = gram.shape[0]
-    eye = torch.eye(m, dtype=gram.dtype, device=gram.device)
-    free0 = (~fixed).to(gram.dtype)
-    mask0 = (free0[:, None] * free0).unsqueeze(-1)
-    shared = gram * mask0 + (eye * (1.0 - free0)).unsqueeze(-1)
-    inverse0 = sweep_inverse(shared) * mask0
-    first = (inverse0.unsqueeze(2) * rhs.unsqueeze(0)).sum(dim=1)  # (m, 3, B) unconstrained
-    free = ((first >= 0) & ~fixed[:, None, None]).to(gram.dtype)  # (m, 3, B)
-    mask = free.unsqueeze(1) * free.unsqueeze(0)  # (m, m, 3, B)
-    per_channel = gram.unsqueeze(2) * mask + eye[:, :, None, None] * (1.0 - free).unsqueeze(0)
-    inverse = sweep_inverse(per_channel) * mask
-    linear = (inverse * rhs.unsqueeze(0)).sum(dim=1)  # (m, 3, B)
-    return linear.clamp_min(0.0), inverse0
+    eye = torch.eye(gram.shape[-1], dtype=torch.bool, device=gram.device)
+    free0 = ~fixed
+    factor, info = torch.linalg.cholesky_ex(torch.where(free0[:, None] & free0, gram, eye))
+    first = torch.cholesky_solve(rhs * free0[:, None], factor)  # (B, m, 3) unconstrained
+    free = ((first >= 0) & free0[:, None]).transpose(-1, -2)  # (B, 3, m)
+    held = free.unsqueeze(-1) & free.unsqueeze(-2)  # (B, 3, m, m)
+    per_channel, info_c = torch.linalg.cholesky_ex(torch.where(held, gram.unsqueeze(1), eye))
+    linear = torch.cholesky_solve((rhs.transpose(-1, -2) * free).unsqueeze(-1), per_channel)
+    linear = (linear.squeeze(-1) * free).clamp_min(0.0).transpose(-1, -2)  # (B, m, 3)
+    singular = (info != 0) | (info_c != 0).any(dim=-1)
+    return torch.where(singular[:, None, None], torch.nan, linear), factor
 
 
 @dataclass
@@ -196,9 +194,7 @@ class Projected:
         fixed = torch.zeros(m, dtype=torch.bool, device=directions.device)
         if self.hold_ambient:
             fixed[0] = True
-        linear, inverse = nonnegative_linear(phi_phi.permute(1, 2, 0), rhs.permute(1, 2, 0), fixed)
-        linear = linear.permute(2, 0, 1)  # (B, m, 3): ambient row, then radiances
-        inverse = inverse.permute(2, 0, 1)  # (B, m, m)
+        linear, factor = nonnegative_linear(phi_phi, rhs, fixed)  # (B, m, 3): ambient row first
         radiance = linear[:, 1:]
         residual = torch.baddbmm(
             (ka * linear[:, 0]).unsqueeze(-1) - targets_t, radiance.transpose(-1, -2), lobes
@@ -211,7 +207,8 @@ class Projected:
         # Kaufman's matrix (B, KN, KN), made with every radiance free (a radiance held at zero
         # in one channel only would need a channel's own inverse): still positive
         # semi-definite, and exact wherever nothing is held.
-        projected = cross.transpose(-1, -2) @ inverse @ cross
+        whitened = torch.linalg.solve_triangular(factor, cross * (~fixed)[:, None], upper=False)
+        projected = whitened.transpose(-1, -2) @ whitened
         hessian = (gram[:, n_lights:, n_lights:] - projected) * (
             radiance_rep @ radiance_rep.transpose(-1, -2)
         )

@@ -9,7 +9,7 @@ from lightfit_torch.errors import LightfitError
 from lightfit_torch.fit import fit_lights, refine_lights
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import probe_radiance
-from lightfit_torch.linalg import spd_solve
+from lightfit_torch.linalg import cholesky_solve
 from lightfit_torch.model import shade
 from lightfit_torch.projection import rotate as _rotate
 from lightfit_torch.refine import normal_equations
@@ -159,10 +159,10 @@ def test_refine_lights_from_a_near_start_converges() -> None:
     assert float(result.rel_rmse.median()) < 1e-3
 
 
-def test_spd_solve_flags_failures_with_nan() -> None:
+def test_cholesky_solve_flags_failures_with_nan() -> None:
     spd = torch.eye(3).expand(2, 3, 3).clone()
     spd[1] = -spd[1]
-    x = spd_solve(spd, torch.ones(2, 3))
+    x = cholesky_solve(spd, torch.ones(2, 3))
     torch.testing.assert_close(x[0], torch.ones(3))
     assert torch.isnan(x[1]).all()
 

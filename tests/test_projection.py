@@ -9,9 +9,8 @@ import torch
 from torch.func import grad, jacfwd
 
 from lightfit_torch.frames import fibonacci_sphere
-from lightfit_torch.linalg import sweep_inverse as _sweep_inverse
 from lightfit_torch.model import shade
-from lightfit_torch.projection import Projected, rotate
+from lightfit_torch.projection import Projected, nonnegative_linear, rotate
 
 
 def _problem(n_lights: int, ka: float, seed: int):
@@ -85,15 +84,18 @@ def test_held_radiance_stays_at_zero_and_ka_zero_has_no_ambient() -> None:
     assert (linear[0, 1:, :2] >= 0).all() and torch.isfinite(cost).all()
 
 
-def test_sweep_inverse_matches_linalg() -> None:
+def test_nonnegative_linear_solves_and_flags_singular_designs() -> None:
     generator = torch.Generator().manual_seed(0)
-    a = torch.randn(7, 6, 3, 5, generator=generator, dtype=torch.float64)
-    ridge = 0.1 * torch.eye(7, dtype=torch.float64)[..., None, None]
-    spd = torch.einsum("ikbc,jkbc->ijbc", a, a) + ridge
-    inverse = _sweep_inverse(spd)
-    expected = torch.linalg.inv(spd.permute(2, 3, 0, 1)).permute(2, 3, 0, 1)
-    torch.testing.assert_close(inverse, expected, rtol=1e-9, atol=1e-9)
-    singular = spd.clone()
-    singular[:, :, 0, 0] = 0.0
-    assert torch.isnan(_sweep_inverse(singular)[:, :, 0, 0]).all()
-    assert torch.isfinite(_sweep_inverse(singular)[:, :, 1:]).all()
+    design = torch.rand(4, 50, 5, generator=generator, dtype=torch.float64)
+    truth = 0.5 + torch.rand(4, 5, 3, generator=generator, dtype=torch.float64)
+    targets = design @ truth
+    gram, rhs = design.mT @ design, design.mT @ targets
+    linear, factor = nonnegative_linear(gram, rhs, torch.zeros(5, dtype=torch.bool))
+    torch.testing.assert_close(linear, truth, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(factor @ factor.mT, gram, rtol=1e-12, atol=1e-12)
+    held, _ = nonnegative_linear(gram, rhs, torch.tensor([True, False, False, False, False]))
+    assert torch.equal(held[:, 0], torch.zeros(4, 3, dtype=torch.float64))
+    singular = gram.clone()
+    singular[1, :, 2] = singular[1, 2, :] = 0.0  # a column of zeros: no unique solution
+    flagged, _ = nonnegative_linear(singular, rhs, torch.zeros(5, dtype=torch.bool))
+    assert torch.isnan(flagged[1]).all() and torch.isfinite(flagged[[0, 2, 3]]).all()
