@@ -7,15 +7,23 @@ VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 
-.PHONY: demo test lint bench setup
+.PHONY: demo test lint bench setup setup-blender
 
 setup: $(VENV)/.installed
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml export/js/package-lock.json
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --disable-pip-version-check "$(TORCH_SPEC)"
 	$(BIN)/python -m pip install -q --disable-pip-version-check -e ".[test,ray]"
+	# The JavaScript clients the export tests run (glTF-Validator, three.js), pinned by the lock.
+	if command -v npm >/dev/null; then npm ci --prefix export/js --no-audit --no-fund --loglevel=error; \
+	else echo "npm not found: the tests that need node will skip"; fi
 	touch $@
+
+# Optional: bpy (about 1 GB, 1-2 minutes) for tests/test_engines.py's Blender test, which
+# skips without it.
+setup-blender: $(VENV)/.installed
+	$(BIN)/python -m pip install -q --disable-pip-version-check -e ".[blender]"
 
 demo: $(VENV)/.installed
 	mkdir -p out

@@ -15,7 +15,7 @@ import sys
 from lightfit_torch.errors import LightfitError
 
 # Sub-command modules, in the order their commands are listed by ``lightfit --help``.
-_COMMAND_MODULES = ("fit", "onnx", "render")
+_COMMAND_MODULES = ("fit", "export", "onnx", "render")
 
 
 def build_parser() -> argparse.ArgumentParser:

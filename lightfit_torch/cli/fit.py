@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from contextlib import nullcontext
 from pathlib import Path
 
 from lightfit_torch import native
+from lightfit_torch.engines import FORMATS, Exporter
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.pipeline import FitOptions, find_work, fit_entries
 from lightfit_torch.ray_engine import connect, fit_entries_on_ray
@@ -71,6 +73,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--progress", action=argparse.BooleanOptionalAction, default=None,
         help="progress bar on standard error (default: when it is a terminal)",
     )  # fmt: skip
+    parser.add_argument(
+        "--export", default=None, metavar="FORMAT",
+        help=f"also write each fitted record to --export-dir as {', '.join(FORMATS)} "
+        "(see `lightfit export`)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--export-dir", default=None, metavar="DIR", help="with --export, the folder to write to"
+    )
     parser.set_defaults(run=run)
 
 
@@ -120,6 +130,9 @@ def run(args: argparse.Namespace) -> int:
         cluster = connect(args.ray_address, args.workers)  # before --out is touched
     elif args.ray_address is not None or args.workers is not None:
         raise UsageError("--ray-address and --workers go with --engine ray")
+    if (args.export is None) != (args.export_dir is None):
+        raise UsageError("--export and --export-dir go together")
+    exporter = Exporter(args.export, args.export_dir) if args.export is not None else None
     start = time.perf_counter()
     fitted = failed = 0
     skip: set[str] = set()
@@ -150,6 +163,8 @@ def run(args: argparse.Namespace) -> int:
         for record in records:
             stream.write(dumps(record) + "\n")
             stream.flush()  # every record is on disk before the next is fitted
+            if exporter is not None:  # as written: a non-finite fit is an error record
+                exporter.export(json.loads(dumps(record)), str(record.get("file")))
             progress.step()
             if "error" in record:
                 failed += 1

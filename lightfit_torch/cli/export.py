@@ -1,0 +1,45 @@
+"""``lightfit export``: fit records into glTF, USD, three.js or Blender files.
+
+Parsing and printing only; the files are made by :mod:`lightfit_torch.engines`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from lightfit_torch.engines import FORMATS, UNITS, export_records
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "export",
+        help="write the fitted lights as glTF, GLB, USD, three.js or Blender files",
+        description="Write one file per fitted record of a `lightfit fit` JSON-lines file, "
+        "named after its panorama, holding the ambient, every light and the panorama's path, "
+        "aligned with the panorama and in the target's units. Error records are skipped "
+        "with a note (exit status 1).",
+    )
+    parser.add_argument("records", metavar="LIGHTS.jsonl", help="output of `lightfit fit`")
+    parser.add_argument(
+        "--format", required=True, metavar="FORMAT", help=f"one of {', '.join(FORMATS)}"
+    )
+    parser.add_argument("--out", required=True, metavar="DIR", help="folder to write to")
+    parser.add_argument(
+        "--units", default="relative", metavar="UNITS",
+        help="relative: the panorama's units (default); photometric: 683 lm/W "
+        f"(one of {', '.join(UNITS)})",
+    )  # fmt: skip
+    parser.add_argument(
+        "--index", type=int, default=None, metavar="I", help="only record I (from 0)"
+    )
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    result = export_records(args.records, args.format, args.out, args.units, args.index)
+    for path in result.written:
+        print(path)
+    for note in result.skipped:
+        print(f"lightfit export: {note}", file=sys.stderr)
+    return 1 if result.skipped else 0

@@ -1,0 +1,191 @@
+"""Fitted lights into engines: glTF, USD, three.js and Blender files, one per record.
+
+Each format has its module (``gltf``, ``usd``, ``threejs``, ``blender``) turning an
+:class:`~lightfit_torch.engines.scene.ExportScene` into the file's bytes; the frames, units
+and panorama rotations they share are derived in ``conventions``. This module names the
+files and writes them: one file per fitted record, named after its panorama, written to a
+temporary name and renamed, so a failed export leaves nothing half-written.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import secrets
+import tempfile
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from lightfit_torch.engines import blender, gltf, threejs, usd
+from lightfit_torch.engines.conventions import UNIT_FACTORS
+from lightfit_torch.engines.scene import ExportScene, scene_from_record
+from lightfit_torch.errors import LightfitError, UsageError
+from lightfit_torch.records import read_records
+
+__all__ = [
+    "FORMATS",
+    "UNITS",
+    "ExportResult",
+    "Exporter",
+    "check_format",
+    "export_records",
+]
+
+# format -> (file suffix, writer)
+FORMATS: dict[str, tuple[str, Callable[[ExportScene], bytes]]] = {
+    "gltf": (".gltf", gltf.gltf_bytes),
+    "glb": (".glb", gltf.glb_bytes),
+    "usd": (".usda", usd.usda_bytes),
+    "threejs": (".json", threejs.threejs_bytes),
+    "blender": (".py", blender.blender_script_bytes),
+}
+UNITS = tuple(UNIT_FACTORS)
+
+
+def check_format(name: str) -> str:
+    """``name`` if it is an export format, else a one-line :class:`UsageError`."""
+    if name not in FORMATS:
+        raise UsageError(f"unknown export format {name!r} (expected {', '.join(FORMATS)})")
+    return name
+
+
+def _safe_stem(stem: str) -> str:
+    cleaned = re.sub(r"[^A-Za-z0-9._-]+", "_", stem).strip("._") or "panorama"
+    return cleaned[:120]
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    # A hidden temporary beside the file (same file system, so the rename is atomic), made
+    # with the umask's permissions, as open() would give the file itself.
+    temporary = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
+    descriptor = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(descriptor, "wb") as stream:
+            stream.write(data)
+        os.replace(temporary, path)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+
+
+@dataclass
+class ExportResult:
+    """What an export did: the files written and a one-line note per record skipped."""
+
+    written: list[Path] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+
+
+class Exporter:
+    """Writes records one by one into ``out_dir`` in one format, giving each a unique name.
+
+    A record of a panorama ``studio.exr`` becomes ``studio.gltf`` (``studio-2.gltf`` for the
+    second record whose panorama has that stem, compared case-insensitively); names are
+    reduced to letters, digits, ``.``, ``_`` and ``-``.
+
+    Args:
+        format: one of :data:`FORMATS`.
+        out_dir: the folder to write to (created if missing).
+        units: ``relative`` (the panorama's units) or ``photometric`` (683 lm/W).
+
+    Raises:
+        UsageError: an unknown format or units.
+        LightfitError: ``out_dir`` cannot be created or written.
+    """
+
+    def __init__(self, format: str, out_dir: str | Path, units: str = "relative") -> None:
+        self.suffix, self.writer = FORMATS[check_format(format)]
+        if units not in UNIT_FACTORS:
+            raise UsageError(f"unknown units {units!r} (expected {', '.join(UNIT_FACTORS)})")
+        self.units = units
+        self.out_dir = Path(out_dir)
+        self._taken: set[str] = set()
+        self.result = ExportResult()
+        try:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            probe = tempfile.TemporaryFile(dir=self.out_dir)
+            probe.close()
+        except OSError as error:
+            reason = error.strerror or type(error).__name__
+            raise LightfitError(f"{self.out_dir}: cannot write there ({reason})") from None
+
+    def _name(self, stem: str) -> Path:
+        base, number = _safe_stem(stem), 1
+        name = f"{base}{self.suffix}"
+        while name.lower() in self._taken:
+            number += 1
+            name = f"{base}-{number}{self.suffix}"
+        self._taken.add(name.lower())
+        return self.out_dir / name
+
+    def scene(self, record: Any, where: str) -> ExportScene:
+        """Check a fit record (see :func:`scene_from_record`) in this exporter's units."""
+        return scene_from_record(record, where, self.units, self.out_dir)
+
+    def write(self, scene: ExportScene) -> Path:
+        """Write one checked scene; returns the file's path."""
+        path = self._name(scene.name)
+        try:
+            _write_atomic(path, self.writer(scene))
+        except OSError as error:
+            raise LightfitError(f"{path}: cannot write ({error.strerror})") from None
+        self.result.written.append(path)
+        return path
+
+    def export(self, record: Any, where: str) -> Path | None:
+        """Write one record, or skip an error record with a note in ``result.skipped``."""
+        if isinstance(record, dict) and "error" in record:
+            self.result.skipped.append(
+                f"{where}: skipped {record.get('file', '?')}: {record['error']}"
+            )
+            return None
+        return self.write(self.scene(record, where))
+
+
+def export_records(
+    records_path: str | Path,
+    format: str,
+    out_dir: str | Path,
+    units: str = "relative",
+    index: int | None = None,
+) -> ExportResult:
+    """Export the records of a ``lightfit fit`` JSON-lines file, one file per fitted record.
+
+    Every record is checked before anything is written: a line that is not JSON or a
+    record without lights fails the whole export. Error records are skipped with a note.
+
+    Args:
+        records_path: the JSON-lines file.
+        format: one of :data:`FORMATS`.
+        out_dir: the folder to write to.
+        units: ``relative`` or ``photometric``.
+        index: only the record with this 0-based index.
+
+    Raises:
+        LightfitError: a bad file or record, or an unwritable folder (one line).
+    """
+    check_format(format)
+    records = read_records(records_path)
+    numbered: Iterable[tuple[int, Any]] = enumerate(records)
+    if index is not None:
+        if not 0 <= index < len(records):
+            raise UsageError(
+                f"--index {index}: {records_path} holds records 0 to {len(records) - 1}"
+            )
+        numbered = [(index, records[index])]
+    checked: list[tuple[str, Any]] = []
+    for number, record in numbered:
+        where = f"{records_path} record {number}"
+        if isinstance(record, dict) and "error" in record:
+            checked.append((where, record))
+        else:
+            checked.append((where, scene_from_record(record, where, units, out_dir)))
+    exporter = Exporter(format, out_dir, units)
+    for where, item in checked:
+        if isinstance(item, ExportScene):
+            exporter.write(item)
+        else:
+            exporter.export(item, where)
+    return exporter.result
