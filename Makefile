@@ -20,10 +20,15 @@ $(VENV)/.installed: pyproject.toml export/js/package-lock.json
 	else echo "npm not found: the tests that need node will skip"; fi
 	touch $@
 
-# Optional: bpy (about 1 GB, 1-2 minutes) for tests/test_engines.py's Blender test, which
-# skips without it.
-setup-blender: $(VENV)/.installed
-	$(BIN)/python -m pip install -q --disable-pip-version-check -e ".[blender]"
+# Optional: Blender as a Python module for tests/test_engines.py's Blender test (which skips
+# without it), in a venv of its own: bpy 4.5 wants numpy < 2 and Python 3.11, and is ~1 GB.
+BPY_SPEC ?= bpy==4.5.*
+setup-blender: .venv-blender/.installed
+
+.venv-blender/.installed:
+	test -x .venv-blender/bin/python || python3.11 -m venv .venv-blender
+	.venv-blender/bin/python -m pip install -q --disable-pip-version-check "$(BPY_SPEC)"
+	touch $@
 
 demo: $(VENV)/.installed
 	mkdir -p out

@@ -294,33 +294,84 @@ def test_photometric_units_scale_by_683(exported):
     assert environment.GetIntensityAttr().Get() == 683.0 and stage.GetPrimAtPath("/World")
 
 
-def test_blender_script_builds_the_suns_in_bpy(exported, tmp_path):
-    if importlib.util.find_spec("bpy") is None:
-        pytest.skip("bpy is not installed (optional: pip install -e '.[blender]', ~1 GB)")
-    script = exported["files"]["blender"][0]
+def _bpy_python() -> str | None:
+    """A Python with bpy: $LIGHTFIT_BPY_PYTHON, the `make setup-blender` venv, or this one."""
+    if os.environ.get("LIGHTFIT_BPY_PYTHON"):
+        return os.environ["LIGHTFIT_BPY_PYTHON"]
+    if (ROOT / ".venv-blender" / ".installed").is_file():
+        return str(ROOT / ".venv-blender" / "bin" / "python")
+    return sys.executable if importlib.util.find_spec("bpy") is not None else None
+
+
+# Run in Blender: build the scene from the script, report the suns, and render (Cycles, one
+# sample, 8 x 8 pixels, narrow lens) what a camera sees of the World along a few directions.
+_BPY_PROBE = """
+import json, math, runpy, sys
+import bpy
+from mathutils import Vector
+bpy.ops.wm.read_factory_settings(use_empty=True)
+suns = runpy.run_path(sys.argv[1])["build"]()
+bpy.context.view_layer.update()
+scene = bpy.context.scene
+nodes = scene.world.node_tree.nodes
+image = [n for n in nodes if n.type == "TEX_ENVIRONMENT"][0].image
+report = {
+    "suns": [{"travel": list(s.matrix_world.to_3x3() @ Vector((0, 0, -1))),
+              "strength": s.data.energy, "color": list(s.data.color), "angle": s.data.angle}
+             for s in suns],
+    "image": image.filepath if image else None, "views": json.loads(sys.argv[2]), "seen": [],
+}
+scene.render.engine = "CYCLES"
+scene.cycles.samples = 1
+scene.render.resolution_x = scene.render.resolution_y = 8
+scene.view_settings.view_transform = "Standard"
+scene.render.image_settings.file_format = "OPEN_EXR"
+scene.render.filepath = sys.argv[3]
+camera = bpy.data.objects.new("camera", bpy.data.cameras.new("camera"))
+camera.data.lens = 200
+camera.rotation_mode = "QUATERNION"
+scene.collection.objects.link(camera)
+scene.camera = camera
+for x, y, z in report["views"]:
+    camera.rotation_quaternion = Vector((x, -z, y)).to_track_quat("-Z", "Z")
+    bpy.ops.render.render(write_still=True)
+    picture = bpy.data.images.load(sys.argv[3])
+    pixels = list(picture.pixels[:])
+    report["seen"].append([sum(pixels[c::4]) / (len(pixels) // 4) for c in range(3)])
+    bpy.data.images.remove(picture)
+print("REPORT " + json.dumps(report))
+"""
+
+
+def test_blender_script_builds_the_suns_and_aligns_the_world_in_bpy(exported, tmp_path):
+    """The suns' directions and strengths as bpy sees them, and a Cycles render of the World
+    (the panorama colour-codes lightfit's directions) looking along each view direction."""
+    python = _bpy_python()
+    if python is None:
+        pytest.skip("bpy is not installed: `make setup-blender` (a venv of its own, ~1 GB)")
+    root = exported["root"]
+    coded = uv_to_direction(
+        torch.stack(torch.meshgrid(
+            (torch.arange(64, dtype=torch.float64) + 0.5) / 64,
+            (torch.arange(32, dtype=torch.float64) + 0.5) / 32, indexing="xy"), dim=-1)
+    )  # fmt: skip
+    (root / "coded").mkdir(exist_ok=True)
+    write_exr(root / "coded" / "studio.exr", ((coded + 1) / 2).float().numpy())
+    record = _record(str(root / "coded" / "studio.exr"))
+    lines = tmp_path / "lights.jsonl"
+    lines.write_text(json.dumps(record) + "\n")
+    script = export_records(lines, "blender", tmp_path / "blender").written[0]
     probe = tmp_path / "probe.py"
-    probe.write_text(
-        "import json, runpy, sys\n"
-        "import bpy\n"
-        "from mathutils import Vector\n"
-        "bpy.ops.wm.read_factory_settings(use_empty=True)\n"
-        f"suns = runpy.run_path({str(script)!r})['build']()\n"
-        "world = bpy.context.scene.world\n"
-        "mapping = [n for n in world.node_tree.nodes if n.type == 'MAPPING'][0]\n"
-        "image = [n for n in world.node_tree.nodes if n.type == 'TEX_ENVIRONMENT'][0].image\n"
-        "print(json.dumps({'suns': [{'travel': list(s.matrix_world.to_3x3() @ Vector((0, 0, -1))),"
-        " 'strength': s.data.energy, 'color': list(s.data.color), 'angle': s.data.angle}"
-        " for s in suns], 'mapping': list(mapping.inputs['Rotation'].default_value),"
-        " 'image': image.filepath if image else None}))\n"
-    )
+    probe.write_text(_BPY_PROBE)
+    views = [[1, 0, 0], [0, 0, -1], [-1, 0, 0], [0, 0, 1], [0.6, 0.64, -0.48]]
     result = subprocess.run(
-        [sys.executable, str(probe)], capture_output=True, text=True, timeout=120
-    )
-    assert result.returncode == 0, result.stderr
-    report = json.loads(result.stdout.strip().splitlines()[-1])
-    record = exported["records"][0]
+        [python, str(probe), str(script), json.dumps(views), str(tmp_path / "render.exr")],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-2000:]
+    line = [t for t in result.stdout.splitlines() if t.startswith("REPORT ")][-1]
+    report = json.loads(line[len("REPORT ") :])
     assert report["image"] and Path(report["image"]) == Path(record["file"])
-    assert np.allclose(np.degrees(report["mapping"]), conventions.BLENDER_MAPPING_ROTATION_DEG)
     for light, sun in zip(record["lights"], report["suns"], strict=True):
         x, y, z = (-c for c in sun["travel"])
         towards = [x, z, -y]  # Blender's Z-up back to lightfit's Y-up
@@ -328,6 +379,9 @@ def test_blender_script_builds_the_suns_in_bpy(exported, tmp_path):
         _check_light(
             light["direction"], light["rgb"], towards, sun["color"], sun["strength"], math.pi
         )
+    for view, seen in zip(views, report["seen"], strict=True):
+        shown = [2 * c - 1 for c in seen]  # the panorama's pixel colour names its direction
+        assert _angle_deg(shown, view) < 3.0, (view, shown)
 
 
 def test_travel_quaternion_turns_minus_z_onto_the_travel():
