@@ -469,3 +469,28 @@ def test_a_failed_write_leaves_nothing_behind(tmp_path, monkeypatch):
     with pytest.raises(LightfitError, match="No space left"):
         exporter.write(scene)
     assert list((tmp_path / "out").iterdir()) == []
+
+
+def test_fit_export_writes_a_file_per_fitted_panorama(tmp_path):
+    panorama = np.zeros((32, 64, 3), np.float32) + 0.2
+    panorama[4:8, 40:44] = 50.0  # a bright patch up and towards +X
+    write_exr(tmp_path / "room.exr", panorama)
+    out = tmp_path / "lights.jsonl"
+    code, err = _cli(
+        "fit", str(tmp_path / "room.exr"), str(tmp_path / "missing.exr"), "--lights", "2",
+        "--readers", "1", "--out", str(out),
+        "--export", "glb", "--export-dir", str(tmp_path / "glb"),
+    )  # fmt: skip
+    assert code == 1, err  # the missing file fails; the other is exported
+    assert [p.name for p in (tmp_path / "glb").iterdir()] == ["room.glb"]
+    record = json.loads(out.read_text().splitlines()[0])
+    read = light_set_from_gltf((tmp_path / "glb" / "room.glb").read_bytes())
+    expected = light_set_from_record(record)
+    torch.testing.assert_close(read.directions, expected.directions, atol=1e-6, rtol=0)
+    torch.testing.assert_close(read.radiance, expected.radiance, atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("extra", [["--export", "fbx", "--export-dir", "x"], ["--export", "glb"]])
+def test_fit_export_refuses_bad_options_before_fitting(extra, tmp_path):
+    code, err = _cli("fit", str(tmp_path / "none.exr"), *extra)
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
