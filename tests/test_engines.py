@@ -494,3 +494,24 @@ def test_fit_export_writes_a_file_per_fitted_panorama(tmp_path):
 def test_fit_export_refuses_bad_options_before_fitting(extra, tmp_path):
     code, err = _cli("fit", str(tmp_path / "none.exr"), *extra)
     assert code == 2 and len(err.strip().splitlines()) == 1, err
+
+
+def test_a_hostile_panorama_name_stays_data(tmp_path):
+    """Quotes, an @, a newline and non-ASCII in the record's file name break no format."""
+    from pxr import Usd
+
+    name = str(tmp_path / 'we"ird @ñame\'\'\'"""\n\\x.exr')
+    lines = tmp_path / "lights.jsonl"
+    lines.write_text(json.dumps(_record(name)) + "\n")
+    for fmt in FORMATS:
+        (path,) = export_records(lines, fmt, tmp_path / fmt).written
+        data = path.read_bytes()
+        if fmt == "usd":
+            stage = Usd.Stage.Open(str(path))
+            assert (
+                json.loads(stage.GetRootLayer().customLayerData["lightfit_record"])["file"] == name
+            )
+        elif fmt == "blender":
+            compile(data, str(path), "exec")  # parses: the name is inside a string literal
+        elif fmt in ("gltf", "threejs"):
+            json.loads(data)

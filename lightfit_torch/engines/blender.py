@@ -49,7 +49,9 @@ DATA = json.loads({data!r})
 
 
 def _panorama_path():
-    here = os.path.dirname(os.path.abspath(globals().get("__file__", "")))
+    # Beside this script when run as a file; else (Blender's text editor) the current folder.
+    file = globals().get("__file__")
+    here = os.path.dirname(os.path.abspath(file)) if file else os.getcwd()
     return os.path.normpath(os.path.join(here, DATA["panorama_ref"]))
 
 
