@@ -20,8 +20,11 @@ Convention:
 
     - USD (OpenEXR latlong): centre towards +Z, u = 0.25 towards +X; ours -Z and -X, so the
       dome is turned 180 degrees about +Y.
-    - three.js (``equirectUv``): centre towards +X, u = 0.75 towards +Z; the lookup vector
-      must be turned by -90 degrees about +Y (ours -Z -> three's +X).
+    - three.js (``equirectUv``): centre towards +X, u = 0.75 towards +Z. Its
+      ``environmentRotation`` / ``backgroundRotation`` turn the panorama itself: +90 degrees
+      about +Y carries the centre from +X to our -Z (and +Z to our +X). Settled by a WebGL
+      render (``tests/test_engines.py``): -90 degrees, the reading of ``equirectUv`` as the
+      turn of the lookup vector, showed the opposite side.
     - Blender: Z-up. Our frame enters Blender by +90 degrees about +X, (x, y, z) ->
       (x, -z, y) (the glTF importer's change of axes); its equirect centre faces +X and
       u = 0.75 faces -Y, ours (there) +Y and +X, so the Mapping node turns the lookup by
@@ -56,7 +59,7 @@ SUN_ANGLE_DEG = 0.53
 USD_DOME_ROTATE_Y_DEG = 180.0
 
 # three.js Scene.environmentRotation / backgroundRotation (Euler x, y, z in radians, order
-# "XYZ"): the rotation three applies to the lookup direction.
+# "XYZ"): the turn of the panorama that puts three's image centre (+X) at our -Z.
 THREE_ENVIRONMENT_ROTATION = (0.0, math.pi / 2.0, 0.0, "XYZ")
 
 # Blender's Mapping node rotation (Euler XYZ, degrees) in front of the Environment Texture.

@@ -16,11 +16,11 @@ Convention:
     same colour as linear floats.
 
     The panorama: three's equirect mapping puts the image centre at +X (ours at -Z), so
-    ``environmentRotation`` and ``backgroundRotation`` turn its lookup by -90 degrees about
-    +Y; ``environmentIntensity`` / ``backgroundIntensity`` are k. The panorama file itself is
-    named in ``userData.panorama`` (load it with three's HDR/EXR loader, set
-    ``texture.mapping = EquirectangularReflectionMapping`` and give it to
-    ``scene.environment`` and ``scene.background``).
+    ``environmentRotation`` and ``backgroundRotation`` turn the panorama +90 degrees about +Y
+    (checked by a WebGL render); ``environmentIntensity`` / ``backgroundIntensity`` are k.
+    The panorama file itself is named in ``userData.lightfit.panorama`` (load it with
+    three's HDR/EXR loader, set ``texture.mapping = EquirectangularReflectionMapping`` and
+    give it to ``scene.environment`` and ``scene.background``).
 """
 
 from __future__ import annotations
