@@ -7,14 +7,27 @@ VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 
-.PHONY: demo test lint bench setup
+.PHONY: demo test lint bench setup setup-blender
 
 setup: $(VENV)/.installed
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml export/js/package-lock.json
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --disable-pip-version-check "$(TORCH_SPEC)"
 	$(BIN)/python -m pip install -q --disable-pip-version-check -e ".[test,ray]"
+	# The JavaScript clients the export tests run (glTF-Validator, three.js), pinned by the lock.
+	if command -v npm >/dev/null; then npm ci --prefix export/js --no-audit --no-fund --loglevel=error; \
+	else echo "npm not found: the tests that need node will skip"; fi
+	touch $@
+
+# Optional: Blender as a Python module for tests/test_engines.py's Blender test (which skips
+# without it), in a venv of its own: bpy 4.5 wants numpy < 2 and Python 3.11, and is ~1 GB.
+BPY_SPEC ?= bpy==4.5.*
+setup-blender: .venv-blender/.installed
+
+.venv-blender/.installed:
+	test -x .venv-blender/bin/python || python3.11 -m venv .venv-blender
+	.venv-blender/bin/python -m pip install -q --disable-pip-version-check "$(BPY_SPEC)"
 	touch $@
 
 demo: $(VENV)/.installed
