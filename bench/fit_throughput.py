@@ -92,8 +92,17 @@ def _agreement(first, second) -> dict:
     same &= close(_take(first.radiance, order_a), _take(second.radiance, order_b))
     cos = (_take(first.directions, order_a) * _take(second.directions, order_b)).sum(-1)
     same &= cos.clamp(max=1.0).acos().amax(1) <= 1e-4
+    radiance_a, radiance_b = _take(first.radiance, order_a), _take(second.radiance, order_b)
+    radiance_rel = ((radiance_a - radiance_b).abs().flatten(1).amax(1)) / torch.maximum(
+        radiance_a.abs(), radiance_b.abs()
+    ).flatten(1).amax(1).clamp_min(1e-12)
+    angle = cos.clamp(max=1.0).acos().amax(1).rad2deg()
     return {
         "max_relative_rel_rmse_difference": float(rel),
+        "median_relative_radiance_difference": float(radiance_rel.median()),
+        "max_relative_radiance_difference": float(radiance_rel.max()),
+        "median_direction_difference_deg": float(angle.median()),
+        "max_direction_difference_deg": float(angle.max()),
         "share_of_records_within_1e-4": float(same.double().mean()),
         "share_with_lower_rel_rmse_second": float((b < a).double().mean()),
     }
