@@ -18,6 +18,10 @@ Convention:
     (JSON records and the command line): ``azimuth_deg`` is phi in degrees, in (-180, 180],
     0 at the panorama's centre column, positive towards +X (rightwards on the image);
     ``elevation_deg`` is 90 - theta in degrees, +90 straight up.
+
+    Other layouts of a light probe (Debevec's angular map, the mirror ball, cube crosses and
+    strips) are stated in :mod:`lightfit_torch.projections`: the same world frame, their pixel
+    directions and exact per-pixel solid angles. Everything above holds for ``latlong``.
 """
 
 from __future__ import annotations
