@@ -28,6 +28,15 @@ product reads every pixel once), then each cell's columns with ``sin(phi)``, 1 a
 ``-cos(phi)``. From the moments, the cells wholly lit for a normal form runs along the grid,
 summed from prefix sums; the crossed ones are gathered, dotted and clamped: both are sparse
 products whose pattern depends only on the grid and the normals, built once and cached.
+
+Other layouts (angular maps, mirror balls, cube crosses and strips, ``projections``) have no
+row structure to exploit: :class:`ProjectedMomentAccumulator` takes each pixel's direction and
+exact solid angle from ``projections.pixel_geometry`` (a block of rows at a time, so memory
+stays bounded as for latlong) and adds its moment ``L omega l`` to the cell of a 64 x 128
+equirectangular grid of the sphere that holds its direction. Every cell's moment is then a sum
+of pixels whose directions lie inside the cell, so the same terminator split, run on that grid,
+is exact wherever the terminator misses a cell, and the result agrees with the pixel-by-pixel
+sum (:func:`probe_radiance_exact` with ``projection=``) as closely as for latlong.
 """
 
 from __future__ import annotations
@@ -41,10 +50,13 @@ import numpy as np
 import torch
 
 from lightfit_torch.frames import equirect_directions, equirect_row_solid_angles
+from lightfit_torch.projections import check_shape, pixel_geometry
 
 __all__ = [
     "DEFAULT_CELLS",
     "MomentAccumulator",
+    "ProjectedMomentAccumulator",
+    "moment_accumulator",
     "direction_moments",
     "probe_radiance",
     "probe_radiance_exact",
@@ -54,6 +66,9 @@ __all__ = [
 # (rows, columns) of the integration grid; at most the panorama's own size is used.
 DEFAULT_CELLS = (64, 128)
 
+# Pixels of another layout whose moments are binned at once (bounds the (pixels, 3c, 3xyz)
+# float64 terms to about 20 MB a panorama).
+_BIN_PIXELS = 1 << 18
 # Panoramas whose moments go through the sparse products at once (bounds the intermediates).
 _BATCH_CHUNK = 64
 # Normals whose terminator is traced at once (bounds the (normals, rows, cols) samples).
@@ -229,6 +244,138 @@ class MomentAccumulator:
         moments = moments.view(rows * cols, 3, *batch, 3)
         return moments.permute(*range(2, 2 + lead), 0, lead + 2, 1)
 
+    def probe_radiance(self, normals: torch.Tensor) -> torch.Tensor:
+        """(..., P, 3) probe radiance of the pixels added, for (P, 3) unit normals."""
+        return _radiance_of(self.moments(), self.height, self.width, normals, self.grid)
+
+
+class ProjectedMomentAccumulator:
+    """Cell moments of images in any layout of ``projections``, gathered from blocks of pixels.
+
+    Each pixel's moment ``L omega l`` (exact solid angle, direction of its centre) goes to the
+    cell of a ``cells`` equirectangular grid of the sphere that holds its direction; pixels
+    of solid angle 0 (outside a disc, the empty cells of a cross) are skipped. Summed in
+    float64. The moments are laid out as those of :class:`MomentAccumulator` for a
+    ``cells[0]`` x ``cells[1]`` panorama, so :func:`probe_radiance_from_moments` takes them
+    with that size (:meth:`probe_radiance` does).
+
+    Args:
+        height, width: size of the image(s) in pixels; the shape must fit ``projection``.
+        projection: one of ``projections.PROJECTIONS``.
+        cells: (rows, columns) of the grid on the sphere.
+    """
+
+    def __init__(
+        self, height: int, width: int, projection: str, cells: tuple[int, int] = DEFAULT_CELLS
+    ) -> None:
+        check_shape(projection, height, width)
+        self.height, self.width, self.projection = height, width, projection
+        self.grid = (int(cells[0]), int(cells[1]))
+        self._sums: torch.Tensor | None = None  # (C, ..., 3c, 3xyz) float64
+        self._dtype = torch.float32
+
+    def add(self, planes: torch.Tensor | np.ndarray, row: int, col: int = 0) -> None:
+        """Add the moments of a block of pixels.
+
+        Args:
+            planes: (..., 3, n, k) channel planes (R, G, B) of linear radiance, float32 or
+                float64, of the pixels in rows [row, row + n) and columns [col, col + k);
+                any leading dimensions are a batch of images. Not checked: finite, >= 0.
+            row, col: where the block's first pixel sits (row 0 is the top, column 0 left).
+        """
+        planes = torch.as_tensor(planes)
+        if planes.dim() < 3 or planes.shape[-3] != 3:
+            raise ValueError(f"expected planes of shape (..., 3, n, k), got {tuple(planes.shape)}")
+        *batch, _, n, k = planes.shape
+        if row < 0 or col < 0 or row + n > self.height or col + k > self.width:
+            raise ValueError(
+                f"a block of {k}x{n} pixels at row {row}, column {col} does not fit in a "
+                f"{self.width}x{self.height} image"
+            )
+        if self._sums is None:
+            n_cells = self.grid[0] * self.grid[1]
+            self._sums = torch.zeros(n_cells, *batch, 3, 3, dtype=torch.float64)
+            self._dtype = planes.dtype
+        if n == 0 or k == 0:
+            return
+        pixel, cell, weighted = _binning(
+            self.projection, self.height, self.width, self.grid, row, n, col, k
+        )
+        values = planes.reshape(-1, n * k)  # (batch * 3c, n k)
+        weighted = weighted.to(device=values.device, dtype=values.dtype)
+        sums = self._sums.view(len(self._sums), -1, 3)
+        for start in range(0, len(cell), _BIN_PIXELS):
+            stop = start + _BIN_PIXELS
+            chunk = values[:, pixel[start:stop]].T  # (m, batch * 3c)
+            terms = chunk.unsqueeze(-1) * weighted[start:stop].unsqueeze(1)
+            sums.index_add_(0, cell[start:stop], terms.double())
+
+    def moments(self) -> torch.Tensor:
+        """(..., C, 3, 3) moments so far, C = rows * columns of the grid, in the blocks' dtype:
+        ``[..., cell, channel] = sum_j L_j omega_j l_j`` (world frame)."""
+        if self._sums is None:
+            raise ValueError("no pixels were added")
+        lead = self._sums.dim() - 3
+        return self._sums.to(self._dtype).permute(*range(1, 1 + lead), 0, lead + 1, lead + 2)
+
+    def probe_radiance(self, normals: torch.Tensor) -> torch.Tensor:
+        """(..., P, 3) probe radiance of the pixels added, for (P, 3) unit normals."""
+        rows, cols = self.grid
+        return _radiance_of(self.moments(), rows, cols, normals, self.grid)
+
+
+def moment_accumulator(
+    height: int, width: int, projection: str = "latlong", cells: tuple[int, int] = DEFAULT_CELLS
+) -> MomentAccumulator | ProjectedMomentAccumulator:
+    """The accumulator for an image of ``projection``: by rows for latlong, by pixel otherwise."""
+    if projection == "latlong":
+        return MomentAccumulator(height, width, cells)
+    return ProjectedMomentAccumulator(height, width, projection, cells)
+
+
+@lru_cache(maxsize=8)
+def _binning(
+    projection: str,
+    height: int,
+    width: int,
+    grid: tuple[int, int],
+    row: int,
+    rows: int,
+    col: int,
+    cols: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Where the pixels of a block go: kept once per block shape, as files share sizes.
+
+    Returns:
+        pixel (m,) int64 indices (row-major in the block) of the pixels of solid angle > 0,
+        cell (m,) int64 their cells, weighted (m, 3xyz) float64 ``omega l``.
+    """
+    directions, omega = pixel_geometry(projection, height, width, row, rows, col, cols)
+    pixel = torch.nonzero(omega.reshape(-1) > 0).view(-1)
+    directions = directions.reshape(-1, 3)[pixel]
+    weighted = omega.reshape(-1)[pixel].unsqueeze(-1) * directions
+    return pixel, _cell_of(directions, grid), weighted
+
+
+def _cell_of(directions: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    """(m,) row-major index of the equirectangular cell holding each (m, 3) unit direction."""
+    rows, cols = grid
+    theta = torch.atan2(torch.hypot(directions[:, 0], directions[:, 2]), directions[:, 1])
+    phi = torch.atan2(directions[:, 0], -directions[:, 2])
+    row = (theta * (rows / math.pi)).floor().clamp(0, rows - 1).long()
+    col = ((phi / (2.0 * math.pi) + 0.5) * cols).floor().clamp(0, cols - 1).long()
+    return row * cols + col
+
+
+def _radiance_of(
+    moments: torch.Tensor, height: int, width: int, normals: torch.Tensor, grid: tuple[int, int]
+) -> torch.Tensor:
+    """:func:`probe_radiance_from_moments` for moments with any leading dimensions."""
+    *batch, n_cells, _, _ = moments.shape
+    flat = moments.reshape(-1, n_cells, 3, 3)
+    radiance = probe_radiance_from_moments(flat, height, width, normals.to(flat.dtype), grid)
+    return radiance.reshape(*batch, *radiance.shape[1:])
+
 
 def direction_moments(
     panoramas: torch.Tensor, cells: tuple[int, int] = DEFAULT_CELLS
@@ -294,18 +441,26 @@ def probe_radiance(
     panoramas: torch.Tensor,
     normals: torch.Tensor,
     cells: tuple[int, int] = DEFAULT_CELLS,
+    projection: str = "latlong",
 ) -> torch.Tensor:
     """True IBL radiance of the white Lambertian probe (step 1 of METHOD.md), by cell moments.
 
     Args:
-        panoramas: (B, H, W, 3) linear radiance, equirectangular (W = 2H), world frame.
+        panoramas: (B, H, W, 3) linear radiance, world frame; equirectangular (W = 2H) or
+            the layout ``projection`` names.
         normals: (P, 3) unit probe normals, world frame (e.g. ``frames.probe_normals(320)``).
-        cells: integration grid (rows, columns); ``(H, W)`` makes it the exact pixel sum.
+        cells: integration grid (rows, columns); for latlong ``(H, W)`` makes it the exact
+            pixel sum; for other layouts, the grid on the sphere the pixels are binned into.
+        projection: the layout of the images (``projections.PROJECTIONS``; not ``auto``).
 
     Returns:
         (B, P, 3) RGB probe radiance; a uniform panorama of radiance c gives c everywhere.
     """
     _, h, w, _ = panoramas.shape
+    if projection != "latlong":
+        accumulator = ProjectedMomentAccumulator(h, w, projection, cells)
+        accumulator.add(panoramas.permute(0, 3, 1, 2), row=0)
+        return accumulator.probe_radiance(normals.to(panoramas.dtype))
     moments = direction_moments(panoramas, cells)
     return probe_radiance_from_moments(moments, h, w, normals.to(panoramas.dtype), cells)
 
@@ -452,7 +607,10 @@ def _terminator_split(
 
 
 def probe_radiance_exact(
-    panoramas: torch.Tensor, normals: torch.Tensor, chunk_pixels: int = 32768
+    panoramas: torch.Tensor,
+    normals: torch.Tensor,
+    chunk_pixels: int = 32768,
+    projection: str = "latlong",
 ) -> torch.Tensor:
     """The exact pixel-level probe radiance: every pixel is a light with its own solid angle.
 
@@ -460,16 +618,20 @@ def probe_radiance_exact(
     :func:`probe_radiance`. Accumulates in float64.
 
     Args:
-        panoramas: (B, H, W, 3) linear radiance, equirectangular, world frame.
+        panoramas: (B, H, W, 3) linear radiance, world frame; equirectangular or the layout
+            ``projection`` names (``projections.PROJECTIONS``).
         normals: (P, 3) unit normals, world frame.
 
     Returns:
         (B, P, 3) RGB probe radiance, in the dtype of ``panoramas``.
     """
     batch, h, w, _ = panoramas.shape
-    directions = equirect_directions(h, w, dtype=torch.float64, device=panoramas.device)
-    omega = equirect_row_solid_angles(h, w, device=panoramas.device)
-    flux = (panoramas.double() * omega.view(1, h, 1, 1) / math.pi).reshape(batch, h * w, 3)
+    if projection == "latlong":
+        directions = equirect_directions(h, w, dtype=torch.float64, device=panoramas.device)
+        omega = equirect_row_solid_angles(h, w, device=panoramas.device).view(h, 1)
+    else:
+        directions, omega = (x.to(panoramas.device) for x in pixel_geometry(projection, h, w))
+    flux = (panoramas.double() * omega.view(1, h, -1, 1) / math.pi).reshape(batch, h * w, 3)
     directions = directions.reshape(h * w, 3)
     normals64 = normals.double()
     total = torch.zeros(batch, normals.shape[0], 3, dtype=torch.float64, device=panoramas.device)

@@ -167,8 +167,9 @@ _CUBE_NAMES = {
     "strip": "a strip",
 }
 
-# Gauss-Legendre nodes per piece of a disc pixel's edge: the integrand is a low-order
-# polynomial in the edge's coordinate over a pixel, so 8 nodes reach float64 rounding.
+# Gauss-Legendre nodes per piece of a disc pixel's edge in images under 64 pixels: the
+# integrand is smooth on the scale of the disc, so 8 nodes reach float64 rounding there (and
+# 4 from 64 pixels on, 2 from 512 on, the error falling as the 2n-th power of the pixel).
 _QUADRATURE_NODES = 8
 
 
@@ -233,33 +234,41 @@ def check_shape(projection: str, height: int, width: int) -> None:
 
 
 def pixel_geometry(
-    projection: str, height: int, width: int, row: int = 0, rows: int | None = None
+    projection: str,
+    height: int,
+    width: int,
+    row: int = 0,
+    rows: int | None = None,
+    col: int = 0,
+    cols: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Direction and exact solid angle of every pixel in rows [row, row + rows) of an image.
+    """Direction and exact solid angle of every pixel of a window of an image.
 
-    Computed for the rows asked for only, so a large image can be taken a block at a time.
+    Computed for the window asked for only, so a large image can be taken a block at a time.
 
     Args:
         projection: one of ``PROJECTIONS`` (not ``auto``); the shape must fit it.
         height, width: the image's size in pixels.
-        row, rows: the first row and the number of rows (default: to the bottom).
+        row, rows: the window's first row and number of rows (default: to the bottom).
+        col, cols: its first column and number of columns (default: to the right edge).
 
     Returns:
-        directions (rows, W, 3) float64 unit vectors (world frame) of the pixel centres, and
-        solid angles (rows, W) float64 in steradians, 0 for pixels outside the layout's valid
-        area. Over the whole image they sum to 4 pi.
+        directions (rows, cols, 3) float64 unit vectors (world frame) of the pixel centres,
+        and solid angles (rows, cols) float64 in steradians, 0 for pixels outside the
+        layout's valid area. Over the whole image they sum to 4 pi.
     """
     check_shape(projection, height, width)
     rows = height - row if rows is None else rows
+    cols = width - col if cols is None else cols
     if projection == "latlong":
         v = (torch.arange(row, row + rows, dtype=torch.float64) + 0.5) / height
-        u = (torch.arange(width, dtype=torch.float64) + 0.5) / width
+        u = (torch.arange(col, col + cols, dtype=torch.float64) + 0.5) / width
         uv = torch.stack(torch.meshgrid(u, v, indexing="xy"), dim=-1)
         omega = equirect_row_solid_angles(height, width)[row : row + rows]
-        return uv_to_direction(uv), omega[:, None].expand(rows, width).clone()
+        return uv_to_direction(uv), omega[:, None].expand(rows, cols).clone()
     if projection in _DISCS:
-        return _disc_geometry(projection, width, row, rows)
-    return _cube_geometry(projection, height, width, row, rows)
+        return _disc_geometry(projection, width, row, rows, col, cols)
+    return _cube_geometry(projection, width, row, rows, col, cols)
 
 
 def image_uv_to_direction(projection: str, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -354,60 +363,80 @@ def _disc_direction(projection: str, x: torch.Tensor, y: torch.Tensor) -> torch.
 
 
 def _cap(projection: str, squared_radius: torch.Tensor) -> torch.Tensor:
-    """G(r) / r^2 for r^2 <= 1: G(r) = 1 - cos(alpha(r)), the cap's solid angle over 2 pi."""
+    """G(r) / r^2 for 0 < r^2 <= 1: G(r) = 1 - cos(alpha(r)), the cap's solid angle over 2 pi."""
     if projection == "angular":
-        # 1 - cos(pi r) = 2 sin^2(pi r / 2) = (pi^2 r^2 / 2) sinc^2(r / 2).
-        return (math.pi**2 / 2.0) * torch.sinc(0.5 * torch.sqrt(squared_radius)).square()
+        # 1 - cos(pi r) = 2 sin^2(pi r / 2), without cancellation.
+        return (
+            2.0 * torch.sin((0.5 * math.pi) * torch.sqrt(squared_radius)).square() / squared_radius
+        )
     return torch.full_like(squared_radius, 2.0)  # 1 - cos(2 asin r) = 2 r^2
 
 
-@lru_cache(maxsize=1)
-def _gauss_legendre() -> tuple[torch.Tensor, torch.Tensor]:
-    nodes, weights = np.polynomial.legendre.leggauss(_QUADRATURE_NODES)
-    return torch.from_numpy(nodes), torch.from_numpy(weights)
+@lru_cache(maxsize=4)
+def _gauss_legendre(nodes: int) -> tuple[torch.Tensor, torch.Tensor]:
+    points, weights = np.polynomial.legendre.leggauss(nodes)
+    return torch.from_numpy(points), torch.from_numpy(weights)
 
 
-def _line_integral(projection: str, c: torch.Tensor, p: torch.Tensor, q: torch.Tensor):
+def _line_integral(
+    projection: str, c: torch.Tensor, p: torch.Tensor, q: torch.Tensor, nodes: int
+) -> torch.Tensor:
     """``integral over t from p to q of c G(r) / r^2 dt`` with r^2 = c^2 + t^2, G clamped to 2.
 
     Along the line x = c (y = t upwards) this is ``integral of G dphi``; along y = c (x = t
-    rightwards) it is minus that. All arguments broadcast; float64.
+    rightwards) it is minus that. All arguments broadcast; float64. Quadrature runs only on
+    the segments with a part inside the rim, the closed form only on those with a part beyond.
     """
+    c, p, q = (x.contiguous().view(-1) for x in torch.broadcast_tensors(c, p, q))
+    shape = torch.broadcast_shapes(c.shape)
     half_chord = torch.sqrt((1.0 - c * c).clamp_min(0.0))
     low, high = torch.maximum(p, -half_chord), torch.minimum(q, half_chord)
     has_inside = high > low
-    low = torch.where(has_inside, low, p)
-    high = torch.where(has_inside, high, p)
-    nodes, weights = _gauss_legendre()
-    middle, half = (0.5 * (low + high))[..., None], (0.5 * (high - low))[..., None]
-    t = middle + half * nodes
-    inside = (half[..., 0] * (_cap(projection, c[..., None] ** 2 + t * t) @ weights)) * c
-    # Beyond the rim G = 2: twice the angle swept, atan(t / c) differences (0 on the line c = 0).
-    safe = torch.where(c == 0.0, 1.0, c)
-
-    def swept(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-        return torch.where(c == 0.0, 0.0, torch.atan(b / safe) - torch.atan(a / safe))
-
-    outside = 2.0 * (swept(p, q) - swept(low, high))
-    return inside + outside
+    result = torch.zeros(shape, dtype=torch.float64)
+    part = torch.nonzero(has_inside).view(-1)
+    if len(part):
+        points, weights = _gauss_legendre(nodes)
+        a, b, offset = low[part], high[part], c[part]
+        half = (0.5 * (b - a))[:, None]
+        t = (0.5 * (a + b))[:, None] + half * points
+        squared = (offset * offset)[:, None] + t * t
+        squared = torch.where(squared > 0.0, squared, 1.0)  # r = 0 only where c = 0
+        result[part] = (half[:, 0] * (_cap(projection, squared) @ weights)) * offset
+    # Beyond the rim G = 2: twice the angle swept, atan(t / c) differences (0 on c = 0).
+    beyond = ~has_inside | (low > p) | (high < q)
+    part = torch.nonzero(beyond & (c != 0.0)).view(-1)
+    if len(part):
+        offset = c[part]
+        a, b = p[part], q[part]
+        inner = has_inside[part]
+        a_in = torch.where(inner, low[part], a)
+        b_in = torch.where(inner, high[part], a)
+        swept = torch.atan(b / offset) - torch.atan(a / offset)
+        swept_inside = torch.atan(b_in / offset) - torch.atan(a_in / offset)
+        result[part] += 2.0 * (swept - swept_inside)
+    return result
 
 
 def _disc_geometry(
-    projection: str, size: int, row: int, rows: int
+    projection: str, size: int, row: int, rows: int, col: int, cols: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Directions and exact solid angles of rows [row, row + rows) of a size x size disc map."""
+    """Directions and exact solid angles of a window of a size x size disc map."""
+    # A pixel's edge is a low-order polynomial's worth of the integrand from 64 pixels on.
+    nodes = 2 if size >= 512 else 4 if size >= 64 else _QUADRATURE_NODES
     edges = 1.0 - 2.0 * torch.arange(size + 1, dtype=torch.float64) / size  # y of row edges
-    x_edges = -edges  # x of column edges, leftmost first
+    x_edges = (-edges)[col : col + cols + 1]  # x of column edges, leftmost first
     y_edges = edges[row : row + rows + 1]
     # Horizontal edges, left to right: -integral; vertical ones, bottom to top: +integral.
     horizontal = -_line_integral(
-        projection, y_edges[:, None], x_edges[None, :-1], x_edges[None, 1:]
-    )
-    vertical = _line_integral(projection, x_edges[None, :], y_edges[1:, None], y_edges[:-1, None])
+        projection, y_edges[:, None], x_edges[None, :-1], x_edges[None, 1:], nodes
+    ).view(rows + 1, cols)
+    vertical = _line_integral(
+        projection, x_edges[None, :], y_edges[1:, None], y_edges[:-1, None], nodes
+    ).view(rows, cols + 1)
     # Counter-clockwise round each pixel: bottom edge, right edge, top edge back, left down.
     omega = horizontal[1:] - horizontal[:-1] + vertical[:, 1:] - vertical[:, :-1]
-    x = (0.5 * (x_edges[:-1] + x_edges[1:]))[None, :].expand(rows, size)
-    y = (0.5 * (y_edges[:-1] + y_edges[1:]))[:, None].expand(rows, size)
+    x = (0.5 * (x_edges[:-1] + x_edges[1:]))[None, :].expand(rows, cols)
+    y = (0.5 * (y_edges[:-1] + y_edges[1:]))[:, None].expand(rows, cols)
     # A pixel wholly outside gets rounding-level values: exactly 0 there.
     omega = torch.where(_beyond_rim(x, y, 1.0 / size), 0.0, omega.clamp_min(0.0))
     return _disc_direction(projection, x, y), omega
@@ -433,31 +462,32 @@ def _rectangle(s: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
 
 
 def _cube_geometry(
-    projection: str, height: int, width: int, row: int, rows: int
+    projection: str, width: int, row: int, rows: int, col: int, cols: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Directions and exact solid angles of rows [row, row + rows) of a cube layout."""
+    """Directions and exact solid angles of a window of a cube layout."""
     (columns, _), faces = _CUBES[projection]
     size = width // columns
-    i = torch.arange(row, row + rows)
-    j = torch.arange(width)
-    local = 2.0 / size
-    s0 = -1.0 + local * (j % size).double()  # left edge of each column on its face
-    t0 = 1.0 - local * (i % size).double()  # top edge of each row on its face
-    s1, t1 = s0 + local, t0 - local
-    omega_face = (
-        _rectangle(s1[None], t0[:, None]) - _rectangle(s0[None], t0[:, None])
-        - _rectangle(s1[None], t1[:, None]) + _rectangle(s0[None], t1[:, None])
-    )  # fmt: skip
-    s = (0.5 * (s0 + s1))[None].expand(rows, width)
-    t = (0.5 * (t0 + t1))[:, None].expand(rows, width)
-    face_column = (j // size)[None].expand(rows, width)
-    face_row = (i // size)[:, None].expand(rows, width)
-    directions = torch.zeros(rows, width, 3, dtype=torch.float64)
+    edges = 1.0 - 2.0 * torch.arange(size + 1, dtype=torch.float64) / size  # t of row edges
+    # corner[i, j]: the rectangle from the face's centre to (s of column edge j, t of row
+    # edge i); four of them make a pixel.
+    corner = _rectangle(-edges[None, :], edges[:, None])
+    face_omega = corner[:-1, 1:] - corner[:-1, :-1] - corner[1:, 1:] + corner[1:, :-1]
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    directions = torch.zeros(rows, cols, 3, dtype=torch.float64)
     directions[..., 2] = -1.0
-    on_any = torch.zeros(rows, width, dtype=torch.bool)
+    omega = torch.zeros(rows, cols, dtype=torch.float64)
     for face in faces:
-        on_face = (face_column == face.cell[0]) & (face_row == face.cell[1])
-        if on_face.any():
-            directions = torch.where(on_face[..., None], _face_direction(face, s, t), directions)
-            on_any |= on_face
-    return directions, torch.where(on_any, omega_face, 0.0)
+        # The part of the face inside the window, in face pixels and in window pixels.
+        top, left = face.cell[1] * size, face.cell[0] * size
+        r0, r1 = max(row, top), min(row + rows, top + size)
+        c0, c1 = max(col, left), min(col + cols, left + size)
+        if r0 >= r1 or c0 >= c1:
+            continue
+        s = (-centres)[c0 - left : c1 - left]  # s of the columns, leftmost first
+        t = centres[r0 - top : r1 - top]
+        s_grid, t_grid = torch.meshgrid(s, t, indexing="xy")
+        directions[r0 - row : r1 - row, c0 - col : c1 - col] = _face_direction(face, s_grid, t_grid)
+        omega[r0 - row : r1 - row, c0 - col : c1 - col] = face_omega[
+            r0 - top : r1 - top, c0 - left : c1 - left
+        ]
+    return directions, omega

@@ -111,3 +111,71 @@ def spread_directions(
         if all(float(candidate @ c) < limit for c in chosen):
             chosen.append(candidate)
     return torch.stack(chosen)
+
+
+def two_lamp_scene(directions: torch.Tensor) -> torch.Tensor:
+    """A smooth test scene: a sky brighter upwards and two coloured lamps about 6 degrees wide.
+
+    Args:
+        directions: (..., 3) unit directions, world frame.
+
+    Returns:
+        (..., 3) float64 radiance.
+    """
+    d = directions.double()
+    lamps = d.new_tensor([[0.55, 0.55, -0.63], [-0.75, 0.35, 0.56]])
+    lamps = lamps / lamps.norm(dim=-1, keepdim=True)
+    colours = d.new_tensor([[30.0, 24.0, 16.0], [6.0, 9.0, 14.0]])
+    sky = 0.2 + 0.3 * d[..., 1:2].clamp_min(0.0) * d.new_tensor([0.6, 0.8, 1.0])
+    glow = torch.exp(((d @ lamps.T) - 1.0) / 0.01)  # (..., 2)
+    return sky + glow @ colours
+
+
+def latlong_of(scene, height: int, supersample: int = 4) -> torch.Tensor:
+    """(H, 2H, 3) float32 panorama of ``scene`` (directions -> radiance), each pixel the mean
+    of supersample^2 samples weighted by their solid angles."""
+    s = supersample
+    fine = equirect_directions(height * s, 2 * height * s, dtype=torch.float64)
+    omega = equirect_row_solid_angles(height * s, 2 * height * s).view(-1, 1, 1)
+    weighted = (scene(fine) * omega).view(height, s, 2 * height, s, 3).sum(dim=(1, 3))
+    return (weighted / omega.view(height, s).sum(1).view(-1, 1, 1)).float()
+
+
+def reproject(
+    panorama: torch.Tensor, projection: str, height: int, width: int, supersample: int = 4
+) -> torch.Tensor:
+    """A latlong panorama resampled into another layout of ``projections``.
+
+    Each pixel is the mean of supersample^2 samples spread evenly over it, of those that fall
+    inside the layout (on the disc, on a face), each read from the panorama by bilinear
+    interpolation (wrapping round in azimuth); pixels with none are 0.
+
+    Args:
+        panorama: (H', 2H', 3) linear radiance, equirectangular.
+        projection: the layout to make; height, width: its size in pixels.
+
+    Returns:
+        (height, width, 3) float32.
+    """
+    from lightfit_torch.frames import direction_to_uv
+    from lightfit_torch.projections import image_uv_to_direction
+
+    s = supersample
+    v = (torch.arange(height * s, dtype=torch.float64) + 0.5) / (height * s)
+    u = (torch.arange(width * s, dtype=torch.float64) + 0.5) / (width * s)
+    uv = torch.stack(torch.meshgrid(u, v, indexing="xy"), dim=-1)
+    directions, valid = image_uv_to_direction(projection, uv)
+    source = direction_to_uv(directions)
+    h, w, _ = panorama.shape
+    padded = torch.cat((panorama[:, -1:], panorama, panorama[:, :1]), dim=1)  # wrap in azimuth
+    grid = torch.stack(
+        ((source[..., 0] * w + 1.0) / (w + 2) * 2.0 - 1.0, source[..., 1] * 2.0 - 1.0), dim=-1
+    )
+    samples = torch.nn.functional.grid_sample(
+        padded.double().permute(2, 0, 1)[None], grid[None], mode="bilinear",
+        padding_mode="border", align_corners=False,
+    )[0].permute(1, 2, 0)  # fmt: skip
+    samples = samples * valid[..., None]
+    total = samples.view(height, s, width, s, 3).sum(dim=(1, 3))
+    count = valid.double().view(height, s, width, s).sum(dim=(1, 3))
+    return (total / count.clamp_min(1.0)[..., None]).float()

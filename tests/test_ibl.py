@@ -5,8 +5,11 @@ import torch
 from synthetic import (
     SAMPLE_FILES,
     disc_panorama,
+    latlong_of,
     ramamoorthi_hanrahan_irradiance,
+    reproject,
     sh_panorama,
+    two_lamp_scene,
 )
 
 from lightfit_torch import ibl
@@ -184,3 +187,68 @@ def test_accumulator_checks_blocks() -> None:
         accumulator.add(torch.ones(8, 64, 3), row=0)
     with pytest.raises(ValueError, match="no pixels"):
         accumulator.moments()
+
+
+# Layouts of the same panorama at about the latlong's resolution (discs of 128, faces of 32).
+LAYOUT_SHAPES = {
+    "angular": (128, 128),
+    "mirrorball": (128, 128),
+    "mirrorball-photo": (128, 128),
+    "cross-vertical": (128, 96),
+    "cross-horizontal": (96, 128),
+    "strip": (32, 192),
+}
+PROBE = probe_normals(320)  # one probe for these tests: its operator is built once
+
+
+@pytest.mark.parametrize("projection", sorted(LAYOUT_SHAPES))
+def test_uniform_image_in_any_layout_gives_uniform_probe_radiance(projection: str) -> None:
+    h, w = LAYOUT_SHAPES[projection]
+    image = torch.full((1, h, w, 3), 2.5)
+    if projection != "strip":  # a corner of a disc, an empty cell of a cross: no direction
+        image[:, :4, :4] = 1e6
+    radiance = probe_radiance(image, PROBE, projection=projection)
+    # Exact up to the cells the terminator crosses, as for latlong (measured 1e-4 to 3e-4).
+    torch.testing.assert_close(radiance, torch.full_like(radiance, 2.5), rtol=1e-3, atol=0)
+
+
+@pytest.mark.parametrize("projection", sorted(LAYOUT_SHAPES))
+def test_layouts_agree_with_their_exact_pixel_sum(projection: str) -> None:
+    h, w = LAYOUT_SHAPES[projection]
+    generator = torch.Generator().manual_seed(3)
+    image = torch.rand(1, h, w, 3, generator=generator)
+    image[0, h // 3 : h // 3 + 3, w // 2 : w // 2 + 3] = 80.0  # a bright spot
+    cells = probe_radiance(image, PROBE, projection=projection)
+    exact = probe_radiance_exact(image, PROBE, projection=projection)
+    assert float((cells - exact).norm() / exact.norm()) < 1e-3  # measured 1.4e-4 to 1.9e-4
+
+
+@pytest.mark.parametrize("projection", ["angular", "cross-vertical"])
+def test_layout_moments_of_blocks_equal_the_whole(projection: str) -> None:
+    h, w = LAYOUT_SHAPES[projection]
+    image = torch.rand(h, w, 3, generator=torch.Generator().manual_seed(4))
+    whole = ibl.moment_accumulator(h, w, projection)
+    whole.add(image.permute(2, 0, 1), row=0)
+    rows = ibl.moment_accumulator(h, w, projection)
+    for row in range(0, h, 37):
+        rows.add(image[row : row + 37].permute(2, 0, 1), row=row)
+    columns = ibl.moment_accumulator(h, w, projection)
+    for col in reversed(range(0, w, 50)):
+        columns.add(image[:, col : col + 50].permute(2, 0, 1), row=0, col=col)
+    torch.testing.assert_close(rows.moments(), whole.moments(), rtol=1e-6, atol=1e-9)
+    torch.testing.assert_close(columns.moments(), whole.moments(), rtol=1e-6, atol=1e-9)
+    torch.testing.assert_close(rows.probe_radiance(PROBE), whole.probe_radiance(PROBE))
+
+
+@pytest.fixture(scope="module")
+def scene_latlong() -> torch.Tensor:
+    return latlong_of(two_lamp_scene, 64)
+
+
+@pytest.mark.parametrize("projection", sorted(LAYOUT_SHAPES))
+def test_a_reprojected_panorama_gives_the_same_probe(projection: str, scene_latlong) -> None:
+    expected = probe_radiance(scene_latlong[None], PROBE)
+    image = reproject(scene_latlong, projection, *LAYOUT_SHAPES[projection])
+    radiance = probe_radiance(image[None], PROBE, projection=projection)
+    relative = (radiance - expected).norm(dim=-1) / expected.norm(dim=-1)
+    assert float(relative.max()) < 5e-3
