@@ -15,8 +15,10 @@ Two ways in, one decoder:
 Convention:
     Pixels come back as the file means them, in the layout of ``frames``: row 0 is the top
     (up) of the panorama, column 0 its left edge, channels linear R, G, B (Rec. 709 / sRGB
-    primaries, whatever units the file holds). A panorama must be equirectangular with
-    W = 2 H exactly.
+    primaries, whatever units the file holds), the image as stored: an equirectangular
+    panorama (W = 2 H exactly) or another layout of ``projections`` (angular map, mirror
+    ball, cube cross or strip), named by ``projection=`` or, with ``"auto"`` (the default),
+    told by the shape where that is unambiguous (2:1, 3:4, 4:3, 6:1).
 
 Formats:
     OpenEXR is decoded by the official ``OpenEXR`` bindings, through their scanline reader
@@ -43,7 +45,7 @@ Formats:
 
     The format is told by the file's first bytes, never by its name alone. Negative values
     are clamped to zero with a note in the warnings; NaN or infinite values (counted over the
-    whole file) and any size other than 2:1 are errors.
+    whole file) and a size the projection cannot have are errors.
 
     Truncated EXR files are caught by checking the file's own chunk offset table before the
     bindings see it. The bindings print some warnings through Python's ``sys.stdout``, which
@@ -71,6 +73,7 @@ import OpenEXR
 import torch
 
 from lightfit_torch.errors import LightfitError
+from lightfit_torch.projections import AUTO, resolve_projection
 
 __all__ = [
     "BLOCK_PIXELS",
@@ -164,13 +167,16 @@ class Panorama:
 
     Attributes:
         path: the path it was read from, as given.
-        pixels: (H, W, 3) float32 linear RGB radiance, finite and >= 0, W = 2 H; row 0 is up.
+        pixels: (H, W, 3) float32 linear RGB radiance, finite and >= 0, as stored; row 0 is
+            the top.
         warnings: one-line notes about what was repaired or ignored while reading.
+        projection: its layout (``projections.PROJECTIONS``; W = 2 H for ``latlong``).
     """
 
     path: str
     pixels: torch.Tensor
     warnings: list[str] = field(default_factory=list)
+    projection: str = "latlong"
 
 
 @dataclass(frozen=True)
@@ -203,14 +209,22 @@ class PanoramaReader:
 
     Attributes:
         path: the path, as given.
-        height, width: the size in pixels (W = 2 H).
+        height, width: the size in pixels.
+        projection: the image's layout (``projections.PROJECTIONS``), resolved from ``auto``.
         warnings: one-line notes about what was repaired or ignored; the note about clamped
             negative values is added once :meth:`blocks` has handed out the last block.
     """
 
-    def __init__(self, path: str, source: _ExrSource | _HdrSource, warnings: list[str]) -> None:
+    def __init__(
+        self,
+        path: str,
+        source: _ExrSource | _HdrSource,
+        warnings: list[str],
+        projection: str = "latlong",
+    ) -> None:
         self.path = path
         self.height, self.width = source.height, source.width
+        self.projection = projection
         self.warnings = warnings
         self._source = source
 
@@ -268,8 +282,8 @@ class PanoramaReader:
         self.close()
 
 
-def open_panorama(path: str | os.PathLike[str]) -> PanoramaReader:
-    """Open an equirectangular HDR panorama (.exr or .hdr) for streaming.
+def open_panorama(path: str | os.PathLike[str], projection: str = AUTO) -> PanoramaReader:
+    """Open an HDR panorama or light probe (.exr or .hdr) for streaming.
 
     Reads the header and whatever else tells whether the file is whole (an EXR's chunk offset
     table), checks format, channels and size; the pixels are read by
@@ -277,13 +291,16 @@ def open_panorama(path: str | os.PathLike[str]) -> PanoramaReader:
 
     Args:
         path: the file; its format is told by its first bytes.
+        projection: its layout, one of ``projections.CHOICES``; ``auto`` tells it by the
+            shape (2:1 latlong, 3:4 vertical cross, 4:3 horizontal cross, 6:1 strip).
 
     Returns:
         The open :class:`PanoramaReader` (use it in a ``with`` block).
 
     Raises:
         LightfitError: ``"<path>: <reason>"`` (one line) for a missing, empty, unreadable or
-            truncated file, an unknown format, a corrupt header or a size other than 2:1.
+            truncated file, an unknown format, a corrupt header, or a size the projection
+            cannot have (under ``auto``, a square or another shape that does not tell it).
     """
     name = os.fspath(path)
     file = _open_file(name)
@@ -304,44 +321,52 @@ def open_panorama(path: str | os.PathLike[str]) -> PanoramaReader:
         else:
             raise _Malformed(_unknown_format_reason(name, head))
         _check_size(source.height, source.width)
+        try:
+            layout = resolve_projection(projection, source.height, source.width)
+        except ValueError as error:
+            raise _Malformed(str(error)) from None
     except _Malformed as error:
         _close_all(file, source)
         raise LightfitError(f"{name}: {_one_line(str(error))}") from None
     except BaseException:
         _close_all(file, source)
         raise
-    return PanoramaReader(name, source, warnings)
+    return PanoramaReader(name, source, warnings, layout)
 
 
-def read_panorama(path: str | os.PathLike[str]) -> Panorama:
-    """Read and validate a whole equirectangular HDR panorama (.exr or .hdr).
+def read_panorama(path: str | os.PathLike[str], projection: str = AUTO) -> Panorama:
+    """Read and validate a whole HDR panorama or light probe (.exr or .hdr).
 
     Negative pixel values are clamped to zero, with a note in ``warnings``. The image is held
     whole (12 bytes a pixel); :func:`open_panorama` streams it instead.
 
     Args:
         path: the file; its format is told by its first bytes.
+        projection: its layout (``projections.CHOICES``, see :func:`open_panorama`).
 
     Returns:
-        The :class:`Panorama`, pixels (H, W, 3) float32 with W = 2 H.
+        The :class:`Panorama`, pixels (H, W, 3) float32 as stored, and its projection.
 
     Raises:
         LightfitError: ``"<path>: <reason>"`` (one line) for a missing, empty, unreadable,
-            truncated or corrupt file, an unknown format, a size other than 2:1, or NaN or
-            infinite pixels.
+            truncated or corrupt file, an unknown format, a size the projection cannot have,
+            or NaN or infinite pixels.
     """
-    with open_panorama(path) as reader:
+    with open_panorama(path, projection) as reader:
         pixels = np.empty((reader.height, reader.width, 3), dtype=np.float32)
         for block in reader.blocks():
             rows, cols = block.planes.shape[1:]
             window = pixels[block.row : block.row + rows, block.col : block.col + cols]
             window[...] = block.planes.transpose(1, 2, 0)
-    return Panorama(reader.path, torch.from_numpy(pixels), reader.warnings)
+    return Panorama(reader.path, torch.from_numpy(pixels), reader.warnings, reader.projection)
 
 
-def load_panorama(path: str | os.PathLike[str]) -> torch.Tensor:
-    """Pixels of :func:`read_panorama`: (H, W, 3) float32 linear RGB, W = 2 H, row 0 up."""
-    return read_panorama(path).pixels
+def load_panorama(path: str | os.PathLike[str], projection: str = AUTO) -> torch.Tensor:
+    """Pixels of :func:`read_panorama`: (H, W, 3) float32 linear RGB as stored, row 0 the top.
+
+    ``projection`` as for :func:`open_panorama` (``auto``: 2:1 is latlong, W = 2 H).
+    """
+    return read_panorama(path, projection).pixels
 
 
 def find_panoramas(paths: Sequence[str]) -> list[tuple[str, str | None]]:
@@ -572,10 +597,6 @@ def _unknown_format_reason(name: str, data: bytes) -> str:
 def _check_size(height: int, width: int) -> None:
     if height <= 0 or width <= 0:
         raise _Malformed(f"image has zero size ({width}x{height})")
-    if width != 2 * height:
-        raise _Malformed(
-            f"image is {width}x{height} (W x H); an equirectangular panorama needs W = 2 H exactly"
-        )
 
 
 def _one_line(text: str) -> str:

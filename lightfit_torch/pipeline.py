@@ -21,15 +21,16 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import lru_cache, partial
 
 import torch
 
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.fit import fit_lights
 from lightfit_torch.frames import probe_normals
-from lightfit_torch.ibl import MomentAccumulator, probe_radiance, probe_radiance_from_moments
+from lightfit_torch.ibl import MomentAccumulator, ProjectedMomentAccumulator, probe_radiance
 from lightfit_torch.io import Panorama, find_panoramas, open_panorama
+from lightfit_torch.projections import AUTO, CHOICES
 from lightfit_torch.records import error_record, fit_record
 
 __all__ = [
@@ -42,6 +43,7 @@ __all__ = [
     "fit_prepared",
     "prepare",
     "prepared_in_order",
+    "reader_for",
 ]
 
 
@@ -56,6 +58,8 @@ class FitOptions:
         batch_size: panoramas fitted together in one batch.
         readers: processes reading files and computing their probe radiances ahead of the
             fit (default: the CPU count; 1 reads in this process).
+        projection: the files' layout (``projections.CHOICES``); ``auto`` tells each file's
+            by its shape (2:1 latlong, 3:4 and 4:3 crosses, 6:1 strip).
     """
 
     n_lights: int = 4
@@ -63,6 +67,7 @@ class FitOptions:
     probe_faces: int = 320
     batch_size: int = 64
     readers: int | None = None
+    projection: str = AUTO
 
     def __post_init__(self) -> None:
         if (
@@ -83,6 +88,10 @@ class FitOptions:
             raise UsageError(f"--batch-size must be >= 1, got {self.batch_size}")
         if self.readers is not None and self.readers < 1:
             raise UsageError(f"--readers must be >= 1, got {self.readers}")
+        if self.projection not in CHOICES:
+            raise UsageError(
+                f"--projection must be one of {', '.join(CHOICES)}, got {self.projection!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -92,6 +101,7 @@ class Prepared:
     Attributes:
         path: the file as found; width, height: its size in pixels.
         targets: (P, 3) true probe radiances; warnings: notes from reading it.
+        projection: its layout (``projections.PROJECTIONS``).
     """
 
     path: str
@@ -99,6 +109,7 @@ class Prepared:
     height: int
     targets: torch.Tensor
     warnings: list[str] = field(default_factory=list)
+    projection: str = "latlong"
 
 
 @lru_cache(maxsize=4)
@@ -107,16 +118,20 @@ def _probe_normals(probe_faces: int) -> torch.Tensor:
     return probe_normals(probe_faces)
 
 
-def prepare(path: str, probe_faces: int = 320) -> Prepared | dict:
+def prepare(path: str, probe_faces: int = 320, projection: str = AUTO) -> Prepared | dict:
     """Read one file and compute its probe radiances, or its error record.
 
     Runs in the reader processes: only the (P, 3) targets travel back, never the pixels. The
     file is streamed a block of rows at a time into its cell moments, so memory stays bounded
-    whatever its size (``io.BLOCK_PIXELS``).
+    whatever its size (``io.BLOCK_PIXELS``). ``projection``: its layout, as for
+    ``io.open_panorama``.
     """
     try:
-        with open_panorama(path) as reader:
-            moments = MomentAccumulator(reader.height, reader.width)
+        with open_panorama(path, projection) as reader:
+            if reader.projection == "latlong":
+                moments = MomentAccumulator(reader.height, reader.width)
+            else:
+                moments = ProjectedMomentAccumulator(reader.height, reader.width, reader.projection)
             for block in reader.blocks():
                 moments.add(block.planes, block.row, block.col)
                 del block  # not alive while the next one is read: one block in memory
@@ -124,10 +139,13 @@ def prepare(path: str, probe_faces: int = 320) -> Prepared | dict:
         return error_record(path, str(error))
     except MemoryError:
         return error_record(path, f"{path}: not enough memory to read this panorama")
-    normals = _probe_normals(probe_faces)
-    height, width = reader.height, reader.width
-    targets = probe_radiance_from_moments(moments.moments()[None], height, width, normals)[0]
-    return Prepared(path, width, height, targets, reader.warnings)
+    targets = moments.probe_radiance(_probe_normals(probe_faces))
+    return Prepared(path, reader.width, reader.height, targets, reader.warnings, reader.projection)
+
+
+def reader_for(options: FitOptions) -> Callable[[str, int], Prepared | dict]:
+    """:func:`prepare` for the files of ``options`` (its projection), as readers call it."""
+    return partial(prepare, projection=options.projection)
 
 
 def fit_panoramas(
@@ -136,7 +154,8 @@ def fit_panoramas(
     """Fit a batch of read panoramas; one record each, in order.
 
     Args:
-        panoramas: panoramas as returned by ``io.read_panorama`` (any sizes).
+        panoramas: panoramas as returned by ``io.read_panorama`` (any sizes and layouts:
+            each its own ``projection``).
         options: what to fit.
         normals: (P, 3) probe normals; default ``probe_normals(options.probe_faces)``.
     """
@@ -146,8 +165,9 @@ def fit_panoramas(
             p.path,
             p.pixels.shape[1],
             p.pixels.shape[0],
-            probe_radiance(p.pixels[None], normals)[0],
+            probe_radiance(p.pixels[None], normals, projection=p.projection)[0],
             p.warnings,
+            p.projection,
         )  # fmt: skip
         for p in panoramas
     ]
@@ -176,6 +196,7 @@ def fit_prepared(
             int(fit.iterations[i]),
             bool(fit.converged[i]),
             p.warnings,
+            p.projection,
         )  # fmt: skip
         for i, p in enumerate(prepared)
     ]
@@ -341,8 +362,9 @@ def fit_entries(entries: Sequence[tuple[str, str | None]], options: FitOptions) 
     errors = {path: message for path, message in entries if message is not None}
     readable = [path for path, message in entries if message is None]
     reads = prepared_in_order(
-        readable, options.probe_faces, readers, window=max(4 * readers, options.batch_size)
-    )
+        readable, options.probe_faces, readers, window=max(4 * readers, options.batch_size),
+        work=reader_for(options),
+    )  # fmt: skip
 
     batch: list[tuple[int, Prepared]] = []
     slots: list[dict | None] = []

@@ -92,6 +92,7 @@ __all__ = [
     "image_uv_to_direction",
     "pixel_geometry",
     "resolve_projection",
+    "to_latlong",
 ]
 
 AUTO = "auto"
@@ -193,16 +194,17 @@ def resolve_projection(projection: str, height: int, width: int) -> str:
             return "latlong"
         if width == height:
             raise ValueError(
-                f"image is {width}x{height} (square): an angular map or a mirror ball; "
-                "say which with --projection angular or --projection mirrorball"
+                f"image is {width}x{height}, square: an angular map or a mirror ball, not a "
+                "latlong panorama (W = 2 H); say which with --projection angular or "
+                "--projection mirrorball"
             )
         for name, ((columns, rows), _) in _CUBES.items():
             if width * rows == height * columns:
                 return name
         raise ValueError(
-            f"image is {width}x{height} (W x H), not a shape --projection auto knows (2:1 "
-            "latlong, 3:4 vertical cross, 4:3 horizontal cross, 6:1 strip); name the "
-            "projection with --projection"
+            f"image is {width}x{height} (W x H), not a shape that tells its projection "
+            "(latlong W = 2 H, vertical cross 3:4, horizontal cross 4:3, strip 6:1); name it "
+            "with --projection"
         )
     check_shape(projection, height, width)
     return projection
@@ -344,6 +346,38 @@ def direction_to_image_uv(projection: str, directions: torch.Tensor) -> torch.Te
         uv = torch.where(chosen[..., None], torch.stack((u, v), dim=-1), uv)
         best = torch.where(chosen, along, best)
     return uv
+
+
+def to_latlong(pixels: torch.Tensor, projection: str, height: int | None = None) -> torch.Tensor:
+    """An image of any layout resampled to latlong, for pictures only (the probe step never
+    resamples): each output pixel reads the image at its direction, bilinearly.
+
+    Args:
+        pixels: (H, W, 3) linear radiance in the layout ``projection``.
+        height: rows of the result (default: about the image's own angular resolution, 64 to
+            2048).
+
+    Returns:
+        (height, 2 height, 3) float32 equirectangular panorama (world frame of ``frames``).
+    """
+    if projection == "latlong" and height in (None, pixels.shape[0]):
+        return pixels.float()
+    h, w, _ = pixels.shape
+    if height is None:
+        # A disc spans 360 degrees across its diameter; a cube face 90 degrees.
+        per_half_turn = w // 2 if projection in _DISCS else 2 * (w // _CUBES[projection][0][0])
+        height = per_half_turn if projection != "latlong" else h
+        height = min(max(height, 64), 2048)
+    v = (torch.arange(height, dtype=torch.float64) + 0.5) / height
+    u = (torch.arange(2 * height, dtype=torch.float64) + 0.5) / (2 * height)
+    directions = uv_to_direction(torch.stack(torch.meshgrid(u, v, indexing="xy"), dim=-1))
+    source = direction_to_image_uv(projection, directions)
+    grid = (source * 2.0 - 1.0).float()[None]
+    resampled = torch.nn.functional.grid_sample(
+        pixels.float().permute(2, 0, 1)[None], grid, mode="bilinear", padding_mode="border",
+        align_corners=False,
+    )  # fmt: skip
+    return resampled[0].permute(1, 2, 0).contiguous()
 
 
 def _disc_direction(projection: str, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

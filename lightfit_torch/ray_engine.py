@@ -40,7 +40,7 @@ import torch
 
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.frames import probe_normals
-from lightfit_torch.pipeline import FitOptions, Prepared, _fit_or_explain, prepare
+from lightfit_torch.pipeline import FitOptions, Prepared, _fit_or_explain, prepare, reader_for
 from lightfit_torch.records import dumps, error_record
 
 __all__ = ["RayCluster", "connect", "fit_entries_on_ray"]
@@ -232,6 +232,8 @@ def fit_entries_on_ray(
     """
     cluster = cluster or connect()
     ray = _import_ray()
+    if work is prepare:
+        work = reader_for(options)  # the files' projection
     for path, message in entries:
         if message is not None:
             yield error_record(path, message)

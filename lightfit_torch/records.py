@@ -2,7 +2,7 @@
 
 The field names are a contract with tools outside the project (see the README)::
 
-    {"file": "<path as found>", "width": W, "height": H,
+    {"file": "<path as found>", "width": W, "height": H, "projection": "latlong",
      "lights_requested": N, "ka": 1.0,
      "ambient": [r, g, b],
      "lights": [{"direction": [x, y, z], "uv": [u, v], "azimuth_deg": a,
@@ -11,6 +11,8 @@ The field names are a contract with tools outside the project (see the README)::
 
 A file that could not be fitted gives ``{"file": ..., "error": "<one line>"}`` instead.
 Degrees appear here and only here (and on the command line); directions follow ``frames``.
+``projection`` is the file's layout (``projections``); a light's ``uv`` is where it appears in
+the image as stored (u = x / W, v = y / H from the top-left corner), whatever the layout.
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ from typing import Any
 import torch
 
 from lightfit_torch.errors import LightfitError
-from lightfit_torch.frames import direction_to_azimuth_elevation, direction_to_uv, luminance
+from lightfit_torch.frames import direction_to_azimuth_elevation, luminance
+from lightfit_torch.projections import direction_to_image_uv
 
 __all__ = [
     "LightSet",
@@ -71,6 +74,7 @@ def fit_record(
     iterations: int,
     converged: bool,
     warnings: list[str] | None = None,
+    projection: str = "latlong",
 ) -> dict[str, Any]:
     """The record of one fitted panorama, lights sorted brightest first.
 
@@ -78,12 +82,13 @@ def fit_record(
         ambient: (3,) ambient RGB radiance.
         directions: (N, 3) unit vectors towards the lights.
         radiance: (N, 3) RGB radiance of the lights.
+        projection: the image's layout; the lights' ``uv`` are positions in it.
     """
     directions = directions.detach().double().cpu()
     radiance = radiance.detach().double().cpu().clamp_min(0.0)
     order = torch.argsort(luminance(radiance), descending=True, stable=True)
     directions, radiance = directions[order], radiance[order]
-    uv = direction_to_uv(directions)
+    uv = direction_to_image_uv(projection, directions)
     az_el = torch.rad2deg(direction_to_azimuth_elevation(directions))
     lights = [
         {
@@ -99,6 +104,7 @@ def fit_record(
         "file": file,
         "width": int(width),
         "height": int(height),
+        "projection": projection,
         "lights_requested": int(directions.shape[0]),
         "ka": float(ka),
         "ambient": _floats(ambient.detach().cpu().clamp_min(0.0)),

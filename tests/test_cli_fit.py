@@ -20,7 +20,7 @@ from lightfit_torch.io import write_exr, write_hdr
 from lightfit_torch.records import luminance
 
 RECORD_FIELDS = {
-    "file", "width", "height", "lights_requested", "ka", "ambient", "lights",
+    "file", "width", "height", "projection", "lights_requested", "ka", "ambient", "lights",
     "rel_rmse", "iterations", "converged",
 }  # fmt: skip
 LIGHT_FIELDS = {"direction", "uv", "azimuth_deg", "elevation_deg", "rgb"}
@@ -48,6 +48,7 @@ def test_fits_the_bundled_samples_with_the_record_contract(tmp_path: Path) -> No
     for record in records:
         assert set(record) - {"warnings"} == RECORD_FIELDS
         assert (record["width"], record["height"], record["lights_requested"]) == (1024, 512, 3)
+        assert record["projection"] == "latlong"
         assert len(record["lights"]) == 3 and min(record["ambient"]) >= 0
         assert 0 < record["rel_rmse"] < 0.2 and record["iterations"] > 0
         lum = [float(luminance(torch.tensor(light["rgb"]))) for light in record["lights"]]
@@ -130,7 +131,7 @@ def test_bad_files_get_one_line_errors_and_the_batch_goes_on(tmp_path: Path) -> 
         "random.hdr": "",
         "truncated.exr": "truncated",
         "truncated.hdr": "truncated",
-        "square.exr": "W = 2 H",
+        "square.exr": "--projection angular or --projection mirrorball",
         "nan.exr": "3 NaN",
         "nothing": "no .exr or .hdr",
     }

@@ -9,6 +9,7 @@ from contextlib import nullcontext
 from pathlib import Path
 
 from lightfit_torch import native
+from lightfit_torch.cli.options import add_projection_argument
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.pipeline import FitOptions, find_work, fit_entries
 from lightfit_torch.ray_engine import connect, fit_entries_on_ray
@@ -40,6 +41,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--batch-size", type=int, default=64, help="panoramas fitted together (default 64)"
     )
+    add_projection_argument(parser)
     parser.add_argument(
         "--readers", type=int, default=None, metavar="K",
         help="processes reading files and computing probe radiances (default: one per core)",
@@ -108,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
         probe_faces=args.probe_faces,
         batch_size=args.batch_size,
         readers=args.readers,
+        projection=args.projection,
     )
     if (args.resume or args.retry_errors) and args.out == "-":
         raise UsageError("--resume and --retry-errors need --out FILE")

@@ -12,9 +12,11 @@ import os
 import re
 from pathlib import Path
 
+from lightfit_torch.cli.options import add_projection_argument
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.io import Panorama, read_panorama, write_exr
 from lightfit_torch.pipeline import FitOptions, fit_panoramas
+from lightfit_torch.projections import to_latlong
 from lightfit_torch.records import LightSet, light_set_from_record, read_records
 from lightfit_torch.render.scene import Camera
 
@@ -50,6 +52,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--lights", default="1,2,4,8", metavar="N,N,...", help="light counts (default 1,2,4,8)"
     )
     compare.add_argument("--ka", type=float, default=1.0, help="ambient coefficient (default 1.0)")
+    add_projection_argument(compare)
     compare.add_argument("--out", required=True, help="PNG file to write")
     compare.add_argument(
         "--probe-size", type=int, default=256, metavar="S", help="probe images S x S (default 256)"
@@ -102,6 +105,7 @@ def _add_lights_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--ka", type=float, default=1.0, help="ambient coefficient for --lights (default 1.0)"
     )
+    add_projection_argument(parser)
 
 
 def _add_view_arguments(parser: argparse.ArgumentParser) -> None:
@@ -258,10 +262,11 @@ def run_preview(args: argparse.Namespace) -> int:
     width, height = parse_size(args.size)
     _check_camera(args)
     ctx = create_headless_context()
-    panorama = read_panorama(args.panorama)
+    panorama = read_panorama(args.panorama, args.projection)
     lights, described = _lights(args, panorama)
-    exposure = default_exposure(panorama.pixels, lights) if args.exposure is None else args.exposure
-    scene = PreviewScene(ctx, panorama.pixels, lights, default_stage(args.yaw), args.specular)
+    background = to_latlong(panorama.pixels, panorama.projection)
+    exposure = default_exposure(background, lights) if args.exposure is None else args.exposure
+    scene = PreviewScene(ctx, background, lights, default_stage(args.yaw), args.specular)
     camera = Camera(args.yaw, args.pitch, args.fov)
     pixels = scene.render_image(width, height, camera, exposure, shadows=not args.no_shadows)
     _save_png(Image.fromarray(pixels), args.out)
@@ -278,13 +283,16 @@ def run_compare(args: argparse.Namespace) -> int:
         limits = f"{MIN_PROBE_SIZE} to {MAX_PROBE_SIZE}"
         raise LightfitError(f"--probe-size: expected {limits} pixels, got {args.probe_size}")
     ctx = create_headless_context()
-    panorama = read_panorama(args.panorama)
+    panorama = read_panorama(args.panorama, args.projection)
     rows = []
     for n_lights in counts:
         lights, record = _fitted(panorama, n_lights, args.ka)
         rows.append(SheetRow(lights, record["rel_rmse"]))
+    title = f"{panorama.path}   ka = {args.ka:g}"
+    if panorama.projection != "latlong":
+        title += f"   {panorama.projection}"
     sheet = compare_sheet(
-        ctx, panorama.pixels, rows, args.probe_size, title=f"{panorama.path}   ka = {args.ka:g}"
+        ctx, panorama.pixels, rows, args.probe_size, title=title, projection=panorama.projection
     )
     _save_png(sheet, args.out)
     errors = ", ".join(f"N={n}: {row.rel_rmse:.4f}" for n, row in zip(counts, rows, strict=True))
@@ -309,11 +317,12 @@ def run_view(args: argparse.Namespace) -> int:
     width, height = parse_size(args.size)
     _check_camera(args)
     check_display()
-    panorama = read_panorama(args.panorama)
+    panorama = read_panorama(args.panorama, args.projection)
     lights, _ = _lights(args, panorama)
-    exposure = default_exposure(panorama.pixels, lights) if args.exposure is None else args.exposure
+    background = to_latlong(panorama.pixels, panorama.projection)
+    exposure = default_exposure(background, lights) if args.exposure is None else args.exposure
     run_viewer(
-        panorama.pixels, lights, (width, height), Camera(args.yaw, args.pitch, args.fov),
+        background, lights, (width, height), Camera(args.yaw, args.pitch, args.fov),
         exposure, args.specular, shadows=not args.no_shadows,
     )  # fmt: skip
     return 0

@@ -1,10 +1,12 @@
 """compare: one PNG sheet showing fits of a panorama with several light counts.
 
 One row per fit, like the paper's figures 2, 3, 5 and 6: the panorama with the fitted lights
-marked at their ``uv`` (numbered brightest first, ring size growing with luminance), the
-true IBL probe (:func:`lightfit_torch.ibl.probe_radiance`), the fitted probe (rendered by the
-GLSL ``shade``, :func:`.probe.render_probe`) and a map of the error with its colour scale and
-the fit's ``rel_rmse``. Both probes of every row share one exposure, so they compare by eye.
+marked at their ``uv`` (numbered brightest first, ring size growing with luminance; an image in
+another layout of ``projections`` is shown as stored, the lights marked where they appear in
+it), the true IBL probe (:func:`lightfit_torch.ibl.probe_radiance`), the fitted probe
+(rendered by the GLSL ``shade``, :func:`.probe.render_probe`) and a map of the error with its
+colour scale and the fit's ``rel_rmse``. Both probes of every row share one exposure, so
+they compare by eye.
 
 The error map shows ``||M_i - L_i|| / sqrt(mean_i ||L_i||^2)`` per pixel (M fitted, L true,
 RGB norms, mean over the disc), so its RMS over the disc is the relative RMS error of the
@@ -23,8 +25,8 @@ import moderngl
 import torch
 from PIL import Image, ImageDraw, ImageFont
 
-from lightfit_torch.frames import direction_to_uv
-from lightfit_torch.ibl import probe_radiance
+from lightfit_torch.ibl import moment_accumulator
+from lightfit_torch.projections import direction_to_image_uv, to_latlong
 from lightfit_torch.records import LightSet, luminance
 from lightfit_torch.render.display import auto_exposure, to_display
 from lightfit_torch.render.probe import probe_image_normals, render_probe
@@ -53,20 +55,24 @@ class SheetRow:
     rel_rmse: float
 
 
-def true_probe_image(panorama: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+def true_probe_image(
+    panorama: torch.Tensor, size: int, projection: str = "latlong"
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The true IBL radiance of the probe image (see :mod:`.probe` for the view).
 
     Args:
-        panorama: (H, W, 3) linear radiance, equirectangular.
+        panorama: (H, W, 3) linear radiance, equirectangular or in the layout ``projection``.
 
     Returns:
         radiance (S, S, 3) float32 (0 outside the disc) and inside (S, S) bool.
     """
     normals, inside = probe_image_normals(size)
     disc = normals[inside]
+    moments = moment_accumulator(*panorama.shape[:2], projection)
+    moments.add(panorama.permute(2, 0, 1), row=0)
     radiance = torch.cat(
         [
-            probe_radiance(panorama[None], disc[start : start + _NORMALS_PER_CHUNK])[0]
+            moments.probe_radiance(disc[start : start + _NORMALS_PER_CHUNK])
             for start in range(0, len(disc), _NORMALS_PER_CHUNK)
         ]
     )
@@ -79,23 +85,34 @@ def _font(size: int) -> ImageFont.ImageFont:
     return ImageFont.load_default(size=size)
 
 
-def _panorama_panel(panorama: torch.Tensor, lights: LightSet, width: int) -> Image.Image:
-    """The panorama, exposed by its log-average, with the lights marked at their uv."""
+def _panorama_panel(
+    panorama: torch.Tensor, lights: LightSet, width: int, projection: str = "latlong"
+) -> Image.Image:
+    """The image as stored, fitted into a width x width / 2 panel and exposed by the
+    panorama's log-average, with the lights marked at their uv in it."""
     height = width // 2
+    image_h, image_w, _ = panorama.shape
+    scale = min(width / image_w, height / image_h)
+    shown_w, shown_h = max(1, round(image_w * scale)), max(1, round(image_h * scale))
     small = torch.nn.functional.interpolate(
-        panorama.permute(2, 0, 1)[None], size=(height, width), mode="area"
-    )[0].permute(1, 2, 0)
-    panel = Image.fromarray(to_display(small, auto_exposure(panorama)).numpy()).convert("RGBA")
+        panorama.permute(2, 0, 1)[None], size=(shown_h, shown_w),
+        mode="area" if scale <= 1 else "bilinear",
+    )[0].permute(1, 2, 0)  # fmt: skip
+    exposure = auto_exposure(to_latlong(panorama, projection))
+    shown = Image.fromarray(to_display(small, exposure).numpy())
+    left, top = (width - shown_w) // 2, (height - shown_h) // 2
+    panel = Image.new("RGBA", (width, height), (*BACKGROUND, 255))
+    panel.paste(shown, (left, top))
     overlay = Image.new("RGBA", panel.size, (0, 0, 0, 0))
     draw = ImageDraw.Draw(overlay)
-    uv = direction_to_uv(lights.directions.double())
+    uv = direction_to_image_uv(projection, lights.directions.double())
     strength = luminance(lights.radiance.double())
     brightest = float(strength.max()) if len(strength) else 1.0
     font = _font(max(10, width // 40))
     smallest, largest = width / 110.0, width / 28.0
     # Draw the faintest first so the brightest lights' rings stay on top.
     for k in reversed(range(len(uv))):
-        x, y = float(uv[k, 0]) * width, float(uv[k, 1]) * height
+        x, y = left + float(uv[k, 0]) * shown_w, top + float(uv[k, 1]) * shown_h
         share = math.sqrt(max(float(strength[k]), 0.0) / brightest) if brightest > 0 else 0.0
         radius = smallest + (largest - smallest) * share
         box = (x - radius, y - radius, x + radius, y + radius)
@@ -194,12 +211,14 @@ def compare_sheet(
     rows: Sequence[SheetRow],
     probe_size: int = 256,
     title: str = "",
+    projection: str = "latlong",
 ) -> Image.Image:
     """Compose the comparison sheet (see the module): one row per fit, in the given order.
 
     Args:
         ctx: an OpenGL >= 3.3 context (the fitted probes are rendered with it).
-        panorama: (H, W, 3) linear radiance, equirectangular, world frame of ``frames``.
+        panorama: (H, W, 3) linear radiance, world frame of ``frames``; equirectangular or
+            in the layout ``projection`` (``projections.PROJECTIONS``), shown as stored.
         rows: the fits to show.
         probe_size: side of the probe images in pixels; the panorama panel is twice as wide.
         title: a line written above the columns (e.g. the file name).
@@ -207,7 +226,7 @@ def compare_sheet(
     Returns:
         The sheet, an RGB image.
     """
-    true_probe, inside = true_probe_image(panorama, probe_size)
+    true_probe, inside = true_probe_image(panorama, probe_size, projection)
     disc_luminance = luminance(true_probe[inside])
     exposure_ev = math.log2(PROBE_WHITE / max(float(disc_luminance.max()), 1e-12))
     rms_true = float(true_probe[inside].square().sum(-1).mean().sqrt())
@@ -236,7 +255,8 @@ def compare_sheet(
         y = top + r * (s + GAP)
         n_lights = row.lights.directions.shape[0]
         draw.text((MARGIN, y + s // 2 - line // 2), f"N = {n_lights}", fill=TEXT, font=font)
-        sheet.paste(_panorama_panel(panorama, row.lights, 2 * s), (x_columns[0], y))
+        panel = _panorama_panel(panorama, row.lights, 2 * s, projection)
+        sheet.paste(panel, (x_columns[0], y))
         sheet.paste(true_panel, (x_columns[1], y))
         sheet.paste(_probe_panel(probe, inside, exposure_ev), (x_columns[2], y))
         sheet.paste(_error_panel(error, inside, scale), (x_columns[3], y))
