@@ -1,3 +1,4 @@
+import math
 import time
 from pathlib import Path
 
@@ -5,10 +6,11 @@ import numpy as np
 import pytest
 import torch
 from crashing_reader import prepare_or_die
+from synthetic import latlong_of, reproject, two_lamp_scene
 
 from lightfit_torch import pipeline
 from lightfit_torch.frames import probe_normals
-from lightfit_torch.io import write_exr
+from lightfit_torch.io import Panorama, write_exr
 from lightfit_torch.pipeline import (
     FitOptions,
     Prepared,
@@ -16,6 +18,7 @@ from lightfit_torch.pipeline import (
     prepare,
     prepared_in_order,
 )
+from lightfit_torch.projections import direction_to_image_uv
 
 
 def _files(folder: Path, names: list[str]) -> list[str]:
@@ -81,3 +84,51 @@ def test_a_failing_fit_costs_only_its_culprit(monkeypatch) -> None:
     assert [r["file"] for r in records] == ["p0.exr", "p1.exr", "p2.exr", "p3.exr"]
     assert records[2]["error"] == "p2.exr: the fit failed on this panorama (ValueError: hostile)"
     assert all("error" not in r for i, r in enumerate(records) if i != 2)
+
+
+# The layouts of tests/test_ibl.py: discs of 128, cube faces of 32.
+LAYOUT_SHAPES = {
+    "latlong": (64, 128),
+    "angular": (128, 128),
+    "mirrorball": (128, 128),
+    "mirrorball-photo": (128, 128),
+    "cross-vertical": (128, 96),
+    "cross-horizontal": (96, 128),
+    "strip": (32, 192),
+}
+
+
+def test_a_uniform_image_in_every_layout_fits_to_ambient_and_no_light() -> None:
+    panoramas = []
+    for projection, (h, w) in LAYOUT_SHAPES.items():
+        pixels = torch.full((h, w, 3), 1.5)
+        if projection not in ("latlong", "strip"):
+            pixels[:3, :3] = 1e4  # outside the disc, an empty cell: no direction, ignored
+        panoramas.append(Panorama(projection, pixels, projection=projection))
+    records = pipeline.fit_panoramas(panoramas, FitOptions(n_lights=2))
+    for record in records:
+        assert record["projection"] == record["file"]
+        # Up to the probe step's terminator cells (a few 1e-4, as for latlong).
+        np.testing.assert_allclose(record["ambient"], 1.5, rtol=2e-3)
+        assert max(max(light["rgb"]) for light in record["lights"]) < 3e-3
+
+
+def test_a_reprojected_panorama_gives_the_same_lights() -> None:
+    latlong = latlong_of(two_lamp_scene, 64)
+    panoramas = [
+        Panorama(projection, reproject(latlong, projection, h, w), projection=projection)
+        for projection, (h, w) in LAYOUT_SHAPES.items()
+        if projection != "latlong"
+    ]
+    records = pipeline.fit_panoramas(
+        [Panorama("latlong", latlong), *panoramas], FitOptions(n_lights=2)
+    )
+    reference = records[0]
+    for record in records[1:]:
+        for light, expected in zip(record["lights"], reference["lights"], strict=True):
+            cosine = float(np.dot(light["direction"], expected["direction"]))
+            assert math.degrees(math.acos(min(cosine, 1.0))) < 0.5, record["file"]
+            np.testing.assert_allclose(light["rgb"], expected["rgb"], rtol=0.02)
+            uv = direction_to_image_uv(record["projection"], torch.tensor(light["direction"]))
+            np.testing.assert_allclose(light["uv"], uv.numpy(), atol=1e-9)
+        np.testing.assert_allclose(record["ambient"], reference["ambient"], rtol=0.02)
