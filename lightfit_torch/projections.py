@@ -364,8 +364,8 @@ def to_latlong(pixels: torch.Tensor, projection: str, height: int | None = None)
         return pixels.float()
     h, w, _ = pixels.shape
     if height is None:
-        # A disc spans 360 degrees across its diameter; a cube face 90 degrees.
-        per_half_turn = w // 2 if projection in _DISCS else 2 * (w // _CUBES[projection][0][0])
+        # A disc's centre has a pixel per pi / W radians or finer, a cube face 90 degrees.
+        per_half_turn = w if projection in _DISCS else 2 * (w // _CUBES[projection][0][0])
         height = per_half_turn if projection != "latlong" else h
         height = min(max(height, 64), 2048)
     v = (torch.arange(height, dtype=torch.float64) + 0.5) / height
