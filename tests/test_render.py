@@ -19,6 +19,12 @@ from synthetic import SAMPLE_FILES, disc_panorama
 from lightfit_torch.cli import main
 from lightfit_torch.frames import azimuth_elevation_to_direction, direction_to_uv
 from lightfit_torch.model import shade
+from lightfit_torch.projections import (
+    direction_to_image_uv,
+    image_uv_to_direction,
+    pixel_geometry,
+    to_latlong,
+)
 from lightfit_torch.records import LightSet, fit_record, light_set_from_record, read_records
 from lightfit_torch.render import (
     Camera,
@@ -29,7 +35,7 @@ from lightfit_torch.render import (
     probe_image_normals,
     render_probe,
 )
-from lightfit_torch.render.sheet import sheet_size
+from lightfit_torch.render.sheet import _panorama_panel, sheet_size
 
 # The parity bound of the issue: GLSL shade vs torch shade over the probe disc.
 PROBE_REL_TOL = 1e-3
@@ -335,3 +341,59 @@ def test_missing_egl_is_one_clear_line(tmp_path: Path) -> None:
     assert result.returncode == 1
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "EGL" in lines[0] and "apt-get install" in lines[0], result.stderr
+
+
+LAYOUT_SHAPES = {
+    "angular": (128, 128),
+    "mirrorball": (128, 128),
+    "mirrorball-photo": (128, 128),
+    "cross-vertical": (128, 96),
+    "cross-horizontal": (96, 128),
+    "strip": (32, 192),
+}
+SPOTS = [(30.0, 40.0), (-120.0, -10.0), (100.0, 5.0)]  # (azimuth, elevation) in degrees
+
+
+def spot_image(projection: str, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """An image of the layout, black but for 4-degree spots at SPOTS; and their directions."""
+    centres = azimuth_elevation_to_direction(torch.deg2rad(torch.tensor(SPOTS)).double())
+    directions, omega = pixel_geometry(projection, h, w)
+    near = (directions @ centres.T).amax(-1) > math.cos(math.radians(4.0))
+    return (near & (omega > 0)).float()[..., None].expand(h, w, 3).clone(), centres
+
+
+@pytest.mark.parametrize("projection", sorted(LAYOUT_SHAPES))
+def test_compare_marks_lights_on_the_image_as_stored(projection: str) -> None:
+    h, w = LAYOUT_SHAPES[projection]
+    image, centres = spot_image(projection, h, w)
+    for centre in centres:  # one light at a time: its ring's centre is where its spot is
+        lights = LightSet(torch.zeros(3), centre[None].float(), torch.ones(1, 3), 1.0)
+        panel = np.asarray(_panorama_panel(image, lights, 256, projection)).astype(int)
+        ring = (np.abs(panel - np.array([255, 220, 60])).sum(-1) < 40).nonzero()
+        found = (ring[1].mean() + 0.5, ring[0].mean() + 0.5)
+        scale = min(256 / w, 128 / h)
+        left, top = (256 - round(w * scale)) // 2, (128 - round(h * scale)) // 2
+        uv = direction_to_image_uv(projection, centre)
+        expected = (left + float(uv[0]) * round(w * scale), top + float(uv[1]) * round(h * scale))
+        assert math.dist(found, expected) < 1.5, (found, expected)
+        # ... and the spot itself is there in the image.
+        directions, _ = image_uv_to_direction(projection, uv[None])
+        assert float(directions[0] @ centre) > 0.9999
+
+
+@pytest.mark.parametrize("projection", sorted(LAYOUT_SHAPES))
+def test_preview_background_of_a_layout_puts_pixels_at_their_directions(projection) -> None:
+    """to_latlong, which preview and view draw, shows each spot where latlong would."""
+    image, centres = spot_image(projection, *LAYOUT_SHAPES[projection])
+    latlong = to_latlong(image, projection).sum(-1)
+    h, w = latlong.shape
+    ys, xs = torch.meshgrid(torch.arange(h) + 0.5, torch.arange(w) + 0.5, indexing="ij")
+    for centre in centres:
+        u, v = (float(c) for c in direction_to_uv(centre))
+        window = ((xs / w - u).abs() < 0.05) & ((ys / h - v).abs() < 0.05)
+        weights = latlong * window
+        found = (
+            float((weights * xs).sum() / weights.sum()),
+            float((weights * ys).sum() / weights.sum()),
+        )
+        assert math.dist(found, (u * w, v * h)) < 1.5, (found, (u * w, v * h))
