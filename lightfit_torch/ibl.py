@@ -294,7 +294,7 @@ class ProjectedMomentAccumulator:
             )
         if self._sums is None:
             n_cells = self.grid[0] * self.grid[1]
-            self._sums = torch.zeros(n_cells, *batch, 3, 3, dtype=torch.float64)
+            self._sums = planes.new_zeros(n_cells, *batch, 3, 3, dtype=torch.float64)
             self._dtype = planes.dtype
         if n == 0 or k == 0:
             return
@@ -302,6 +302,7 @@ class ProjectedMomentAccumulator:
             self.projection, self.height, self.width, self.grid, row, n, col, k
         )
         values = planes.reshape(-1, n * k)  # (batch * 3c, n k)
+        pixel, cell = pixel.to(values.device), cell.to(values.device)
         weighted = weighted.to(device=values.device, dtype=values.dtype)
         sums = self._sums.view(len(self._sums), -1, 3)
         for start in range(0, len(cell), _BIN_PIXELS):
@@ -333,7 +334,7 @@ def moment_accumulator(
     return ProjectedMomentAccumulator(height, width, projection, cells)
 
 
-@lru_cache(maxsize=8)
+@lru_cache(maxsize=4)
 def _binning(
     projection: str,
     height: int,
@@ -347,14 +348,15 @@ def _binning(
     """Where the pixels of a block go: kept once per block shape, as files share sizes.
 
     Returns:
-        pixel (m,) int64 indices (row-major in the block) of the pixels of solid angle > 0,
-        cell (m,) int64 their cells, weighted (m, 3xyz) float64 ``omega l``.
+        pixel (m,) int32 indices (row-major in the block) of the pixels of solid angle > 0,
+        cell (m,) int32 their cells, weighted (m, 3xyz) float32 ``omega l`` (the precision
+        of the latlong path's weights; 20 bytes a pixel kept).
     """
     directions, omega = pixel_geometry(projection, height, width, row, rows, col, cols)
     pixel = torch.nonzero(omega.reshape(-1) > 0).view(-1)
     directions = directions.reshape(-1, 3)[pixel]
     weighted = omega.reshape(-1)[pixel].unsqueeze(-1) * directions
-    return pixel, _cell_of(directions, grid), weighted
+    return pixel.int(), _cell_of(directions, grid).int(), weighted.float()
 
 
 def _cell_of(directions: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
