@@ -2,7 +2,8 @@
 
 The flow, one module per stage: ``io`` (files -> pixels) -> ``ibl`` (pixels -> probe
 radiances) -> ``fit`` (probe radiances -> lights, with the model of ``model``) -> ``records``.
-Conventions (frame, pixel coordinates, units) live in ``frames``.
+Conventions (frame, pixel coordinates, units) live in ``frames``; the layouts light probes
+are stored in (angular map, mirror ball, cube crosses and strip) in ``projections``.
 """
 
 from lightfit_torch.errors import LightfitError, UsageError
@@ -16,16 +17,20 @@ from lightfit_torch.frames import (
 from lightfit_torch.ibl import probe_radiance, probe_radiance_exact
 from lightfit_torch.io import Panorama, load_panorama, read_panorama
 from lightfit_torch.model import shade
+from lightfit_torch.projections import PROJECTIONS, direction_to_image_uv, pixel_geometry
 
 __all__ = [
     "LightFit",
     "LightfitError",
+    "PROJECTIONS",
     "Panorama",
     "UsageError",
+    "direction_to_image_uv",
     "direction_to_uv",
     "equirect_directions",
     "fit_lights",
     "load_panorama",
+    "pixel_geometry",
     "probe_normals",
     "probe_radiance",
     "probe_radiance_exact",
