@@ -15,6 +15,7 @@ import torch
 from synthetic import SAMPLE_FILES
 
 from lightfit_torch import native
+from lightfit_torch.cli import main
 from lightfit_torch.frames import direction_to_uv
 from lightfit_torch.io import write_exr, write_hdr
 from lightfit_torch.records import luminance
@@ -182,7 +183,7 @@ def test_says_when_it_builds_the_compiled_solver(tmp_path: Path) -> None:
     assert "1 fitted, 0 failed" in again.stderr
 
 
-def test_layouts_that_do_not_fit_the_shape_get_one_line_errors(tmp_path: Path) -> None:
+def test_layouts_that_do_not_fit_the_shape_get_one_line_errors(tmp_path: Path, capsys) -> None:
     """Under auto a square or an unknown shape; a cross not of whole faces; a layout the shape
     contradicts: each file an error naming it, exit 1, the others fitted."""
     shapes = {
@@ -192,26 +193,26 @@ def test_layouts_that_do_not_fit_the_shape_get_one_line_errors(tmp_path: Path) -
     for name, (h, w) in shapes.items():
         write_exr(tmp_path / name, np.ones((h, w, 3), np.float32))
     files = [str(tmp_path / name) for name in shapes]
-    auto = run_fit(*files, "--lights", "1", "--readers", "1")
-    cross = run_fit(*files, "--lights", "1", "--readers", "1", "--projection", "cross-vertical")
     expected = {
         "auto": {"square.exr": "--projection angular or --projection mirrorball",
                  "odd.exr": "not a shape that tells its projection",
                  "bad_cross.exr": "not a shape that tells its projection"},
-        "cross": {"latlong.exr": "3 x 4 square faces", "square.exr": "3 x 4 square faces",
-                  "odd.exr": "3 x 4 square faces", "bad_cross.exr": "3 x 4 square faces"},
+        "cross-vertical": {"latlong.exr": "3 x 4 square faces", "square.exr": "3 x 4 square faces",
+                           "odd.exr": "3 x 4 square faces", "bad_cross.exr": "3 x 4 square faces"},
     }  # fmt: skip
-    for run, result in (("auto", auto), ("cross", cross)):
-        assert result.returncode == 1 and "Traceback" not in result.stderr
-        by_name = {Path(r["file"]).name: r for r in records_of(result.stdout)}
+    for projection, errors in expected.items():
+        out = tmp_path / f"{projection}.jsonl"
+        argv = ["fit", *files, "--lights", "1", "--readers", "1", "--projection", projection]
+        assert main([*argv, "--out", str(out)]) == 1
+        assert "Traceback" not in capsys.readouterr().err
+        by_name = {Path(r["file"]).name: r for r in records_of(out.read_text())}
         assert list(by_name) == list(shapes)
         for name, record in by_name.items():
-            if name in expected[run]:
+            if name in errors:
                 error = record["error"]
-                assert record["file"] in error and expected[run][name] in error, error
+                assert record["file"] in error and errors[name] in error, error
                 assert "\n" not in error
             else:
                 assert "error" not in record
-                assert record["projection"] == (
-                    "latlong" if name == "latlong.exr" else "cross-vertical"
-                )
+                layout = "latlong" if name == "latlong.exr" else "cross-vertical"
+                assert record["projection"] == layout
