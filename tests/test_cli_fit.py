@@ -15,12 +15,13 @@ import torch
 from synthetic import SAMPLE_FILES
 
 from lightfit_torch import native
+from lightfit_torch.cli import main
 from lightfit_torch.frames import direction_to_uv
 from lightfit_torch.io import write_exr, write_hdr
 from lightfit_torch.records import luminance
 
 RECORD_FIELDS = {
-    "file", "width", "height", "lights_requested", "ka", "ambient", "lights",
+    "file", "width", "height", "projection", "lights_requested", "ka", "ambient", "lights",
     "rel_rmse", "iterations", "converged",
 }  # fmt: skip
 LIGHT_FIELDS = {"direction", "uv", "azimuth_deg", "elevation_deg", "rgb"}
@@ -48,6 +49,7 @@ def test_fits_the_bundled_samples_with_the_record_contract(tmp_path: Path) -> No
     for record in records:
         assert set(record) - {"warnings"} == RECORD_FIELDS
         assert (record["width"], record["height"], record["lights_requested"]) == (1024, 512, 3)
+        assert record["projection"] == "latlong"
         assert len(record["lights"]) == 3 and min(record["ambient"]) >= 0
         assert 0 < record["rel_rmse"] < 0.2 and record["iterations"] > 0
         lum = [float(luminance(torch.tensor(light["rgb"]))) for light in record["lights"]]
@@ -130,7 +132,7 @@ def test_bad_files_get_one_line_errors_and_the_batch_goes_on(tmp_path: Path) -> 
         "random.hdr": "",
         "truncated.exr": "truncated",
         "truncated.hdr": "truncated",
-        "square.exr": "W = 2 H",
+        "square.exr": "--projection angular or --projection mirrorball",
         "nan.exr": "3 NaN",
         "nothing": "no .exr or .hdr",
     }
@@ -200,3 +202,38 @@ def test_without_a_compiler_it_says_so_once_and_fits_with_torch(tmp_path: Path) 
         strict.stderr
     )
     assert "Traceback" not in strict.stderr
+
+
+def test_layouts_that_do_not_fit_the_shape_get_one_line_errors(tmp_path: Path, capsys) -> None:
+    """Under auto a square or an unknown shape; a cross not of whole faces; a layout the shape
+    contradicts: each file an error naming it, exit 1, the others fitted."""
+    shapes = {
+        "latlong.exr": (16, 32), "square.exr": (16, 16), "odd.exr": (16, 40),
+        "cross.exr": (32, 24), "bad_cross.exr": (33, 24),
+    }  # fmt: skip
+    for name, (h, w) in shapes.items():
+        write_exr(tmp_path / name, np.ones((h, w, 3), np.float32))
+    files = [str(tmp_path / name) for name in shapes]
+    expected = {
+        "auto": {"square.exr": "--projection angular or --projection mirrorball",
+                 "odd.exr": "not a shape that tells its projection",
+                 "bad_cross.exr": "not a shape that tells its projection"},
+        "cross-vertical": {"latlong.exr": "3 x 4 square faces", "square.exr": "3 x 4 square faces",
+                           "odd.exr": "3 x 4 square faces", "bad_cross.exr": "3 x 4 square faces"},
+    }  # fmt: skip
+    for projection, errors in expected.items():
+        out = tmp_path / f"{projection}.jsonl"
+        argv = ["fit", *files, "--lights", "1", "--readers", "1", "--projection", projection]
+        assert main([*argv, "--out", str(out)]) == 1
+        assert "Traceback" not in capsys.readouterr().err
+        by_name = {Path(r["file"]).name: r for r in records_of(out.read_text())}
+        assert list(by_name) == list(shapes)
+        for name, record in by_name.items():
+            if name in errors:
+                error = record["error"]
+                assert record["file"] in error and errors[name] in error, error
+                assert "\n" not in error
+            else:
+                assert "error" not in record
+                layout = "latlong" if name == "latlong.exr" else "cross-vertical"
+                assert record["projection"] == layout

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from lightfit_torch import native
 from lightfit_torch.backends import BACKENDS
+from lightfit_torch.cli.options import add_projection_argument
 from lightfit_torch.engines import FORMATS, Exporter
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.pipeline import FitOptions, find_work, fit_entries
@@ -44,6 +45,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--batch-size", type=int, default=64, help="panoramas fitted together (default 64)"
     )
+    add_projection_argument(parser)
     parser.add_argument(
         "--solver", choices=BACKENDS, default="auto",
         help="auto: the compiled kernel where it builds (CPU), else torch (default); torch: "
@@ -127,6 +129,7 @@ def run(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         readers=args.readers,
         solver=args.solver,
+        projection=args.projection,
     )
     if (args.resume or args.retry_errors) and args.out == "-":
         raise UsageError("--resume and --retry-errors need --out FILE")
