@@ -546,7 +546,7 @@ def start_directions(
 
     compiled = native.available()
     if compiled:
-        chosen = native.firsts(first_scores, near, n_starts).to(device)
+        chosen = native.first_lobes(first_scores, near, n_starts).to(device)
     else:
         chosen = _firsts_torch(first_scores, near, n_starts)
     chosen = chosen.reshape(batch * n_starts, 1)
@@ -605,7 +605,7 @@ def _greedy_native(chosen, lum, first_scores, tables, n_lights, ka, n_starts) ->
     lights = torch.zeros(chosen.shape[0], n_lights, dtype=torch.int64)
     lights[:, :1] = chosen
     panorama = torch.arange(batch).repeat_interleave(n_starts)
-    lights = native.greedy(
+    lights = native.greedy_lobes(
         lights, panorama, tables64, (lum[..., 0] @ lobes, lum[..., 0].sum(dim=-1), first_scores),
         float(ka.item()), bool(ka.item() > 0), n_points,
     )  # fmt: skip
@@ -847,9 +847,9 @@ def _search(
     more than twice ``n_alive`` starts), the better half of them until ``prune_after``; then
     the ``n_alive`` best of each panorama are refined on every point until ``max_iterations``
     (screening included, counted per start). One solver does it all: the compiled kernel
-    (``native.solve``) where it is available, else the torch one (``projected.solve``).
+    (``native.run_lm``) where it is available, else the torch one (``projected.solve``).
     """
-    solve = native.solve if native.available() else projected_solve
+    solve = native.run_lm if native.available() else projected_solve
     batch, device = targets.shape[0], targets.device
     ka_value, hold = float(ka.item()), bool(ka.item() == 0)
     panorama = torch.arange(batch, device=device)

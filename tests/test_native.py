@@ -58,7 +58,7 @@ def test_evaluate_matches_the_torch_solver(n_lights: int, ka: float) -> None:
     fixed = torch.zeros(1 + n_lights, dtype=torch.bool)
     fixed[0] = ka == 0
     reference = evaluate(directions, Problems.of(targets, NORMALS, ka_t, 1e-6).select(which), fixed)
-    ours = native.evaluate(NORMALS, targets, which, directions, ka, ka == 0)
+    ours = native.linearize(NORMALS, targets, which, directions, ka, ka == 0)
     # The linear part and the cost come from double-precision products; the products with the
     # tangent rows (gradient and Gauss-Newton matrix: steps, never decisions) from float ones.
     names = ("linear", "cost", "gradient", "hessian")
@@ -83,7 +83,7 @@ def test_solve_matches_the_torch_solver(n_lights: int, ka: float) -> None:
     reference = run(start(directions, problems, fixed), problems, fixed, 150, 1e-6)
     damping = torch.full((64,), 1e-3, dtype=torch.float64)
     iterations = torch.zeros(64, dtype=torch.int64)
-    out = native.solve(
+    out = native.run_lm(
         NORMALS, targets, which, directions, damping, iterations, ka, ka == 0, 150, 1e-6
     )
     moved, linear, cost, _, done, converged = out
@@ -106,7 +106,7 @@ def test_solve_honours_the_iteration_budget_and_carries_the_state() -> None:
     which = torch.arange(4)
     directions = _random_directions(4, 3, seed=8)
     damping = torch.full((4,), 1e-3, dtype=torch.float64)
-    first = native.solve(
+    first = native.run_lm(
         NORMALS, targets, which, directions, damping, torch.zeros(4, dtype=torch.int64),
         1.0, False, 3, 1e-6,
     )  # fmt: skip
@@ -114,10 +114,10 @@ def test_solve_honours_the_iteration_budget_and_carries_the_state() -> None:
     # Going on from the state after 3 iterations, to 10 in all, is 10 iterations at once (for
     # the problems still moving after 3: the converged flag is not carried, so a converged
     # problem would take one more, confirming step).
-    resumed = native.solve(
+    resumed = native.run_lm(
         NORMALS, targets, which, first[0], first[3], first[4], 1.0, False, 10, 1e-6
     )
-    at_once = native.solve(
+    at_once = native.run_lm(
         NORMALS, targets, which, directions, damping, torch.zeros(4, dtype=torch.int64),
         1.0, False, 10, 1e-6,
     )  # fmt: skip
@@ -126,7 +126,7 @@ def test_solve_honours_the_iteration_budget_and_carries_the_state() -> None:
     torch.testing.assert_close(resumed[2][moving], at_once[2][moving], rtol=1e-9, atol=0.0)
     assert torch.equal(resumed[4][moving], at_once[4][moving])
     # No iterations: the start evaluated, unmoved and unconverged.
-    none = native.solve(
+    none = native.run_lm(
         NORMALS, targets, which, directions, damping, torch.zeros(4, dtype=torch.int64),
         1.0, False, 0, 1e-6,
     )  # fmt: skip
@@ -140,7 +140,7 @@ def test_exact_and_empty_problems() -> None:
     clean = shade(NORMALS, torch.tensor([[0.1, 0.2, 0.3]], dtype=torch.float64), true, radiance)
     targets = torch.cat((torch.zeros(1, 320, 3, dtype=torch.float64), clean))
     near = rotate(true, torch.tensor([[[0.05, -0.04], [0.03, 0.05]]], dtype=torch.float64))
-    out = native.solve(
+    out = native.run_lm(
         NORMALS, targets, torch.arange(2), torch.cat((true, near)),
         torch.full((2,), 1e-3, dtype=torch.float64), torch.zeros(2, dtype=torch.int64),
         1.0, False, 60, 1e-6,
@@ -181,12 +181,12 @@ def test_first_lobes_match_the_torch_version() -> None:
     first_scores = luminance(targets[:, subset]) @ tables.basis  # (64, Q)
     for n_starts in (1, 8):
         a = _firsts_torch(first_scores, tables.near, n_starts)
-        b = native.firsts(first_scores, tables.near, n_starts)
+        b = native.first_lobes(first_scores, tables.near, n_starts)
         assert b.shape == (64, n_starts) and torch.equal(a, b)
     # Ties go to the first lobe, and once everything is ruled out the first lobe wins.
     flat = torch.zeros(2, 5)
     everything = torch.ones(5, 5, dtype=torch.bool)
-    assert native.firsts(flat, everything, 3).tolist() == [[0, 0, 0], [0, 0, 0]]
+    assert native.first_lobes(flat, everything, 3).tolist() == [[0, 0, 0], [0, 0, 0]]
     assert _firsts_torch(flat, everything, 3).tolist() == [[0, 0, 0], [0, 0, 0]]
 
 

@@ -2,36 +2,66 @@
 
 ``projected.c`` is :mod:`lightfit_torch.projected` written out for one problem at a time: the
 same variable-projection Levenberg-Marquardt (non-negative linear solve, Kaufman's
-Gauss-Newton matrix, the ``decide`` rule), with a problem's working set kept in cache instead
-of passed through ~1500 tensor operations per iteration. The cost and the linear solve are
-double precision; the products that only make the gradient and the Gauss-Newton matrix are
-single (the head of ``projected.c`` says why). The torch solver stays the reference;
-``tests/test_native.py`` checks the two against each other.
+Gauss-Newton matrix, the ``decide`` rule, with the driver's constants
+:data:`lightfit_torch.driver.LM` passed in on every call), with a problem's working set kept in
+cache instead of passed through ~1500 tensor operations per iteration. The cost and the linear
+solve are double precision; the products that only make the gradient and the Gauss-Newton
+matrix are single (the head of ``projected.c`` says why). The torch solver stays the
+reference; ``tests/test_native.py`` checks the two against each other, problem by problem.
 
-The source is compiled with the system C compiler (``$CC``, else ``cc``; about 10 s) into
-``$LIGHTFIT_CACHE`` (default ``~/.cache/lightfit``, else a per-user temporary directory), once
-per source, compiler flags and CPU (the code is tuned to the CPU it is built on), then loaded
-with :mod:`ctypes`, which releases the GIL during the call: Python threads solve their blocks
-side by side. Where no compiler works, or with ``LIGHTFIT_NATIVE=0``, :func:`available` is
-false and ``fit_lights`` uses the torch solver (a one-line warning says why, once).
+Entry points: :func:`run_lm` (Levenberg-Marquardt to convergence or an iteration budget),
+:func:`linearize` (cost, linear part, gradient and Gauss-Newton matrix at given directions),
+:func:`first_lobes` and :func:`greedy_lobes` (the greedy starts of ``fit.start_directions``).
+Every argument is checked here (dtype, shape, index ranges, finiteness) before a pointer goes
+to C, which checks its sizes again and returns a status rather than abort.
+
+The source is compiled with the system C compiler (``$CC``, else ``cc``) into a private cache
+directory, once per source, compiler flags and CPU (the code is tuned to the CPU it is built
+on), then loaded with :mod:`ctypes`, which releases the GIL during the call: Python threads
+solve their blocks side by side. The directories, in order: ``$LIGHTFIT_CACHE`` (else
+``$XDG_CACHE_HOME/lightfit``, else ``~/.cache/lightfit``), then ``$TMPDIR/lightfit-<uid>``
+(for a read-only home). Loading a shared library runs its code, so a directory is used only
+if it is a real directory (not a symlink) owned by this user that neither group nor others
+can write, and a library only if it is a regular file (not a symlink) with the same owner and
+modes; a directory this module creates gets mode 0700. A directory that fails is skipped (in
+place of the temporary one, a fresh ``mkdtemp`` directory for this process), a library that
+fails is ignored and built again. ``$LIGHTFIT_LIBRARY`` names a library to load instead of
+building one (the sanitizer build of the tests), under the same checks.
+
+Where no compiler works, or with ``LIGHTFIT_NATIVE=0``, :func:`available` is false,
+:func:`unavailable_reason` says why, and ``fit_lights`` uses the torch solver (a
+``RuntimeWarning`` says so, once per process).
 """
 
 from __future__ import annotations
 
 import ctypes
 import hashlib
+import math
 import os
 import platform
 import shutil
+import stat
 import subprocess
 import tempfile
 import threading
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
 
-__all__ = ["available", "evaluate", "greedy", "needs_build", "solve"]
+from lightfit_torch.driver import LM
+
+__all__ = [
+    "available",
+    "first_lobes",
+    "greedy_lobes",
+    "linearize",
+    "needs_build",
+    "run_lm",
+    "unavailable_reason",
+]
 
 SOURCE = Path(__file__).with_name("projected.c")
 # Reassociation lets the compiler vectorise the dot products, and contraction fuse their
@@ -46,9 +76,18 @@ FLAGS = (
 TUNING = ("-march=native",) + (
     ("-mprefer-vector-width=512",) if platform.machine().lower() in ("x86_64", "amd64") else ()
 )
+# The most lights the kernel takes (LF_MAX_LIGHTS in projected.c: its per-light scratch is on
+# the stack).
+MAX_LIGHTS = 64
+# Statuses of projected.c's entry points.
+_NO_MEMORY, _BAD_ARGUMENT, _WORKSPACE = -1, -2, -3
+_INT32_MAX = 2**31 - 1
 
 _lock = threading.Lock()
+# "library": the loaded kernel or None; "path": where it was loaded from; "reason": why it is
+# unavailable (None when loaded); "scratch": this process's mkdtemp directory, once made.
 _loaded: dict[str, object] = {}
+_warned = False  # the fallback warning, at most once per process
 
 
 def _cpu_signature() -> str:
@@ -66,37 +105,77 @@ def _cpu_signature() -> str:
     return signature
 
 
-def _cache_dirs() -> list[Path]:
-    """Where the library is built, in order: $LIGHTFIT_CACHE, else the user's cache directory,
-    then a per-user temporary one (for a read-only home)."""
-    if os.environ.get("LIGHTFIT_CACHE"):
-        return [Path(os.environ["LIGHTFIT_CACHE"])]
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    user = getattr(os, "getuid", lambda: "user")()
-    return [Path(base) / "lightfit", Path(tempfile.gettempdir()) / f"lightfit-{user}"]
+def _extra_flags() -> tuple[str, ...]:
+    """``$LIGHTFIT_NATIVE_CFLAGS``: flags added to the build (the tests' strict build), part of
+    the library's name like every other flag."""
+    return tuple(os.environ.get("LIGHTFIT_NATIVE_CFLAGS", "").split())
 
 
-def _compile(compiler: str, directory: Path, target: Path) -> None:
-    """Compile the source into ``target``, under a temporary name then renamed: processes
-    building at once never load a half-written library."""
-    handle, temporary = tempfile.mkstemp(suffix=".so", dir=directory)
-    os.close(handle)
+# --- where a library may come from -----------------------------------------------------------
+
+
+def _owned(info: os.stat_result) -> bool:
+    """Owned by this user and writable by no one else (group and others)."""
+    uid = os.getuid() if hasattr(os, "getuid") else None
+    return (uid is None or info.st_uid == uid) and not info.st_mode & (stat.S_IWGRP | stat.S_IWOTH)
+
+
+def _private_directory(directory: Path) -> bool:
+    """Whether ``directory`` is one to load code from: a directory itself (``lstat``: not a
+    symlink, whose target anyone might have made), this user's, that no one else can write
+    (who could otherwise put or swap a library in it)."""
     try:
-        # Without the tuning where the compiler refuses it (some clang builds): the baseline
-        # vectors of the architecture, the same solver.
-        reasons = []
-        for flags in (FLAGS + TUNING, FLAGS):
-            command = [compiler, *flags, str(SOURCE), "-o", temporary, "-lm"]
-            done = subprocess.run(command, capture_output=True, text=True, timeout=300)
-            if done.returncode == 0:
-                break
-            reasons.append((done.stderr.strip().splitlines() or ["failed"])[-1])
-        else:
-            raise RuntimeError(f"{compiler} failed: {reasons[0]}")
-        os.replace(temporary, target)
-    finally:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
+        info = os.lstat(directory)
+    except OSError:
+        return False
+    return stat.S_ISDIR(info.st_mode) and _owned(info)
+
+
+def _trusted_library(path: Path) -> bool:
+    """Whether ``path`` is a library to load: a regular file (not a symlink), this user's, that
+    no one else can write. Checked again on the open descriptor when loading."""
+    try:
+        info = os.lstat(path)
+    except OSError:
+        return False
+    return stat.S_ISREG(info.st_mode) and _owned(info)
+
+
+def _make_private(directory: Path) -> bool:
+    """Create ``directory`` (mode 0700; its parents as the umask says) unless it exists;
+    whether it is private afterwards. The mode is set again after creation (a umask can take
+    bits away) and checked, with the owner, since it may have existed before."""
+    if not os.path.lexists(directory):
+        try:
+            directory.parent.mkdir(parents=True, exist_ok=True)
+            os.mkdir(directory, 0o700)
+            os.chmod(directory, 0o700)
+        except FileExistsError:  # made at the same moment by another process: checked below
+            pass
+        except OSError:
+            return False
+    return _private_directory(directory)
+
+
+def _scratch_directory() -> Path:
+    """This process's own temporary directory (``mkdtemp``: 0700, a fresh name), for when the
+    shared temporary one is missing its checks."""
+    if "scratch" not in _loaded:
+        _loaded["scratch"] = Path(tempfile.mkdtemp(prefix="lightfit-"))
+    return _loaded["scratch"]  # type: ignore[return-value]
+
+
+def _cache_dirs() -> list[Path]:
+    """Where the library is looked for and built, in order: $LIGHTFIT_CACHE, else the user's
+    cache directory; then a per-user temporary one (for a read-only home, or a cache directory
+    that fails the checks)."""
+    if os.environ.get("LIGHTFIT_CACHE"):
+        first = Path(os.environ["LIGHTFIT_CACHE"])
+    else:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        first = Path(base) / "lightfit"
+    user = os.getuid() if hasattr(os, "getuid") else "user"
+    return [first, Path(tempfile.gettempdir()) / f"lightfit-{user}"]
 
 
 def _compiler() -> str:
@@ -105,7 +184,7 @@ def _compiler() -> str:
 
 def _library_name() -> str:
     """The library's file name: a digest of the source, the compiler, its flags and the CPU."""
-    key = repr((_compiler(), FLAGS, TUNING, _cpu_signature())).encode()
+    key = repr((_compiler(), FLAGS, TUNING, _extra_flags(), _cpu_signature())).encode()
     return f"projected-{hashlib.sha256(SOURCE.read_bytes() + key).hexdigest()[:16]}.so"
 
 
@@ -113,76 +192,140 @@ def _disabled() -> bool:
     return os.environ.get("LIGHTFIT_NATIVE", "1") == "0"
 
 
-def needs_build() -> bool:
-    """Whether the next use will compile the library (none loaded, none cached, not disabled):
-    the command line says so before the ~10 s that takes."""
-    if "library" in _loaded or _disabled():
-        return False
+def _cached() -> Path | None:
+    """A library built before that passes the checks, in a directory that does, if any."""
     name = _library_name()
-    return not any((d / name).exists() for d in _cache_dirs())
+    for directory in _cache_dirs() + ([_loaded["scratch"]] if "scratch" in _loaded else []):
+        if _private_directory(directory) and _trusted_library(directory / name):
+            return directory / name
+    return None
 
 
-def _build() -> ctypes.CDLL:
-    """Compile (unless cached) and load the kernel; raises OSError or RuntimeError."""
-    compiler, name = _compiler(), _library_name()
-    directories = _cache_dirs()
-    built = [d / name for d in directories if (d / name).exists()]
-    if built:  # built before, here or by another machine of the same CPU sharing the cache
-        target = built[0]
-    else:
-        if shutil.which(compiler) is None:
-            raise RuntimeError(f"no C compiler ({compiler!r} not found)")
-        target, failure = None, None
-        for directory in directories:
-            try:
-                directory.mkdir(parents=True, exist_ok=True)
-                _compile(compiler, directory, directory / name)
-                target = directory / name
+def needs_build() -> bool:
+    """Whether the next use will compile the library (none loaded, none cached that passes the
+    checks, none named, not disabled): the command line says so before the compile."""
+    if "library" in _loaded or _disabled() or os.environ.get("LIGHTFIT_LIBRARY"):
+        return False
+    return _cached() is None
+
+
+def _compile(compiler: str, directory: Path, target: Path) -> None:
+    """Compile the source into ``target`` in the private ``directory``, under a temporary name
+    there then renamed (``os.replace``, which also replaces a rejected file or symlink at that
+    name): processes building at once never load a half-written library."""
+    handle, temporary = tempfile.mkstemp(suffix=".so.tmp", dir=directory)
+    os.close(handle)
+    try:
+        # Without the tuning where the compiler refuses it (some clang builds): the baseline
+        # vectors of the architecture, the same solver.
+        reasons = []
+        for flags in (FLAGS + TUNING, FLAGS):
+            command = [compiler, *flags, *_extra_flags(), str(SOURCE), "-o", temporary, "-lm"]
+            done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+            if done.returncode == 0:
                 break
-            except OSError as error:  # not writable: try the next directory
-                failure = error
-        if target is None:
-            raise OSError(f"cannot write the compiled solver: {failure}")
-    library = ctypes.CDLL(str(target))
-    pointer = ctypes.c_void_p
-    library.lf_solve.restype = ctypes.c_int
-    library.lf_solve.argtypes = [
-        ctypes.c_int64, ctypes.c_int32, ctypes.c_int32, pointer, pointer, pointer,
-        ctypes.c_double, ctypes.c_int32, ctypes.c_int32, ctypes.c_double,
-        pointer, pointer, pointer, pointer, pointer, pointer,
-    ]  # fmt: skip
-    library.lf_evaluate.restype = ctypes.c_int
-    library.lf_evaluate.argtypes = [
-        ctypes.c_int64, ctypes.c_int32, ctypes.c_int32, pointer, pointer, pointer,
-        ctypes.c_double, ctypes.c_int32, pointer, pointer, pointer, pointer, pointer,
-    ]  # fmt: skip
-    library.lf_firsts.restype = ctypes.c_int
-    library.lf_firsts.argtypes = [ctypes.c_int64, ctypes.c_int32, ctypes.c_int32, *[pointer] * 3]
-    library.lf_greedy.restype = ctypes.c_int
-    library.lf_greedy.argtypes = [
-        ctypes.c_int64, ctypes.c_int32, ctypes.c_int32, ctypes.c_int32, ctypes.c_double,
-        ctypes.c_int32, *[pointer] * 9,
-    ]  # fmt: skip
+            reasons.append((done.stderr.strip().splitlines() or ["failed"])[-1])
+        else:
+            raise RuntimeError(f"{compiler} failed: {reasons[0]}")
+        os.chmod(temporary, 0o700)  # the linker's mode follows the umask
+        os.replace(temporary, target)
+    finally:
+        if os.path.lexists(temporary):
+            os.unlink(temporary)
+
+
+def _build() -> Path:
+    """A library that passes the checks: the cached one, else one compiled now into the first
+    private directory that takes it. Raises OSError or RuntimeError."""
+    cached = _cached()
+    if cached is not None:  # built before, here or by another machine of the same CPU
+        return cached
+    compiler, name = _compiler(), _library_name()
+    if shutil.which(compiler) is None:
+        raise RuntimeError(f"no C compiler ({compiler!r} not found)")
+    first, shared_temporary = _cache_dirs()
+    failure: Exception | None = None
+    for directory in (first, shared_temporary, None):
+        try:
+            if directory is None:  # the shared temporary one failed its checks: a fresh one
+                directory = _scratch_directory()
+            elif not _make_private(directory):
+                failure = OSError(f"{directory} is not a private directory of this user")
+                continue
+            _compile(compiler, directory, directory / name)
+            return directory / name
+        except OSError as error:  # not writable: try the next directory
+            failure = error
+    raise OSError(f"cannot write the compiled solver: {failure}")
+
+
+def _open(path: Path) -> ctypes.CDLL:
+    """Load the library at ``path`` after checking its directory and the file itself: the open
+    descriptor (no symlink followed) is checked and, where /proc names it, loaded, so the file
+    checked is the file loaded."""
+    if not _private_directory(path.parent):
+        raise OSError(f"{path.parent} is not a private directory of this user")
+    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        handle = os.open(path, flags)
+    except OSError as error:  # a symlink (ELOOP under O_NOFOLLOW), or gone
+        raise OSError(f"cannot open {path} safely: {error.strerror}") from None
+    try:
+        info = os.fstat(handle)
+        if not (stat.S_ISREG(info.st_mode) and _owned(info)):
+            raise OSError(f"{path} is not a regular file of this user that only it can write")
+        by_handle = f"/proc/self/fd/{handle}"
+        library = ctypes.CDLL(by_handle if os.path.exists(by_handle) else str(path))
+    finally:
+        os.close(handle)
+    _declare(library)
     return library
 
 
+def _declare(library: ctypes.CDLL) -> None:
+    i32, i64, f64, pointer = ctypes.c_int32, ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
+    library.lf_run_lm.restype = ctypes.c_int
+    library.lf_run_lm.argtypes = [
+        i64, i32, i32, i64, pointer, pointer, pointer, f64, i32, i32, f64, pointer,
+        pointer, pointer, pointer, pointer, pointer, pointer,
+    ]  # fmt: skip
+    library.lf_linearize.restype = ctypes.c_int
+    library.lf_linearize.argtypes = [
+        i64, i32, i32, i64, pointer, pointer, pointer, f64, i32,
+        pointer, pointer, pointer, pointer, pointer,
+    ]  # fmt: skip
+    library.lf_first_lobes.restype = ctypes.c_int
+    library.lf_first_lobes.argtypes = [i64, i32, i32, pointer, pointer, pointer]
+    library.lf_greedy_lobes.restype = ctypes.c_int
+    library.lf_greedy_lobes.argtypes = [i64, i32, i32, i32, i64, f64, i32, *[pointer] * 9]
+
+
 def _library() -> ctypes.CDLL | None:
+    global _warned
     with _lock:
         if "library" not in _loaded:
-            library = None
-            if not _disabled():
+            library, reason = None, None
+            if _disabled():
+                reason = "disabled by LIGHTFIT_NATIVE=0"
+            else:
                 try:
-                    library = _build()
+                    named = os.environ.get("LIGHTFIT_LIBRARY")
+                    path = Path(named) if named else _build()
+                    library = _open(path)
+                    _loaded["path"] = path
                 except (OSError, RuntimeError, subprocess.SubprocessError) as error:
                     message = str(error).splitlines()[0] if str(error) else type(error).__name__
-                    warnings.warn(
-                        f"lightfit: compiled solver unavailable ({message}); using the torch "
-                        "solver, which is several times slower",
-                        RuntimeWarning,
-                        stacklevel=3,
-                    )
-            _loaded["library"] = library
-        return _loaded["library"]
+                    reason = f"compiled solver unavailable ({message})"
+                    if not _warned:
+                        _warned = True
+                        warnings.warn(
+                            f"lightfit: {reason}; using the torch solver, which is several "
+                            "times slower",
+                            RuntimeWarning,
+                            stacklevel=3,
+                        )
+            _loaded["library"], _loaded["reason"] = library, reason
+        return _loaded["library"]  # type: ignore[return-value]
 
 
 def available() -> bool:
@@ -190,37 +333,137 @@ def available() -> bool:
     return _library() is not None
 
 
+def unavailable_reason() -> str | None:
+    """Why the compiled solver cannot be used (no compiler, disabled by ``LIGHTFIT_NATIVE=0``,
+    the build failed, ...), or None where it can (built and loaded now if need be)."""
+    if _library() is not None:
+        return None
+    return str(_loaded.get("reason") or "compiled solver unavailable")
+
+
 def _required() -> ctypes.CDLL:
     library = _library()
     if library is None:
-        raise RuntimeError("the compiled solver is not available")
+        raise RuntimeError(unavailable_reason())
     return library
 
 
-def _check(status: int) -> None:
-    if status != 0:
-        raise MemoryError("the compiled solver ran out of memory")
+def _check(status: int, name: str) -> None:
+    if status == 0:
+        return
+    if status == _NO_MEMORY:
+        raise MemoryError(f"native.{name}: the compiled solver ran out of memory")
+    if status == _BAD_ARGUMENT:
+        raise ValueError(f"native.{name}: the compiled solver refused its arguments")
+    if status == _WORKSPACE:
+        raise RuntimeError(f"native.{name}: workspace layout overflow (a bug in projected.c)")
+    raise RuntimeError(f"native.{name}: the compiled solver returned status {status}")
 
 
-def _arguments(normals, targets, which, directions):
-    """The library and the arguments as contiguous float64 / int64 CPU copies, checked."""
-    library = _required()
-    cpu = torch.device("cpu")
-    normals = normals.to(cpu, torch.float64).contiguous()
-    targets = targets.to(cpu, torch.float64).contiguous()
-    which = which.to(cpu, torch.int64).contiguous()
-    directions = directions.to(cpu, torch.float64).clone(memory_format=torch.contiguous_format)
-    count = directions.shape[0]
-    if directions.dim() != 3 or directions.shape[-1] != 3 or which.shape != (count,):
-        raise ValueError("native: directions must be (count, N, 3) and which (count,)")
-    if targets.dim() != 3 or targets.shape[1:] != (normals.shape[0], 3):
-        raise ValueError("native: targets must be (T, P, 3) for normals (P, 3)")
-    if count and not (0 <= int(which.min()) and int(which.max()) < targets.shape[0]):
-        raise ValueError("native: which indexes past the targets")
-    return library, normals, targets, which, directions
+# --- the boundary: everything checked before a pointer crosses --------------------------------
 
 
-def evaluate(
+def _tensor(name: str, x: object, kind: str, dims: int) -> torch.Tensor:
+    """``x`` as a tensor of ``kind`` ("float", "int" or "mask") and ``dims`` dimensions."""
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"native: {name} must be a torch.Tensor, got {type(x).__name__}")
+    if x.dim() != dims:
+        raise ValueError(f"native: {name} must have {dims} dimensions, got {tuple(x.shape)}")
+    if x.is_complex() or (kind == "float" and not x.is_floating_point()):
+        raise ValueError(f"native: {name} must be floating point, got {x.dtype}")
+    if kind == "int" and (x.is_floating_point() or x.dtype == torch.bool):
+        raise ValueError(f"native: {name} must be an integer tensor, got {x.dtype}")
+    if kind == "mask" and x.is_floating_point():
+        raise ValueError(f"native: {name} must be bool or integer, got {x.dtype}")
+    return x
+
+
+def _shape(name: str, x: torch.Tensor, shape: tuple[int, ...], meaning: str) -> None:
+    if tuple(x.shape) != shape:
+        raise ValueError(f"native: {name} must be {meaning} = {shape}, got {tuple(x.shape)}")
+
+
+def _size(name: str, value: int, least: int) -> None:
+    if not least <= value <= _INT32_MAX:
+        raise ValueError(f"native: {name} must be in [{least}, {_INT32_MAX}], got {value}")
+
+
+def _indices(name: str, x: torch.Tensor, bound: int, what: str) -> None:
+    if x.numel() and not (int(x.min()) >= 0 and int(x.max()) < bound):
+        raise ValueError(
+            f"native: {name} must index the {bound} {what}, got values in "
+            f"[{int(x.min())}, {int(x.max())}]"
+        )
+
+
+def _finite(name: str, value: object, least: float | None = None) -> float:
+    try:
+        number = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ValueError(f"native: {name} must be a number, got {value!r}") from None
+    if not math.isfinite(number) or (least is not None and number < least):
+        at_least = "" if least is None else f" and >= {least}"
+        raise ValueError(f"native: {name} must be finite{at_least}, got {value!r}")
+    return number
+
+
+def _copy(x: torch.Tensor, dtype: torch.dtype, own: bool = False) -> torch.Tensor:
+    """A contiguous CPU copy (``own``: always a fresh one, for arrays C writes into)."""
+    x = x.to(torch.device("cpu"), dtype)
+    return x.clone(memory_format=torch.contiguous_format) if own else x.contiguous()
+
+
+def _pointers(*arrays: tuple[torch.Tensor, torch.dtype, tuple[int, ...]]) -> list[int]:
+    """The data pointers, each array checked last for the layout C assumes."""
+    for x, dtype, shape in arrays:
+        if x.dtype != dtype or tuple(x.shape) != shape or not x.is_contiguous() or x.is_cuda:
+            raise AssertionError(f"native: internal layout error {x.dtype} {tuple(x.shape)}")
+    return [x.data_ptr() for x, _, _ in arrays]
+
+
+def _problems(normals, targets, which, directions, ka):
+    """The arguments shared by :func:`run_lm` and :func:`linearize`, checked and copied."""
+    normals = _tensor("normals", normals, "float", 2)
+    targets = _tensor("targets", targets, "float", 3)
+    which = _tensor("which", which, "int", 1)
+    directions = _tensor("directions", directions, "float", 3)
+    n_points = normals.shape[0]
+    _size("P (normals.shape[0])", n_points, 1)
+    _shape("normals", normals, (n_points, 3), "(P, 3)")
+    _shape("targets", targets, (targets.shape[0], n_points, 3), "(T, P, 3)")
+    count, n_lights = directions.shape[0], directions.shape[1]
+    if not 1 <= n_lights <= MAX_LIGHTS:
+        raise ValueError(f"native: N (directions.shape[1]) must be in [1, {MAX_LIGHTS}], "
+                         f"got {n_lights}")  # fmt: skip
+    _shape("directions", directions, (count, n_lights, 3), "(count, N, 3)")
+    _shape("which", which, (count,), "(count,) for directions (count, N, 3)")
+    _indices("which", which, targets.shape[0], "target rows")
+    ka = _finite("ka", ka)
+    normals, targets = _copy(normals, torch.float64), _copy(targets, torch.float64)
+    if not bool(torch.isfinite(normals).all()):
+        raise ValueError("native: normals must be finite")
+    which = _copy(which, torch.int64)
+    return normals, targets, which, directions, ka, count, n_lights, n_points
+
+
+def _constants(constants: Sequence[float]) -> torch.Tensor:
+    """The driver's constants as the contiguous float64 array C reads (Constants' order)."""
+    values = tuple(constants)
+    if len(values) != len(LM):
+        raise ValueError(f"native: constants must be the {len(LM)} of driver.Constants")
+    down, up, low, high, converged = (
+        _finite(f"constants.{field}", value)
+        for field, value in zip(LM._fields[1:], values[1:], strict=True)
+    )
+    if not (0 < down < 1 < up and 0 < low < high and converged >= 0):
+        raise ValueError(
+            "native: constants must have 0 < damping_down < 1 < damping_up, "
+            f"0 < damping_min < damping_max and damping_converged >= 0, got {values}"
+        )
+    return torch.tensor(values, dtype=torch.float64)
+
+
+def linearize(
     normals: torch.Tensor,
     targets: torch.Tensor,
     which: torch.Tensor,
@@ -228,27 +471,40 @@ def evaluate(
     ka: float,
     hold_ambient: bool,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``projected.evaluate`` by the compiled kernel (shapes as :func:`solve`).
+    """The variable-projection linearisation at ``directions``, problem by problem
+    (``projected.evaluate`` by the compiled kernel; arguments as :func:`run_lm`).
 
     Returns:
-        float64: linear (count, 1 + N, 3), cost (count,), gradient (count, 2N) and Kaufman's
-        Gauss-Newton matrix (count, 2N, 2N).
+        float64 CPU tensors: linear (count, 1 + N, 3), cost (count,), gradient (count, 2N) and
+        Kaufman's Gauss-Newton matrix (count, 2N, 2N).
+
+    Raises:
+        ValueError: an argument of the wrong dtype, shape, range or finiteness.
     """
-    library, normals, targets, which, directions = _arguments(normals, targets, which, directions)
-    count, n_lights, _ = directions.shape
-    linear = torch.empty(count, 1 + n_lights, 3, dtype=torch.float64)
+    checked = _problems(normals, targets, which, directions, ka)
+    normals, targets, which, directions, ka, count, n_lights, n_points = checked
+    directions = _copy(directions, torch.float64)
+    library = _required()
+    m, n = 1 + n_lights, 2 * n_lights
+    linear = torch.empty(count, m, 3, dtype=torch.float64)
     cost = torch.empty(count, dtype=torch.float64)
-    gradient = torch.empty(count, 2 * n_lights, dtype=torch.float64)
-    hessian = torch.empty(count, 2 * n_lights, 2 * n_lights, dtype=torch.float64)
-    _check(library.lf_evaluate(
-        count, n_lights, normals.shape[0], normals.data_ptr(), targets.data_ptr(),
-        which.data_ptr(), float(ka), int(bool(hold_ambient)), directions.data_ptr(),
-        linear.data_ptr(), cost.data_ptr(), gradient.data_ptr(), hessian.data_ptr(),
-    ))  # fmt: skip
+    gradient = torch.empty(count, n, dtype=torch.float64)
+    hessian = torch.empty(count, n, n, dtype=torch.float64)
+    f64 = torch.float64
+    pointers = _pointers(
+        (normals, f64, (n_points, 3)), (targets, f64, (targets.shape[0], n_points, 3)),
+        (which, torch.int64, (count,)), (directions, f64, (count, n_lights, 3)),
+        (linear, f64, (count, m, 3)), (cost, f64, (count,)), (gradient, f64, (count, n)),
+        (hessian, f64, (count, n, n)),
+    )  # fmt: skip
+    _check(library.lf_linearize(
+        count, n_lights, n_points, targets.shape[0], *pointers[:3], ka,
+        int(bool(hold_ambient)), *pointers[3:],
+    ), "linearize")  # fmt: skip
     return linear, cost, gradient, hessian
 
 
-def solve(
+def run_lm(
     normals: torch.Tensor,
     targets: torch.Tensor,
     which: torch.Tensor,
@@ -259,65 +515,101 @@ def solve(
     hold_ambient: bool,
     until: int,
     tolerance: float,
+    constants: Sequence[float] = LM,
 ) -> tuple[torch.Tensor, ...]:
-    """Variable-projection LM on ``count`` problems, each to convergence or ``until`` iterations.
+    """Variable-projection Levenberg-Marquardt on ``count`` problems, each to convergence or
+    ``until`` iterations (the driver's step and stopping rule, ``projected.decide``).
 
     Args:
-        normals: (P, 3) unit probe normals; targets: (T, P, 3) probe radiances.
-        which: (count,) int, the target row of each problem.
-        directions: (count, N, 3) unit start directions.
-        damping: (count,) start damping; iterations: (count,) iterations already run (they
-            count towards ``until``).
-        ka: ambient coefficient; hold_ambient: ambient held at zero (ka = 0).
+        normals: (P, 3) unit probe normals, P >= 1; targets: (T, P, 3) probe radiances.
+        which: (count,) int, the target row of each problem, in [0, T).
+        directions: (count, N, 3) unit start directions, 1 <= N <= MAX_LIGHTS.
+        damping: (count,) start damping, finite and >= 0; iterations: (count,) int >= 0,
+            iterations already run (they count towards ``until``).
+        ka: ambient coefficient (finite); hold_ambient: ambient held at zero (ka = 0).
+        until: iteration budget >= 0; tolerance: stopping tolerance, finite and >= 0.
+        constants: the driver's constants (:class:`lightfit_torch.driver.Constants`).
 
     Returns:
         float64 / int64 / bool CPU tensors: directions (count, N, 3), linear (count, 1 + N, 3)
         (ambient row, then radiances), cost (count,), damping (count,), iterations (count,)
         and converged (count,).
+
+    Raises:
+        ValueError: an argument of the wrong dtype, shape, range or finiteness.
     """
-    library, normals, targets, which, directions = _arguments(normals, targets, which, directions)
-    damping = damping.to(torch.device("cpu"), torch.float64).clone()
-    iterations = iterations.to(torch.device("cpu"), torch.int64).clone()
-    count, n_lights, _ = directions.shape
-    n_points = normals.shape[0]
-    linear = torch.empty(count, 1 + n_lights, 3, dtype=torch.float64)
+    checked = _problems(normals, targets, which, directions, ka)
+    normals, targets, which, directions, ka, count, n_lights, n_points = checked
+    damping = _tensor("damping", damping, "float", 1)
+    iterations = _tensor("iterations", iterations, "int", 1)
+    _shape("damping", damping, (count,), "(count,)")
+    _shape("iterations", iterations, (count,), "(count,)")
+    damping, iterations = _copy(damping, torch.float64, True), _copy(iterations, torch.int64, True)
+    if count and not (bool(torch.isfinite(damping).all()) and float(damping.min()) >= 0):
+        raise ValueError("native: damping must be finite and >= 0")
+    if count and int(iterations.min()) < 0:
+        raise ValueError("native: iterations must be >= 0")
+    if isinstance(until, bool) or not isinstance(until, int):
+        raise ValueError(f"native: until must be an int, got {until!r}")
+    _size("until", until, 0)
+    tolerance = _finite("tolerance", tolerance, 0.0)
+    lm = _constants(constants)
+    directions = _copy(directions, torch.float64, True)
+    library = _required()
+    m = 1 + n_lights
+    linear = torch.empty(count, m, 3, dtype=torch.float64)
     cost = torch.empty(count, dtype=torch.float64)
     converged = torch.empty(count, dtype=torch.uint8)
-    _check(library.lf_solve(
-        count, n_lights, n_points, normals.data_ptr(), targets.data_ptr(), which.data_ptr(),
-        float(ka), int(bool(hold_ambient)), int(until), float(tolerance),
-        directions.data_ptr(), linear.data_ptr(), cost.data_ptr(), damping.data_ptr(),
-        iterations.data_ptr(), converged.data_ptr(),
-    ))  # fmt: skip
+    f64 = torch.float64
+    pointers = _pointers(
+        (normals, f64, (n_points, 3)), (targets, f64, (targets.shape[0], n_points, 3)),
+        (which, torch.int64, (count,)), (lm, f64, (len(LM),)),
+        (directions, f64, (count, n_lights, 3)), (linear, f64, (count, m, 3)),
+        (cost, f64, (count,)), (damping, f64, (count,)), (iterations, torch.int64, (count,)),
+        (converged, torch.uint8, (count,)),
+    )  # fmt: skip
+    _check(library.lf_run_lm(
+        count, n_lights, n_points, targets.shape[0], *pointers[:3], ka,
+        int(bool(hold_ambient)), until, tolerance, *pointers[3:],
+    ), "run_lm")  # fmt: skip
     return directions, linear, cost, damping, iterations, converged.bool()
 
 
-def firsts(first_scores: torch.Tensor, near: torch.Tensor, n_starts: int) -> torch.Tensor:
+def first_lobes(first_scores: torch.Tensor, near: torch.Tensor, n_starts: int) -> torch.Tensor:
     """The first lobes of ``fit.start_directions`` by the compiled kernel.
 
     Args:
-        first_scores: (B, Q) score of every lobe for every panorama (used in float32).
+        first_scores: (B, Q) score of every lobe for every panorama (used in float32), Q >= 1.
         near: (Q, Q) bool, the lobes a chosen lobe rules out.
+        n_starts: how many lobes to pick per panorama, >= 0.
 
     Returns:
         (B, n_starts) int64 lobe indices: the best lobe, then the best not ruled out, ...
+
+    Raises:
+        ValueError: an argument of the wrong dtype, shape or range.
     """
-    library = _required()
-    cpu = torch.device("cpu")
-    scores = first_scores.to(cpu, torch.float32).contiguous()
-    near = near.to(cpu).contiguous()
-    near = near.view(torch.uint8) if near.dtype == torch.bool else near.to(torch.uint8)
+    scores = _tensor("first_scores", first_scores, "float", 2)
+    near = _tensor("near", near, "mask", 2)
     count, n_lobes = scores.shape
-    if near.shape != (n_lobes, n_lobes):
-        raise ValueError("firsts: near must be (Q, Q) for scores (B, Q)")
+    _size("Q (first_scores.shape[1])", n_lobes, 1)
+    _shape("near", near, (n_lobes, n_lobes), "(Q, Q) for first_scores (B, Q)")
+    if isinstance(n_starts, bool) or not isinstance(n_starts, int):
+        raise ValueError(f"native: n_starts must be an int, got {n_starts!r}")
+    _size("n_starts", n_starts, 0)
+    scores = _copy(scores, torch.float32)
+    near = _copy(near != 0, torch.uint8)
+    library = _required()
     chosen = torch.empty(count, n_starts, dtype=torch.int64)
-    _check(library.lf_firsts(
-        count, n_starts, n_lobes, scores.data_ptr(), near.data_ptr(), chosen.data_ptr()
-    ))  # fmt: skip
+    pointers = _pointers(
+        (scores, torch.float32, (count, n_lobes)), (near, torch.uint8, (n_lobes, n_lobes)),
+        (chosen, torch.int64, (count, n_starts)),
+    )  # fmt: skip
+    _check(library.lf_first_lobes(count, n_starts, n_lobes, *pointers), "first_lobes")
     return chosen
 
 
-def greedy(
+def greedy_lobes(
     chosen: torch.Tensor,
     panorama: torch.Tensor,
     tables: tuple[torch.Tensor, ...],
@@ -329,31 +621,65 @@ def greedy(
     """The greedy steps of ``fit.start_directions`` by the compiled kernel.
 
     Args:
-        chosen: (count, N) int, each start's first lobe in column 0.
-        panorama: (count,) int, the panorama of each start.
+        chosen: (count, N) int, each start's first lobe in column 0 (in [0, Q)), N >= 1.
+        panorama: (count,) int, the panorama of each start (in [0, B)).
         tables: lobe_gram (Q, Q), lobe_sums (Q,), lobe_scores (Q, Q), ambient_scores (Q,).
         targets: target_lobes (B, Q), target_sums (B,), target_scores (B, Q).
         (The score arrays are used in float32, the others in float64.)
-        n_points: P, the screening normals the tables were made on.
+        ka: ambient coefficient (finite); with_ambient: fit an ambient term.
+        n_points: P >= 1, the screening normals the tables were made on.
 
     Returns:
         (count, N) int64 lobe indices of every light.
+
+    Raises:
+        ValueError: an argument of the wrong dtype, shape or range.
     """
-    library = _required()
-    cpu = torch.device("cpu")
-    chosen = chosen.to(cpu, torch.int64).clone(memory_format=torch.contiguous_format)
-    panorama = panorama.to(cpu, torch.int64).contiguous()
-    f64, f32 = torch.float64, torch.float32
-    kinds = (f64, f64, f32, f32, f64, f64, f32)
+    chosen = _tensor("chosen", chosen, "int", 2)
+    panorama = _tensor("panorama", panorama, "int", 1)
+    if len(tables) != 4 or len(targets) != 3:
+        raise ValueError("native: tables must be 4 tensors and targets 3")
+    names = (
+        "lobe_gram", "lobe_sums", "lobe_scores", "ambient_scores",
+        "target_lobes", "target_sums", "target_scores",
+    )  # fmt: skip
+    dims = (2, 1, 2, 1, 2, 1, 2)
     arrays = [
-        x.to(cpu, kind).contiguous() for x, kind in zip((*tables, *targets), kinds, strict=True)
+        _tensor(name, x, "float", d)
+        for name, x, d in zip(names, (*tables, *targets), dims, strict=True)
     ]
     count, n_lights = chosen.shape
-    n_lobes = arrays[0].shape[0]
-    if panorama.shape != (count,) or (count and int(panorama.max()) >= arrays[4].shape[0]):
-        raise ValueError("greedy: panorama must be (count,) and index the targets")
-    _check(library.lf_greedy(
-        count, n_lights, n_lobes, n_points, float(ka), int(bool(with_ambient)),
-        panorama.data_ptr(), *[x.data_ptr() for x in arrays], chosen.data_ptr(),
-    ))  # fmt: skip
+    n_lobes, n_panoramas = arrays[0].shape[0], arrays[4].shape[0]
+    if not 1 <= n_lights <= MAX_LIGHTS:
+        raise ValueError(f"native: N (chosen.shape[1]) must be in [1, {MAX_LIGHTS}], "
+                         f"got {n_lights}")  # fmt: skip
+    _size("Q (lobe_gram.shape[0])", n_lobes, 1)
+    if isinstance(n_points, bool) or not isinstance(n_points, int):
+        raise ValueError(f"native: n_points must be an int, got {n_points!r}")
+    _size("n_points", n_points, 1)
+    shapes = (
+        (n_lobes, n_lobes), (n_lobes,), (n_lobes, n_lobes), (n_lobes,),
+        (n_panoramas, n_lobes), (n_panoramas,), (n_panoramas, n_lobes),
+    )  # fmt: skip
+    meanings = ("(Q, Q)", "(Q,)", "(Q, Q)", "(Q,)", "(B, Q)", "(B,)", "(B, Q)")
+    for name, x, shape, meaning in zip(names, arrays, shapes, meanings, strict=True):
+        _shape(name, x, shape, meaning)
+    _shape("panorama", panorama, (count,), "(count,) for chosen (count, N)")
+    _indices("panorama", panorama, n_panoramas, "panoramas")
+    _indices("chosen[:, 0]", chosen[:, 0], n_lobes, "lobes")
+    ka = _finite("ka", ka)
+    f64, f32 = torch.float64, torch.float32
+    kinds = (f64, f64, f32, f32, f64, f64, f32)
+    arrays = [_copy(x, kind) for x, kind in zip(arrays, kinds, strict=True)]
+    chosen = _copy(chosen, torch.int64, True)
+    panorama = _copy(panorama, torch.int64)
+    library = _required()
+    pointers = _pointers(
+        (panorama, torch.int64, (count,)),
+        *zip(arrays, kinds, shapes, strict=True),
+        (chosen, torch.int64, (count, n_lights)),
+    )  # fmt: skip
+    _check(library.lf_greedy_lobes(
+        count, n_lights, n_lobes, n_points, n_panoramas, ka, int(bool(with_ambient)), *pointers,
+    ), "greedy_lobes")  # fmt: skip
     return chosen

@@ -29,11 +29,23 @@
 /* Inlined into every light count's copy of evaluate (see evaluate's dispatch). */
 #define INLINE static inline __attribute__((always_inline))
 
-#define DAMPING_DOWN 0.2
-#define DAMPING_UP 5.0
-#define DAMPING_MIN 1e-9
-#define DAMPING_MAX 1e10
-#define DAMPING_CONVERGED 1e-2
+/* Statuses of the entry points (native/__init__.py maps them to exceptions). */
+#define LF_OK 0
+#define LF_NO_MEMORY -1     /* an allocation failed */
+#define LF_BAD_ARGUMENT -2  /* a count, size, index or constant out of range */
+#define LF_WORKSPACE -3     /* the workspace layout outgrew its allocation (a bug here) */
+
+/* The most lights: the per-light scratch of an evaluation lives on the stack (variable-length
+ * arrays of up to (2N)^2 doubles, 128 KiB at 64), and a thread's stack is not unbounded. */
+#define LF_MAX_LIGHTS 64
+
+/* The driver's constants (lightfit_torch.driver.Constants, in its field order: damping_start,
+ * down, up, min, max, converged), passed by the caller on every call rather than copied here,
+ * so that one definition serves every backend. The start damping is the caller's: it comes in
+ * with each problem's damping. */
+typedef struct {
+    double down, up, min, max, converged;
+} Damping;
 
 /* Vectors of the widest SIMD the compiler targets (GCC / Clang vector extensions). */
 #if defined(__AVX512F__)
@@ -63,7 +75,8 @@ typedef struct {
     double ka, goal;
     int hold_ambient;
     double *t1, *t2;                 /* (N, 3) */
-    double *gram, *factor, *work, *rhs, *first; /* (m, m) each, then (m, 3), (m, 3) */
+    double *gram, *factor, *work, *lower; /* (m, m) each */
+    double *rhs, *first;             /* (m, 3) each */
     double *kla, *solved;            /* (m, n) */
 } Problem;
 
@@ -258,8 +271,6 @@ INLINE int solve_linear(Problem *q, double *linear, const int m) {
     if (hold) first[0] = first[1] = first[2] = 0.0;
     forward(q->factor, size, first + 3 * hold, 3, 3);
     backward(q->factor, size, first + 3 * hold, 3, 3);
-    double column[64 * 64];
-    double *col = m <= 64 ? column : (double *)malloc(sizeof(double) * m * m);
     for (int c = 0; c < 3; c++) {
         int free_[m], held = 0;
         for (int i = 0; i < m; i++) {
@@ -276,7 +287,7 @@ INLINE int solve_linear(Problem *q, double *linear, const int m) {
             if (free_[i]) index[count++] = i;
         for (int i = 0; i < count; i++)
             for (int j = 0; j < count; j++) work[i * count + j] = gram[index[i] * m + index[j]];
-        double *l = col, solution[m];
+        double *l = q->lower, solution[m];
         int ok = cholesky_block(work, count, 0, l);
         for (int i = 0; i < count; i++) solution[i] = rhs[index[i] * 3 + c];
         if (ok) {
@@ -289,7 +300,6 @@ INLINE int solve_linear(Problem *q, double *linear, const int m) {
             linear[index[i] * 3 + c] = x < 0.0 ? 0.0 : x; /* clipped; NaN stays NaN */
         }
     }
-    if (col != column) free(col);
     return 1;
 }
 
@@ -496,6 +506,17 @@ INLINE void rotate(Problem *q, const double *directions, const double *step, dou
     }
 }
 
+/* `size` doubles from *cursor, or NULL (and *overflow set) where that would pass `end`. */
+static double *take(double **cursor, const double *end, size_t size, int *overflow) {
+    double *start = *cursor;
+    if (*overflow || size > (size_t)(end - start)) {
+        *overflow = 1;
+        return NULL;
+    }
+    *cursor = start + size;
+    return start;
+}
+
 /* Working memory of one call: the problem, its scratch rows and two points (here, trial). */
 typedef struct {
     double *memory;
@@ -506,21 +527,30 @@ typedef struct {
     const double *targets;
 } Workspace;
 
+/* Lay out one call's working memory in a single zeroed block. The size is computed first
+ * and every piece taken from it is checked against the end (a layout that outgrew its count
+ * is a bug here: LF_WORKSPACE, before anything is written). Returns LF_OK, LF_NO_MEMORY or
+ * LF_WORKSPACE; w->memory is to be freed only after LF_OK. */
 static int open_workspace(Workspace *w, int N, int P, const double *normals,
                           const double *targets, double ka, int hold_ambient) {
     const int m = 1 + N, n = 2 * N;
     const int padded = (P + LANES_F - 1) / LANES_F * LANES_F;
     const int c_rows = (N + TILE - 1) / TILE * TILE, g_rows = (2 * N + TILE - 1) / TILE * TILE;
     const int d_rows = 4 + c_rows, f_rows = g_rows + c_rows + 4;
-    size_t doubles = 3 * (size_t)padded + (size_t)d_rows * padded
-                     + ((size_t)f_rows * padded + 1) / 2
-                     + (size_t)d_rows * d_rows + (size_t)g_rows * f_rows
-                     + 6 * N + 3 * (size_t)m * m + 6 * (size_t)m + 2 * (size_t)m * n
-                     + 2 * (3 * N + 3 * m + n * n + n) + (size_t)n * n + 3 * n;
+    const size_t doubles = 3 * (size_t)padded + (size_t)d_rows * padded
+                           + ((size_t)f_rows * padded + 1) / 2
+                           + (size_t)d_rows * d_rows + (size_t)g_rows * f_rows
+                           + 6 * (size_t)N + 4 * (size_t)m * m + 6 * (size_t)m
+                           + 2 * (size_t)m * n
+                           + 2 * (3 * (size_t)N + 3 * (size_t)m + (size_t)n * n + n)
+                           + (size_t)n * n + 3 * (size_t)n;
     w->memory = (double *)calloc(doubles, sizeof(double)); /* loads are unaligned (memcpy) */
-    if (!w->memory) return -1;
+    if (!w->memory) return LF_NO_MEMORY;
     double *cursor = w->memory;
-#define TAKE(size) (cursor += (size), cursor - (size))
+    const double *const end = w->memory + doubles;
+    int overflow = 0;
+    /* The next `size` doubles; past the end, the flag is raised and nothing handed out. */
+#define TAKE(size) take(&cursor, end, (size_t)(size), &overflow)
     Problem *q = &w->q;
     q->n_lights = N; q->n_points = P; q->ka = ka;
     q->hold_ambient = hold_ambient;
@@ -529,17 +559,12 @@ static int open_workspace(Workspace *w, int N, int P, const double *normals,
     q->xd = TAKE((size_t)d_rows * padded);
     double *nx = TAKE(padded), *ny = TAKE(padded), *nz = TAKE(padded);
     q->xf = (float *)TAKE(((size_t)f_rows * padded + 1) / 2);
-    const int ones_f = g_rows + c_rows + 3;
-    for (int p = 0; p < P; p++) {
-        nx[p] = normals[3 * p]; ny[p] = normals[3 * p + 1]; nz[p] = normals[3 * p + 2];
-        q->xd[3 * (size_t)padded + p] = 1.0; /* the ones rows; zero past P */
-        q->xf[ones_f * (size_t)padded + p] = 1.0f;
-    }
     q->nx = nx; q->ny = ny; q->nz = nz;
     q->dd = TAKE((size_t)d_rows * d_rows);
     q->ff = TAKE((size_t)g_rows * f_rows);
     q->t1 = TAKE(3 * N); q->t2 = TAKE(3 * N);
     q->gram = TAKE(m * m); q->factor = TAKE(m * m); q->work = TAKE(m * m);
+    q->lower = TAKE(m * m);
     q->rhs = TAKE(3 * m); q->first = TAKE(3 * m);
     q->kla = TAKE(m * n); q->solved = TAKE(m * n);
     Point *points[2] = {&w->here, &w->trial};
@@ -549,9 +574,20 @@ static int open_workspace(Workspace *w, int N, int P, const double *normals,
     }
     w->system = TAKE(n * n); w->scale = TAKE(n); w->step = TAKE(n); w->column = TAKE(n);
 #undef TAKE
+    if (overflow) {
+        free(w->memory);
+        w->memory = NULL;
+        return LF_WORKSPACE;
+    }
+    const int ones_f = g_rows + c_rows + 3;
+    for (int p = 0; p < P; p++) {
+        nx[p] = normals[3 * p]; ny[p] = normals[3 * p + 1]; nz[p] = normals[3 * p + 2];
+        q->xd[3 * (size_t)padded + p] = 1.0; /* the ones rows; zero past P */
+        q->xf[ones_f * (size_t)padded + p] = 1.0f;
+    }
     w->loaded = -1;
     w->targets = targets;
-    return 0;
+    return LF_OK;
 }
 
 /* Make target row `row` (P, 3) the current problem's: its rows of X, the products of its [L, 1]
@@ -578,18 +614,11 @@ static void load_target(Workspace *w, int64_t row, double tolerance) {
     w->loaded = row;
 }
 
-/* Solve a batch of problems: evaluate at the start directions, then Levenberg-Marquardt until
- * each has converged or run `until` iterations in all (its `iterations` count included).
- *
- * normals (P, 3); targets (T, P, 3); which (count,): the target row of each problem;
- * directions (count, N, 3) in (start) and out; linear (count, 1 + N, 3), cost (count,) and
- * converged (count,) out; damping (count,) and iterations (count,) in and out.
- * Returns 0, or -1 when memory runs out. */
-/* The problems of lf_solve, one after another; N a parameter as in evaluate_lights. */
+/* The problems of lf_run_lm, one after another; N a parameter as in evaluate_lights. */
 INLINE void solve_problems(Workspace *w, int64_t count, const int64_t *which, int32_t until,
-                           double tolerance, double *directions, double *linear, double *cost,
-                           double *damping, int64_t *iterations, uint8_t *converged,
-                           const int N) {
+                           double tolerance, const Damping *lm, double *directions,
+                           double *linear, double *cost, double *damping, int64_t *iterations,
+                           uint8_t *converged, const int N) {
     const int m = 1 + N, n = 2 * N;
     Problem *q = &w->q;
     Point here = w->here, trial = w->trial;
@@ -627,7 +656,7 @@ INLINE void solve_problems(Workspace *w, int64_t count, const int64_t *which, in
                 evaluate_cost(q, &trial, N); /* the slopes only if it is kept (below) */
                 finite = isfinite(trial.cost);
             }
-            /* projected.decide */
+            /* projected.decide (a problem here is never converged on entry: the loop stops) */
             int accept = finite && trial.cost < here.cost;
             double predicted = 0.0;
             if (finite) {
@@ -639,9 +668,9 @@ INLINE void solve_problems(Workspace *w, int64_t count, const int64_t *which, in
             }
             int negligible = finite && predicted <= tolerance * here.cost;
             int small_gain = finite && (here.cost - trial.cost) <= tolerance * here.cost
-                             && lambda <= DAMPING_CONVERGED;
-            double new_lambda = accept ? fmax(lambda * DAMPING_DOWN, DAMPING_MIN)
-                                       : fmin(lambda * DAMPING_UP, DAMPING_MAX);
+                             && lambda <= lm->converged;
+            double new_lambda = accept ? fmax(lambda * lm->down, lm->min)
+                                       : fmin(lambda * lm->up, lm->max);
             if (accept) {
                 Point swap = here;
                 here = trial;
@@ -650,7 +679,7 @@ INLINE void solve_problems(Workspace *w, int64_t count, const int64_t *which, in
             lambda = new_lambda;
             done += 1;
             is_converged = (accept && small_gain) || (!accept && negligible)
-                           || here.cost <= q->goal || lambda >= DAMPING_MAX;
+                           || here.cost <= q->goal || lambda >= lm->max;
             if (accept && !is_converged && done < until) evaluate_slopes(q, &here, N);
         }
         memcpy(directions + (size_t)b * 3 * N, here.directions, sizeof(double) * 3 * N);
@@ -662,37 +691,80 @@ INLINE void solve_problems(Workspace *w, int64_t count, const int64_t *which, in
     }
 }
 
-int lf_solve(int64_t count, int32_t n_lights, int32_t n_points, const double *normals,
-             const double *targets, const int64_t *which, double ka, int32_t hold_ambient,
-             int32_t until, double tolerance, double *directions, double *linear, double *cost,
-             double *damping, int64_t *iterations, uint8_t *converged) {
+/* Whether the sizes of a problem batch are ones this file handles (the caller validates
+ * everything first; this is the last guard before any pointer is followed). */
+static int bad_sizes(int64_t count, int32_t n_lights, int32_t n_points, int64_t n_targets) {
+    return count < 0 || n_lights < 1 || n_lights > LF_MAX_LIGHTS || n_points < 1
+           || n_targets < 0 || (count > 0 && n_targets < 1);
+}
+
+/* Whether every problem's target row is one of the n_targets. */
+static int bad_rows(int64_t count, const int64_t *which, int64_t n_targets) {
+    for (int64_t b = 0; b < count; b++)
+        if (which[b] < 0 || which[b] >= n_targets) return 1;
+    return 0;
+}
+
+/* Levenberg-Marquardt on a batch of problems: evaluate at the start directions, then iterate
+ * until each has converged or run `until` iterations in all (its `iterations` count included).
+ *
+ * normals (P, 3); targets (T, P, 3); which (count,): the target row of each problem;
+ * lm: the driver's 6 constants (Constants' field order; the first is not used here);
+ * directions (count, N, 3) in (start) and out; linear (count, 1 + N, 3), cost (count,) and
+ * converged (count,) out; damping (count,) and iterations (count,) in and out.
+ * Returns LF_OK, LF_BAD_ARGUMENT (sizes, rows, constants), LF_NO_MEMORY or LF_WORKSPACE. */
+int lf_run_lm(int64_t count, int32_t n_lights, int32_t n_points, int64_t n_targets,
+              const double *normals, const double *targets, const int64_t *which, double ka,
+              int32_t hold_ambient, int32_t until, double tolerance, const double *lm,
+              double *directions, double *linear, double *cost, double *damping,
+              int64_t *iterations, uint8_t *converged) {
+    if (bad_sizes(count, n_lights, n_points, n_targets) || until < 0 || !isfinite(ka)
+        || !isfinite(tolerance) || !lm)
+        return LF_BAD_ARGUMENT;
+    /* The damping moves down towards min, up towards max, and a small gain counts only at or
+     * below `converged`: anything else would never stop or never move. */
+    const Damping damping_rule = {lm[1], lm[2], lm[3], lm[4], lm[5]};
+    if (!(damping_rule.down > 0.0 && damping_rule.down < 1.0 && damping_rule.up > 1.0
+          && damping_rule.min > 0.0 && damping_rule.min < damping_rule.max
+          && isfinite(damping_rule.up) && isfinite(damping_rule.max)
+          && damping_rule.converged >= 0.0))
+        return LF_BAD_ARGUMENT;
+    if (count == 0) return LF_OK;
+    if (bad_rows(count, which, n_targets)) return LF_BAD_ARGUMENT;
     Workspace w;
-    if (open_workspace(&w, n_lights, n_points, normals, targets, ka, hold_ambient)) return -1;
+    int status = open_workspace(&w, n_lights, n_points, normals, targets, ka, hold_ambient);
+    if (status != LF_OK) return status;
     switch (n_lights) {
 #define LIGHTS(lights)                                                                         \
     case lights:                                                                               \
-        solve_problems(&w, count, which, until, tolerance, directions, linear, cost, damping,  \
-                       iterations, converged, lights);                                         \
+        solve_problems(&w, count, which, until, tolerance, &damping_rule, directions, linear,  \
+                       cost, damping, iterations, converged, lights);                          \
         break;
         LIGHTS(1) LIGHTS(2) LIGHTS(3) LIGHTS(4) LIGHTS(5) LIGHTS(6) LIGHTS(8)
 #undef LIGHTS
     default:
-        solve_problems(&w, count, which, until, tolerance, directions, linear, cost, damping,
-                       iterations, converged, n_lights);
+        solve_problems(&w, count, which, until, tolerance, &damping_rule, directions, linear,
+                       cost, damping, iterations, converged, n_lights);
     }
     free(w.memory);
-    return 0;
+    return LF_OK;
 }
 
-/* One evaluation per problem (for tests): linear (count, 1 + N, 3), cost (count,), gradient
- * (count, 2N) and hessian (count, 2N, 2N) at directions (count, N, 3); layout as lf_solve. */
-int lf_evaluate(int64_t count, int32_t n_lights, int32_t n_points, const double *normals,
-                const double *targets, const int64_t *which, double ka, int32_t hold_ambient,
-                const double *directions, double *linear, double *cost, double *gradient,
-                double *hessian) {
+/* The linearisation at given directions, one per problem (projected.evaluate): linear
+ * (count, 1 + N, 3), cost (count,), gradient (count, 2N) and Gauss-Newton matrix (count, 2N,
+ * 2N) at directions (count, N, 3); layout and statuses as lf_run_lm. */
+int lf_linearize(int64_t count, int32_t n_lights, int32_t n_points, int64_t n_targets,
+                 const double *normals, const double *targets, const int64_t *which, double ka,
+                 int32_t hold_ambient, const double *directions, double *linear, double *cost,
+                 double *gradient, double *hessian) {
+    if (bad_sizes(count, n_lights, n_points, n_targets) || !isfinite(ka))
+        return LF_BAD_ARGUMENT;
+    if (count == 0) return LF_OK;
+    if (bad_rows(count, which, n_targets)) return LF_BAD_ARGUMENT;
     const int N = n_lights, m = 1 + N, n = 2 * N;
     Workspace w;
-    if (open_workspace(&w, N, n_points, normals, targets, ka, hold_ambient)) return -1;
+    int status = open_workspace(&w, N, n_points, normals, targets, ka, hold_ambient);
+    if (status != LF_OK) return status;
     for (int64_t b = 0; b < count; b++) {
         load_target(&w, which[b], 0.0);
         memcpy(w.here.directions, directions + (size_t)b * 3 * N, sizeof(double) * 3 * N);
@@ -703,7 +775,7 @@ int lf_evaluate(int64_t count, int32_t n_lights, int32_t n_points, const double 
         memcpy(hessian + (size_t)b * n * n, w.here.hessian, sizeof(double) * n * n);
     }
     free(w.memory);
-    return 0;
+    return LF_OK;
 }
 
 typedef int32_t maskf __attribute__((vector_size(LANES * sizeof(double)))); /* per float */
@@ -739,12 +811,14 @@ static int first_largest(const float *x, int length) {
 /* The first lobes of fit.start_directions: for each of `count` panoramas, `n_starts` times
  * the best lobe by its score (first_scores (count, Q), float), every lobe near it (near (Q, Q),
  * bytes) then ruled out; all ruled out, the first lobe wins (starts repeat, harmlessly).
- * chosen (count, n_starts) out. Returns 0, or -1 when memory runs out. */
-int lf_firsts(int64_t count, int32_t n_starts, int32_t n_lobes, const float *first_scores,
-              const uint8_t *near, int64_t *chosen) {
+ * chosen (count, n_starts) out. Returns LF_OK, LF_BAD_ARGUMENT or LF_NO_MEMORY. */
+int lf_first_lobes(int64_t count, int32_t n_starts, int32_t n_lobes, const float *first_scores,
+                   const uint8_t *near, int64_t *chosen) {
+    if (count < 0 || n_starts < 0 || n_lobes < 1 || n_lobes > INT32_MAX - LANES_F)
+        return LF_BAD_ARGUMENT;
     const int Q = n_lobes, padded = (Q + LANES_F - 1) / LANES_F * LANES_F;
     float *scores = (float *)malloc(sizeof(float) * (size_t)padded);
-    if (!scores) return -1;
+    if (!scores) return LF_NO_MEMORY;
     for (int q = Q; q < padded; q++) scores[q] = -INFINITY;
     for (int64_t b = 0; b < count; b++) {
         memcpy(scores, first_scores + (size_t)b * Q, sizeof(float) * Q);
@@ -756,7 +830,7 @@ int lf_firsts(int64_t count, int32_t n_starts, int32_t n_lobes, const float *fir
         }
     }
     free(scores);
-    return 0;
+    return LF_OK;
 }
 
 /* The greedy steps of fit.start_directions: every further light of each start, from tables of
@@ -769,17 +843,27 @@ int lf_firsts(int64_t count, int32_t n_starts, int32_t n_lobes, const float *fir
  * centred, normalised basis); per panorama: target_lobes (B, Q) lobes^T lum, target_sums (B,)
  * and target_scores (B, Q). The refit of [ambient, chosen lobes] to the luminance is
  * fit._nonnegative_least_squares (ridge 1e-6 times the mean diagonal, clipped at zero).
- * Returns 0, or -1 when memory runs out. */
-int lf_greedy(int64_t count, int32_t n_lights, int32_t n_lobes, int32_t n_points, double ka,
-              int32_t with_ambient, const int64_t *panorama, const double *lobe_gram,
-              const double *lobe_sums, const float *lobe_scores, const float *ambient_scores,
-              const double *target_lobes, const double *target_sums,
-              const float *target_scores, int64_t *chosen) {
+ * n_panoramas: B, the rows of the per-panorama arrays (panorama indexes them).
+ * Returns LF_OK, LF_BAD_ARGUMENT (sizes, a panorama or first lobe out of range) or
+ * LF_NO_MEMORY. */
+int lf_greedy_lobes(int64_t count, int32_t n_lights, int32_t n_lobes, int32_t n_points,
+                    int64_t n_panoramas, double ka, int32_t with_ambient,
+                    const int64_t *panorama, const double *lobe_gram, const double *lobe_sums,
+                    const float *lobe_scores, const float *ambient_scores,
+                    const double *target_lobes, const double *target_sums,
+                    const float *target_scores, int64_t *chosen) {
+    if (count < 0 || n_lights < 1 || n_lights > LF_MAX_LIGHTS || n_lobes < 1
+        || n_lobes > INT32_MAX - LANES_F || n_points < 1 || n_panoramas < 0 || !isfinite(ka))
+        return LF_BAD_ARGUMENT;
+    for (int64_t s = 0; s < count; s++)
+        if (panorama[s] < 0 || panorama[s] >= n_panoramas || chosen[(size_t)s * n_lights] < 0
+            || chosen[(size_t)s * n_lights] >= n_lobes)
+            return LF_BAD_ARGUMENT;
     const int N = n_lights, Q = n_lobes, a = with_ambient ? 1 : 0, most = a + N;
     const int padded = (Q + LANES_F - 1) / LANES_F * LANES_F;
     double *memory = (double *)malloc(
         sizeof(double) * ((size_t)padded / 2 + 3 * (size_t)most * most + 2 * most));
-    if (!memory) return -1;
+    if (!memory) return LF_NO_MEMORY;
     float *restrict scores = (float *)memory;
     double *gram = memory + padded / 2, *work = gram + most * most,
            *column = work + most * most, *rhs = column + most * most, *coeff = rhs + most;
@@ -830,5 +914,5 @@ int lf_greedy(int64_t count, int32_t n_lights, int32_t n_lobes, int32_t n_points
         }
     }
     free(memory);
-    return 0;
+    return LF_OK;
 }
