@@ -7,7 +7,7 @@ VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 
-.PHONY: demo test lint bench setup
+.PHONY: demo test lint bench setup check-native
 
 setup: $(VENV)/.installed
 
@@ -35,3 +35,9 @@ bench: $(VENV)/.installed
 	$(BIN)/python bench/prepare_time.py
 	$(BIN)/python bench/onnx_throughput.py
 	$(BIN)/python bench/render_fps.py
+
+# The compiled kernel under AddressSanitizer and UBSan (every entry point; minutes to build, so
+# not part of `make test`), and its strict build (-Wall -Wextra -Werror, also in `make test`).
+check-native: $(VENV)/.installed
+	LIGHTFIT_SANITIZE=1 $(BIN)/python -m pytest -q -rs tests/test_native.py \
+		-k "sanitizers or built_once" --durations=0
