@@ -26,7 +26,8 @@ can write, and a library only if it is a regular file (not a symlink) with the s
 modes; a directory this module creates gets mode 0700. A directory that fails is skipped (in
 place of the temporary one, a fresh ``mkdtemp`` directory for this process), a library that
 fails is ignored and built again. ``$LIGHTFIT_LIBRARY`` names a library to load instead of
-building one (the sanitizer build of the tests), under the same checks.
+building one (the sanitizer build of the tests), under the same checks;
+``$LIGHTFIT_NATIVE_CFLAGS`` adds compiler flags (the tests' strict build: part of the name).
 
 Where no compiler works, or with ``LIGHTFIT_NATIVE=0``, :func:`available` is false,
 :func:`unavailable_reason` says why, and ``fit_lights`` uses the torch solver (a
@@ -38,6 +39,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import math
+import operator
 import os
 import platform
 import shutil
@@ -383,6 +385,16 @@ def _shape(name: str, x: torch.Tensor, shape: tuple[int, ...], meaning: str) -> 
         raise ValueError(f"native: {name} must be {meaning} = {shape}, got {tuple(x.shape)}")
 
 
+def _integer(name: str, value: object) -> int:
+    """``value`` as an int: an int or anything with ``__index__`` (not a bool, nor a float)."""
+    if isinstance(value, bool):
+        raise ValueError(f"native: {name} must be an int, got {value!r}")
+    try:
+        return operator.index(value)  # type: ignore[arg-type]
+    except TypeError:
+        raise ValueError(f"native: {name} must be an int, got {value!r}") from None
+
+
 def _size(name: str, value: int, least: int) -> None:
     if not least <= value <= _INT32_MAX:
         raise ValueError(f"native: {name} must be in [{least}, {_INT32_MAX}], got {value}")
@@ -549,8 +561,7 @@ def run_lm(
         raise ValueError("native: damping must be finite and >= 0")
     if count and int(iterations.min()) < 0:
         raise ValueError("native: iterations must be >= 0")
-    if isinstance(until, bool) or not isinstance(until, int):
-        raise ValueError(f"native: until must be an int, got {until!r}")
+    until = _integer("until", until)
     _size("until", until, 0)
     tolerance = _finite("tolerance", tolerance, 0.0)
     lm = _constants(constants)
@@ -594,8 +605,7 @@ def first_lobes(first_scores: torch.Tensor, near: torch.Tensor, n_starts: int) -
     count, n_lobes = scores.shape
     _size("Q (first_scores.shape[1])", n_lobes, 1)
     _shape("near", near, (n_lobes, n_lobes), "(Q, Q) for first_scores (B, Q)")
-    if isinstance(n_starts, bool) or not isinstance(n_starts, int):
-        raise ValueError(f"native: n_starts must be an int, got {n_starts!r}")
+    n_starts = _integer("n_starts", n_starts)
     _size("n_starts", n_starts, 0)
     scores = _copy(scores, torch.float32)
     near = _copy(near != 0, torch.uint8)
@@ -654,8 +664,7 @@ def greedy_lobes(
         raise ValueError(f"native: N (chosen.shape[1]) must be in [1, {MAX_LIGHTS}], "
                          f"got {n_lights}")  # fmt: skip
     _size("Q (lobe_gram.shape[0])", n_lobes, 1)
-    if isinstance(n_points, bool) or not isinstance(n_points, int):
-        raise ValueError(f"native: n_points must be an int, got {n_points!r}")
+    n_points = _integer("n_points", n_points)
     _size("n_points", n_points, 1)
     shapes = (
         (n_lobes, n_lobes), (n_lobes,), (n_lobes, n_lobes), (n_lobes,),
