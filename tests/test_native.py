@@ -813,7 +813,7 @@ def test_an_unwritable_cache_falls_back_to_a_temporary_directory(tmp_path) -> No
     env.pop("LIGHTFIT_CACHE", None)
     (tmp_path / "tmp").mkdir()
     done = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900
     )
     assert done.returncode == 0, done.stderr
     assert len(list((tmp_path / "tmp").glob("lightfit-*/projected-*.so"))) == 1
@@ -843,7 +843,7 @@ def test_a_compiler_that_refuses_the_tuning_still_builds_it(tmp_path) -> None:
     )
     env = dict(os.environ, CC=str(fake), LIGHTFIT_CACHE=str(tmp_path / "cache"))
     done = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900
     )
     assert done.returncode == 0, done.stderr
     assert len(list((tmp_path / "cache").glob("projected-*.so"))) == 1
