@@ -734,7 +734,7 @@ from lightfit_torch.frames import probe_normals
 assert native.available(), native.unavailable_reason()
 g = torch.Generator().manual_seed(0)
 f64 = torch.float64
-normals = probe_normals(37, dtype=f64)  # P not a multiple of the vector width
+normals = probe_normals(80, dtype=f64)[:37]  # P not a multiple of the vector width
 targets = torch.rand(3, 37, 3, generator=g, dtype=f64)
 which = torch.tensor([0, 1, 2, 2, 0])
 for n_lights in (1, 2, 3, 4, 5, 6, 7, 8, 10):  # every fixed-N copy, and the generic path
