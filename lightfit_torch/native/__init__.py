@@ -1,17 +1,19 @@
 """The fused solver kernel (``projected.c``), compiled on first use and cached per machine.
 
-``projected.c`` is :mod:`lightfit_torch.projected` written out for one problem at a time: the
-same variable-projection Levenberg-Marquardt (non-negative linear solve, Kaufman's
-Gauss-Newton matrix, the ``decide`` rule, with the driver's constants
-:data:`lightfit_torch.driver.LM` passed in on every call), with a problem's working set kept in
-cache instead of passed through ~1500 tensor operations per iteration. The cost and the linear
-solve are double precision; the products that only make the gradient and the Gauss-Newton
-matrix are single (the head of ``projected.c`` says why). The torch solver stays the
-reference; ``tests/test_native.py`` checks the two against each other, problem by problem.
+``projected.c`` is the driver's step (:mod:`lightfit_torch.driver`) on the
+variable-projection problem of :mod:`lightfit_torch.projection`, for the default light model,
+written out for one problem at a time: the same non-negative linear solve, Kaufman's
+Gauss-Newton matrix and ``driver.decide`` rule, with the driver's constants
+:data:`lightfit_torch.driver.LM` passed in on every call, and a problem's working set kept in
+cache instead of passed through hundreds of tensor operations per iteration. The cost and the
+linear solve are double precision; the products that only make the gradient and the
+Gauss-Newton matrix are single (the head of ``projected.c`` says why). The torch backend
+(``torch.func`` derivatives) is the definition; ``tests/test_native.py`` checks the two
+against each other, problem by problem.
 
 Entry points: :func:`run_lm` (Levenberg-Marquardt to convergence or an iteration budget),
 :func:`linearize` (cost, linear part, gradient and Gauss-Newton matrix at given directions),
-:func:`first_lobes` and :func:`greedy_lobes` (the greedy starts of ``fit.start_directions``).
+:func:`first_lobes` and :func:`greedy_lobes` (the greedy starts of ``starts.start_directions``).
 Every argument is checked here (dtype, shape, index ranges, finiteness) before a pointer goes
 to C, which checks its sizes again and returns a status rather than abort.
 
@@ -30,8 +32,8 @@ building one (the sanitizer build of the tests), under the same checks;
 ``$LIGHTFIT_NATIVE_CFLAGS`` adds compiler flags (the tests' strict build: part of the name).
 
 Where no compiler works, or with ``LIGHTFIT_NATIVE=0``, :func:`available` is false,
-:func:`unavailable_reason` says why, and ``fit_lights`` uses the torch solver (a
-``RuntimeWarning`` says so, once per process).
+:func:`unavailable_reason` says why, and ``fit_lights(backend="auto")`` uses the torch backend
+(a ``RuntimeWarning`` says so, once per process; ``lightfit fit`` says it in one line).
 """
 
 from __future__ import annotations
@@ -321,7 +323,7 @@ def _library() -> ctypes.CDLL | None:
                     if not _warned:
                         _warned = True
                         warnings.warn(
-                            f"lightfit: {reason}; using the torch solver, which is several "
+                            f"lightfit: {reason}; using the torch backend, which is several "
                             "times slower",
                             RuntimeWarning,
                             stacklevel=3,

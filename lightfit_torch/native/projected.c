@@ -1,10 +1,11 @@
-/* The variable-projection Levenberg-Marquardt of lightfit_torch/projected.py, fused.
+/* The driver's Levenberg-Marquardt step (lightfit_torch/driver.py) on the variable-projection
+ * problem of lightfit_torch/projection.py, for the default (clamped-cosine) model, fused.
  *
  * The same solver, problem by problem: at every trial point the ambient and radiances come
  * from the (1 + N)-unknown non-negative least-squares solve (unconstrained, then one active-set
  * exchange per channel), and Levenberg-Marquardt moves the 2N tangent angles with Kaufman's
- * Gauss-Newton matrix. The decision rule (accept, damping, stopping) is projected.decide's.
- * projected.py is the reference: tests/test_native.py checks this file against it.
+ * Gauss-Newton matrix. The decision rule (accept, damping, stopping) is driver.decide's.
+ * The torch backend is the reference: tests/test_native.py checks this file against it.
  *
  * Why a second copy: the torch solver runs ~1500 small tensor operations per iteration, each a
  * pass over memory. Here every product an evaluation needs is an entry of the Gram matrix of the
@@ -19,7 +20,7 @@
  *
  * Layout: normals (P, 3), targets (T, P, 3), directions (count, N, 3), linear (count, 1 + N, 3)
  * (ambient row first), all row-major and contiguous. Angle unknowns are ordered as in
- * projected.evaluate: along t1 of every light, then along t2.
+ * projection.Projected: along t1 of every light, then along t2.
  */
 #include <math.h>
 #include <stdint.h>
@@ -147,8 +148,8 @@ static void put_tile(const double *tile, int ib, int jb, double *out, int n_out)
         }
 }
 
-/* Inverse of a symmetric positive definite (m, m) matrix in place by the sweep operator, as
- * projected._sweep_inverse; NaN everywhere (and 0 returned) when a pivot is not positive. */
+/* Inverse of a symmetric positive definite (m, m) matrix in place by the sweep operator;
+ * NaN everywhere (and 0 returned) when a pivot is not positive. */
 static int sweep_inverse(double *a, int m, double *column) {
     int positive = 1;
     for (int k = 0; k < m; k++) {
@@ -169,7 +170,7 @@ static int sweep_inverse(double *a, int m, double *column) {
 
 /* Solve a x = b in place (b <- x) for a symmetric positive definite (n, n) matrix (destroyed)
  * by Cholesky; x is NaN when a pivot is not positive (what the sweep inverse of
- * projected.iterate gives, for a third of the work). */
+ * driver.step gives, for a third of the work). */
 INLINE void cholesky_solve(double *a, int n, double *b) {
     double inverse[n]; /* of the factor's diagonal: one division a column */
     for (int j = 0; j < n; j++) {
@@ -256,7 +257,7 @@ INLINE void backward(const double *l, int size, double *y, int count, int ld) {
     }
 }
 
-/* projected._solve_linear for one problem: linear (m, 3) >= 0, and q->factor, the Cholesky
+/* projection.nonnegative_linear for one problem: linear (m, 3) >= 0, and q->factor, the Cholesky
  * factor of Phi^T Phi with only the held ambient removed (for Kaufman's matrix). Returns 0 (all
  * NaN) where Phi^T Phi is not positive definite. */
 INLINE int solve_linear(Problem *q, double *linear, const int m) {
@@ -303,7 +304,7 @@ INLINE int solve_linear(Problem *q, double *linear, const int m) {
     return 1;
 }
 
-/* projected.evaluate for one problem at at->directions, in two parts: evaluate_cost fills
+/* projection.Projected.linearize for one problem at at->directions, in two parts: evaluate_cost fills
  * linear and cost, evaluate_slopes then the gradient and hessian. A trial point needs only the
  * first until it is kept: a rejected trial, or the last point of a call, never pays for the
  * tangent products. N is a parameter so that evaluate can make a copy for each common light
@@ -486,7 +487,7 @@ static void evaluate(Problem *q, Point *at) {
     }
 }
 
-/* projected.rotate for one problem: exponential map by tangent steps (2, N). */
+/* projection.rotate for one problem: exponential map by tangent steps (2, N). */
 INLINE void rotate(Problem *q, const double *directions, const double *step, double *moved) {
     const int N = q->n_lights;
     for (int k = 0; k < N; k++) {
@@ -632,7 +633,7 @@ INLINE void solve_problems(Workspace *w, int64_t count, const int64_t *which, in
         int64_t done = iterations[b];
         int is_converged = 0;
         while (!is_converged && done < until) {
-            /* The damped, Jacobi-scaled system (projected.iterate / jacobi_scale). */
+            /* The damped, Jacobi-scaled system (driver.step / jacobi_scale). */
             double largest = -INFINITY;
             for (int i = 0; i < n; i++) largest = fmax(largest, here.hessian[i * n + i]);
             double floor_ = largest * 1e-12 + 2.2250738585072014e-308;
@@ -656,7 +657,7 @@ INLINE void solve_problems(Workspace *w, int64_t count, const int64_t *which, in
                 evaluate_cost(q, &trial, N); /* the slopes only if it is kept (below) */
                 finite = isfinite(trial.cost);
             }
-            /* projected.decide (a problem here is never converged on entry: the loop stops) */
+            /* driver.decide (a problem here is never converged on entry: the loop stops) */
             int accept = finite && trial.cost < here.cost;
             double predicted = 0.0;
             if (finite) {
@@ -750,7 +751,7 @@ int lf_run_lm(int64_t count, int32_t n_lights, int32_t n_points, int64_t n_targe
     return LF_OK;
 }
 
-/* The linearisation at given directions, one per problem (projected.evaluate): linear
+/* The linearisation at given directions, one per problem (projection.Projected.linearize): linear
  * (count, 1 + N, 3), cost (count,), gradient (count, 2N) and Gauss-Newton matrix (count, 2N,
  * 2N) at directions (count, N, 3); layout and statuses as lf_run_lm. */
 int lf_linearize(int64_t count, int32_t n_lights, int32_t n_points, int64_t n_targets,
@@ -808,7 +809,7 @@ static int first_largest(const float *x, int length) {
     return first;
 }
 
-/* The first lobes of fit.start_directions: for each of `count` panoramas, `n_starts` times
+/* The first lobes of starts.start_directions: for each of `count` panoramas, `n_starts` times
  * the best lobe by its score (first_scores (count, Q), float), every lobe near it (near (Q, Q),
  * bytes) then ruled out; all ruled out, the first lobe wins (starts repeat, harmlessly).
  * chosen (count, n_starts) out. Returns LF_OK, LF_BAD_ARGUMENT or LF_NO_MEMORY. */
@@ -833,7 +834,7 @@ int lf_first_lobes(int64_t count, int32_t n_starts, int32_t n_lobes, const float
     return LF_OK;
 }
 
-/* The greedy steps of fit.start_directions: every further light of each start, from tables of
+/* The greedy steps of starts.start_directions: every further light of each start, from tables of
  * the start dictionary (Q lobes on the P screening normals) instead of the targets.
  *
  * count starts; panorama (count,): the target of each; chosen (count, N) holds each start's
@@ -842,7 +843,7 @@ int lf_first_lobes(int64_t count, int32_t n_starts, int32_t n_lobes, const float
  * lobe_sums (Q,), lobe_scores (Q, Q) and ambient_scores (Q,) (scores of each column against the
  * centred, normalised basis); per panorama: target_lobes (B, Q) lobes^T lum, target_sums (B,)
  * and target_scores (B, Q). The refit of [ambient, chosen lobes] to the luminance is
- * fit._nonnegative_least_squares (ridge 1e-6 times the mean diagonal, clipped at zero).
+ * starts._nonnegative_least_squares (ridge 1e-6 times the mean diagonal, clipped at zero).
  * n_panoramas: B, the rows of the per-panorama arrays (panorama indexes them).
  * Returns LF_OK, LF_BAD_ARGUMENT (sizes, a panorama or first lobe out of range) or
  * LF_NO_MEMORY. */
