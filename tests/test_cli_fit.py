@@ -171,7 +171,8 @@ def test_bad_arguments_exit_2_without_traceback(args: list[str], tmp_path: Path)
 def test_says_when_it_builds_the_compiled_solver(tmp_path: Path) -> None:
     if not native.available():
         pytest.skip("no C compiler here")
-    env = dict(os.environ, LIGHTFIT_CACHE=str(tmp_path / "cache"))
+    # -O0: the message and the cache are under test, not the tuned build (a minute here).
+    env = dict(os.environ, LIGHTFIT_CACHE=str(tmp_path / "cache"), LIGHTFIT_NATIVE_CFLAGS="-O0")
     command = [sys.executable, "-m", "lightfit_torch", "fit", str(SAMPLE_FILES[0]),
                "--lights", "2", "--out", str(tmp_path / "a.jsonl")]  # fmt: skip
     first = subprocess.run(command, capture_output=True, text=True, env=env, timeout=300)

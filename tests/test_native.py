@@ -54,6 +54,10 @@ NORMALS = probe_normals(320, dtype=torch.float64)
 pytestmark = pytest.mark.skipif(not native.available(), reason="no C compiler here")
 F64 = torch.float64
 U32, U64 = 2.0**-24, 2.0**-53  # unit roundoffs of float32 and float64
+# Tests of the build's plumbing (where it goes, which flags a compiler refuses) build without
+# optimisation: seconds, not the minute of the tuned build, which
+# test_the_library_is_built_once_into_the_cache makes (under the strict warnings too).
+QUICK_BUILD = {"LIGHTFIT_NATIVE_CFLAGS": "-O0"}
 
 
 def _gamma(n: int, u: float) -> float:
@@ -820,6 +824,7 @@ def test_an_unwritable_cache_falls_back_to_a_temporary_directory(tmp_path) -> No
         "assert native.available()\n"
     )
     env = dict(os.environ, XDG_CACHE_HOME=str(blocked / "cache"), TMPDIR=str(tmp_path / "tmp"))
+    env.update(QUICK_BUILD)
     env.pop("LIGHTFIT_CACHE", None)
     (tmp_path / "tmp").mkdir()
     done = subprocess.run(
@@ -851,7 +856,7 @@ def test_a_compiler_that_refuses_the_tuning_still_builds_it(tmp_path) -> None:
         "fit = fit_lights(torch.rand(4, 320, 3), probe_normals(320), 2)\n"
         "assert torch.isfinite(fit.rel_rmse).all()\n"
     )
-    env = dict(os.environ, CC=str(fake), LIGHTFIT_CACHE=str(tmp_path / "cache"))
+    env = dict(os.environ, CC=str(fake), LIGHTFIT_CACHE=str(tmp_path / "cache"), **QUICK_BUILD)
     done = subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900
     )
