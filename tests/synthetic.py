@@ -179,3 +179,15 @@ def reproject(
     total = samples.view(height, s, width, s, 3).sum(dim=(1, 3))
     count = valid.double().view(height, s, width, s).sum(dim=(1, 3))
     return (total / count.clamp_min(1.0)[..., None]).float()
+
+
+# The stored layouts of the layout tests, at about a 64 x 128 latlong's resolution: discs of
+# 128 pixels, cube faces of 32.
+STORED_LAYOUTS = {
+    "angular": (128, 128),
+    "mirrorball": (128, 128),
+    "mirrorball-photo": (128, 128),
+    "cross-vertical": (128, 96),
+    "cross-horizontal": (96, 128),
+    "strip": (32, 192),
+}

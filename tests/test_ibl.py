@@ -4,6 +4,7 @@ import pytest
 import torch
 from synthetic import (
     SAMPLE_FILES,
+    STORED_LAYOUTS,
     disc_panorama,
     latlong_of,
     ramamoorthi_hanrahan_irradiance,
@@ -189,21 +190,12 @@ def test_accumulator_checks_blocks() -> None:
         accumulator.moments()
 
 
-# Layouts of the same panorama at about the latlong's resolution (discs of 128, faces of 32).
-LAYOUT_SHAPES = {
-    "angular": (128, 128),
-    "mirrorball": (128, 128),
-    "mirrorball-photo": (128, 128),
-    "cross-vertical": (128, 96),
-    "cross-horizontal": (96, 128),
-    "strip": (32, 192),
-}
 PROBE = probe_normals(320)  # one probe for these tests: its operator is built once
 
 
-@pytest.mark.parametrize("projection", sorted(LAYOUT_SHAPES))
+@pytest.mark.parametrize("projection", sorted(STORED_LAYOUTS))
 def test_uniform_image_in_any_layout_gives_uniform_probe_radiance(projection: str) -> None:
-    h, w = LAYOUT_SHAPES[projection]
+    h, w = STORED_LAYOUTS[projection]
     image = torch.full((1, h, w, 3), 2.5)
     if projection != "strip":  # a corner of a disc, an empty cell of a cross: no direction
         image[:, :4, :4] = 1e6
@@ -212,9 +204,9 @@ def test_uniform_image_in_any_layout_gives_uniform_probe_radiance(projection: st
     torch.testing.assert_close(radiance, torch.full_like(radiance, 2.5), rtol=1e-3, atol=0)
 
 
-@pytest.mark.parametrize("projection", sorted(LAYOUT_SHAPES))
+@pytest.mark.parametrize("projection", sorted(STORED_LAYOUTS))
 def test_layouts_agree_with_their_exact_pixel_sum(projection: str) -> None:
-    h, w = LAYOUT_SHAPES[projection]
+    h, w = STORED_LAYOUTS[projection]
     generator = torch.Generator().manual_seed(3)
     image = torch.rand(1, h, w, 3, generator=generator)
     image[0, h // 3 : h // 3 + 3, w // 2 : w // 2 + 3] = 80.0  # a bright spot
@@ -225,7 +217,7 @@ def test_layouts_agree_with_their_exact_pixel_sum(projection: str) -> None:
 
 @pytest.mark.parametrize("projection", ["angular", "cross-vertical"])
 def test_layout_moments_of_blocks_equal_the_whole(projection: str) -> None:
-    h, w = LAYOUT_SHAPES[projection]
+    h, w = STORED_LAYOUTS[projection]
     image = torch.rand(h, w, 3, generator=torch.Generator().manual_seed(4))
     whole = ibl.moment_accumulator(h, w, projection)
     whole.add(image.permute(2, 0, 1), row=0)
@@ -245,10 +237,10 @@ def scene_latlong() -> torch.Tensor:
     return latlong_of(two_lamp_scene, 64)
 
 
-@pytest.mark.parametrize("projection", sorted(LAYOUT_SHAPES))
+@pytest.mark.parametrize("projection", sorted(STORED_LAYOUTS))
 def test_a_reprojected_panorama_gives_the_same_probe(projection: str, scene_latlong) -> None:
     expected = probe_radiance(scene_latlong[None], PROBE)
-    image = reproject(scene_latlong, projection, *LAYOUT_SHAPES[projection])
+    image = reproject(scene_latlong, projection, *STORED_LAYOUTS[projection])
     radiance = probe_radiance(image[None], PROBE, projection=projection)
     relative = (radiance - expected).norm(dim=-1) / expected.norm(dim=-1)
     assert float(relative.max()) < 5e-3

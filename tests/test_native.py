@@ -482,8 +482,9 @@ def test_without_a_compiler_the_torch_solver_takes_over(tmp_path) -> None:
 
 
 def test_the_library_is_built_once_into_the_cache(tmp_path, monkeypatch) -> None:
-    """Built once, under the strict flags too (-Wall -Wextra -Werror on top of the normal
-    flags and the tuning: the strict build of the source, at no extra compile), then loaded."""
+    """Built once, under the strict flags too (-Wall -Wextra -Werror, at -O1, on top of the
+    normal flags and the tuning: the strict build of the source, at no extra compile), then
+    loaded."""
     log = tmp_path / "cc.log"
     wrapper = tmp_path / "logging-cc"
     wrapper.write_text(f'#!/bin/sh\necho "$@" >> {log}\nexec cc "$@"\n')
@@ -491,7 +492,8 @@ def test_the_library_is_built_once_into_the_cache(tmp_path, monkeypatch) -> None
     cache = tmp_path / "cache"
     monkeypatch.setenv("LIGHTFIT_CACHE", str(cache))
     monkeypatch.setenv("CC", str(wrapper))
-    monkeypatch.setenv("LIGHTFIT_NATIVE_CFLAGS", "-Wall -Wextra -Werror")
+    # -O1: flow analysis for the warnings, in 10 s instead of the minute of -O3 (the last -O wins).
+    monkeypatch.setenv("LIGHTFIT_NATIVE_CFLAGS", "-O1 -Wall -Wextra -Werror")
     monkeypatch.delenv("LIGHTFIT_LIBRARY", raising=False)
     monkeypatch.setattr(native, "_loaded", {})
     assert native.needs_build()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 from crashing_reader import prepare_or_die
-from synthetic import latlong_of, reproject, two_lamp_scene
+from synthetic import STORED_LAYOUTS, latlong_of, reproject, two_lamp_scene
 
 from lightfit_torch import pipeline
 from lightfit_torch.frames import probe_normals
@@ -86,16 +86,7 @@ def test_a_failing_fit_costs_only_its_culprit(monkeypatch) -> None:
     assert all("error" not in r for i, r in enumerate(records) if i != 2)
 
 
-# The layouts of tests/test_ibl.py: discs of 128, cube faces of 32.
-LAYOUT_SHAPES = {
-    "latlong": (64, 128),
-    "angular": (128, 128),
-    "mirrorball": (128, 128),
-    "mirrorball-photo": (128, 128),
-    "cross-vertical": (128, 96),
-    "cross-horizontal": (96, 128),
-    "strip": (32, 192),
-}
+LAYOUT_SHAPES = {"latlong": (64, 128), **STORED_LAYOUTS}  # latlong too
 
 
 def test_a_uniform_image_in_every_layout_fits_to_ambient_and_no_light() -> None:

@@ -14,7 +14,7 @@ import OpenEXR
 import pytest
 import torch
 from PIL import Image
-from synthetic import SAMPLE_FILES, disc_panorama
+from synthetic import SAMPLE_FILES, STORED_LAYOUTS, disc_panorama
 
 from lightfit_torch.cli import main
 from lightfit_torch.frames import azimuth_elevation_to_direction, direction_to_uv
@@ -343,14 +343,6 @@ def test_missing_egl_is_one_clear_line(tmp_path: Path) -> None:
     assert len(lines) == 1 and "EGL" in lines[0] and "apt-get install" in lines[0], result.stderr
 
 
-LAYOUT_SHAPES = {
-    "angular": (128, 128),
-    "mirrorball": (128, 128),
-    "mirrorball-photo": (128, 128),
-    "cross-vertical": (128, 96),
-    "cross-horizontal": (96, 128),
-    "strip": (32, 192),
-}
 SPOTS = [(30.0, 40.0), (-120.0, -10.0), (100.0, 5.0)]  # (azimuth, elevation) in degrees
 
 
@@ -362,9 +354,9 @@ def spot_image(projection: str, h: int, w: int) -> tuple[torch.Tensor, torch.Ten
     return (near & (omega > 0)).float()[..., None].expand(h, w, 3).clone(), centres
 
 
-@pytest.mark.parametrize("projection", sorted(LAYOUT_SHAPES))
+@pytest.mark.parametrize("projection", sorted(STORED_LAYOUTS))
 def test_compare_marks_lights_on_the_image_as_stored(projection: str) -> None:
-    h, w = LAYOUT_SHAPES[projection]
+    h, w = STORED_LAYOUTS[projection]
     image, centres = spot_image(projection, h, w)
     for centre in centres:  # one light at a time: its ring's centre is where its spot is
         lights = LightSet(torch.zeros(3), centre[None].float(), torch.ones(1, 3), 1.0)
@@ -381,10 +373,10 @@ def test_compare_marks_lights_on_the_image_as_stored(projection: str) -> None:
         assert float(directions[0] @ centre) > 0.9999
 
 
-@pytest.mark.parametrize("projection", sorted(LAYOUT_SHAPES))
+@pytest.mark.parametrize("projection", sorted(STORED_LAYOUTS))
 def test_preview_background_of_a_layout_puts_pixels_at_their_directions(projection) -> None:
     """to_latlong, which preview and view draw, shows each spot where latlong would."""
-    image, centres = spot_image(projection, *LAYOUT_SHAPES[projection])
+    image, centres = spot_image(projection, *STORED_LAYOUTS[projection])
     latlong = to_latlong(image, projection).sum(-1)
     h, w = latlong.shape
     ys, xs = torch.meshgrid(torch.arange(h) + 0.5, torch.arange(w) + 0.5, indexing="ij")
