@@ -37,6 +37,7 @@ shape parameter of every light.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import torch
@@ -47,6 +48,11 @@ from lightfit_torch.frames import tangent_basis
 from lightfit_torch.model import DIRECTIONAL, LightModel
 
 __all__ = ["Projected", "nonnegative_linear", "rotate"]
+
+# torch.func's forward-mode levels are global to the process: jvp in two Python threads at
+# once fails ("Trying to access a forward AD level with an invalid index"), so fits in several
+# threads take turns here.
+_FORWARD_MODE = threading.Lock()
 
 
 def rotate(directions: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
@@ -163,9 +169,10 @@ class Projected:
         zero = directions.new_zeros(batch, n_lights, n_slots)
         eye = torch.eye(n_slots, dtype=zero.dtype, device=zero.device)
         value, slopes = None, []
-        for slot in range(n_slots):
-            value, slope = jvp(lobes_at, (zero,), (eye[slot].expand_as(zero),))
-            slopes.append(slope)
+        with _FORWARD_MODE:
+            for slot in range(n_slots):
+                value, slope = jvp(lobes_at, (zero,), (eye[slot].expand_as(zero),))
+                slopes.append(slope)
         return torch.cat((value, *slopes), dim=1)
 
     def linearize(self, point) -> Linearization:

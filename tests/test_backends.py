@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -96,3 +97,13 @@ def test_backend_choice() -> None:
         choose("native", elsewhere)
     with pytest.raises(LightfitError, match="unknown backend 'gpu'"):
         choose("gpu", cpu)
+
+
+def test_torch_backend_fits_from_several_threads_at_once() -> None:
+    # torch.func's forward-mode state is global to the process: the backend serialises it.
+    targets = _targets(4, 2)
+    alone = fit_lights(targets, NORMALS, 2, backend="torch")
+    with ThreadPoolExecutor(3) as pool:
+        fits = list(pool.map(lambda _: fit_lights(targets, NORMALS, 2, backend="torch"), range(3)))
+    for fit in fits:
+        torch.testing.assert_close(fit.rel_rmse, alone.rel_rmse, rtol=1e-5, atol=1e-7)
