@@ -37,6 +37,7 @@ import _targets  # noqa: E402
 
 from lightfit_torch import native  # noqa: E402
 from lightfit_torch.fit import fit_lights, initial_lights, rel_rmse  # noqa: E402
+from lightfit_torch.frames import luminance  # noqa: E402
 from lightfit_torch.model import shade  # noqa: E402
 
 
@@ -77,40 +78,39 @@ def _scipy_pass(targets, normals, n_lights, ka, start_kind):
 
 def _agreement(first, second) -> dict:
     """How far two fits of the same panoramas are apart: the rel_rmse's largest relative
-    difference, and the share of panoramas whose ambient, radiances and directions all agree
-    within 1e-4 relative (directions: 1e-4 rad)."""
+    difference, the radiances' and directions' differences (lights matched brightest first),
+    and the share of panoramas whose ambient, radiances and directions all agree within 1e-4
+    relative (directions: 1e-4 rad)."""
     a, b = first.rel_rmse.double(), second.rel_rmse.double()
     rel = ((a - b).abs() / torch.maximum(a, b).clamp_min(1e-12)).max()
-
-    def close(x, y):
-        scale = torch.maximum(x.abs(), y.abs()).flatten(1).amax(1).clamp_min(1e-12)
-        return ((x - y).abs().flatten(1).amax(1) / scale) <= 1e-4
-
-    order_a = _order(first)
-    order_b = _order(second)
-    same = close(first.ambient.double(), second.ambient.double())
-    same &= close(_take(first.radiance, order_a), _take(second.radiance, order_b))
-    cos = (_take(first.directions, order_a) * _take(second.directions, order_b)).sum(-1)
-    same &= cos.clamp(max=1.0).acos().amax(1) <= 1e-4
-    radiance_a, radiance_b = _take(first.radiance, order_a), _take(second.radiance, order_b)
-    radiance_rel = ((radiance_a - radiance_b).abs().flatten(1).amax(1)) / torch.maximum(
-        radiance_a.abs(), radiance_b.abs()
-    ).flatten(1).amax(1).clamp_min(1e-12)
-    angle = cos.clamp(max=1.0).acos().amax(1).rad2deg()
+    order_a, order_b = _order(first), _order(second)
+    ambient = _relative_difference(first.ambient.double(), second.ambient.double())
+    radiance = _relative_difference(_take(first.radiance, order_a), _take(second.radiance, order_b))
+    d_a, d_b = _take(first.directions, order_a), _take(second.directions, order_b)
+    # atan2 of sine and cosine, not acos: float32 unit vectors are unit to ~6e-8 only, which
+    # acos turns into 3e-4 rad between a direction and itself.
+    angle = torch.atan2(torch.linalg.cross(d_a, d_b).norm(dim=-1), (d_a * d_b).sum(-1))
+    angle = angle.amax(1)  # (B,) radians
+    same = (ambient <= 1e-4) & (radiance <= 1e-4) & (angle <= 1e-4)
     return {
         "max_relative_rel_rmse_difference": float(rel),
-        "median_relative_radiance_difference": float(radiance_rel.median()),
-        "max_relative_radiance_difference": float(radiance_rel.max()),
-        "median_direction_difference_deg": float(angle.median()),
-        "max_direction_difference_deg": float(angle.max()),
+        "median_relative_radiance_difference": float(radiance.median()),
+        "max_relative_radiance_difference": float(radiance.max()),
+        "median_direction_difference_deg": float(angle.rad2deg().median()),
+        "max_direction_difference_deg": float(angle.rad2deg().max()),
         "share_of_records_within_1e-4": float(same.double().mean()),
         "share_with_lower_rel_rmse_second": float((b < a).double().mean()),
     }
 
 
+def _relative_difference(x, y):
+    """(B,) largest difference of each panorama's values over the larger of their largest."""
+    scale = torch.maximum(x.abs(), y.abs()).flatten(1).amax(1).clamp_min(1e-12)
+    return (x - y).abs().flatten(1).amax(1) / scale
+
+
 def _order(fit):
-    return (fit.radiance.double() @ torch.tensor([0.2126, 0.7152, 0.0722], dtype=torch.float64)
-            ).argsort(dim=1, descending=True)  # fmt: skip
+    return luminance(fit.radiance.double()).argsort(dim=1, descending=True)
 
 
 def _take(x, order):

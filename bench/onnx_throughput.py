@@ -28,6 +28,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _targets  # noqa: E402
+from _timing import best_seconds  # noqa: E402
 
 from lightfit_torch.fit import fit_lights, refine_lights  # noqa: E402
 from lightfit_torch.onnx_export import (  # noqa: E402
@@ -39,16 +40,6 @@ from lightfit_torch.onnx_export import (  # noqa: E402
     run_fit,
     start_lights,
 )
-
-
-def best_seconds(run, repeats: int) -> float:
-    run()  # warm-up
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        best = min(best, time.perf_counter() - start)
-    return best
 
 
 def main() -> int:

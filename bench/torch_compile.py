@@ -30,18 +30,10 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _targets  # noqa: E402
+from _timing import best_seconds  # noqa: E402
 
 from lightfit_torch.fit import fit_lights  # noqa: E402
 from lightfit_torch.projection import Projected  # noqa: E402
-
-
-def _best(work, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        work()
-        best = min(best, time.perf_counter() - start)
-    return best
 
 
 def main() -> int:
@@ -65,10 +57,9 @@ def main() -> int:
     report = {"benchmark": "torch_compile", "threads": args.threads, "lights": n,
               "batch": args.batch, "torch": torch.__version__}  # fmt: skip
     report["eager_linearize_us_per_problem"] = (
-        _best(lambda: eager(problems, point), args.repeats) / (4 * args.batch) * 1e6
+        best_seconds(lambda: eager(problems, point), args.repeats) / (4 * args.batch) * 1e6
     )
-    fit_lights(targets[:8], normals, n, backend="torch")
-    report["eager_fit_panoramas_per_second"] = args.batch / _best(
+    report["eager_fit_panoramas_per_second"] = args.batch / best_seconds(
         lambda: fit_lights(targets, normals, n, backend="torch"), args.repeats
     )
     for dynamic in (True, False):
@@ -79,16 +70,15 @@ def main() -> int:
             start = time.perf_counter()
             compiled(problems, point)
             report[f"{key}_compile_seconds"] = time.perf_counter() - start
-            report[f"{key}_compiled_linearize_us_per_problem"] = (
-                _best(lambda c=compiled: c(problems, point), args.repeats) / (4 * args.batch) * 1e6
-            )
+            seconds = best_seconds(lambda c=compiled: c(problems, point), args.repeats)
+            report[f"{key}_compiled_linearize_us_per_problem"] = seconds / (4 * args.batch) * 1e6
             if not dynamic:
                 continue  # a static graph recompiles for every working-batch size of a fit
             Projected.linearize = compiled
             start = time.perf_counter()
             fit_lights(targets[:8], normals, n, backend="torch")
             report["dynamic_compile_seconds_whole_fit_warmup"] = time.perf_counter() - start
-            report["dynamic_compiled_fit_panoramas_per_second"] = args.batch / _best(
+            report["dynamic_compiled_fit_panoramas_per_second"] = args.batch / best_seconds(
                 lambda: fit_lights(targets, normals, n, backend="torch"), args.repeats
             )
         except Exception as error:  # Inductor refused: say so, in the JSON
