@@ -193,7 +193,7 @@ def refine_lights(
     radiance: torch.Tensor,
     ka: float | torch.Tensor = 1.0,
     iterations: int = 20,
-    solve: driver.LinearSolve | None = None,
+    solve: driver.LinearSolve = cholesky_solve,
 ) -> RefineResult:
     """A fixed number of driver steps on all 3 + 5N unknowns from a given start.
 
@@ -207,12 +207,11 @@ def refine_lights(
         ka: ambient coefficient, a float or a (1,) tensor.
         iterations: number of iterations.
         solve: ``solve(A (B, n, n), rhs (B, n)) -> x (B, n)`` for SPD A, non-finite where
-            it fails; default :func:`lightfit_torch.linalg.cholesky_solve`.
+            it fails (the ONNX export passes an unrolled Cholesky).
 
     Returns:
         the refined lights and their rel_rmse (B,).
     """
-    solve = cholesky_solve if solve is None else solve
     ka = torch.as_tensor(ka, dtype=targets.dtype, device=targets.device).reshape(1, 1)
     targets_t = targets.transpose(-1, -2)
     problem = FullProblem(targets_t, normals.T, ka, torch.zeros_like(targets_t[:, 0, 0]))

@@ -59,9 +59,18 @@ def shade(
     Returns:
         (..., P, 3) RGB radiance; leading dimensions broadcast between the arguments.
     """
-    return (ka * ambient).unsqueeze(-2) + clamped_cosine(normals, directions).transpose(
-        -1, -2
-    ) @ radiance
+    return _shading(ambient, clamped_cosine(normals, directions), radiance, ka)
+
+
+def _shading(
+    ambient: torch.Tensor,
+    lobes: torch.Tensor,
+    radiance: torch.Tensor,
+    ka: float | torch.Tensor,
+) -> torch.Tensor:
+    """``ka * A + sum_k S_k lobe_k``: ambient (..., 3), lobes (..., N, P), radiance (..., N, 3)
+    -> (..., P, 3). The composition every light model shares."""
+    return (ka * ambient).unsqueeze(-2) + lobes.transpose(-1, -2) @ radiance
 
 
 Lobes = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -98,8 +107,7 @@ class LightModel(NamedTuple):
         shape parameters (..., N, E)."""
         if shape is None:
             shape = directions.new_zeros(directions.shape[:-1] + (self.shape_size,))
-        lobes = self.lobes(normals, directions, shape)
-        return (ka * ambient).unsqueeze(-2) + lobes.transpose(-1, -2) @ radiance
+        return _shading(ambient, self.lobes(normals, directions, shape), radiance, ka)
 
 
 DIRECTIONAL = LightModel(
