@@ -64,15 +64,21 @@ def _targets(batch: int, n_lights: int) -> torch.Tensor:
     return shade(NORMALS, torch.full((batch, 3), 0.2), directions, radiance)
 
 
-@pytest.mark.parametrize("n_lights", [2, 5])
-def test_the_torch_backend_keeps_every_tensor_on_the_targets_device(n_lights: int) -> None:
+# Both shapes of the search (screening then refinement at N = 2, every start refined at N = 5),
+# with fewer starts and iterations than the defaults: the audit runs every torch call through
+# Python, and the code paths, not the budgets, are what it checks.
+@pytest.mark.parametrize(
+    ("n_lights", "budget"),
+    [(2, {"n_starts": 6, "keep": 2}), (5, {"n_random": 4, "max_iterations": 40})],
+)
+def test_the_torch_backend_keeps_every_tensor_on_the_targets_device(n_lights, budget) -> None:
     # On a CPU-only machine a misplaced tensor would still be on the CPU: the audit checks
     # instead that the package's code names the device of every tensor it makes and never
     # moves one to another device (the start dictionary is built before, once per process).
     targets = _targets(3, n_lights)
-    fit_lights(targets, NORMALS, n_lights, backend="torch")
+    fit_lights(targets, NORMALS, n_lights, backend="torch", **budget)
     with _DeviceAudit() as audit:
-        fit = fit_lights(targets, NORMALS, n_lights, backend="torch")
+        fit = fit_lights(targets, NORMALS, n_lights, backend="torch", **budget)
     assert audit.violations == [] and audit.devices == {"cpu"}
     assert fit.backend == "torch" and fit.directions.device.type == "cpu"
     assert float(fit.rel_rmse.max()) < 1e-3
