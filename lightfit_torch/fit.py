@@ -40,7 +40,18 @@ from lightfit_torch.refine import FullProblem
 from lightfit_torch.search import Effort, search, search_effort
 from lightfit_torch.starts import initial_lights, ka_tensor
 
-__all__ = ["LightFit", "RefineResult", "fit_lights", "initial_lights", "refine_lights", "rel_rmse"]
+__all__ = [
+    "MAX_LIGHTS",
+    "LightFit",
+    "RefineResult",
+    "fit_lights",
+    "initial_lights",
+    "refine_lights",
+    "rel_rmse",
+]
+
+# The most lights a fit takes (the compiled kernel's bound is 64: LF_MAX_LIGHTS).
+MAX_LIGHTS = 32
 
 
 @dataclass
@@ -107,6 +118,7 @@ def fit_lights(
     model: LightModel = DIRECTIONAL,
     effort: Effort | None = None,
     starts: torch.Tensor | None = None,
+    warm_starts: torch.Tensor | None = None,
     **overrides: int | float,
 ) -> LightFit:
     """Fit ambient + N lights to the probe radiances of B panoramas at once.
@@ -123,6 +135,8 @@ def fit_lights(
         effort: the search effort (default :func:`search.search_effort` of N).
         starts: optional explicit start directions (B, S, N, 3) instead of the greedy and
             scattered starts.
+        warm_starts: optional start directions (B, W, N, 3) searched besides the others
+            (``count`` passes the lights of N - 1 and one more where the residual is largest).
         overrides: fields of :class:`search.Effort` to change (e.g. ``keep=8``).
 
     Returns:
@@ -139,14 +153,15 @@ def fit_lights(
         effort = replace(effort, **overrides)
     except TypeError as error:
         raise LightfitError(f"fit_lights: {error}") from None
-    if starts is not None and (starts.dim() != 4 or starts.shape[0] != targets.shape[0]
-                               or starts.shape[2:] != (n_lights, 3)):  # fmt: skip
-        raise LightfitError(
-            f"expected starts of shape ({targets.shape[0]}, S, {n_lights}, 3), "
-            f"got {tuple(starts.shape)}"
-        )
+    for name, given in (("starts", starts), ("warm_starts", warm_starts)):
+        if given is not None and (given.dim() != 4 or given.shape[0] != targets.shape[0]
+                                  or given.shape[2:] != (n_lights, 3)):  # fmt: skip
+            raise LightfitError(
+                f"expected {name} of shape ({targets.shape[0]}, S, {n_lights}, 3), "
+                f"got {tuple(given.shape)}"
+            )
     normals = normals.to(targets.dtype)
-    found = search(ran, targets, normals, n_lights, ka, effort, model, starts)
+    found = search(ran, targets, normals, n_lights, ka, effort, model, starts, warm_starts)
     dtype = targets.dtype
     # The driver's cost is half the squared residual on every point (in double precision in
     # the kernel): the error without shading the panoramas again.
@@ -174,8 +189,8 @@ def _check_problem(targets: torch.Tensor, normals: torch.Tensor, n_lights: int) 
         raise LightfitError(
             f"expected normals on the targets' device {targets.device}, got {normals.device}"
         )
-    if not isinstance(n_lights, int) or n_lights < 1:
-        raise LightfitError(f"expected n_lights >= 1, got {n_lights}")
+    if not isinstance(n_lights, int) or not 1 <= n_lights <= MAX_LIGHTS:
+        raise LightfitError(f"expected n_lights from 1 to {MAX_LIGHTS}, got {n_lights}")
     if not targets.is_floating_point():
         raise LightfitError(f"expected floating-point targets, got {targets.dtype}")
     # Extremes, not an elementwise mask: NaN propagates through both, and a tenth of the cost.

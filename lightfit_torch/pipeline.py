@@ -26,8 +26,10 @@ from functools import lru_cache, partial
 import torch
 
 from lightfit_torch.backends import BACKENDS
+from lightfit_torch.count import DEFAULT_MAX_LIGHTS, fit_light_count
+from lightfit_torch.dense import dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError, UsageError
-from lightfit_torch.fit import fit_lights
+from lightfit_torch.fit import MAX_LIGHTS, fit_lights
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import MomentAccumulator, ProjectedMomentAccumulator, probe_radiance
 from lightfit_torch.io import Panorama, find_panoramas, open_panorama
@@ -35,6 +37,7 @@ from lightfit_torch.projections import AUTO, CHOICES
 from lightfit_torch.records import error_record, fit_record
 
 __all__ = [
+    "AUTO_LIGHTS",
     "FitOptions",
     "Prepared",
     "find_work",
@@ -53,7 +56,12 @@ class FitOptions:
     """What to fit and how.
 
     Attributes:
-        n_lights: N directional lights per panorama (>= 1).
+        n_lights: N directional lights per panorama (1 to ``fit.MAX_LIGHTS``), or ``auto``:
+            per panorama the fewest whose dense error is at most ``max_error``
+            (``count.fit_light_count``), at most ``max_lights``.
+        max_error: with ``auto``, the dense relative error to meet, in (0, 1).
+        max_lights: with ``auto``, the most lights tried (1 to ``fit.MAX_LIGHTS``; default
+            ``count.DEFAULT_MAX_LIGHTS``).
         ka: ambient coefficient of the renderer that will use the lights (>= 0).
         probe_faces: faces of the probe icosphere (20 * 4**k; the paper's 320).
         batch_size: panoramas fitted together in one batch.
@@ -64,23 +72,36 @@ class FitOptions:
             by its shape (2:1 latlong, 3:4 and 4:3 crosses, 6:1 strip).
     """
 
-    n_lights: int = 4
+    n_lights: int | str = 4
     ka: float = 1.0
     probe_faces: int = 320
     batch_size: int = 64
     readers: int | None = None
     solver: str = "auto"
     projection: str = AUTO
+    max_error: float | None = None
+    max_lights: int | None = None
 
     def __post_init__(self) -> None:
         if self.solver not in BACKENDS:
             raise UsageError(f"--solver must be one of {', '.join(BACKENDS)}, got {self.solver!r}")
-        if (
-            isinstance(self.n_lights, bool)
-            or not isinstance(self.n_lights, int)
-            or self.n_lights < 1
-        ):
-            raise UsageError(f"--lights must be a whole number >= 1, got {self.n_lights}")
+        if self.n_lights == AUTO_LIGHTS:
+            if self.max_error is None:
+                raise UsageError("--lights auto needs --max-error E")
+            if not (isinstance(self.max_error, (int, float)) and 0.0 < self.max_error < 1.0):
+                raise UsageError(f"--max-error must be in (0, 1), got {self.max_error}")
+            if self.max_lights is not None and not _whole_in(self.max_lights, 1, MAX_LIGHTS):
+                raise UsageError(
+                    f"--max-lights must be a whole number from 1 to {MAX_LIGHTS}, "
+                    f"got {self.max_lights}"
+                )
+        elif not _whole_in(self.n_lights, 1, MAX_LIGHTS):
+            raise UsageError(
+                f"--lights must be a whole number from 1 to {MAX_LIGHTS} or auto, "
+                f"got {self.n_lights}"
+            )
+        elif self.max_error is not None or self.max_lights is not None:
+            raise UsageError("--max-error and --max-lights go with --lights auto")
         if not (isinstance(self.ka, (int, float)) and self.ka >= 0 and self.ka < float("inf")):
             raise UsageError(f"--ka must be a finite number >= 0, got {self.ka}")
         try:
@@ -99,6 +120,14 @@ class FitOptions:
             )
 
 
+# ``FitOptions.n_lights`` (and ``--lights``) asking for the fewest lights that meet max_error.
+AUTO_LIGHTS = "auto"
+
+
+def _whole_in(value: object, low: int, high: int) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and low <= value <= high
+
+
 @dataclass(frozen=True)
 class Prepared:
     """A panorama reduced to what the fit needs: its probe radiances (step 1 done).
@@ -106,6 +135,8 @@ class Prepared:
     Attributes:
         path: the file as found; width, height: its size in pixels.
         targets: (P, 3) true probe radiances; warnings: notes from reading it.
+        dense_targets: (D, 3) true probe radiances at ``dense.dense_normals()``, from the same
+            moments: what the dense error is scored against.
         projection: its layout (``projections.PROJECTIONS``).
     """
 
@@ -113,6 +144,7 @@ class Prepared:
     width: int
     height: int
     targets: torch.Tensor
+    dense_targets: torch.Tensor
     warnings: list[str] = field(default_factory=list)
     projection: str = "latlong"
 
@@ -121,6 +153,11 @@ class Prepared:
 def _probe_normals(probe_faces: int) -> torch.Tensor:
     """``frames.probe_normals``, made once per reader process (not once per file)."""
     return probe_normals(probe_faces)
+
+
+@lru_cache(maxsize=1)
+def _dense_normals() -> torch.Tensor:
+    return dense_normals()
 
 
 def prepare(path: str, probe_faces: int = 320, projection: str = AUTO) -> Prepared | dict:
@@ -145,7 +182,10 @@ def prepare(path: str, probe_faces: int = 320, projection: str = AUTO) -> Prepar
     except MemoryError:
         return error_record(path, f"{path}: not enough memory to read this panorama")
     targets = moments.probe_radiance(_probe_normals(probe_faces))
-    return Prepared(path, reader.width, reader.height, targets, reader.warnings, reader.projection)
+    dense = moments.probe_radiance(_dense_normals())
+    return Prepared(
+        path, reader.width, reader.height, targets, dense, reader.warnings, reader.projection
+    )
 
 
 def reader_for(options: FitOptions) -> Callable[[str, int], Prepared | dict]:
@@ -171,6 +211,7 @@ def fit_panoramas(
             p.pixels.shape[1],
             p.pixels.shape[0],
             probe_radiance(p.pixels[None], normals, projection=p.projection)[0],
+            probe_radiance(p.pixels[None], _dense_normals(), projection=p.projection)[0],
             p.warnings,
             p.projection,
         )  # fmt: skip
@@ -187,7 +228,33 @@ def fit_prepared(
         return []
     normals = probe_normals(options.probe_faces) if normals is None else normals
     targets = torch.stack([p.targets for p in prepared])
+    dense_targets = torch.stack([p.dense_targets for p in prepared])
+    if options.n_lights == AUTO_LIGHTS:
+        counted = fit_light_count(
+            targets, normals, dense_targets, options.max_error,
+            options.max_lights or DEFAULT_MAX_LIGHTS, options.ka, backend=options.solver,
+        )  # fmt: skip
+        return [
+            fit_record(
+                p.path,
+                p.width,
+                p.height,
+                options.ka,
+                c.ambient,
+                c.directions,
+                c.radiance,
+                c.rel_rmse,
+                c.rel_rmse_dense,
+                c.iterations,
+                c.converged,
+                p.warnings,
+                p.projection,
+                c.fields(),
+            )  # fmt: skip
+            for c, p in zip(counted, prepared, strict=True)
+        ]
     fit = fit_lights(targets, normals, options.n_lights, options.ka, backend=options.solver)
+    dense = dense_rel_rmse(dense_targets, fit.ambient, fit.directions, fit.radiance, options.ka)
     return [
         fit_record(
             p.path,
@@ -198,6 +265,7 @@ def fit_prepared(
             fit.directions[i],
             fit.radiance[i],
             float(fit.rel_rmse[i]),
+            float(dense[i]),
             int(fit.iterations[i]),
             bool(fit.converged[i]),
             p.warnings,
@@ -316,13 +384,19 @@ def _portable(work: Callable, path: str, probe_faces: int) -> Prepared | dict:
     """
     result = work(path, probe_faces)
     if isinstance(result, Prepared):
-        return dataclasses.replace(result, targets=result.targets.numpy())
+        return dataclasses.replace(
+            result, targets=result.targets.numpy(), dense_targets=result.dense_targets.numpy()
+        )
     return result
 
 
 def _from_portable(result: Prepared | dict) -> Prepared | dict:
     if isinstance(result, Prepared):
-        return dataclasses.replace(result, targets=torch.from_numpy(result.targets))
+        return dataclasses.replace(
+            result,
+            targets=torch.from_numpy(result.targets),
+            dense_targets=torch.from_numpy(result.dense_targets),
+        )
     return result
 
 

@@ -7,7 +7,13 @@ The field names are a contract with tools outside the project (see the README)::
      "ambient": [r, g, b],
      "lights": [{"direction": [x, y, z], "uv": [u, v], "azimuth_deg": a,
                  "elevation_deg": e, "rgb": [r, g, b]}, ...],
-     "rel_rmse": 0.0123, "iterations": 17, "converged": true}
+     "rel_rmse": 0.0123, "rel_rmse_dense": 0.0151, "iterations": 17, "converged": true}
+
+``rel_rmse`` is the relative error on the probe points that were fitted; ``rel_rmse_dense``
+the same lights' error on ``dense.DENSE_POINTS`` even normals against the panorama's true IBL
+(``dense``), the figure a renderer sees and the one to choose N by. A record of
+``--lights auto`` adds ``max_error``, ``met`` and ``error_by_lights`` (the dense error for
+every N tried, from N = 0, the ambient alone; see ``count``).
 
 A file that could not be fitted gives ``{"file": ..., "error": "<one line>"}`` instead.
 Degrees appear here and only here (and on the command line); directions follow ``frames``.
@@ -71,10 +77,12 @@ def fit_record(
     directions: torch.Tensor,
     radiance: torch.Tensor,
     rel_rmse: float,
+    rel_rmse_dense: float,
     iterations: int,
     converged: bool,
     warnings: list[str] | None = None,
     projection: str = "latlong",
+    light_count: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The record of one fitted panorama, lights sorted brightest first.
 
@@ -82,7 +90,10 @@ def fit_record(
         ambient: (3,) ambient RGB radiance.
         directions: (N, 3) unit vectors towards the lights.
         radiance: (N, 3) RGB radiance of the lights.
+        rel_rmse: the error on the fitted probe points; rel_rmse_dense: on the dense normals.
         projection: the image's layout; the lights' ``uv`` are positions in it.
+        light_count: for ``--lights auto``, the fields ``max_error``, ``met`` and
+            ``error_by_lights`` (``count.LightCount.fields``).
     """
     directions = directions.detach().double().cpu()
     radiance = radiance.detach().double().cpu().clamp_min(0.0)
@@ -110,9 +121,12 @@ def fit_record(
         "ambient": _floats(ambient.detach().cpu().clamp_min(0.0)),
         "lights": lights,
         "rel_rmse": float(rel_rmse),
+        "rel_rmse_dense": float(rel_rmse_dense),
         "iterations": int(iterations),
         "converged": bool(converged),
     }
+    if light_count is not None:
+        record.update(light_count)
     if warnings:
         record["warnings"] = list(warnings)
     return record

@@ -102,6 +102,7 @@ def search(
     effort: Effort,
     model: LightModel,
     starts: torch.Tensor | None = None,
+    warm_starts: torch.Tensor | None = None,
 ) -> Found:
     """The search on B panoramas, in blocks (module docstring).
 
@@ -109,6 +110,8 @@ def search(
         backend: ``torch`` or ``native``; targets: (B, P, 3); normals: (P, 3), same dtype.
         ka: (1,) ambient coefficient.
         starts: optional explicit start directions (B, S, N, 3) instead of ``starts``'s.
+        warm_starts: optional start directions (B, W, N, 3) searched before the others
+            (``starts``'s or the explicit ones), e.g. a fit of N - 1 lights and one more.
 
     Returns:
         :class:`Found`, on the targets' device.
@@ -120,6 +123,7 @@ def search(
     else:
         threads = 1
         n_starts = effort.n_starts + effort.n_random if starts is None else starts.shape[1]
+        n_starts += 0 if warm_starts is None else warm_starts.shape[1]
         kept = min(effort.keep or n_starts, n_starts)
         rows = (3 + model.shape_size) * n_lights * normals.shape[0]
         size = max(1, TORCH_BLOCK_ELEMENTS // (rows * kept))
@@ -127,9 +131,11 @@ def search(
     def one_block(first: int) -> Found:
         block = slice(first, first + size)
         block_starts = None if starts is None else starts[block]
+        block_warm = None if warm_starts is None else warm_starts[block]
         return _search_block(
-            backend, targets[block], normals, n_lights, ka, effort, model, block_starts
-        )
+            backend, targets[block], normals, n_lights, ka, effort, model, block_starts,
+            block_warm,
+        )  # fmt: skip
 
     firsts = range(0, batch, size)
     parts = _in_threads(one_block, firsts, min(threads, len(firsts)))
@@ -144,7 +150,7 @@ def _in_threads(work: Callable[[int], Found], firsts: range, threads: int) -> li
         return list(pool.map(work, firsts))
 
 
-def _search_block(backend, targets, normals, n_lights, ka, effort, model, starts) -> Found:
+def _search_block(backend, targets, normals, n_lights, ka, effort, model, starts, warm) -> Found:
     batch, device = targets.shape[0], targets.device
     subset = screening_points(normals, effort.screen_points)
     coarse_targets, coarse_normals = targets[:, subset], normals[subset]
@@ -153,6 +159,8 @@ def _search_block(backend, targets, normals, n_lights, ka, effort, model, starts
             coarse_targets, coarse_normals, n_lights, ka, effort.n_starts, effort.n_random,
             compiled=backend == "native",
         )  # fmt: skip
+    if warm is not None:
+        starts = torch.cat((warm.to(starts.dtype), starts), dim=1)
     n_starts = starts.shape[1]
     count = batch * n_starts
     n_alive = min(effort.keep or n_starts, n_starts)

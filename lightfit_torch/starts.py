@@ -21,7 +21,7 @@ from lightfit_torch import native
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.frames import icosphere, luminance
 
-__all__ = ["initial_lights", "screening_points", "start_directions"]
+__all__ = ["initial_lights", "residual_direction", "screening_points", "start_directions"]
 
 # Lobes of the start dictionary: vertices of a 3-times subdivided icosahedron (~8 degrees apart).
 START_DICTIONARY_SUBDIVISIONS = 3
@@ -206,6 +206,24 @@ def start_directions(
         scattered = (scattered / scattered.norm(dim=-1, keepdim=True)).to(device)
         directions = torch.cat((directions, scattered.expand(batch, -1, -1, -1)), dim=1)
     return directions
+
+
+def residual_direction(
+    residual: torch.Tensor, normals: torch.Tensor, ka: torch.Tensor
+) -> torch.Tensor:
+    """Where one more light helps most: the lobe of the start dictionary that best explains
+    the residual (the luminance a fit leaves unexplained), as a greedy step of
+    :func:`start_directions` chooses it.
+
+    Args:
+        residual: (B, P, 3) targets less the fitted shading; normals: (P, 3); ka: (1,).
+
+    Returns:
+        (B, 3) unit directions, world frame.
+    """
+    tables = _lobe_tables(normals, ka)
+    scores = luminance(residual) @ tables.basis  # (B, Q)
+    return tables.candidates[scores.argmax(dim=-1)]
 
 
 def _first_lobes_torch(

@@ -22,7 +22,7 @@ from lightfit_torch.records import luminance
 
 RECORD_FIELDS = {
     "file", "width", "height", "projection", "lights_requested", "ka", "ambient", "lights",
-    "rel_rmse", "iterations", "converged",
+    "rel_rmse", "rel_rmse_dense", "iterations", "converged",
 }  # fmt: skip
 LIGHT_FIELDS = {"direction", "uv", "azimuth_deg", "elevation_deg", "rgb"}
 
@@ -52,6 +52,9 @@ def test_fits_the_bundled_samples_with_the_record_contract(tmp_path: Path) -> No
         assert record["projection"] == "latlong"
         assert len(record["lights"]) == 3 and min(record["ambient"]) >= 0
         assert 0 < record["rel_rmse"] < 0.2 and record["iterations"] > 0
+        # A different figure from the error on the fitted points, and close to it at N = 3.
+        dense, fitted = record["rel_rmse_dense"], record["rel_rmse"]
+        assert dense != fitted and fitted / 1.5 < dense < 1.5 * fitted
         lum = [float(luminance(torch.tensor(light["rgb"]))) for light in record["lights"]]
         assert lum == sorted(lum, reverse=True)
         for light in record["lights"]:

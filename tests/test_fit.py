@@ -172,7 +172,8 @@ def test_cholesky_solve_flags_failures_with_nan() -> None:
     [
         (torch.zeros(2, 320, 4), NORMALS, 2, 1.0, r"targets of shape \(B, P, 3\)"),
         (torch.zeros(2, 320, 3), NORMALS[:10], 2, 1.0, r"normals of shape \(320, 3\)"),
-        (torch.zeros(2, 320, 3), NORMALS, 0, 1.0, "n_lights >= 1"),
+        (torch.zeros(2, 320, 3), NORMALS, 0, 1.0, "n_lights from 1 to 32"),
+        (torch.zeros(2, 320, 3), NORMALS, 33, 1.0, "n_lights from 1 to 32"),
         (torch.zeros(2, 320, 3), NORMALS, 2, -1.0, "ka"),
         (torch.full((2, 320, 3), float("nan")), NORMALS, 2, 1.0, "NaN"),
         (torch.zeros(2, 320, 3, dtype=torch.int32), NORMALS, 2, 1.0, "floating-point"),

@@ -9,7 +9,9 @@ from crashing_reader import prepare_or_die
 from synthetic import STORED_LAYOUTS, latlong_of, reproject, two_lamp_scene
 
 from lightfit_torch import pipeline
+from lightfit_torch.dense import DENSE_POINTS, dense_normals, dense_rel_rmse
 from lightfit_torch.frames import probe_normals
+from lightfit_torch.ibl import probe_radiance_exact
 from lightfit_torch.io import Panorama, write_exr
 from lightfit_torch.pipeline import (
     FitOptions,
@@ -35,7 +37,10 @@ def test_reader_processes_keep_input_order_and_match_in_process(tmp_path: Path) 
     got = list(prepared_in_order(paths, 80, workers=2, window=3))
     assert [p.path for p in got] == paths
     for item, path in zip(got, paths, strict=True):
-        torch.testing.assert_close(item.targets, prepare(path, 80).targets)
+        alone = prepare(path, 80)
+        torch.testing.assert_close(item.targets, alone.targets)
+        torch.testing.assert_close(item.dense_targets, alone.dense_targets)
+        assert item.dense_targets.shape == (DENSE_POINTS, 3)
         assert item.targets.shape == (80, 3) and (item.width, item.height) == (32, 16)
 
 
@@ -68,7 +73,8 @@ def test_a_failing_fit_costs_only_its_culprit(monkeypatch) -> None:
     normals = probe_normals(320)
     g = torch.Generator().manual_seed(0)
     targets = torch.rand(4, 320, 3, generator=g)
-    prepared = [Prepared(f"p{i}.exr", 64, 32, targets[i], []) for i in range(4)]
+    dense = torch.rand(4, DENSE_POINTS, 3, generator=g)
+    prepared = [Prepared(f"p{i}.exr", 64, 32, targets[i], dense[i], []) for i in range(4)]
     real = pipeline.fit_prepared
 
     def fit_or_fail(batch, options, normals):
@@ -123,3 +129,27 @@ def test_a_reprojected_panorama_gives_the_same_lights() -> None:
             uv = direction_to_image_uv(record["projection"], torch.tensor(light["direction"]))
             np.testing.assert_allclose(light["uv"], uv.numpy(), atol=1e-9)
         np.testing.assert_allclose(record["ambient"], reference["ambient"], rtol=0.02)
+
+
+def test_the_dense_error_of_a_record_is_that_of_its_lights_against_the_exact_ibl(
+    tmp_path: Path,
+) -> None:
+    """Read from a file (the streamed moments) or from pixels, the record's rel_rmse_dense is
+    the dense error of its lights against the pixel-level IBL at the dense normals, up to the
+    probe step's accuracy; and it is not the error on the fitted points."""
+    latlong = latlong_of(two_lamp_scene, 64)
+    path = str(tmp_path / "lamps.exr")
+    write_exr(path, latlong.numpy())
+    options = FitOptions(n_lights=1, readers=1)
+    (from_file,) = pipeline.fit_files([path], options)
+    (from_pixels,) = pipeline.fit_panoramas([Panorama(path, latlong)], options)
+    truth = probe_radiance_exact(latlong[None].double(), dense_normals(torch.float64))
+    for record in (from_file, from_pixels):
+        lights = (
+            torch.tensor([record["ambient"]], dtype=torch.float64),
+            torch.tensor([[light["direction"] for light in record["lights"]]], dtype=torch.float64),
+            torch.tensor([[light["rgb"] for light in record["lights"]]], dtype=torch.float64),
+        )
+        exact = float(dense_rel_rmse(truth, *lights))
+        assert record["rel_rmse_dense"] == pytest.approx(exact, rel=2e-3)
+        assert record["rel_rmse_dense"] != pytest.approx(record["rel_rmse"], rel=1e-3)

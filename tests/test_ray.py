@@ -62,6 +62,7 @@ def _same_record(a: dict, b: dict) -> None:
         np.testing.assert_allclose(light_a["rgb"], light_b["rgb"], rtol=1e-4, atol=1e-7)
         np.testing.assert_allclose(light_a["direction"], light_b["direction"], atol=1e-4)
     np.testing.assert_allclose(a["rel_rmse"], b["rel_rmse"], rtol=1e-3)
+    np.testing.assert_allclose(a["rel_rmse_dense"], b["rel_rmse_dense"], rtol=1e-3)
 
 
 def test_ray_and_local_engines_give_the_same_records(

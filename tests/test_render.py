@@ -73,7 +73,17 @@ def random_lights(n_lights: int, seed: int, ka: float) -> LightSet:
 
 def record_file(path: Path, lights: LightSet, file: str = "scene.exr") -> Path:
     record = fit_record(
-        file, 64, 32, lights.ka, lights.ambient, lights.directions, lights.radiance, 0.01, 5, True
+        file,
+        64,
+        32,
+        lights.ka,
+        lights.ambient,
+        lights.directions,
+        lights.radiance,
+        0.01,
+        0.02,
+        5,
+        True,
     )
     path.write_text(json.dumps(record) + "\n")
     return path

@@ -13,9 +13,11 @@ from pathlib import Path
 from lightfit_torch import native
 from lightfit_torch.backends import BACKENDS
 from lightfit_torch.cli.options import add_projection_argument
+from lightfit_torch.count import DEFAULT_MAX_LIGHTS
 from lightfit_torch.engines import FORMATS, Exporter
 from lightfit_torch.errors import LightfitError, UsageError
-from lightfit_torch.pipeline import FitOptions, find_work, fit_entries
+from lightfit_torch.fit import MAX_LIGHTS
+from lightfit_torch.pipeline import AUTO_LIGHTS, FitOptions, find_work, fit_entries
 from lightfit_torch.ray_engine import connect, fit_entries_on_ray
 from lightfit_torch.records import dumps, resume_output
 
@@ -30,8 +32,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("paths", nargs="+", metavar="PATH", help="panorama files or directories")
     parser.add_argument(
-        "--lights", type=int, default=4, metavar="N", help="lights per panorama (default 4)"
-    )
+        "--lights", type=_light_count, default=4, metavar="N",
+        help=f"lights per panorama, 1 to {MAX_LIGHTS} (default 4), or auto: per panorama the "
+        "fewest whose dense error (rel_rmse_dense) is at most --max-error",
+    )  # fmt: skip
+    parser.add_argument(
+        "--max-error", type=float, default=None, metavar="E",
+        help="with --lights auto, the dense relative error to meet, in (0, 1), e.g. 0.02",
+    )  # fmt: skip
+    parser.add_argument(
+        "--max-lights", type=int, default=None, metavar="K",
+        help=f"with --lights auto, the most lights per panorama, 1 to {MAX_LIGHTS} (default "
+        f"{DEFAULT_MAX_LIGHTS}); a panorama that needs more gets K and \"met\": false",
+    )  # fmt: skip
     parser.add_argument(
         "--ka", type=float, default=1.0, help="ambient coefficient of the renderer (default 1.0)"
     )
@@ -94,6 +107,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(run=run)
 
 
+def _light_count(text: str) -> int | str:
+    """``--lights``: a whole number (checked by ``FitOptions``) or ``auto``."""
+    if text == AUTO_LIGHTS:
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a whole number or {AUTO_LIGHTS}, got {text!r}"
+        ) from None
+
+
 class _Progress:
     """A one-line progress bar with rate and time left, redrawn on standard error."""
 
@@ -130,6 +155,8 @@ def run(args: argparse.Namespace) -> int:
         readers=args.readers,
         solver=args.solver,
         projection=args.projection,
+        max_error=args.max_error,
+        max_lights=args.max_lights,
     )
     if (args.resume or args.retry_errors) and args.out == "-":
         raise UsageError("--resume and --retry-errors need --out FILE")
