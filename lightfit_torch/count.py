@@ -30,9 +30,25 @@ from lightfit_torch.model import shade
 from lightfit_torch.search import Effort, search_effort
 from lightfit_torch.starts import ka_tensor, residual_direction
 
-__all__ = ["DEFAULT_MAX_LIGHTS", "CountedLights", "ambient_only", "fit_light_count"]
+__all__ = [
+    "DEFAULT_MAX_LIGHTS", "CountedLights", "ambient_only", "count_effort", "fit_light_count",
+]  # fmt: skip
 
 DEFAULT_MAX_LIGHTS = 16
+# Beyond this many lights the warm start carries the search (``count_effort``).
+GLOBAL_SEARCH_LIGHTS = 4
+
+
+def count_effort(n_lights: int) -> Effort:
+    """The search effort at N when the lights of N - 1 plus one are among the starts: the
+    global search of ``search.search_effort`` up to GLOBAL_SEARCH_LIGHTS lights, and that of
+    GLOBAL_SEARCH_LIGHTS beyond (16 starts, the best 4 refined, not 40 all refined).
+
+    Measured with ``bench/auto_lights.py`` (64 rotated samples): at max_error 0.02 the same
+    count as the full search for 61 of 64 panoramas in 0.6 of its time; at 0.005 (many need
+    the 16 lights), 52 of 64 in 0.12 of its time, the others one light more or fewer.
+    """
+    return search_effort(min(n_lights, GLOBAL_SEARCH_LIGHTS))
 
 
 @dataclass
@@ -91,7 +107,7 @@ def fit_light_count(
     *,
     backend: str = "auto",
     dense_normals: torch.Tensor | None = None,
-    effort: Callable[[int], Effort] = search_effort,
+    effort: Callable[[int], Effort] = count_effort,
 ) -> list[CountedLights]:
     """The fewest lights whose dense error is at most ``max_error``, per panorama.
 
@@ -102,7 +118,7 @@ def fit_light_count(
         max_error: the dense relative error to meet, in (0, 1).
         max_lights: K, the most lights tried (1 to ``fit.MAX_LIGHTS``).
         ka, backend: as for ``fit_lights``.
-        effort: the search effort of each N (default ``search.search_effort``).
+        effort: the search effort of each N (default :func:`count_effort`).
 
     Returns:
         one :class:`CountedLights` per panorama, in order.
@@ -136,7 +152,7 @@ def fit_light_count(
     )  # fmt: skip
     dense = dense_rel_rmse(dense_targets, ambient, none, none, ka_value, dense_normals)
     curves: list[list[float]] = [[float(e)] for e in dense]
-    chosen: list[CountedLights | None] = [None] * batch
+    chosen: list[CountedLights] = [None] * batch  # type: ignore[list-item]  # all set below
     active = torch.arange(batch)
     for n_lights in range(0, max_lights + 1):
         met = dense <= max_error
@@ -164,7 +180,7 @@ def fit_light_count(
         )  # fmt: skip
         for index, error in zip(active.tolist(), dense.tolist(), strict=True):
             curves[index].append(float(error))
-    return [c for c in chosen if c is not None]
+    return chosen  # every panorama met the target or reached max_lights
 
 
 def _rows(fit: LightFit, keep: torch.Tensor) -> LightFit:

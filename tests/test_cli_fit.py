@@ -241,3 +241,61 @@ def test_layouts_that_do_not_fit_the_shape_get_one_line_errors(tmp_path: Path, c
                 assert "error" not in record
                 layout = "latlong" if name == "latlong.exr" else "cross-vertical"
                 assert record["projection"] == layout
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--lights", "auto"], "--lights auto needs --max-error"),
+        (["--lights", "auto", "--max-error", "0"], "--max-error must be in (0, 1)"),
+        (["--lights", "auto", "--max-error", "1.5"], "--max-error must be in (0, 1)"),
+        (["--lights", "auto", "--max-error", "0.1", "--max-lights", "0"], "--max-lights must"),
+        (["--lights", "auto", "--max-error", "0.1", "--max-lights", "33"], "--max-lights must"),
+        (["--lights", "4", "--max-error", "0.1"], "go with --lights auto"),
+        (["--max-lights", "8"], "go with --lights auto"),
+        (["--lights", "33"], "--lights must be a whole number from 1 to 32 or auto"),
+    ],
+)
+def test_bad_light_counts_are_one_line_usage_errors(args: list[str], message: str, capsys) -> None:
+    assert main(["fit", str(SAMPLE_FILES[0]), *args]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_lights_auto_writes_the_count_and_its_curve(tmp_path: Path, capsys) -> None:
+    """A uniform panorama needs no light; a bright spot on it one; each record carries the
+    curve it was chosen by, ending at its own dense error."""
+    uniform = np.full((64, 128, 3), 0.5, np.float32)
+    spot = uniform.copy()
+    spot[20:23, 40:43] = 400.0
+    write_exr(tmp_path / "uniform.exr", uniform)
+    write_exr(tmp_path / "spot.exr", spot)
+    out = tmp_path / "auto.jsonl"
+    argv = ["fit", str(tmp_path), "--lights", "auto", "--max-error", "0.01", "--readers", "1"]
+    assert main([*argv, "--out", str(out)]) == 0, capsys.readouterr().err
+    by_name = {Path(r["file"]).name: r for r in records_of(out.read_text())}
+    for name, n_lights in (("uniform.exr", 0), ("spot.exr", 1)):
+        record = by_name[name]
+        assert set(record) == RECORD_FIELDS | {"max_error", "met", "error_by_lights"}
+        assert len(record["lights"]) == record["lights_requested"] == n_lights
+        assert record["met"] and record["max_error"] == 0.01
+        assert len(record["error_by_lights"]) == n_lights + 1
+        assert record["error_by_lights"][-1] == record["rel_rmse_dense"] <= 0.01
+
+
+def test_an_ambient_only_record_is_fitted_and_not_exported(tmp_path: Path, capsys) -> None:
+    """--lights auto may choose no light: the engines' formats hold lights, so that record is
+    written to --out, left out of --export with a note, and the run goes on."""
+    write_exr(tmp_path / "uniform.exr", np.full((32, 64, 3), 0.5, np.float32))
+    spot = np.full((32, 64, 3), 0.5, np.float32)
+    spot[10:12, 20:22] = 2000.0
+    write_exr(tmp_path / "spot.exr", spot)
+    out, glb = tmp_path / "auto.jsonl", tmp_path / "glb"
+    files = [str(tmp_path / "uniform.exr"), str(tmp_path / "spot.exr")]
+    argv = ["fit", *files, "--lights", "auto", "--max-error", "0.01", "--readers", "1",
+            "--export", "glb", "--export-dir", str(glb)]  # fmt: skip
+    assert main([*argv, "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "not exported" in err and "holds no lights" in err and "2 fitted" in err
+    assert [len(r["lights"]) for r in records_of(out.read_text())] == [0, 1]
+    assert [p.name for p in glb.iterdir()] == ["spot.glb"]

@@ -224,7 +224,12 @@ def run(args: argparse.Namespace) -> int:
             stream.write(dumps(record) + "\n")
             stream.flush()  # every record is on disk before the next is fitted
             if exporter is not None:  # as written: a non-finite fit is an error record
-                exporter.export(json.loads(dumps(record)), str(record.get("file")))
+                try:
+                    exporter.export(json.loads(dumps(record)), str(record.get("file")))
+                except LightfitError as error:  # e.g. an ambient-only record of --lights auto
+                    if "error" in record or "holds no lights" not in str(error):
+                        raise
+                    print(f"lightfit fit: not exported: {error}", file=sys.stderr)
             progress.step()
             if "error" in record:
                 failed += 1
