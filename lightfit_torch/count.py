@@ -28,7 +28,7 @@ from lightfit_torch.errors import LightfitError
 from lightfit_torch.fit import MAX_LIGHTS, LightFit, fit_lights, rel_rmse
 from lightfit_torch.model import shade
 from lightfit_torch.search import Effort, search_effort
-from lightfit_torch.starts import ka_tensor, residual_direction
+from lightfit_torch.starts import grown_start, ka_tensor
 
 __all__ = [
     "DEFAULT_MAX_LIGHTS", "CountedLights", "ambient_only", "count_effort", "fit_light_count",
@@ -165,11 +165,9 @@ def fit_light_count(
         active, fit = active[keep], _rows(fit, keep)
         warm = None
         if n_lights >= 1:
-            residual = targets[active] - shade(
-                normals, fit.ambient, fit.directions, fit.radiance, ka_value
+            warm = grown_start(
+                targets[active], normals, fit.ambient, fit.directions, fit.radiance, ka_value
             )
-            more = residual_direction(residual, normals, ka_value)
-            warm = torch.cat((fit.directions, more.unsqueeze(1)), dim=1).unsqueeze(1)
         fit = fit_lights(
             targets[active], normals, n_lights + 1, ka_value, backend=backend,
             effort=effort(n_lights + 1), warm_starts=warm,

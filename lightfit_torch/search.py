@@ -27,10 +27,13 @@ from lightfit_torch.backends import Solved, run_lm
 from lightfit_torch.model import LightModel
 from lightfit_torch.starts import screening_points, start_directions
 
-__all__ = ["Effort", "Found", "search", "search_effort"]
+__all__ = ["GROW_AFTER", "Effort", "Found", "search", "search_effort"]
 
 # Panoramas per block of the compiled kernel: bounds the starts' (B, Q) score tables.
 NATIVE_LARGEST_BLOCK = 256
+# Beyond this many lights ``fit.fit_lights`` also starts a fit of N from the fit of N - 1 and
+# one more light (``starts.grown_start``), so the error on the fitted points never rises with N.
+GROW_AFTER = 8
 # Elements of the torch backend's largest tensor (the rows of ``projection``) per block.
 TORCH_BLOCK_ELEMENTS = 1 << 23
 
@@ -72,6 +75,10 @@ def search_effort(n_lights: int) -> Effort:
     if n_lights <= 2:
         return Effort()
     if n_lights <= 4:
+        return Effort(n_random=8, keep=4)
+    if n_lights > GROW_AFTER:
+        # fit.fit_lights adds the fit of N - 1 grown by one light as a start: that start
+        # carries the search, and the 16 starts of N = 4 look for a better basin besides.
         return Effort(n_random=8, keep=4)
     # 32 scattered starts, not 16: on rotated samples at N = 8 the worst ratio to scipy's best
     # of 8 fell from 1.30 to 1.16. Long runs of many starts: the kernel's blocks are single

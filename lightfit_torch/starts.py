@@ -20,8 +20,11 @@ import torch
 from lightfit_torch import native
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.frames import icosphere, luminance
+from lightfit_torch.model import shade
 
-__all__ = ["initial_lights", "residual_direction", "screening_points", "start_directions"]
+__all__ = [
+    "grown_start", "initial_lights", "residual_direction", "screening_points", "start_directions",
+]  # fmt: skip
 
 # Lobes of the start dictionary: vertices of a 3-times subdivided icosahedron (~8 degrees apart).
 START_DICTIONARY_SUBDIVISIONS = 3
@@ -224,6 +227,32 @@ def residual_direction(
     tables = _lobe_tables(normals, ka)
     scores = luminance(residual) @ tables.basis  # (B, Q)
     return tables.candidates[scores.argmax(dim=-1)]
+
+
+def grown_start(
+    targets: torch.Tensor,
+    normals: torch.Tensor,
+    ambient: torch.Tensor,
+    directions: torch.Tensor,
+    radiance: torch.Tensor,
+    ka: torch.Tensor,
+) -> torch.Tensor:
+    """A start for N + 1 lights from a fit of N: its directions and one more where its
+    residual is largest (:func:`residual_direction`).
+
+    The start is never worse than the fit of N on these points: its radiances come from a
+    non-negative least-squares solve in which the new light may be 0.
+
+    Args:
+        targets: (B, P, 3); normals: (P, 3); the fit of N: ambient (B, 3), directions
+            (B, N, 3), radiance (B, N, 3); ka: (1,).
+
+    Returns:
+        (B, 1, N + 1, 3) start directions, as ``fit_lights``'s ``warm_starts``.
+    """
+    residual = targets - shade(normals, ambient, directions, radiance, ka)
+    more = residual_direction(residual, normals, ka)
+    return torch.cat((directions, more.unsqueeze(1)), dim=1).unsqueeze(1)
 
 
 def _first_lobes_torch(

@@ -2,13 +2,15 @@ import math
 
 import pytest
 import torch
-from synthetic import disc_panorama, spread_directions
+from synthetic import SAMPLE_FILES, disc_panorama, spread_directions
 
 from lightfit_torch import native
+from lightfit_torch.dense import dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError
-from lightfit_torch.fit import fit_lights, refine_lights
+from lightfit_torch.fit import fit_lights, fitting_faces, refine_lights
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import probe_radiance
+from lightfit_torch.io import load_panorama
 from lightfit_torch.linalg import cholesky_solve
 from lightfit_torch.model import shade
 from lightfit_torch.projection import rotate as _rotate
@@ -189,3 +191,18 @@ def test_unknown_backend_and_effort_fields_are_refused() -> None:
         fit_lights(torch.zeros(1, 320, 3), NORMALS, 2, backend="fortran")
     with pytest.raises(LightfitError, match="keeep"):
         fit_lights(torch.zeros(1, 320, 3), NORMALS, 2, keeep=3)
+
+
+def test_beyond_eight_lights_the_dense_error_falls_with_every_light_on_real_panoramas() -> None:
+    """Fits of N > 8 grow from N - 1 on the finer probe of ``fitting_faces``: on the samples
+    whose error curves were the least regular, one light more never costs more than 1 %."""
+    names = ("studio.exr", "city.exr", "night.exr")
+    pixels = torch.stack([load_panorama(p) for p in SAMPLE_FILES if p.name in names])
+    normals = probe_normals(fitting_faces(9))
+    targets, dense = probe_radiance(pixels, normals), probe_radiance(pixels, dense_normals())
+    curve = []
+    for n_lights in (9, 10, 11):
+        fit = fit_lights(targets, normals, n_lights)
+        curve.append(dense_rel_rmse(dense, fit.ambient, fit.directions, fit.radiance))
+    for fewer, more in zip(curve, curve[1:], strict=False):
+        assert bool((more <= 1.01 * fewer).all()), (fewer, more)

@@ -52,8 +52,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--out", default="-", help="JSON-lines output file, - for standard output (default)"
     )
     parser.add_argument(
-        "--probe-faces", type=int, default=320, metavar="F",
-        help="faces of the probe icosphere, 20*4^k (default 320, as in the paper)",
+        "--probe-faces", type=int, default=None, metavar="F",
+        help="faces of the probe icosphere, 20*4^k (default 320, as in the paper; 1280 for "
+        "more than 8 lights)",
     )  # fmt: skip
     parser.add_argument(
         "--batch-size", type=int, default=64, help="panoramas fitted together (default 64)"
