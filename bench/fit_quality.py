@@ -3,10 +3,11 @@
 For every panorama and N in (1, 2, 4, 8): lightfit's fit and the best of 8 scipy fits of the
 same model (same 320 probe targets, same ka) are both scored by rel_rmse on a dense, even set
 of normals (a Fibonacci lattice) against the exact pixel-level IBL of the panorama.
-The bar: lightfit at most 5 % above scipy's best on at least 9 panoramas in 10, and at most
-2 % above it in the median. scipy's best is its run with the lowest value of its own objective;
-the ratio to the lowest dense score over all 8 of its runs (a selection scipy cannot make, as
-it never sees the dense set) is reported as well.
+The bar (per N and over all): lightfit at most 5 % above scipy's best on at least 97 % of
+the (panorama, N) pairs, and at most equal to it in the median; a table per N goes to
+stderr. scipy's best is its run with the lowest value of its own objective; the ratio to the
+lowest dense score over all 8 of its runs (a selection scipy cannot make, as it never sees
+the dense set) is reported as well.
 
     python bench/fit_quality.py [PATH ...] [--lights 1,2,4,8] [--ka 1.0] [--dense 2562]
 
@@ -121,16 +122,27 @@ def main() -> int:
                 file=sys.stderr,
             )
 
-    def summary(key: str) -> dict:
-        ratios = [r[key] for r in rows]
+    def summary(key: str, n_lights: int | None = None) -> dict:
+        ratios = [r[key] for r in rows if n_lights is None or r["lights"] == n_lights]
         within = sum(x <= 1.05 for x in ratios) / max(len(ratios), 1)
         median = statistics.median(ratios) if ratios else float("nan")
         return {
+            "pairs": len(ratios),
             "fraction_within_5_percent": within,
             "median_ratio": median,
             "worst_ratio": max(ratios) if ratios else float("nan"),
-            "passes": bool(within >= 0.9 and median <= 1.02),
+            "passes": bool(within >= 0.97 and median <= 1.00),
         }
+
+    print(f"{'N':>3} {'pairs':>5} {'within 5 %':>10} {'median':>7} {'worst':>7}", file=sys.stderr)
+    for n_lights in [*light_counts, None]:
+        row = summary("ratio", n_lights)
+        print(
+            f"{'all' if n_lights is None else n_lights:>3} {row['pairs']:>5} "
+            f"{row['fraction_within_5_percent']:>10.3f} {row['median_ratio']:>7.4f} "
+            f"{row['worst_ratio']:>7.4f}",
+            file=sys.stderr,
+        )
 
     report = {
         "benchmark": "fit_quality",
@@ -141,6 +153,7 @@ def main() -> int:
         "dense_normals": args.dense,
         "scipy_starts": args.scipy_starts,
         "against_scipy_best_by_objective": summary("ratio"),
+        "by_lights": {str(n): summary("ratio", n) for n in light_counts},
         "against_scipy_lowest_dense_score": summary("ratio_to_lowest_dense"),
         "rows": rows,
     }
