@@ -9,6 +9,7 @@ memory is that of the command's whole process tree (itself, its reader processes
 forkserver), sampled from /proc (``_memory.py``).
 
     python bench/library_throughput.py [--small 64] [--large 512] [--repeats 3]
+        [--lights 4 | --lights 'auto --max-error 0.02']
 
 Each of the four timings is the median of ``--repeats`` runs, taken in turns (fit small, fit
 large, decode small, decode large, again), so a machine shared with other work disturbs the
@@ -69,9 +70,11 @@ def _decode_seconds(files: list[Path], processes: int) -> float:
         return time.perf_counter() - start
 
 
-def _fit(folder: Path, out: Path) -> tuple[float, dict]:
-    """Seconds of ``lightfit fit folder`` and the peak memory of its process tree."""
-    command = [sys.executable, "-m", "lightfit_torch", "fit", str(folder), "--out", str(out)]
+def _fit(folder: Path, out: Path, lights: list[str]) -> tuple[float, dict]:
+    """Seconds of ``lightfit fit folder --lights ...`` and the peak memory of its process
+    tree."""
+    command = [sys.executable, "-m", "lightfit_torch", "fit", str(folder), "--out", str(out),
+               "--lights", *lights]  # fmt: skip
     seconds, memory, _ = run_measured([*command, "--no-progress"])
     return seconds, memory
 
@@ -81,7 +84,12 @@ def main() -> int:
     parser.add_argument("--small", type=int, default=64)
     parser.add_argument("--large", type=int, default=512)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--lights", default="4", help="what follows the command's --lights, e.g. 8 or "
+        "'auto --max-error 0.02'",
+    )  # fmt: skip
     args = parser.parse_args()
+    lights = args.lights.split()
     cores = os.cpu_count() or 1
     runs: dict[str, list[float]] = {
         "fit_small": [], "fit_large": [], "decode_small": [], "decode_large": []
@@ -90,8 +98,9 @@ def main() -> int:
         small = _library(Path(scratch) / "small", args.small)
         large = _library(Path(scratch) / "large", args.large)
         for _ in range(args.repeats):
-            runs["fit_small"].append(_fit(small[0].parent, Path(scratch) / "small.jsonl")[0])
-            seconds, memory = _fit(large[0].parent, Path(scratch) / "large.jsonl")
+            small_out, large_out = Path(scratch) / "small.jsonl", Path(scratch) / "large.jsonl"
+            runs["fit_small"].append(_fit(small[0].parent, small_out, lights)[0])
+            seconds, memory = _fit(large[0].parent, large_out, lights)
             runs["fit_large"].append(seconds)
             runs["decode_small"].append(_decode_seconds(small, cores))
             runs["decode_large"].append(_decode_seconds(large, cores))
@@ -108,6 +117,7 @@ def main() -> int:
         "benchmark": "library_throughput",
         "cores": cores,
         "files": [args.small, args.large],
+        "lights": args.lights,
         "fit_marginal_files_per_second": fit_rate,
         "decode_only_marginal_files_per_second": decode_rate,
         "fit_over_decode": fit_rate / decode_rate,

@@ -81,11 +81,15 @@ def search_effort(n_lights: int) -> Effort:
         # carries the search, and the 16 starts of N = 4 look for a better basin besides.
         return Effort(n_random=8, keep=4)
     # 32 scattered starts, not 16: on rotated samples at N = 8 the worst ratio to scipy's best
-    # of 8 fell from 1.30 to 1.16. Long runs of many starts: the kernel's blocks are single
-    # panoramas, which share out evenly among threads.
+    # of 8 fell from 1.30 to 1.16. Screened for 10 iterations on 120 points, the best 12
+    # refined: against refining all 40, at N = 8 on 16 sample views a third of the time, all
+    # within 5 % of scipy's best of 8 by dense error (15 of 16), the worst ratio 1.05 (1.16),
+    # the median 0.977 (0.959); on 64 rotated views the fitted median 4.6 % higher. Long runs
+    # of few starts: the kernel's blocks are single panoramas, which share out evenly.
     return Effort(
-        n_random=32, halve_after=0, prune_after=0, keep=0, max_iterations=120, native_block=1
-    )
+        n_random=32, screen_points=120, halve_after=0, prune_after=10, keep=12,
+        max_iterations=120, native_block=1,
+    )  # fmt: skip
 
 
 class Found(NamedTuple):
