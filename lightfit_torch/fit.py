@@ -177,6 +177,7 @@ def fit_lights(
                 f"got {tuple(given.shape)}"
             )
     normals = normals.to(targets.dtype)
+    fewer = None
     if n_lights > GROW_AFTER and starts is None and warm_starts is None and model is DIRECTIONAL:
         fewer = fit_lights(targets, normals, n_lights - 1, ka, backend=ran, **overrides)
         warm_starts = grown_start(
@@ -187,7 +188,7 @@ def fit_lights(
     # The driver's cost is half the squared residual on every point (in double precision in
     # the kernel): the error without shading the panoramas again.
     error = (2.0 * found.cost.double()).clamp_min(0.0).sqrt()
-    return LightFit(
+    fit = LightFit(
         ambient=found.linear[:, 0].to(dtype),
         directions=found.directions.to(dtype),
         radiance=found.linear[:, 1:].to(dtype),
@@ -196,6 +197,27 @@ def fit_lights(
         converged=found.converged,
         shape=found.shape.to(dtype),
         backend=ran,
+    )
+    return fit if fewer is None else _no_worse(fit, fewer, warm_starts[:, 0, -1])
+
+
+def _no_worse(fit: LightFit, fewer: LightFit, new_direction: torch.Tensor) -> LightFit:
+    """The fit of N, or where it came out worse on the fitting points (the grown start lost
+    its lead in the screening on a subset of them), the fit of N - 1 with one more light at
+    zero radiance, which has exactly its error: the fitted error never rises with N."""
+    worse = fit.rel_rmse > fewer.rel_rmse  # (B,)
+    directions = torch.cat((fewer.directions, new_direction.unsqueeze(1)), dim=1)
+    radiance = torch.cat((fewer.radiance, torch.zeros_like(fewer.radiance[:, :1])), dim=1)
+    pick = worse.view(-1, 1, 1)
+    return LightFit(
+        ambient=torch.where(worse.view(-1, 1), fewer.ambient, fit.ambient),
+        directions=torch.where(pick, directions.to(fit.directions.dtype), fit.directions),
+        radiance=torch.where(pick, radiance, fit.radiance),
+        rel_rmse=torch.where(worse, fewer.rel_rmse, fit.rel_rmse),
+        iterations=torch.where(worse, fewer.iterations, fit.iterations),
+        converged=torch.where(worse, fewer.converged, fit.converged),
+        shape=fit.shape,
+        backend=fit.backend,
     )
 
 
