@@ -37,10 +37,33 @@ from lightfit_torch.errors import LightfitError
 from lightfit_torch.linalg import cholesky_solve
 from lightfit_torch.model import DIRECTIONAL, LightModel, shade
 from lightfit_torch.refine import FullProblem
-from lightfit_torch.search import Effort, search, search_effort
-from lightfit_torch.starts import initial_lights, ka_tensor
+from lightfit_torch.search import GROW_AFTER, Effort, search, search_effort
+from lightfit_torch.starts import grown_start, initial_lights, ka_tensor
 
-__all__ = ["LightFit", "RefineResult", "fit_lights", "initial_lights", "refine_lights", "rel_rmse"]
+__all__ = [
+    "MAX_LIGHTS",
+    "fitting_faces",
+    "LightFit",
+    "RefineResult",
+    "fit_lights",
+    "initial_lights",
+    "refine_lights",
+    "rel_rmse",
+]
+
+# The most lights a fit takes (the compiled kernel's bound is 64: LF_MAX_LIGHTS).
+MAX_LIGHTS = 32
+# The paper's probe (320 faces), and the finer one beyond GROW_AFTER lights (fitting_faces).
+PAPER_FACES, FINE_FACES = 320, 1280
+
+
+def fitting_faces(n_lights: int) -> int:
+    """The probe faces to fit N lights on: the paper's 320 up to ``search.GROW_AFTER`` lights,
+    1280 beyond. Measured on the samples (dense error, fits of N grown from N - 1): with 320
+    points the dense error rose with N by up to 15 % (a studio, N = 21) as the lights learn
+    the gaps between the points; with 1280 it fell at every N from 10 to 24 and was lower,
+    0.0010 against 0.0023 for the studio at N = 24."""
+    return PAPER_FACES if n_lights <= GROW_AFTER else FINE_FACES
 
 
 @dataclass
@@ -107,6 +130,7 @@ def fit_lights(
     model: LightModel = DIRECTIONAL,
     effort: Effort | None = None,
     starts: torch.Tensor | None = None,
+    warm_starts: torch.Tensor | None = None,
     **overrides: int | float,
 ) -> LightFit:
     """Fit ambient + N lights to the probe radiances of B panoramas at once.
@@ -120,9 +144,15 @@ def fit_lights(
         backend: ``auto`` (the compiled kernel for the default model on CPU targets where it
             builds, else torch), ``torch`` or ``native`` (see ``backends``).
         model: the light model (``model.LightModel``); the default is directional lights.
-        effort: the search effort (default :func:`search.search_effort` of N).
+        effort: the search effort (default :func:`search.search_effort` of N). Beyond
+            ``GROW_AFTER`` lights of the default model, without explicit starts, the fit of
+            N - 1 lights is made first and grown by one (``starts.grown_start``) as a further
+            start, so the fitted error falls with N (the fits of fewer lights use the default
+            effort of their N).
         starts: optional explicit start directions (B, S, N, 3) instead of the greedy and
             scattered starts.
+        warm_starts: optional start directions (B, W, N, 3) searched besides the others
+            (``count`` passes the lights of N - 1 and one more where the residual is largest).
         overrides: fields of :class:`search.Effort` to change (e.g. ``keep=8``).
 
     Returns:
@@ -139,19 +169,26 @@ def fit_lights(
         effort = replace(effort, **overrides)
     except TypeError as error:
         raise LightfitError(f"fit_lights: {error}") from None
-    if starts is not None and (starts.dim() != 4 or starts.shape[0] != targets.shape[0]
-                               or starts.shape[2:] != (n_lights, 3)):  # fmt: skip
-        raise LightfitError(
-            f"expected starts of shape ({targets.shape[0]}, S, {n_lights}, 3), "
-            f"got {tuple(starts.shape)}"
-        )
+    for name, given in (("starts", starts), ("warm_starts", warm_starts)):
+        if given is not None and (given.dim() != 4 or given.shape[0] != targets.shape[0]
+                                  or given.shape[2:] != (n_lights, 3)):  # fmt: skip
+            raise LightfitError(
+                f"expected {name} of shape ({targets.shape[0]}, S, {n_lights}, 3), "
+                f"got {tuple(given.shape)}"
+            )
     normals = normals.to(targets.dtype)
-    found = search(ran, targets, normals, n_lights, ka, effort, model, starts)
+    fewer = None
+    if n_lights > GROW_AFTER and starts is None and warm_starts is None and model is DIRECTIONAL:
+        fewer = fit_lights(targets, normals, n_lights - 1, ka, backend=ran, **overrides)
+        warm_starts = grown_start(
+            targets, normals, fewer.ambient, fewer.directions, fewer.radiance, ka
+        )
+    found = search(ran, targets, normals, n_lights, ka, effort, model, starts, warm_starts)
     dtype = targets.dtype
     # The driver's cost is half the squared residual on every point (in double precision in
     # the kernel): the error without shading the panoramas again.
     error = (2.0 * found.cost.double()).clamp_min(0.0).sqrt()
-    return LightFit(
+    fit = LightFit(
         ambient=found.linear[:, 0].to(dtype),
         directions=found.directions.to(dtype),
         radiance=found.linear[:, 1:].to(dtype),
@@ -160,6 +197,27 @@ def fit_lights(
         converged=found.converged,
         shape=found.shape.to(dtype),
         backend=ran,
+    )
+    return fit if fewer is None else _no_worse(fit, fewer, warm_starts[:, 0, -1])
+
+
+def _no_worse(fit: LightFit, fewer: LightFit, new_direction: torch.Tensor) -> LightFit:
+    """The fit of N, or where it came out worse on the fitting points (the grown start lost
+    its lead in the screening on a subset of them), the fit of N - 1 with one more light at
+    zero radiance, which has exactly its error: the fitted error never rises with N."""
+    worse = fit.rel_rmse > fewer.rel_rmse  # (B,)
+    directions = torch.cat((fewer.directions, new_direction.unsqueeze(1)), dim=1)
+    radiance = torch.cat((fewer.radiance, torch.zeros_like(fewer.radiance[:, :1])), dim=1)
+    pick = worse.view(-1, 1, 1)
+    return LightFit(
+        ambient=torch.where(worse.view(-1, 1), fewer.ambient, fit.ambient),
+        directions=torch.where(pick, directions.to(fit.directions.dtype), fit.directions),
+        radiance=torch.where(pick, radiance, fit.radiance),
+        rel_rmse=torch.where(worse, fewer.rel_rmse, fit.rel_rmse),
+        iterations=torch.where(worse, fewer.iterations, fit.iterations),
+        converged=torch.where(worse, fewer.converged, fit.converged),
+        shape=fit.shape,
+        backend=fit.backend,
     )
 
 
@@ -174,8 +232,8 @@ def _check_problem(targets: torch.Tensor, normals: torch.Tensor, n_lights: int) 
         raise LightfitError(
             f"expected normals on the targets' device {targets.device}, got {normals.device}"
         )
-    if not isinstance(n_lights, int) or n_lights < 1:
-        raise LightfitError(f"expected n_lights >= 1, got {n_lights}")
+    if not isinstance(n_lights, int) or not 1 <= n_lights <= MAX_LIGHTS:
+        raise LightfitError(f"expected n_lights from 1 to {MAX_LIGHTS}, got {n_lights}")
     if not targets.is_floating_point():
         raise LightfitError(f"expected floating-point targets, got {targets.dtype}")
     # Extremes, not an elementwise mask: NaN propagates through both, and a tenth of the cost.

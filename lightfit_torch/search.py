@@ -27,10 +27,13 @@ from lightfit_torch.backends import Solved, run_lm
 from lightfit_torch.model import LightModel
 from lightfit_torch.starts import screening_points, start_directions
 
-__all__ = ["Effort", "Found", "search", "search_effort"]
+__all__ = ["GROW_AFTER", "Effort", "Found", "search", "search_effort"]
 
 # Panoramas per block of the compiled kernel: bounds the starts' (B, Q) score tables.
 NATIVE_LARGEST_BLOCK = 256
+# Beyond this many lights ``fit.fit_lights`` also starts a fit of N from the fit of N - 1 and
+# one more light (``starts.grown_start``), so the error on the fitted points never rises with N.
+GROW_AFTER = 8
 # Elements of the torch backend's largest tensor (the rows of ``projection``) per block.
 TORCH_BLOCK_ELEMENTS = 1 << 23
 
@@ -73,12 +76,20 @@ def search_effort(n_lights: int) -> Effort:
         return Effort()
     if n_lights <= 4:
         return Effort(n_random=8, keep=4)
+    if n_lights > GROW_AFTER:
+        # fit.fit_lights adds the fit of N - 1 grown by one light as a start: that start
+        # carries the search, and the 16 starts of N = 4 look for a better basin besides.
+        return Effort(n_random=8, keep=4)
     # 32 scattered starts, not 16: on rotated samples at N = 8 the worst ratio to scipy's best
-    # of 8 fell from 1.30 to 1.16. Long runs of many starts: the kernel's blocks are single
-    # panoramas, which share out evenly among threads.
+    # of 8 fell from 1.30 to 1.16. Screened for 10 iterations on 120 points, the best 12
+    # refined: against refining all 40, at N = 8 on 16 sample views a third of the time, all
+    # within 5 % of scipy's best of 8 by dense error (15 of 16), the worst ratio 1.05 (1.16),
+    # the median 0.977 (0.959); on 64 rotated views the fitted median 4.6 % higher. Long runs
+    # of few starts: the kernel's blocks are single panoramas, which share out evenly.
     return Effort(
-        n_random=32, halve_after=0, prune_after=0, keep=0, max_iterations=120, native_block=1
-    )
+        n_random=32, screen_points=120, halve_after=0, prune_after=10, keep=12,
+        max_iterations=120, native_block=1,
+    )  # fmt: skip
 
 
 class Found(NamedTuple):
@@ -102,6 +113,7 @@ def search(
     effort: Effort,
     model: LightModel,
     starts: torch.Tensor | None = None,
+    warm_starts: torch.Tensor | None = None,
 ) -> Found:
     """The search on B panoramas, in blocks (module docstring).
 
@@ -109,6 +121,8 @@ def search(
         backend: ``torch`` or ``native``; targets: (B, P, 3); normals: (P, 3), same dtype.
         ka: (1,) ambient coefficient.
         starts: optional explicit start directions (B, S, N, 3) instead of ``starts``'s.
+        warm_starts: optional start directions (B, W, N, 3) searched before the others
+            (``starts``'s or the explicit ones), e.g. a fit of N - 1 lights and one more.
 
     Returns:
         :class:`Found`, on the targets' device.
@@ -120,6 +134,7 @@ def search(
     else:
         threads = 1
         n_starts = effort.n_starts + effort.n_random if starts is None else starts.shape[1]
+        n_starts += 0 if warm_starts is None else warm_starts.shape[1]
         kept = min(effort.keep or n_starts, n_starts)
         rows = (3 + model.shape_size) * n_lights * normals.shape[0]
         size = max(1, TORCH_BLOCK_ELEMENTS // (rows * kept))
@@ -127,9 +142,11 @@ def search(
     def one_block(first: int) -> Found:
         block = slice(first, first + size)
         block_starts = None if starts is None else starts[block]
+        block_warm = None if warm_starts is None else warm_starts[block]
         return _search_block(
-            backend, targets[block], normals, n_lights, ka, effort, model, block_starts
-        )
+            backend, targets[block], normals, n_lights, ka, effort, model, block_starts,
+            block_warm,
+        )  # fmt: skip
 
     firsts = range(0, batch, size)
     parts = _in_threads(one_block, firsts, min(threads, len(firsts)))
@@ -144,7 +161,7 @@ def _in_threads(work: Callable[[int], Found], firsts: range, threads: int) -> li
         return list(pool.map(work, firsts))
 
 
-def _search_block(backend, targets, normals, n_lights, ka, effort, model, starts) -> Found:
+def _search_block(backend, targets, normals, n_lights, ka, effort, model, starts, warm) -> Found:
     batch, device = targets.shape[0], targets.device
     subset = screening_points(normals, effort.screen_points)
     coarse_targets, coarse_normals = targets[:, subset], normals[subset]
@@ -153,6 +170,8 @@ def _search_block(backend, targets, normals, n_lights, ka, effort, model, starts
             coarse_targets, coarse_normals, n_lights, ka, effort.n_starts, effort.n_random,
             compiled=backend == "native",
         )  # fmt: skip
+    if warm is not None:
+        starts = torch.cat((warm.to(starts.dtype), starts), dim=1)
     n_starts = starts.shape[1]
     count = batch * n_starts
     n_alive = min(effort.keep or n_starts, n_starts)

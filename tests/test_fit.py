@@ -2,13 +2,15 @@ import math
 
 import pytest
 import torch
-from synthetic import disc_panorama, spread_directions
+from synthetic import SAMPLE_FILES, disc_panorama, spread_directions
 
 from lightfit_torch import native
+from lightfit_torch.dense import dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError
-from lightfit_torch.fit import fit_lights, refine_lights
+from lightfit_torch.fit import fit_lights, fitting_faces, refine_lights
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import probe_radiance
+from lightfit_torch.io import load_panorama
 from lightfit_torch.linalg import cholesky_solve
 from lightfit_torch.model import shade
 from lightfit_torch.projection import rotate as _rotate
@@ -172,7 +174,8 @@ def test_cholesky_solve_flags_failures_with_nan() -> None:
     [
         (torch.zeros(2, 320, 4), NORMALS, 2, 1.0, r"targets of shape \(B, P, 3\)"),
         (torch.zeros(2, 320, 3), NORMALS[:10], 2, 1.0, r"normals of shape \(320, 3\)"),
-        (torch.zeros(2, 320, 3), NORMALS, 0, 1.0, "n_lights >= 1"),
+        (torch.zeros(2, 320, 3), NORMALS, 0, 1.0, "n_lights from 1 to 32"),
+        (torch.zeros(2, 320, 3), NORMALS, 33, 1.0, "n_lights from 1 to 32"),
         (torch.zeros(2, 320, 3), NORMALS, 2, -1.0, "ka"),
         (torch.full((2, 320, 3), float("nan")), NORMALS, 2, 1.0, "NaN"),
         (torch.zeros(2, 320, 3, dtype=torch.int32), NORMALS, 2, 1.0, "floating-point"),
@@ -188,3 +191,22 @@ def test_unknown_backend_and_effort_fields_are_refused() -> None:
         fit_lights(torch.zeros(1, 320, 3), NORMALS, 2, backend="fortran")
     with pytest.raises(LightfitError, match="keeep"):
         fit_lights(torch.zeros(1, 320, 3), NORMALS, 2, keeep=3)
+
+
+def test_beyond_eight_lights_the_error_never_rises_with_one_light_more() -> None:
+    """Fits of N > 8 grow from N - 1 (on the finer probe of ``fitting_faces``): on the samples
+    whose error curves were the least regular, the error on the fitted points never rises, and
+    the dense error stays within 10 % of that of one light fewer (it rose 5 % at most here)."""
+    names = ("studio.exr", "city.exr", "night.exr")
+    pixels = torch.stack([load_panorama(p) for p in SAMPLE_FILES if p.name in names])
+    normals = probe_normals(fitting_faces(9))
+    targets, dense = probe_radiance(pixels, normals), probe_radiance(pixels, dense_normals())
+    fitted, curve = [], []
+    for n_lights in (9, 10, 11):
+        fit = fit_lights(targets, normals, n_lights)
+        fitted.append(fit.rel_rmse)
+        curve.append(dense_rel_rmse(dense, fit.ambient, fit.directions, fit.radiance))
+    for fewer, more in zip(fitted, fitted[1:], strict=False):
+        assert bool((more <= fewer).all()), (fewer, more)
+    for fewer, more in zip(curve, curve[1:], strict=False):
+        assert bool((more <= 1.1 * fewer).all()), (fewer, more)
