@@ -34,10 +34,10 @@ from lightfit_torch.fit import fit_lights, refine_lights  # noqa: E402
 from lightfit_torch.onnx_export import (  # noqa: E402
     DEFAULT_ITERATIONS,
     DEFAULT_LIGHTS,
-    FIT_FILE,
-    export_fit,
-    load_fit_model,
-    run_fit,
+    REFINE_FILE,
+    export_refine,
+    load_refine_model,
+    run_refine,
     start_lights,
 )
 
@@ -55,11 +55,11 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as scratch:
         if args.model is None:
             start = time.perf_counter()
-            path = export_fit(Path(scratch) / FIT_FILE, DEFAULT_LIGHTS, DEFAULT_ITERATIONS)
+            path = export_refine(Path(scratch) / REFINE_FILE, DEFAULT_LIGHTS, DEFAULT_ITERATIONS)
             export_seconds = time.perf_counter() - start
         else:
-            path, export_seconds = Path(args.model) / FIT_FILE, None
-        model = load_fit_model(path, threads=args.threads, spinning=True)
+            path, export_seconds = Path(args.model) / REFINE_FILE, None
+        model = load_refine_model(path, threads=args.threads, spinning=True)
 
     targets, normals = _targets.rotated_targets(args.batch)
     start_time = time.perf_counter()
@@ -70,7 +70,7 @@ def main() -> int:
     outputs = {}
 
     def onnx_run() -> None:
-        outputs["onnx"] = run_fit(model, targets, normals, *start, args.ka)
+        outputs["onnx"] = run_refine(model, targets, normals, *start, args.ka)
 
     def torch_run(dtype: torch.dtype) -> None:
         inputs = [x.to(dtype) for x in (targets, normals, *start, ka)]

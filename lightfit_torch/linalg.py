@@ -4,7 +4,7 @@ ONNX has no linear solver. The fitter's damped normal equations ``A x = rhs`` ar
 3 + 5N unknowns, N lights) and symmetric positive definite, so a Cholesky factorisation
 unrolled over the n columns, a number known when the graph is traced, needs nothing but
 slices, products, differences and one reciprocal square root per column.
-:func:`cholesky_solve_unrolled` is the ``solve=`` that ``onnx_export.export_fit`` hands to
+:func:`cholesky_solve_unrolled` is the ``solve=`` that ``onnx_export.export_refine`` hands to
 the fitter; ``tests/test_linalg.py`` checks it against ``torch.linalg``.
 """
 
@@ -12,7 +12,13 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["cholesky_solve", "cholesky_solve_unrolled", "cholesky_unrolled"]
+__all__ = [
+    "cholesky_solve",
+    "cholesky_solve_unrolled",
+    "cholesky_unrolled",
+    "factor_solve_unrolled",
+    "lower_solve_unrolled",
+]
 
 
 def _static_size(size: int | torch.Tensor) -> int:
@@ -106,7 +112,51 @@ def cholesky_solve_unrolled(matrices: torch.Tensor, rhs: torch.Tensor) -> torch.
         solution.append(x_j)  # (..., 1, 1)
         if j > 0:
             remainder = remainder - x_j * rows[j]
-    return torch.cat(solution[::-1], dim=-1).squeeze(-2)
+    # Indexing, not squeeze: a squeeze of a dimension of unknown size exports as an If.
+    return torch.cat(solution[::-1], dim=-1)[..., 0, :]
+
+
+def lower_solve_unrolled(factor: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+    """Solve L Y = rhs by forward substitution, unrolled over the n rows (one MatMul each).
+
+    Args:
+        factor: (..., n, n) lower triangular L, n fixed when traced.
+        rhs: (..., n, k) right-hand sides, batch dimensions equal to those of ``factor``.
+
+    Returns:
+        (..., n, k) Y; non-finite where L has a zero or non-finite diagonal entry.
+    """
+    n = _static_size(factor.shape[-1])
+    solved: list[torch.Tensor] = []
+    for i in range(n):
+        row = factor[..., i : i + 1, :]  # (..., 1, n)
+        value = rhs[..., i : i + 1, :]
+        if i:
+            value = value - row[..., :i] @ torch.cat(solved, dim=-2)
+        solved.append(value / row[..., i : i + 1])
+    return torch.cat(solved, dim=-2)
+
+
+def factor_solve_unrolled(factor: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+    """Solve L L^T X = rhs from a Cholesky factor, as ``torch.cholesky_solve``, unrolled.
+
+    Args:
+        factor: (..., n, n) lower triangular L (:func:`cholesky_unrolled`), n fixed when traced.
+        rhs: (..., n, k) right-hand sides.
+
+    Returns:
+        (..., n, k) X; non-finite where the factor is.
+    """
+    n = _static_size(factor.shape[-1])
+    forward = lower_solve_unrolled(factor, rhs)
+    solved: list[torch.Tensor] = []  # from the last unknown up
+    for i in reversed(range(n)):
+        value = forward[..., i : i + 1, :]
+        if solved:
+            below = factor[..., i + 1 :, i : i + 1].transpose(-1, -2)  # (..., 1, n - i - 1)
+            value = value - below @ torch.cat(solved[::-1], dim=-2)
+        solved.append(value / factor[..., i : i + 1, i : i + 1])
+    return torch.cat(solved[::-1], dim=-2)
 
 
 def cholesky_solve(matrices: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:

@@ -1,10 +1,11 @@
-"""ONNX export of the shading model and of the fitter, and their parity check in onnxruntime.
+"""ONNX export of lightfit's stages, and their parity check in onnxruntime.
 
-Two models, each with a JSON description of the same stem beside it (``shading.json``,
-``fit.json``: inputs, outputs, frame, units), also stored in the model's metadata:
+Four models, each with a JSON description of the same stem beside it (inputs, outputs, frame,
+units, budgets), also stored in the model's metadata:
 
+- ``probe.onnx`` and ``fit.onnx``: the probe step and the whole estimator (``onnx_fit``).
 - ``shading.onnx``: :func:`lightfit_torch.model.shade`, traced, with B, N and P dynamic.
-- ``fit.onnx``: :func:`lightfit_torch.fit.refine_lights`, traced for a light count and a
+- ``refine.onnx``: :func:`lightfit_torch.fit.refine_lights`, traced for a light count and a
   number of Levenberg-Marquardt iterations fixed at export, with the damped normal equations
   solved by :func:`lightfit_torch.linalg.cholesky_solve_unrolled` (ONNX has no linear
   solver); B and P dynamic.
@@ -14,10 +15,10 @@ Both are the very torch functions the package runs, traced by the TorchScript-ba
 ``onnxscript``, and took 44 s for a fitter of two iterations where this one takes 15 s for
 twenty), and unrolls the fixed loops of the fitter and of the Cholesky solve into a flat graph
 of elementwise operators and MatMuls. Tracing records what runs, so the traced code must not
-write in place through views (the tracer loses such writes); :func:`export_fit` runs the
+write in place through views (the tracer loses such writes); :func:`export_refine` runs the
 exported fitter once against torch and refuses a model that disagrees.
 
-Precision. fit.onnx takes and returns float32 but computes in float64 by default. Gauss-Newton
+Precision. refine.onnx takes and returns float32 but computes in float64 by default. Gauss-Newton
 steps at small damping amplify rounding: two float32 runs of the same fitter that differ only
 in the order of their sums (torch and onnxruntime, or torch with two linear solvers) end more
 than 1e-3 apart on several percent of real panoramas after 20 iterations, while float64 runs
@@ -62,32 +63,34 @@ __all__ = [
     "DEFAULT_LIGHTS",
     "DEFAULT_OPSET",
     "DEFAULT_PRECISION",
-    "FIT_FILE",
+    "REFINE_FILE",
     "MAX_LIGHTS",
     "PRECISIONS",
     "SHADING_FILE",
     "SUPPORTED_OPSETS",
     "TOLERANCES",
-    "FitModel",
+    "RefineModel",
     "check_models",
     "convergence_check",
     "describe_model",
-    "export_fit",
+    "export_refine",
     "export_models",
     "export_shading",
-    "fit_parity",
-    "load_fit_model",
+    "refine_parity",
+    "load_refine_model",
     "load_shading_model",
     "parity_problems",
-    "reference_fit",
-    "run_fit",
+    "reference_refine",
+    "run_refine",
     "run_shading",
     "shading_parity",
     "start_lights",
 ]
 
 SHADING_FILE = "shading.onnx"
+REFINE_FILE = "refine.onnx"
 FIT_FILE = "fit.onnx"
+PROBE_FILE = "probe.onnx"
 # Opset 17 (2022): run by onnxruntime since 1.11, onnxruntime-web and -mobile included.
 DEFAULT_OPSET = 17
 SUPPORTED_OPSETS = range(13, 21)
@@ -112,7 +115,7 @@ TOLERANCES = {
     # the others (an accept / reject decision flipped by rounding) end at most this far above
     # torch's rel_rmse
     "rel_rmse_excess": 1e-3,
-    # fit.onnx from within 10 degrees of the true lights of exact model targets reaches this
+    # refine.onnx from within 10 degrees of the true lights of exact model targets reaches this
     "converged_rel_rmse": 1e-3,
 }
 # A radiance is compared relative to max(|its torch value|, this fraction of the problem's
@@ -163,7 +166,7 @@ def _shading_io() -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     return inputs, outputs
 
 
-def _fit_io(n_lights: int | str) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+def _refine_io(n_lights: int | str) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     # ONNX names a value once, so the outputs cannot share the names of the start's inputs.
     inputs = [
         _spec("targets", ("B", "P", 3), "probe radiances to fit (e.g. ibl.probe_radiance)"),
@@ -192,9 +195,9 @@ def describe_model(
     """The JSON description written beside each model: all a user of another language needs.
 
     Args:
-        kind: ``"shading"`` or ``"fit"``.
+        kind: ``"shading"`` or ``"refine"`` (probe.onnx and fit.onnx: ``onnx_fit``).
         opset: ONNX opset the model is exported with.
-        n_lights, iterations, precision: for ``"fit"``, the light count, the number of LM
+        n_lights, iterations, precision: for ``"refine"``, the light count, the number of LM
             iterations and the arithmetic fixed at export.
 
     Returns:
@@ -204,15 +207,15 @@ def describe_model(
     if kind == "shading":
         inputs, outputs = _shading_io()
         dynamic = {"B": "light sets", "N": "lights per set", "P": "surface normals"}
-    elif kind == "fit":
-        inputs, outputs = _fit_io(int(n_lights))
+    elif kind == "refine":
+        inputs, outputs = _refine_io(int(n_lights))
         dynamic = {"B": "problems (panoramas)", "P": "probe normals"}
     else:
-        raise ValueError(f"expected kind 'shading' or 'fit', got {kind!r}")
+        raise ValueError(f"expected kind 'shading' or 'refine', got {kind!r}")
     description: dict[str, Any] = {
         "format": "lightfit-onnx",
         "format_version": FORMAT_VERSION,
-        "model": SHADING_FILE if kind == "shading" else FIT_FILE,
+        "model": SHADING_FILE if kind == "shading" else REFINE_FILE,
         "kind": kind,
         "opset": int(opset),
         "exported_with": _versions(),
@@ -223,7 +226,7 @@ def describe_model(
         "outputs": outputs,
         "dynamic_axes": dynamic,
     }
-    if kind == "fit":
+    if kind == "refine":
         description.update(
             lights=int(n_lights),
             iterations=int(iterations),
@@ -262,7 +265,7 @@ class _Shading(torch.nn.Module):
         return shade(normals, ambient, directions, radiance, ka)
 
 
-class _Fit(torch.nn.Module):
+class _Refine(torch.nn.Module):
     def __init__(self, iterations: int, dtype: torch.dtype) -> None:
         super().__init__()
         self.iterations = iterations
@@ -395,7 +398,7 @@ def _export(
         )
     model = onnx.load(str(path))
     _declare_shapes(model, description)
-    model.doc_string = _EQUATION
+    model.doc_string = description.get("equation", _EQUATION)
     model.producer_name = "lightfit_torch"
     del model.metadata_props[:]
     entry = model.metadata_props.add()
@@ -423,7 +426,7 @@ def export_shading(path: str | Path, opset: int = DEFAULT_OPSET) -> Path:
     return _export(_Shading().eval(), example, Path(path), describe_model("shading", opset))
 
 
-def export_fit(
+def export_refine(
     path: str | Path,
     n_lights: int = DEFAULT_LIGHTS,
     iterations: int = DEFAULT_ITERATIONS,
@@ -460,19 +463,19 @@ def export_fit(
     generator = torch.Generator().manual_seed(0)
     targets = shade(normals, *_random_light_sets(2, n_lights, generator))
     example = (targets, normals, *start_lights(targets, normals, n_lights), torch.ones(1))
-    description = describe_model("fit", opset, n_lights, iterations, precision)
-    module = _Fit(iterations, PRECISIONS[precision]).eval()
+    description = describe_model("refine", opset, n_lights, iterations, precision)
+    module = _Refine(iterations, PRECISIONS[precision]).eval()
     path = _export(module, example, Path(path), description)
-    _verify_fit(path, example)
+    _verify_refine(path, example)
     return path
 
 
-def _verify_fit(path: Path, example: tuple[torch.Tensor, ...]) -> None:
-    """Refuse a fit.onnx that does not fit: the TorchScript tracer records some torch code
+def _verify_refine(path: Path, example: tuple[torch.Tensor, ...]) -> None:
+    """Refuse a refine.onnx that does not fit: the TorchScript tracer records some torch code
     wrongly without a word (an in-place write through a view is lost, for one)."""
-    model = load_fit_model(path)
-    got = run_fit(model, *example[:-1], float(example[-1]))[3]
-    want = reference_fit(model, *example[:-1], float(example[-1]))[3]
+    model = load_refine_model(path)
+    got = run_refine(model, *example[:-1], float(example[-1]))[3]
+    want = reference_refine(model, *example[:-1], float(example[-1]))[3]
     excess = float(np.nan_to_num(got - want, nan=np.inf).max())
     if excess > TOLERANCES["rel_rmse_excess"]:
         path.unlink()
@@ -490,18 +493,32 @@ def export_models(
     iterations: int = DEFAULT_ITERATIONS,
     opset: int = DEFAULT_OPSET,
     precision: str = DEFAULT_PRECISION,
+    ka: float = 1.0,
 ) -> list[Path]:
-    """Write ``shading.onnx``, ``fit.onnx`` and their JSON descriptions into ``folder``.
+    """Write ``probe.onnx``, ``fit.onnx`` (the estimator, ``n_lights`` lights, ambient
+    coefficient ``ka``, the search effort of ``search.search_effort``), ``refine.onnx`` (the
+    polish: ``iterations``, ``precision``), ``shading.onnx`` and their JSON into ``folder``.
 
     Returns:
-        The four paths written.
+        The eight paths written.
     """
+    from lightfit_torch.onnx_fit import export_estimator, export_probe
+
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise LightfitError(f"{folder}: exists and is not a folder")
-    fit = export_fit(folder / FIT_FILE, n_lights, iterations, opset, precision)
+    opset = _check_opset(opset)
+    if isinstance(ka, bool) or not math.isfinite(float(ka)) or float(ka) < 0:
+        raise LightfitError(f"expected ka to be a finite number >= 0, got {ka}")
+    refine = export_refine(folder / REFINE_FILE, n_lights, iterations, opset, precision)
+    probe = export_probe(folder / PROBE_FILE, opset)
+    fit = export_estimator(folder / FIT_FILE, n_lights, float(ka), opset)
     shading = export_shading(folder / SHADING_FILE, opset)
-    return [shading, shading.with_suffix(".json"), fit, fit.with_suffix(".json")]
+    return [
+        path
+        for model in (probe, fit, refine, shading)
+        for path in (model, model.with_suffix(".json"))
+    ]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -509,8 +526,8 @@ def export_models(
 
 
 @dataclass(frozen=True)
-class FitModel:
-    """An onnxruntime session of a fit.onnx and what its metadata says of it."""
+class RefineModel:
+    """An onnxruntime session of a refine.onnx and what its metadata says of it."""
 
     session: onnxruntime.InferenceSession
     n_lights: int
@@ -572,8 +589,12 @@ def _check_values(path: Path, what: str, values: Any, expected: list[dict[str, A
             )
 
 
-def _load_checked(path: Path, kind: str) -> dict[str, Any]:
-    """Check an ONNX file against the lightfit contract of ``kind``; returns its metadata."""
+def _load_checked_model(path: Path) -> tuple[onnx.ModelProto, dict[str, Any]]:
+    """An ONNX file loaded (its weights not needed) and its lightfit metadata ({} if none).
+
+    Raises:
+        LightfitError: missing file, not ONNX, metadata that is not JSON.
+    """
     import onnx
 
     if not path.is_file():
@@ -584,20 +605,6 @@ def _load_checked(path: Path, kind: str) -> dict[str, Any]:
         raise LightfitError(f"{path}: not an ONNX model ({_one_line(error)})") from None
     if not model.graph.node or not model.opset_import:
         raise LightfitError(f"{path}: not an ONNX model (no graph)")
-    if kind == "fit":
-        directions = [v for v in model.graph.input if v.name == "directions"]
-        fixed = (
-            directions
-            and len(_dims(directions[0])) == 3
-            and isinstance(_dims(directions[0])[1], int)
-        )
-        expected_in, expected_out = _fit_io(_dims(directions[0])[1] if fixed else "N")
-    else:
-        expected_in, expected_out = _shading_io()
-    _check_values(path, "input", model.graph.input, expected_in)
-    _check_values(path, "output", model.graph.output, expected_out)
-    if kind == "fit" and not fixed:
-        raise LightfitError(f"{path}: expected input directions with a fixed light count")
     description: dict[str, Any] = {}
     for entry in model.metadata_props:
         if entry.key == "lightfit":
@@ -605,6 +612,26 @@ def _load_checked(path: Path, kind: str) -> dict[str, Any]:
                 description = json.loads(entry.value)
             except json.JSONDecodeError:
                 raise LightfitError(f"{path}: its lightfit metadata is not JSON") from None
+    return model, description
+
+
+def _load_checked(path: Path, kind: str) -> dict[str, Any]:
+    """Check an ONNX file against the lightfit contract of ``kind``; returns its metadata."""
+    model, description = _load_checked_model(path)
+    if kind == "refine":
+        directions = [v for v in model.graph.input if v.name == "directions"]
+        fixed = (
+            directions
+            and len(_dims(directions[0])) == 3
+            and isinstance(_dims(directions[0])[1], int)
+        )
+        expected_in, expected_out = _refine_io(_dims(directions[0])[1] if fixed else "N")
+    else:
+        expected_in, expected_out = _shading_io()
+    _check_values(path, "input", model.graph.input, expected_in)
+    _check_values(path, "output", model.graph.output, expected_out)
+    if kind == "refine" and not fixed:
+        raise LightfitError(f"{path}: expected input directions with a fixed light count")
     return description
 
 
@@ -621,10 +648,10 @@ def load_shading_model(
     return _session(path, threads)
 
 
-def load_fit_model(
+def load_refine_model(
     path: str | Path, threads: int | None = None, spinning: bool = False
-) -> FitModel:
-    """An onnxruntime session (CPU) of a fit.onnx, its inputs, outputs and metadata checked.
+) -> RefineModel:
+    """An onnxruntime session (CPU) of a refine.onnx, its inputs, outputs and metadata checked.
 
     Args:
         threads: onnxruntime intra-op threads (default: its own choice).
@@ -635,10 +662,10 @@ def load_fit_model(
         LightfitError: missing file, not ONNX, wrong inputs or outputs, no lightfit metadata.
     """
     path = Path(path)
-    description = _load_checked(path, "fit")
+    description = _load_checked(path, "refine")
     lights, iterations = description.get("lights"), description.get("iterations")
     precision = description.get("precision")
-    if description.get("kind") != "fit" or not isinstance(iterations, int):
+    if description.get("kind") != "refine" or not isinstance(iterations, int):
         raise LightfitError(f"{path}: no lightfit metadata (write it with lightfit export-onnx)")
     if precision not in PRECISIONS:
         raise LightfitError(f"{path}: unknown precision {precision!r} in its metadata")
@@ -646,7 +673,7 @@ def load_fit_model(
     n_lights = session.get_inputs()[3].shape[1]
     if lights != n_lights:
         raise LightfitError(f"{path}: its metadata says {lights} lights, its inputs {n_lights}")
-    return FitModel(session, n_lights, iterations, precision, path)
+    return RefineModel(session, n_lights, iterations, precision, path)
 
 
 def _numpy(value: Any) -> np.ndarray:
@@ -673,10 +700,10 @@ def run_shading(
     return session.run(["probe_radiance"], feeds)[0]
 
 
-def run_fit(
-    model: FitModel, targets, normals, ambient, directions, radiance, ka: float
+def run_refine(
+    model: RefineModel, targets, normals, ambient, directions, radiance, ka: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Run a fit.onnx; arguments as :func:`lightfit_torch.fit.refine_lights`, ka a float.
+    """Run a refine.onnx; arguments as :func:`lightfit_torch.fit.refine_lights`, ka a float.
 
     Returns:
         fitted ambient (B, 3), directions (B, N, 3), radiance (B, N, 3) and rel_rmse (B,),
@@ -690,15 +717,15 @@ def run_fit(
         "radiance": _numpy(radiance),
         "ka": np.array([ka], dtype=np.float32),
     }
-    names = [spec["name"] for spec in _fit_io(model.n_lights)[1]]
+    names = [spec["name"] for spec in _refine_io(model.n_lights)[1]]
     return tuple(model.session.run(names, feeds))
 
 
-def reference_fit(
-    model: FitModel, targets, normals, ambient, directions, radiance, ka: float
+def reference_refine(
+    model: RefineModel, targets, normals, ambient, directions, radiance, ka: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """What fit.onnx should give: the torch fitter on the same float32 inputs, in the model's
-    precision, with its own (torch.linalg) solver. Returns as :func:`run_fit`."""
+    """What refine.onnx should give: the torch fitter on the same float32 inputs, in the model's
+    precision, with its own (torch.linalg) solver. Returns as :func:`run_refine`."""
     dtype = PRECISIONS[model.precision]
     inputs = [
         torch.as_tensor(_numpy(x)).to(dtype)
@@ -836,13 +863,13 @@ def _worst(values: np.ndarray) -> float | None:
     return float(values.max()) if np.isfinite(values).all() else math.inf
 
 
-def fit_parity(
-    model: FitModel, targets: torch.Tensor, normals: torch.Tensor, ka: float = 1.0
+def refine_parity(
+    model: RefineModel, targets: torch.Tensor, normals: torch.Tensor, ka: float = 1.0
 ) -> dict[str, Any]:
-    """fit.onnx against the torch fitter, from the same start for the same iterations.
+    """refine.onnx against the torch fitter, from the same start for the same iterations.
 
     Args:
-        model: a loaded fit.onnx.
+        model: a loaded refine.onnx.
         targets: (B, P, 3) probe radiances; normals: (P, 3) unit probe normals.
         ka: ambient coefficient of both fits.
 
@@ -857,8 +884,8 @@ def fit_parity(
     start = start_lights(targets, normals, model.n_lights, ka) if count else None
     if not count:
         return {"problems": 0, "passed": True}
-    want = [x.astype(np.float64) for x in reference_fit(model, targets, normals, *start, ka)]
-    got = [x.astype(np.float64) for x in run_fit(model, targets, normals, *start, ka)]
+    want = [x.astype(np.float64) for x in reference_refine(model, targets, normals, *start, ka)]
+    got = [x.astype(np.float64) for x in run_refine(model, targets, normals, *start, ka)]
 
     values_want = np.concatenate((want[0], want[2].reshape(count, -1)), axis=1)
     values_got = np.concatenate((got[0], got[2].reshape(count, -1)), axis=1)
@@ -928,9 +955,9 @@ def shading_parity(session: onnxruntime.InferenceSession, seed: int = 0) -> dict
 
 
 def convergence_check(
-    model: FitModel, normals: torch.Tensor, problems: int = 64, seed: int = 1
+    model: RefineModel, normals: torch.Tensor, problems: int = 64, seed: int = 1
 ) -> dict[str, Any]:
-    """fit.onnx on exact model targets, started within 10 degrees of the true lights.
+    """refine.onnx on exact model targets, started within 10 degrees of the true lights.
 
     The true lights are random (:func:`_random_light_sets`, ka = 1); the start has the true
     ambient and radiances and each true direction tilted by 5 to 10 degrees.
@@ -942,7 +969,7 @@ def convergence_check(
     ambient, directions, radiance = _random_light_sets(problems, model.n_lights, generator)
     targets = shade(normals, ambient, directions, radiance)
     start = _tilt(directions, CONVERGENCE_START_DEG, generator)
-    rel_rmse = run_fit(model, targets, normals, ambient, start, radiance, 1.0)[3]
+    rel_rmse = run_refine(model, targets, normals, ambient, start, radiance, 1.0)[3]
     worst = _worst(rel_rmse.astype(np.float64))
     return {
         "problems": problems,
@@ -967,7 +994,8 @@ def check_models(
     """The parity suite of ``lightfit check-onnx``: onnxruntime (CPU) against torch.
 
     Args:
-        folder: holds ``shading.onnx`` and ``fit.onnx`` as :func:`export_models` writes them.
+        folder: holds ``probe.onnx``, ``fit.onnx``, ``refine.onnx`` and ``shading.onnx`` as
+            :func:`export_models` writes them.
         panoramas: folder of real panoramas for fit targets; None: the bundled samples
             (``examples/hdri``), or synthetic targets only, with a warning, where the
             installed package has no copy of them.
@@ -975,8 +1003,10 @@ def check_models(
         threads: onnxruntime intra-op threads (None: its default).
 
     Returns:
-        The JSON-ready report: versions, tolerances, ``shading``, ``fit`` (per kind of
-        target and ``all``), ``convergence`` and ``passed`` (all of them passed).
+        The JSON-ready report: versions, tolerances, ``probe`` (against
+        ``ibl.probe_radiance``), ``fit`` (``parity`` against the torch backend's search,
+        ``quality``: the dense-error bar against ``lightfit fit``), ``shading``, ``refine``
+        (per kind of target and ``all``), ``convergence`` and ``passed`` (all of them).
 
     Raises:
         LightfitError: the folder or a model is missing, is not ONNX or has wrong inputs.
@@ -995,13 +1025,18 @@ def check_models(
             panoramas = None
     elif not Path(panoramas).is_dir() or not _panorama_files(Path(panoramas)):
         raise LightfitError(f"{panoramas}: not a folder of .exr or .hdr panoramas")
-    shading = load_shading_model(folder / SHADING_FILE, threads)
-    fit = load_fit_model(folder / FIT_FILE, threads)
+    from lightfit_torch import onnx_fit
 
+    probe = onnx_fit.load_probe(folder / PROBE_FILE, threads)
+    estimator = onnx_fit.load_estimator(folder / FIT_FILE, threads)
+    shading = load_shading_model(folder / SHADING_FILE, threads)
+    fit = load_refine_model(folder / REFINE_FILE, threads)
+
+    files = _panorama_files(Path(panoramas)) if panoramas is not None else []
     normals = probe_normals(PROBE_POINTS)
     problems = parity_problems(normals, fit.n_lights, panoramas, rotations, synthetic)
-    real = fit_parity(fit, problems["real"], normals, 1.0)
-    synthetic_report = fit_parity(fit, problems["synthetic"], normals, SYNTHETIC_KA)
+    real = refine_parity(fit, problems["real"], normals, 1.0)
+    synthetic_report = refine_parity(fit, problems["synthetic"], normals, SYNTHETIC_KA)
     total = real["problems"] + synthetic_report["problems"]
     within = real.get("within_tolerance", 0) + synthetic_report.get("within_tolerance", 0)
     excess = [
@@ -1027,19 +1062,34 @@ def check_models(
         },
         "execution_provider": "CPUExecutionProvider",
         "tolerances": dict(TOLERANCES, radiance_floor=RADIANCE_FLOOR),
-        "fit_model": {
+        "refine_model": {
             "lights": fit.n_lights,
             "iterations": fit.iterations,
             "precision": fit.precision,
             "probe_normals": PROBE_POINTS,
         },
+        "fit_model": {
+            key: estimator.description[key] for key in ("lights", "ka", "effort", "stages")
+        },
+        "probe": onnx_fit.probe_parity(probe, files),
+        "fit": {
+            "parity": onnx_fit.estimator_parity(
+                estimator, torch.cat((problems["real"], problems["synthetic"]))
+            ),
+            "quality": onnx_fit.estimator_quality(estimator, files, rotations)
+            if files
+            else {"passed": False, "reason": "no panoramas"},
+        },
         "shading": shading_parity(shading),
-        "fit": {"real": real, "synthetic": synthetic_report, "all": overall},
+        "refine": {"real": real, "synthetic": synthetic_report, "all": overall},
         "convergence": convergence_check(fit, normals),
     }
     if notes:
         report["notes"] = notes
-    parts = (report["shading"], overall, report["convergence"])
+    parts = (
+        report["probe"], report["fit"]["parity"], report["fit"]["quality"], report["shading"],
+        overall, report["convergence"],
+    )  # fmt: skip
     report["passed"] = all(part["passed"] for part in parts)
     return _json_safe(report)
 

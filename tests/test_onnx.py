@@ -1,34 +1,42 @@
-"""ONNX export: shading.onnx and fit.onnx against torch in onnxruntime, and the commands."""
+"""ONNX export: refine.onnx and shading.onnx against torch in onnxruntime, and the commands
+and probe.onnx and fit.onnx (lightfit_torch.onnx_fit) against the package."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 
 import numpy as np
 import onnx
 import pytest
 import torch
 
-from lightfit_torch import onnx_export
+from lightfit_torch import onnx_estimator, onnx_export, onnx_fit
 from lightfit_torch.cli import main
 from lightfit_torch.errors import LightfitError
+from lightfit_torch.fit import fit_lights
 from lightfit_torch.frames import probe_normals
+from lightfit_torch.ibl import probe_radiance
 from lightfit_torch.model import shade
 from lightfit_torch.onnx_export import (
     FIT_FILE,
+    PROBE_FILE,
+    REFINE_FILE,
     SHADING_FILE,
     TOLERANCES,
     check_models,
     convergence_check,
-    fit_parity,
-    load_fit_model,
+    load_refine_model,
     load_shading_model,
     parity_problems,
-    run_fit,
+    refine_parity,
+    run_refine,
     shading_parity,
 )
+from lightfit_torch.onnx_estimator import stages
+from lightfit_torch.search import search_effort
 
-# A small fit.onnx keeps the export (the slow part) near ten seconds; the default N = 4 is
+# A small refine.onnx keeps the export (the slow part) near ten seconds; the default N = 4 is
 # the same graph with wider blocks.
 LIGHTS = 2
 ITERATIONS = 20
@@ -45,15 +53,15 @@ def models(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def fit_model(models):
-    return load_fit_model(models / FIT_FILE, threads=THREADS)
+def refine_model(models):
+    return load_refine_model(models / REFINE_FILE, threads=THREADS)
 
 
 def test_export_writes_both_models_with_their_descriptions(models) -> None:
     for name, inputs, outputs in (
         (SHADING_FILE, ["normals", "ambient", "directions", "radiance", "ka"], ["probe_radiance"]),
         (
-            FIT_FILE,
+            REFINE_FILE,
             ["targets", "normals", "ambient", "directions", "radiance", "ka"],
             ["fitted_ambient", "fitted_directions", "fitted_radiance", "rel_rmse"],
         ),
@@ -87,13 +95,13 @@ def test_shading_onnx_matches_shade_on_the_whole_grid(models) -> None:
     assert report["passed"]
 
 
-def test_fit_onnx_matches_torch_on_real_and_synthetic_targets(fit_model) -> None:
+def test_fit_onnx_matches_torch_on_real_and_synthetic_targets(refine_model) -> None:
     normals = probe_normals(320)
     panoramas = onnx_export._bundled_panoramas()
     problems = parity_problems(normals, LIGHTS, panoramas, rotations=2, synthetic=32)
     assert problems["real"].shape == (16, 320, 3)
     for kind, ka in (("real", 1.0), ("synthetic", onnx_export.SYNTHETIC_KA)):
-        report = fit_parity(fit_model, problems[kind], normals, ka)
+        report = refine_parity(refine_model, problems[kind], normals, ka)
         assert report["fraction_within_tolerance"] >= TOLERANCES["fit_fraction"], report
         assert report["passed"], report
         # The fits are real fits, not a start passed through.
@@ -101,26 +109,28 @@ def test_fit_onnx_matches_torch_on_real_and_synthetic_targets(fit_model) -> None
 
 
 @pytest.mark.parametrize(("batch", "points", "ka"), [(1, 80, 1.0), (5, 1280, 0.0), (3, 20, 0.3)])
-def test_fit_onnx_serves_any_batch_and_probe_size(fit_model, batch, points, ka) -> None:
+def test_fit_onnx_serves_any_batch_and_probe_size(refine_model, batch, points, ka) -> None:
     normals = probe_normals(points)
     generator = torch.Generator().manual_seed(points)
     lights = onnx_export._random_light_sets(batch, LIGHTS + 1, generator)
     targets = shade(normals, *lights, ka)
-    report = fit_parity(fit_model, targets, normals, ka)
+    report = refine_parity(refine_model, targets, normals, ka)
     assert report["problems"] == batch and report["passed"], report
 
 
-def test_fit_onnx_converges_from_within_10_degrees(fit_model) -> None:
-    report = convergence_check(fit_model, probe_normals(320), problems=24)
+def test_fit_onnx_converges_from_within_10_degrees(refine_model) -> None:
+    report = convergence_check(refine_model, probe_normals(320), problems=24)
     assert report["max_rel_rmse"] <= TOLERANCES["converged_rel_rmse"], report
 
 
-def test_fit_onnx_keeps_radiances_non_negative_and_directions_unit(fit_model) -> None:
+def test_fit_onnx_keeps_radiances_non_negative_and_directions_unit(refine_model) -> None:
     normals = probe_normals(320)
     generator = torch.Generator().manual_seed(5)
     targets = shade(normals, *onnx_export._random_light_sets(8, 5, generator))
     start = onnx_export.start_lights(targets, normals, LIGHTS)
-    ambient, directions, radiance, rel_rmse = run_fit(fit_model, targets, normals, *start, 1.0)
+    ambient, directions, radiance, rel_rmse = run_refine(
+        refine_model, targets, normals, *start, 1.0
+    )
     assert (ambient >= 0).all() and (radiance >= 0).all()
     np.testing.assert_allclose(np.linalg.norm(directions, axis=-1), 1.0, atol=1e-6)
     assert rel_rmse.shape == (8,) and np.isfinite(rel_rmse).all()
@@ -133,8 +143,8 @@ def test_check_onnx_prints_a_passing_json_report(models, capsys) -> None:
     assert status == 0 and report["passed"], report
     assert report["versions"]["onnxruntime"] and report["versions"]["torch"] == torch.__version__
     assert report["execution_provider"] == "CPUExecutionProvider"
-    assert report["fit"]["real"]["problems"] == 8
-    assert report["fit_model"] == {
+    assert report["refine"]["real"]["problems"] == 8
+    assert report["refine_model"] == {
         "lights": LIGHTS,
         "iterations": ITERATIONS,
         "precision": "float64",
@@ -145,7 +155,9 @@ def test_check_onnx_prints_a_passing_json_report(models, capsys) -> None:
 def _bad_folder(tmp_path, models, shading: bytes | None, fit: bytes | None):
     folder = tmp_path / "bad"
     folder.mkdir()
-    for name, content in ((SHADING_FILE, shading), (FIT_FILE, fit)):
+    for name in (PROBE_FILE, FIT_FILE):
+        (folder / name).write_bytes((models / name).read_bytes())
+    for name, content in ((SHADING_FILE, shading), (REFINE_FILE, fit)):
         if content is not None:
             (folder / name).write_bytes(content)
     return folder
@@ -157,14 +169,14 @@ def _bad_folder(tmp_path, models, shading: bytes | None, fit: bytes | None):
         ("missing folder", "no such folder"),
         ("not onnx", "shading.onnx: not an ONNX model"),
         ("empty file", "shading.onnx: not an ONNX model"),
-        ("missing fit", "fit.onnx: no such file"),
-        ("shading as fit", "fit.onnx: expected inputs (targets, normals, ambient"),
+        ("missing fit", "refine.onnx: no such file"),
+        ("shading as fit", "refine.onnx: expected inputs (targets, normals, ambient"),
         ("fit as shading", "shading.onnx: expected inputs (normals, ambient, directions"),
     ],
 )
 def test_check_onnx_on_bad_input_says_one_line(tmp_path, models, capsys, case, expected) -> None:
     shading = (models / SHADING_FILE).read_bytes()
-    fit = (models / FIT_FILE).read_bytes()
+    fit = (models / REFINE_FILE).read_bytes()
     folder = {
         "missing folder": lambda: tmp_path / "nowhere",
         "not onnx": lambda: _bad_folder(tmp_path, models, b"this is not a model\n", fit),
@@ -218,5 +230,88 @@ def test_export_refuses_a_fitter_that_does_not_trace(tmp_path, monkeypatch) -> N
 
     monkeypatch.setattr(fit, "refine_lights", mistraced)
     with pytest.raises(LightfitError, match="disagrees with torch"):
-        onnx_export.export_fit(tmp_path / FIT_FILE, n_lights=1, iterations=1)
+        onnx_export.export_refine(tmp_path / REFINE_FILE, n_lights=1, iterations=1)
     assert not list(tmp_path.iterdir())
+
+
+# probe.onnx and fit.onnx (lightfit_torch.onnx_fit, onnx_probe, onnx_estimator)
+
+
+def _samples():
+    return onnx_export._panorama_files(onnx_export._bundled_panoramas())
+
+
+@pytest.fixture(scope="module")
+def estimator(models):
+    return onnx_fit.load_estimator(models / FIT_FILE, threads=THREADS)
+
+
+def test_probe_and_fit_descriptions_say_what_the_models_compute(models) -> None:
+    for name in (PROBE_FILE, FIT_FILE):
+        model = onnx.load(str(models / name))
+        description = json.loads((models / name).with_suffix(".json").read_text())
+        embedded = {entry.key: entry.value for entry in model.metadata_props}
+        assert json.loads(embedded["lightfit"]) == description
+        assert [value.name for value in model.graph.input] == [
+            spec["name"] for spec in description["inputs"]
+        ]
+        ops = {node.op_type for node in model.graph.node}
+        assert not ops & BRANCH_CUT_OPS
+    fit = json.loads((models / "fit.json").read_text())
+    # The budgets are search_effort's, read at export, and each stage's steps are one Loop.
+    assert fit["effort"] == asdict(search_effort(LIGHTS))
+    plan = stages(search_effort(LIGHTS), fit["starts"]["greedy"] + fit["starts"]["scattered"])
+    assert [stage["steps"] for stage in fit["stages"]] == [stage.steps for stage in plan]
+    loops = [
+        node for node in onnx.load(str(models / FIT_FILE)).graph.node if node.op_type == "Loop"
+    ]
+    assert len(loops) == len(plan)
+    assert (fit["lights"], fit["ka"], fit["inputs"][0]["shape"]) == (LIGHTS, 1.0, ["B", 320, 3])
+    probe = json.loads((models / "probe.json").read_text())
+    assert probe["inputs"][0]["shape"] == [1, "H", "W", 3] and "multiple of 64" in probe["accepts"]
+
+
+def test_probe_onnx_equals_probe_radiance_on_the_samples(models) -> None:
+    session = onnx_fit.load_probe(models / PROBE_FILE, threads=THREADS)
+    report = onnx_fit.probe_parity(session, _samples()[:3])
+    assert report["panoramas"] == 3 and report["max_rel_diff"] <= 1e-5, report
+    # Another size of whole cells, and one the cells do not divide.
+    pixels = torch.rand(128, 384, 3, generator=torch.Generator().manual_seed(3))
+    want = probe_radiance(pixels[None], probe_normals(320))[0].numpy()
+    assert onnx_fit._relative(onnx_fit.run_probe(session, pixels), want) <= 1e-5
+    with pytest.raises(LightfitError, match="multiple of 64"):
+        onnx_fit.run_probe(session, torch.rand(100, 200, 3))
+
+
+@pytest.mark.parametrize("n_lights", [1, 3])
+def test_traced_estimator_is_the_torch_backends_search(n_lights) -> None:
+    """The traceable estimator in torch against fit_lights (torch backend, float64), problem
+    by problem: the same starts and budgets give the same lights."""
+    normals = probe_normals(320)
+    problems = parity_problems(normals, n_lights, _samples()[:2], rotations=3, synthetic=4)
+    targets = torch.cat((problems["real"], problems["synthetic"]))
+    estimator = onnx_estimator.Estimator(normals, n_lights)
+    with torch.no_grad():
+        got = estimator(targets)
+    want = fit_lights(targets.double(), normals.double(), n_lights, backend="torch")
+    got_d, got_r = onnx_fit.sorted_lights(got[1], got[2])
+    want_d, want_r = onnx_fit.sorted_lights(want.directions, want.radiance)
+    scale = np.abs(want_r).max(axis=(1, 2), keepdims=True)
+    same = (np.abs(got_r - want_r) <= 1e-5 * scale).all(axis=(1, 2))
+    same &= (np.abs(got_d - want_d) <= 1e-5).all(axis=(1, 2))
+    excess = got[3].double().numpy() - want.rel_rmse.numpy()
+    assert (same | (excess <= onnx_fit.PARITY_REL_RMSE_EXCESS)).all(), (same, excess)
+    assert same.sum() >= 1
+
+
+def test_fit_onnx_is_the_torch_backends_search(estimator) -> None:
+    normals = probe_normals(320)
+    problems = parity_problems(normals, LIGHTS, _samples()[:4], rotations=2, synthetic=4)
+    report = onnx_fit.estimator_parity(estimator, torch.cat(tuple(problems.values())))
+    assert report["problems"] == 12 and report["passed"], report
+
+
+def test_fit_onnx_meets_the_quality_bar_of_lightfit_fit(estimator) -> None:
+    report = onnx_fit.estimator_quality(estimator, _samples()[:4], rotations=2)
+    assert report["pairs"] == 8 and report["passed"], report
+    assert report["median_dense_rel_rmse_onnx"] < 0.3

@@ -41,10 +41,10 @@ def _int_in(low: int, high: int | None, what: str):
 def register(subparsers: Any) -> None:
     export = subparsers.add_parser(
         "export-onnx",
-        help="write shading.onnx and fit.onnx (and their JSON descriptions)",
+        help="write probe.onnx, fit.onnx, refine.onnx and shading.onnx (and their JSON)",
         description=(
-            "Export the shading model and the fitter to ONNX, each with a JSON description "
-            "of its inputs, outputs, frame and units beside it."
+            "Export the probe step, the estimator, the polish and the shading model to ONNX, "
+            "each with a JSON description of its inputs, outputs, frame, units and budgets."
         ),
     )
     export.add_argument(
@@ -57,13 +57,20 @@ def register(subparsers: Any) -> None:
         "--lights",
         type=_int_in(1, MAX_LIGHTS, "lights"),
         default=DEFAULT_LIGHTS,
-        help=f"light count of fit.onnx, 1 to {MAX_LIGHTS} (default {DEFAULT_LIGHTS})",
+        help=f"light count of fit.onnx and refine.onnx, 1 to {MAX_LIGHTS} "
+        f"(default {DEFAULT_LIGHTS})",
+    )
+    export.add_argument(
+        "--ka",
+        type=float,
+        default=1.0,
+        help="ambient coefficient fit.onnx fits with, fixed in it (default 1.0)",
     )
     export.add_argument(
         "--iterations",
         type=_int_in(1, None, "iterations"),
         default=DEFAULT_ITERATIONS,
-        help=f"Levenberg-Marquardt iterations of fit.onnx (default {DEFAULT_ITERATIONS})",
+        help=f"Levenberg-Marquardt iterations of refine.onnx (default {DEFAULT_ITERATIONS})",
     )
     export.add_argument(
         "--opset",
@@ -75,7 +82,7 @@ def register(subparsers: Any) -> None:
         "--precision",
         choices=tuple(PRECISIONS),
         default=DEFAULT_PRECISION,
-        help="arithmetic inside fit.onnx, whose inputs and outputs are float32 "
+        help="arithmetic inside refine.onnx, whose inputs and outputs are float32 "
         f"(default {DEFAULT_PRECISION})",
     )
     export.set_defaults(run=run_export)
@@ -84,7 +91,7 @@ def register(subparsers: Any) -> None:
         "check-onnx",
         help="check exported models against torch in onnxruntime, print a JSON report",
         description=(
-            "Run the parity suite on FOLDER/shading.onnx and FOLDER/fit.onnx (onnxruntime, "
+            "Run the parity suite and the quality bar on the models in FOLDER (onnxruntime, "
             "CPU) and print a JSON report; exit status 1 if a figure is out of tolerance."
         ),
     )
@@ -113,7 +120,10 @@ def register(subparsers: Any) -> None:
 
 
 def run_export(args: argparse.Namespace) -> int:
-    for path in export_models(args.out, args.lights, args.iterations, args.opset, args.precision):
+    paths = export_models(
+        args.out, args.lights, args.iterations, args.opset, args.precision, args.ka
+    )
+    for path in paths:
         print(path)
     return 0
 

@@ -1,0 +1,110 @@
+r"""The probe step (METHOD.md, section 3) as a traceable module: what ``probe.onnx`` computes.
+
+:func:`lightfit_torch.ibl.probe_radiance` with its default 64 x 128 cells, written with
+dense operators only, for panoramas whose rows and columns divide into whole cells
+(H a multiple of 64, W a multiple of 128): then every cell is a plain block of H / 64 x W / 128
+pixels, its extent does not depend on H or W, and the terminator split of the probe normals
+(``ibl._terminator_split``) is one constant table for every such size, so H and W stay
+dynamic in the graph.
+
+1. Cell moments (eq. 3a), in float64: each pixel row weighted by
+   :math:`\omega_i \sin\theta_i` and :math:`\omega_i \cos\theta_i` (the row's exact solid
+   angle and centre, computed in the graph from H and W), summed over the cell's rows; then
+   each column by :math:`\sin\phi_j`, 1 and :math:`-\cos\phi_j`, summed over the cell's columns.
+2. Wholly lit cells (eq. 3b): for each normal, its runs of lit cells in row-major order, summed
+   as differences of float64 prefix sums of the moments (the runs padded to one length with
+   empty runs).
+3. Crossed cells: each normal's crossed cells gathered (padded with an all-zero cell), dotted
+   with the normal and clamped at zero. The total is divided by :math:`\pi`.
+
+This is the reference's algorithm term for term; it differs only in rounding, since the
+reference rounds its moments to the pixels' float32 and this module keeps them in float64.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from lightfit_torch.ibl import DEFAULT_CELLS, _terminator_split
+
+__all__ = ["CELLS", "ProbeStep", "accepts"]
+
+CELLS = DEFAULT_CELLS
+
+
+def accepts(height: int, width: int) -> bool:
+    """Whether the probe step takes a height x width panorama (whole cells, at least one each)."""
+    rows, cols = CELLS
+    return height >= rows and width >= cols and height % rows == 0 and width % cols == 0
+
+
+def _padded(groups: list[torch.Tensor], fill: int) -> torch.Tensor:
+    """Per-normal index lists (P lists of int64) padded with ``fill`` to one length, (P, K)."""
+    length = max(1, max(len(group) for group in groups))
+    out = torch.full((len(groups), length), fill, dtype=torch.int64)
+    for row, group in enumerate(groups):
+        out[row, : len(group)] = group
+    return out
+
+
+class ProbeStep(torch.nn.Module):
+    """Panorama pixels (1, H, W, 3) float32 -> probe radiances (1, P, 3) float32 at ``normals``.
+
+    Args:
+        normals: (P, 3) unit probe normals, world frame (``frames.probe_normals(320)``).
+    """
+
+    def __init__(self, normals: torch.Tensor) -> None:
+        super().__init__()
+        rows, cols = CELLS
+        # Any size of whole cells has the same cell extents: build the split at the grid's own.
+        lit, crossed = _terminator_split(rows, cols, CELLS, normals)
+        n_cells = rows * cols
+        padding = torch.zeros(lit.shape[0], 1, dtype=torch.int8)
+        edges = torch.diff(torch.cat((padding, lit.to(torch.int8), padding), dim=1), dim=1)
+        # Run starts and ends (prefix indices) per normal; padding runs start and end at 0.
+        self.register_buffer("run_starts", _padded([torch.nonzero(e > 0)[:, 0] for e in edges], 0))
+        self.register_buffer("run_ends", _padded([torch.nonzero(e < 0)[:, 0] for e in edges], 0))
+        # Crossed cells per normal; padding points at an extra cell of zero moment.
+        self.register_buffer(
+            "crossed_cells", _padded([torch.nonzero(c)[:, 0] for c in crossed], n_cells)
+        )
+        self.register_buffer("normals", normals.double())
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        rows, cols = CELLS
+        plane = pixels[0].double()  # (H, W, 3)
+        # H and W as float64 scalars of the graph (the sizes stay dynamic).
+        row_index = torch.cumsum(torch.ones_like(plane[:, 0, 0]), dim=0) - 1.0  # (H,)
+        col_index = torch.cumsum(torch.ones_like(plane[0, :, 0]), dim=0) - 1.0  # (W,)
+        height, width = row_index[-1:] + 1.0, col_index[-1:] + 1.0
+        # Exact solid angle of each row (frames.equirect_row_solid_angles) and its centre.
+        omega = (2.0 * math.pi / width) * (
+            torch.cos(math.pi * row_index / height)
+            - torch.cos(math.pi * (row_index + 1.0) / height)
+        )
+        theta = math.pi * (row_index + 0.5) / height
+        phi = 2.0 * math.pi * ((col_index + 0.5) / width - 0.5)
+        row_weights = torch.stack((omega * torch.sin(theta), omega * torch.cos(theta)))  # (2, H)
+        # Rows of each cell row summed with both weights: (rows, 2, W, 3).
+        blocks = plane.reshape(rows, -1, plane.shape[1], 3)
+        reduced = torch.einsum("srk,rkwc->rswc", row_weights.reshape(2, rows, -1), blocks)
+        # Columns of each cell summed with sin(phi), 1 and -cos(phi): (rows, cols, 3c, 3xyz).
+        col_weights = torch.stack((torch.sin(phi), -torch.cos(phi))).reshape(2, cols, -1)
+        sines = reduced[:, 0].reshape(rows, cols, -1, 3)  # (rows, cols, k, 3c)
+        cosines = reduced[:, 1].reshape(rows, cols, -1, 3)
+        x = torch.einsum("rcjh,cj->rch", sines, col_weights[0])
+        z = torch.einsum("rcjh,cj->rch", sines, col_weights[1])
+        y = cosines.sum(dim=2)
+        moments = torch.stack((x, y, z), dim=-1).reshape(rows * cols, 3, 3)  # (C, 3c, 3xyz)
+
+        normals = self.normals  # (P, 3)
+        prefix = torch.cat((torch.zeros_like(moments[:1]), torch.cumsum(moments, dim=0)), dim=0)
+        lit_sums = (prefix[self.run_ends] - prefix[self.run_starts]).sum(dim=1)  # (P, 3c, 3xyz)
+        lit = (lit_sums * normals.unsqueeze(1)).sum(dim=-1)  # (P, 3c)
+        padded = torch.cat((moments, torch.zeros_like(moments[:1])), dim=0)
+        crossed = (padded[self.crossed_cells] * normals[:, None, None, :]).sum(dim=-1)
+        radiance = lit + torch.relu(crossed).sum(dim=1)
+        return (radiance / math.pi).to(torch.float32).unsqueeze(0)
