@@ -447,6 +447,7 @@ def looped(estimator: Estimator, example: torch.Tensor) -> torch.jit.ScriptModul
     def trace(piece: _Piece, inputs: tuple) -> torch.jit.ScriptModule:
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+            warnings.filterwarnings("ignore", category=DeprecationWarning)
             return torch.jit.trace(piece, inputs, check_trace=False)
 
     with torch.no_grad():
@@ -466,4 +467,6 @@ def looped(estimator: Estimator, example: torch.Tensor) -> torch.jit.ScriptModul
             directions, damping, iterations, linear, cost = estimator.stage_end(index, *flat)
             loops.append(_StageLoop(start, step, end, stage.steps))
         finish = trace(_Piece(estimator, "finish"), (full, directions, linear, cost))
-    return torch.jit.script(_Looped(begin, loops, finish))
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=DeprecationWarning)
+        return torch.jit.script(_Looped(begin, loops, finish))

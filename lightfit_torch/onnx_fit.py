@@ -156,17 +156,18 @@ def describe_estimator(opset: int, estimator: Estimator) -> dict[str, Any]:
 
 
 def export_probe(path: str | Path, opset: int) -> Path:
-    """Export the probe step to ONNX (``probe.onnx`` and its JSON), checked on an example."""
-    from lightfit_torch.ibl import probe_radiance
+    """Export the probe step to ONNX (``probe.onnx`` and its JSON), checked against the traced
+    module on an example (``probe_parity`` checks it against ``ibl.probe_radiance``)."""
     from lightfit_torch.onnx_export import _export
 
-    normals = probe_normals(PROBE_POINTS)
+    module = ProbeStep(probe_normals(PROBE_POINTS)).eval()
     generator = torch.Generator().manual_seed(0)
     rows, cols = CELLS
     example = torch.rand(1, 2 * rows, 2 * cols, 3, generator=generator)
-    path = _export(ProbeStep(normals).eval(), (example,), Path(path), describe_probe(opset))
+    path = _export(module, (example,), Path(path), describe_probe(opset))
     got = run_probe(load_probe(path), example[0])
-    want = probe_radiance(example, normals)[0].numpy()
+    with torch.no_grad():
+        want = module(example)[0].numpy()
     _refuse_unless(path, _relative(got, want) <= PROBE_REL, "the probe step")
     return path
 

@@ -17,7 +17,9 @@ from lightfit_torch.errors import LightfitError
 from lightfit_torch.fit import fit_lights
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import probe_radiance
+from lightfit_torch.io import load_panorama
 from lightfit_torch.model import shade
+from lightfit_torch.onnx_estimator import stages
 from lightfit_torch.onnx_export import (
     FIT_FILE,
     PROBE_FILE,
@@ -33,7 +35,6 @@ from lightfit_torch.onnx_export import (
     run_refine,
     shading_parity,
 )
-from lightfit_torch.onnx_estimator import stages
 from lightfit_torch.search import search_effort
 
 # A small refine.onnx keeps the export (the slow part) near ten seconds; the default N = 4 is
@@ -81,11 +82,11 @@ def test_export_writes_both_models_with_their_descriptions(models) -> None:
 
     shading = json.loads((models / "shading.json").read_text())
     assert shading["inputs"][2]["shape"] == ["B", "N", 3]
-    fit = json.loads((models / "fit.json").read_text())
-    assert (fit["lights"], fit["iterations"], fit["unknowns"]) == (LIGHTS, ITERATIONS, 13)
-    assert fit["inputs"][0]["shape"] == ["B", "P", 3]
-    assert fit["inputs"][3]["shape"] == ["B", LIGHTS, 3]
-    assert fit["precision"] == "float64"
+    refine = json.loads((models / "refine.json").read_text())
+    assert (refine["lights"], refine["iterations"], refine["unknowns"]) == (LIGHTS, ITERATIONS, 13)
+    assert refine["inputs"][0]["shape"] == ["B", "P", 3]
+    assert refine["inputs"][3]["shape"] == ["B", LIGHTS, 3]
+    assert refine["precision"] == "float64"
 
 
 def test_shading_onnx_matches_shade_on_the_whole_grid(models) -> None:
@@ -144,6 +145,12 @@ def test_check_onnx_prints_a_passing_json_report(models, capsys) -> None:
     assert report["versions"]["onnxruntime"] and report["versions"]["torch"] == torch.__version__
     assert report["execution_provider"] == "CPUExecutionProvider"
     assert report["refine"]["real"]["problems"] == 8
+    # probe.onnx and fit.onnx: parity with the package, and the quality bar on 8 pairs.
+    assert report["probe"]["panoramas"] == 8 and report["probe"]["passed"]
+    assert report["fit"]["parity"]["problems"] == 8 + 16 and report["fit"]["parity"]["passed"]
+    quality = report["fit"]["quality"]
+    assert quality["pairs"] == 8 and quality["fraction_within"] >= 0.95, quality
+    assert report["fit_model"]["effort"] == asdict(search_effort(LIGHTS))
     assert report["refine_model"] == {
         "lights": LIGHTS,
         "iterations": ITERATIONS,
@@ -283,13 +290,16 @@ def test_probe_onnx_equals_probe_radiance_on_the_samples(models) -> None:
         onnx_fit.run_probe(session, torch.rand(100, 200, 3))
 
 
-@pytest.mark.parametrize("n_lights", [1, 3])
-def test_traced_estimator_is_the_torch_backends_search(n_lights) -> None:
+def test_traced_estimator_is_the_torch_backends_search() -> None:
     """The traceable estimator in torch against fit_lights (torch backend, float64), problem
-    by problem: the same starts and budgets give the same lights."""
-    normals = probe_normals(320)
-    problems = parity_problems(normals, n_lights, _samples()[:2], rotations=3, synthetic=4)
-    targets = torch.cat((problems["real"], problems["synthetic"]))
+    by problem, at N = 3 (scattered starts, four refined; fit.onnx's N = 2 is checked by
+    check-onnx): the same starts and budgets give the same lights."""
+    n_lights, normals = 3, probe_normals(320)
+    real = torch.cat(
+        [probe_radiance(load_panorama(path)[None], normals) for path in _samples()[:4]]
+    )
+    synthetic = parity_problems(normals, n_lights, None, synthetic=4)["synthetic"]
+    targets = torch.cat((real, synthetic))
     estimator = onnx_estimator.Estimator(normals, n_lights)
     with torch.no_grad():
         got = estimator(targets)
@@ -302,16 +312,3 @@ def test_traced_estimator_is_the_torch_backends_search(n_lights) -> None:
     excess = got[3].double().numpy() - want.rel_rmse.numpy()
     assert (same | (excess <= onnx_fit.PARITY_REL_RMSE_EXCESS)).all(), (same, excess)
     assert same.sum() >= 1
-
-
-def test_fit_onnx_is_the_torch_backends_search(estimator) -> None:
-    normals = probe_normals(320)
-    problems = parity_problems(normals, LIGHTS, _samples()[:4], rotations=2, synthetic=4)
-    report = onnx_fit.estimator_parity(estimator, torch.cat(tuple(problems.values())))
-    assert report["problems"] == 12 and report["passed"], report
-
-
-def test_fit_onnx_meets_the_quality_bar_of_lightfit_fit(estimator) -> None:
-    report = onnx_fit.estimator_quality(estimator, _samples()[:4], rotations=2)
-    assert report["pairs"] == 8 and report["passed"], report
-    assert report["median_dense_rel_rmse_onnx"] < 0.3
