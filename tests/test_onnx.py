@@ -4,7 +4,10 @@ and probe.onnx and fit.onnx (lightfit_torch.onnx_fit) against the package."""
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
 from dataclasses import asdict
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -13,6 +16,7 @@ import torch
 
 from lightfit_torch import onnx_estimator, onnx_export, onnx_fit
 from lightfit_torch.cli import main
+from lightfit_torch.dense import dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.fit import fit_lights
 from lightfit_torch.frames import probe_normals
@@ -312,3 +316,53 @@ def test_traced_estimator_is_the_torch_backends_search() -> None:
     excess = got[3].double().numpy() - want.rel_rmse.numpy()
     assert (same | (excess <= onnx_fit.PARITY_REL_RMSE_EXCESS)).all(), (same, excess)
     assert same.sum() >= 1
+
+
+NODE = shutil.which("node")
+JS = Path(__file__).resolve().parents[1] / "export" / "js"
+
+
+@pytest.mark.skipif(
+    NODE is None or not (JS / "node_modules" / "onnxruntime-node").is_dir(),
+    reason="node or onnxruntime-node missing (npm ci --prefix export/js, run by make setup)",
+)
+def test_javascript_client_gets_the_clis_lights_from_pixels(models, tmp_path) -> None:
+    """export/js/lights_from_panorama.mjs runs probe.onnx and fit.onnx in onnxruntime-node on
+    a sample's pixels and gets the record of `lightfit fit` (same starts, same budgets): its
+    lights within 1e-4 relative, or a dense error within the quality bar of the record's."""
+    sample = _samples()[0]
+    pixels = load_panorama(sample)
+    (tmp_path / "pixels.f32").write_bytes(pixels.numpy().astype("<f4").tobytes())
+    height, width = pixels.shape[:2]
+    result = subprocess.run(
+        [NODE, str(JS / "lights_from_panorama.mjs"), str(models), str(tmp_path / "pixels.f32"),
+         str(width), str(height)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    js = json.loads(result.stdout)
+    out = tmp_path / "record.jsonl"
+    assert main(["fit", str(sample), "--lights", str(LIGHTS), "--out", str(out)]) == 0
+    record = json.loads(out.read_text().splitlines()[0])
+
+    def lights(entry):
+        directions = np.array([light["direction"] for light in entry["lights"]])
+        rgb = np.array([light["rgb"] for light in entry["lights"]])
+        directions, rgb = onnx_fit.sorted_lights(directions[None], rgb[None])
+        return np.array(entry["ambient"], dtype=np.float64), directions[0], rgb[0]
+
+    (js_ambient, js_directions, js_rgb), (ambient, directions, rgb) = lights(js), lights(record)
+    values_js, values = (
+        np.concatenate((js_ambient, js_rgb.ravel())),
+        np.concatenate((ambient, rgb.ravel())),
+    )
+    scale = np.maximum(np.abs(values), 1e-2 * np.abs(values).max())
+    same = (np.abs(values_js - values) <= 1e-4 * scale).all() and (
+        np.abs(js_directions - directions) <= 1e-4
+    ).all()
+    truth = probe_radiance(pixels[None], dense_normals())[0]
+    dense = [
+        float(dense_rel_rmse(truth, *(torch.from_numpy(x).float() for x in entry), 1.0))
+        for entry in ((js_ambient, js_directions, js_rgb), (ambient, directions, rgb))
+    ]
+    assert same or dense[0] <= onnx_fit.QUALITY_RATIO * dense[1], (values_js, values, dense)
