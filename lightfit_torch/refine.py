@@ -1,6 +1,6 @@
 r"""The full problem of the paper, all 3 + 5N unknowns: the fixed-iteration polish's problem.
 
-:func:`lightfit_torch.fit.refine_lights` (the polish that ``fit.onnx`` exports) runs the
+:func:`lightfit_torch.fit.refine_lights` (the polish that ``refine.onnx`` exports) runs the
 driver (``driver``) on this problem, as the paper does: ambient, radiances and the directions'
 tangent coordinates move together. Non-negativity by projection with an active set: a radiance
 at zero whose gradient points below zero is held for the step, and every step is clipped at
