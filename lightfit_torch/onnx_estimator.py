@@ -23,7 +23,7 @@ and solves its small systems with ``torch.linalg``, neither of which the ONNX ex
 :class:`TracedProjected` is the same problem with the default model's derivative written out
 (the slope of :math:`\max(0, n\cdot d)` along tangent :math:`t_a` is :math:`[n\cdot d > 0]\,
 (n\cdot t_a)`, eq. 13-14 and section 5.2) and every solve unrolled (``linalg``);
-``tests/test_onnx_estimator.py`` checks it against the torch backend problem by problem.
+``tests/test_onnx.py`` checks it against the torch backend problem by problem.
 """
 
 from __future__ import annotations
@@ -177,16 +177,15 @@ class TracedProjected(Projected):
 
 
 def _problems(
-    targets: torch.Tensor, normals: torch.Tensor, copies: int, ka: float, tolerance: float
-) -> TracedProjected:
-    """``Projected.of`` for ``copies`` starts of each of the B panoramas (panorama-major)."""
-    batch, n_points, _ = targets.shape
+    targets: torch.Tensor, copies: int, tolerance: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``Projected.of``'s data for ``copies`` starts of each of the B panoramas
+    (panorama-major): targets_t (B copies, 3, P), goal (B copies,), target_sums (B copies, 3)."""
+    n_points = targets.shape[1]
     targets_t = targets.transpose(-1, -2).unsqueeze(1).expand(-1, copies, -1, -1)
     targets_t = targets_t.reshape(-1, 3, n_points)
     goal = 0.5 * tolerance**2 * targets_t.square().sum(dim=(-1, -2))
-    return TracedProjected(
-        normals, targets_t, ka, ka == 0.0, goal, targets_t.sum(dim=-1)
-    )  # fmt: skip
+    return targets_t, goal, targets_t.sum(dim=-1)
 
 
 class Estimator(torch.nn.Module):
@@ -295,8 +294,7 @@ class Estimator(torch.nn.Module):
         (directions, linear, cost, gradient, hessian, damping, converged, iterations) at its
         start; ``points``: (B, P or Pc, 3) the targets the stage fits."""
         stage = self.plan[index]
-        problem = _problems(points, self.normals, stage.starts, self.ka, self.effort.tolerance)
-        problem = self._problem(stage, problem.targets_t, problem.goal, problem.target_sums)
+        problem = self._problem(stage, *_problems(points, stage.starts, self.effort.tolerance))
         shape = directions[..., :0]
         state = driver.start(problem, (directions, shape, None), damping, iterations)
         return (problem.targets_t, problem.goal, problem.target_sums, *_flat(state))

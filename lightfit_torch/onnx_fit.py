@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import torch
@@ -36,6 +36,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "EstimatorModel",
+    "Lights",
     "describe_estimator",
     "describe_probe",
     "estimator_parity",
@@ -281,13 +282,14 @@ def run_probe(session: onnxruntime.InferenceSession, pixels) -> np.ndarray:
     return session.run(["probe_radiance"], {"pixels": pixels[None]})[0][0]
 
 
-class Lights(tuple):
-    """(ambient (B, 3), directions (B, N, 3), radiance (B, N, 3), rel_rmse (B,)), float32."""
+class Lights(NamedTuple):
+    """fit.onnx's outputs, float32: ambient (B, 3), directions (B, N, 3), radiance (B, N, 3),
+    rel_rmse (B,)."""
 
-    ambient = property(lambda self: self[0])
-    directions = property(lambda self: self[1])
-    radiance = property(lambda self: self[2])
-    rel_rmse = property(lambda self: self[3])
+    ambient: np.ndarray
+    directions: np.ndarray
+    radiance: np.ndarray
+    rel_rmse: np.ndarray
 
 
 def run_estimator(model: EstimatorModel, targets) -> Lights:
@@ -296,7 +298,7 @@ def run_estimator(model: EstimatorModel, targets) -> Lights:
         targets = targets.detach().cpu().numpy()
     feeds = {"probe_radiance": np.ascontiguousarray(targets, dtype=np.float32)}
     names = ["ambient", "directions", "radiance", "rel_rmse"]
-    return Lights(model.session.run(names, feeds))
+    return Lights(*model.session.run(names, feeds))
 
 
 def sorted_lights(directions, radiance) -> tuple[np.ndarray, np.ndarray]:
@@ -390,6 +392,9 @@ def estimator_quality(
     """The quality bar: fit.onnx's dense error against ``lightfit fit``'s (``fit_lights`` with
     its defaults) on each panorama under ``rotations`` rotations (the first the identity).
 
+    Both fits see the same targets, the probe radiances of the turned view; both are scored
+    by ``dense.dense_rel_rmse`` against the same true IBL at the dense normals.
+
     Returns:
         ``pairs``, ``within`` (pairs whose ratio is at most :data:`QUALITY_RATIO`), the
         fraction, the worst and median ratio, ``passed`` (fraction >= :data:`QUALITY_FRACTION`).
@@ -401,20 +406,24 @@ def estimator_quality(
 
     normals, dense = probe_normals(PROBE_POINTS), dense_normals()
     turns = _random_rotations(rotations, torch.Generator().manual_seed(seed)).float()
-    targets, truth = [], []
-    for path in panoramas:
-        pixels = load_panorama(path)[None]
-        for turn in turns:
-            targets.append(probe_radiance(pixels, normals @ turn.T)[0])
-            truth.append(probe_radiance(pixels, dense @ turn.T)[0])
-    targets, truth = torch.stack(targets), torch.stack(truth)
+    pixels = torch.stack([load_panorama(path) for path in panoramas])
+    # A view turned by R sees at normal n what the panorama gives at R n: its targets are the
+    # probe radiances at R n, and lights fitted to them, turned back by R, are scored on the
+    # panorama's own dense truth (computed once; the same even normals for both fits).
+    truth = probe_radiance(pixels, dense).repeat(rotations, 1, 1)
+    targets = torch.cat([probe_radiance(pixels, normals @ turn.T) for turn in turns])
+    back = turns.repeat_interleave(len(panoramas), dim=0)  # (pairs, 3, 3), rotation-major
     ka = float(model.description["ka"])
     cli = fit_lights(targets, normals, model.n_lights, ka)
     onnx = run_estimator(model, targets)
-    cli_dense = dense_rel_rmse(truth, cli.ambient, cli.directions, cli.radiance, ka)
-    onnx_dense = dense_rel_rmse(
-        truth, *(torch.from_numpy(x) for x in (onnx.ambient, onnx.directions, onnx.radiance)), ka
+    cli_dense = dense_rel_rmse(
+        truth, cli.ambient, cli.directions @ back.transpose(-1, -2), cli.radiance, ka
     )
+    onnx_directions = torch.from_numpy(onnx.directions) @ back.transpose(-1, -2)
+    onnx_dense = dense_rel_rmse(
+        truth, torch.from_numpy(onnx.ambient), onnx_directions, torch.from_numpy(onnx.radiance),
+        ka,
+    )  # fmt: skip
     ratio = (onnx_dense / cli_dense.clamp_min(1e-12)).numpy()
     within = ratio <= QUALITY_RATIO
     return {

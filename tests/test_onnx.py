@@ -163,11 +163,13 @@ def test_check_onnx_prints_a_passing_json_report(models, capsys) -> None:
     }
 
 
-def _bad_folder(tmp_path, models, shading: bytes | None, fit: bytes | None):
+def _bad_folder(tmp_path, models, shading: bytes | None, fit: bytes | None, estimator=None):
     folder = tmp_path / "bad"
     folder.mkdir()
     for name in (PROBE_FILE, FIT_FILE):
         (folder / name).write_bytes((models / name).read_bytes())
+    if estimator is not None:
+        (folder / FIT_FILE).write_bytes(estimator)
     for name, content in ((SHADING_FILE, shading), (REFINE_FILE, fit)):
         if content is not None:
             (folder / name).write_bytes(content)
@@ -183,6 +185,8 @@ def _bad_folder(tmp_path, models, shading: bytes | None, fit: bytes | None):
         ("missing fit", "refine.onnx: no such file"),
         ("shading as fit", "refine.onnx: expected inputs (targets, normals, ambient"),
         ("fit as shading", "shading.onnx: expected inputs (normals, ambient, directions"),
+        ("probe as estimator", "fit.onnx: not a lightfit fit model"),
+        ("refine as estimator", "fit.onnx: not a lightfit fit model"),
     ],
 )
 def test_check_onnx_on_bad_input_says_one_line(tmp_path, models, capsys, case, expected) -> None:
@@ -194,6 +198,10 @@ def test_check_onnx_on_bad_input_says_one_line(tmp_path, models, capsys, case, e
         "empty file": lambda: _bad_folder(tmp_path, models, b"", fit),
         "missing fit": lambda: _bad_folder(tmp_path, models, shading, None),
         "shading as fit": lambda: _bad_folder(tmp_path, models, shading, shading),
+        "probe as estimator": lambda: _bad_folder(
+            tmp_path, models, shading, fit, (models / PROBE_FILE).read_bytes()
+        ),
+        "refine as estimator": lambda: _bad_folder(tmp_path, models, shading, fit, fit),
         "fit as shading": lambda: _bad_folder(tmp_path, models, fit, fit),
     }[case]()
     assert main(["check-onnx", str(folder)]) == 1
