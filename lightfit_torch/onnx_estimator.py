@@ -6,7 +6,8 @@ fixed at export, with the search effort of :func:`lightfit_torch.search.search_e
 :class:`~lightfit_torch.search.Effort`) turned into fixed budgets:
 
 1. Starts (``starts.start_directions``): greedy matching pursuit over the 642-lobe dictionary
-   on the screening points, and the seeded scattered directions.
+   on the screening points, and the seeded scattered directions of ``lightfit fit`` (drawn as
+   for its float32 targets).
 2. Screening (``search``): every start, on the ``screen_points`` even subset of the normals,
    for ``halve_after`` driver steps; the better half on for the rest of ``prune_after``; the
    ``keep`` best of each panorama (``TopK``).
@@ -82,13 +83,11 @@ def stages(effort: Effort, n_starts: int) -> list[Stage]:
     return plan + [Stage(True, alive, until, max(0, until - taken), 1)]
 
 
-def scattered_directions(
-    n_random: int, n_lights: int, dtype: torch.dtype, seed: int = 0
-) -> torch.Tensor:
-    """The scattered start directions (1, n_random, N, 3) of ``starts.start_directions`` for
-    targets of ``dtype`` (the draw depends on it)."""
+def scattered_directions(n_random: int, n_lights: int, seed: int = 0) -> torch.Tensor:
+    """The scattered start directions (1, n_random, N, 3) of ``lightfit fit``: those of
+    ``starts.start_directions`` for float32 targets (the draw depends on the dtype)."""
     generator = torch.Generator().manual_seed(seed)
-    scattered = torch.randn(1, n_random, n_lights, 3, generator=generator, dtype=dtype)
+    scattered = torch.randn(1, n_random, n_lights, 3, generator=generator, dtype=torch.float32)
     return scattered / scattered.norm(dim=-1, keepdim=True)
 
 
@@ -220,7 +219,7 @@ class Estimator(torch.nn.Module):
         for name in ("candidates", "basis", "lobes", "lobe_scores", "ambient_scores", "near"):
             self.register_buffer(name, getattr(tables, name).clone())
         self.register_buffer(
-            "scattered", scattered_directions(self.effort.n_random, n_lights, dtype)
+            "scattered", scattered_directions(self.effort.n_random, n_lights).to(dtype)
         )
         self.n_starts = self.effort.n_starts + self.effort.n_random
         self.plan = stages(self.effort, self.n_starts)

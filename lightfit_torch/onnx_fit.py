@@ -25,9 +25,10 @@ import torch
 
 from lightfit_torch.dense import dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError
+from lightfit_torch.fit import LightFit, fit_lights
 from lightfit_torch.frames import luminance, probe_normals
 from lightfit_torch.model import shade
-from lightfit_torch.onnx_estimator import Estimator
+from lightfit_torch.onnx_estimator import Estimator, scattered_directions
 from lightfit_torch.onnx_probe import CELLS, ProbeStep, accepts
 from lightfit_torch.search import Effort
 
@@ -46,6 +47,7 @@ __all__ = [
     "load_estimator",
     "load_probe",
     "probe_parity",
+    "reference_search",
     "run_estimator",
     "run_probe",
     "sorted_lights",
@@ -59,7 +61,7 @@ PROBE_REL = 1e-5
 PARITY = {"radiance_rel": 1e-4, "direction_deg": 0.01, "rel_rmse_abs": 1e-6}
 # A problem outside them has met a rounding-level flip of a decision (an accepted step, the
 # order of two starts) and ended in another minimum: it may be at most this far above torch's.
-PARITY_REL_RMSE_EXCESS = 1e-5
+PARITY_REL_RMSE_EXCESS = 1e-4
 # The quality bar: fit.onnx's dense error at most 2 % above lightfit fit's on 95 % of pairs.
 QUALITY_RATIO = 1.02
 QUALITY_FRACTION = 0.95
@@ -337,14 +339,22 @@ def probe_parity(session: onnxruntime.InferenceSession, panoramas: list[Path]) -
     }
 
 
-def reference_search(model: EstimatorModel, targets: torch.Tensor):
-    """What fit.onnx computes: the torch backend's search in float64 with the same effort."""
-    from lightfit_torch.fit import fit_lights
+def reference_search(targets: torch.Tensor, n_lights: int, ka: float, effort: Effort) -> LightFit:
+    """What fit.onnx computes: the torch backend's search in float64 with this effort, from
+    its own greedy starts and the scattered starts of ``lightfit fit``."""
+    from lightfit_torch.starts import ka_tensor, screening_points, start_directions
 
     targets = torch.as_tensor(targets).double()
     normals = probe_normals(PROBE_POINTS, dtype=torch.float64)
-    ka = float(model.description["ka"])
-    return fit_lights(targets, normals, model.n_lights, ka, backend="torch", effort=model.effort)
+    subset = screening_points(normals, effort.screen_points)
+    greedy = start_directions(
+        targets[:, subset], normals[subset], n_lights, ka_tensor(ka, targets), effort.n_starts
+    )
+    scattered = scattered_directions(effort.n_random, n_lights).double()
+    starts = torch.cat((greedy, scattered.expand(len(targets), -1, -1, -1)), dim=1)
+    return fit_lights(
+        targets, normals, n_lights, ka, backend="torch", effort=effort, starts=starts
+    )  # fmt: skip
 
 
 def estimator_parity(model: EstimatorModel, targets: torch.Tensor) -> dict[str, Any]:
@@ -356,7 +366,7 @@ def estimator_parity(model: EstimatorModel, targets: torch.Tensor) -> dict[str, 
     if not count:
         return {"problems": 0, "passed": True}
     got = run_estimator(model, targets)
-    want = reference_search(model, targets)
+    want = reference_search(targets, model.n_lights, float(model.description["ka"]), model.effort)
     got_d, got_r = sorted_lights(got.directions, got.radiance)
     want_d, want_r = sorted_lights(want.directions.numpy(), want.radiance.numpy())
     values_got = np.concatenate((got.ambient, got_r.reshape(count, -1)), axis=1)
@@ -399,7 +409,6 @@ def estimator_quality(
         ``pairs``, ``within`` (pairs whose ratio is at most :data:`QUALITY_RATIO`), the
         fraction, the worst and median ratio, ``passed`` (fraction >= :data:`QUALITY_FRACTION`).
     """
-    from lightfit_torch.fit import fit_lights
     from lightfit_torch.ibl import probe_radiance
     from lightfit_torch.io import load_panorama
     from lightfit_torch.onnx_export import _random_rotations

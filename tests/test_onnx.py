@@ -18,7 +18,6 @@ from lightfit_torch import onnx_estimator, onnx_export, onnx_fit
 from lightfit_torch.cli import main
 from lightfit_torch.dense import dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError
-from lightfit_torch.fit import fit_lights
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import probe_radiance
 from lightfit_torch.io import load_panorama
@@ -303,9 +302,9 @@ def test_probe_onnx_equals_probe_radiance_on_the_samples(models) -> None:
 
 
 def test_traced_estimator_is_the_torch_backends_search() -> None:
-    """The traceable estimator in torch against fit_lights (torch backend, float64), problem
-    by problem, at N = 3 (scattered starts, four refined; fit.onnx's N = 2 is checked by
-    check-onnx): the same starts and budgets give the same lights."""
+    """The traceable estimator in torch against fit_lights (torch backend, float64, the starts
+    of lightfit fit), problem by problem, at N = 3 (scattered starts, four refined; fit.onnx's
+    N = 2 is checked by check-onnx): the same starts and budgets give the same lights."""
     n_lights, normals = 3, probe_normals(320)
     real = torch.cat(
         [probe_radiance(load_panorama(path)[None], normals) for path in _samples()[:4]]
@@ -315,7 +314,7 @@ def test_traced_estimator_is_the_torch_backends_search() -> None:
     estimator = onnx_estimator.Estimator(normals, n_lights)
     with torch.no_grad():
         got = estimator(targets)
-    want = fit_lights(targets.double(), normals.double(), n_lights, backend="torch")
+    want = onnx_fit.reference_search(targets, n_lights, 1.0, search_effort(n_lights))
     got_d, got_r = onnx_fit.sorted_lights(got[1], got[2])
     want_d, want_r = onnx_fit.sorted_lights(want.directions, want.radiance)
     scale = np.abs(want_r).max(axis=(1, 2), keepdims=True)
