@@ -14,13 +14,15 @@ fixed at export, with the search effort of :func:`lightfit_torch.search.search_e
 3. Refinement on every normal until ``max_iterations`` steps per start, screening included;
    the lowest cost wins (``ArgMin``).
 
-Fixed budgets, the same results. ``driver.run`` stops when every problem has finished; here
+Fixed budgets, the results of ``driver.run``: it stops when every problem has finished; here
 each stage runs the largest number of steps any start can take in it (``until`` in the first
 stage, ``until - 1`` after, since every start has taken at least one step before), and a
 start that has converged or used its ``until`` steps stays put exactly as there.
 
 Traceable maths. ``projection.Projected`` takes the lobes' derivatives by ``torch.func.jvp``
-and solves its small systems with ``torch.linalg``, neither of which the ONNX exporter takes.
+and solves its small systems with ``torch.linalg``. The TorchScript exporter takes neither
+(torch 2.13: ``aten::_new_zeros_with_same_feature_meta``, which jvp records, has no ONNX
+symbolic; ONNX has no factorisation), and the dynamo exporter needs ``onnxscript``.
 :class:`TracedProjected` is the same problem with the default model's derivative written out
 (the slope of :math:`\max(0, n\cdot d)` along tangent :math:`t_a` is :math:`[n\cdot d > 0]\,
 (n\cdot t_a)`, eq. 13-14 and section 5.2) and every solve unrolled (``linalg``);

@@ -271,7 +271,11 @@ def screening_points(normals: torch.Tensor, count: int) -> torch.Tensor:
         (min(count, P),) int64 indices.
     """
     count = min(count, normals.shape[0])
-    return _cached(_SCREENING, _by_value(normals, count), lambda: _farthest_points(normals, count))
+    # In float32 whatever the normals' dtype: the probe normals' symmetry makes many ties, which
+    # each precision breaks its own way; float32 and float64 fits then screen the same points.
+    return _cached(
+        _SCREENING, _by_value(normals, count), lambda: _farthest_points(normals.float(), count)
+    )
 
 
 def _farthest_points(normals: torch.Tensor, count: int) -> torch.Tensor:
