@@ -441,6 +441,7 @@ def estimator_quality(
         "pairs": int(ratio.size),
         "within": int(within.sum()),
         "fraction_within": float(within.mean()),
+        "better_by_more_than_the_margin": int((ratio < 1.0 / QUALITY_RATIO).sum()),
         "worst_ratio": float(ratio.max()),
         "median_ratio": float(np.median(ratio)),
         "median_dense_rel_rmse_onnx": float(onnx_dense.median()),
