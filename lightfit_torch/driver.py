@@ -2,7 +2,7 @@ r"""The one Levenberg-Marquardt driver: per-problem state, damping, decision and
 
 Every solver of the package runs this loop: the variable-projection fit of every backend
 (``projection`` in torch, ``native`` as a compiled accelerator of the same step) and the
-fixed-iteration polish :func:`lightfit_torch.fit.refine_lights` that ``fit.onnx`` exports.
+fixed-iteration polish :func:`lightfit_torch.fit.refine_lights` that ``refine.onnx`` exports.
 What differs between them is only the *problem*: how a point is linearized (cost, gradient
 and Gauss-Newton matrix), how a step moves it, and which unknowns a step holds. The driver
 owns the rest (METHOD.md, section 5):

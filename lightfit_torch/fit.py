@@ -21,7 +21,7 @@ each:
 - ``backends``: ``torch`` (the definition, on the targets' device) or ``native`` (a compiled
   kernel of the same step, on the CPU);
 - ``refine``: the full problem of the paper (all 3 + 5N unknowns), for :func:`refine_lights`,
-  the fixed-iteration polish that ``fit.onnx`` exports.
+  the fixed-iteration polish that ``refine.onnx`` exports.
 """
 
 from __future__ import annotations
