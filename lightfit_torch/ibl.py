@@ -122,6 +122,23 @@ def _weights(
     return geometry.row_weights.to(dtype), geometry.col_weights.to(dtype)
 
 
+def _block(
+    planes: torch.Tensor | np.ndarray, row: int, col: int, width: int, height: int, what: str
+) -> tuple[torch.Tensor, list[int], int, int]:
+    """A block of channel planes (..., 3, n, k) for an accumulator's ``add``, checked to fit
+    at (row, col) in a ``width`` x ``height`` ``what``: the tensor, its batch shape, n and k."""
+    planes = torch.as_tensor(planes)
+    if planes.dim() < 3 or planes.shape[-3] != 3:
+        raise ValueError(f"expected planes of shape (..., 3, n, k), got {tuple(planes.shape)}")
+    *batch, _, n, k = planes.shape
+    if row < 0 or col < 0 or row + n > height or col + k > width:
+        raise ValueError(
+            f"a block of {k}x{n} pixels at row {row}, column {col} does not fit in a "
+            f"{width}x{height} {what}"
+        )
+    return planes, batch, n, k
+
+
 class MomentAccumulator:
     """Cell moments of panoramas gathered from blocks of their pixels (see :meth:`add`).
 
@@ -151,15 +168,7 @@ class MomentAccumulator:
                 any leading dimensions are a batch of panoramas. Not checked: finite, >= 0.
             row, col: where the block's first pixel sits (row 0 is up, column 0 left).
         """
-        planes = torch.as_tensor(planes)
-        if planes.dim() < 3 or planes.shape[-3] != 3:
-            raise ValueError(f"expected planes of shape (..., 3, n, k), got {tuple(planes.shape)}")
-        *batch, _, n, k = planes.shape
-        if row < 0 or col < 0 or row + n > self.height or col + k > self.width:
-            raise ValueError(
-                f"a block of {k}x{n} pixels at row {row}, column {col} does not fit in a "
-                f"{self.width}x{self.height} panorama"
-            )
+        planes, batch, n, k = _block(planes, row, col, self.width, self.height, "panorama")
         if n == 0 or k == 0:
             return
         dtype = planes.dtype
@@ -283,15 +292,7 @@ class ProjectedMomentAccumulator:
                 any leading dimensions are a batch of images. Not checked: finite, >= 0.
             row, col: where the block's first pixel sits (row 0 is the top, column 0 left).
         """
-        planes = torch.as_tensor(planes)
-        if planes.dim() < 3 or planes.shape[-3] != 3:
-            raise ValueError(f"expected planes of shape (..., 3, n, k), got {tuple(planes.shape)}")
-        *batch, _, n, k = planes.shape
-        if row < 0 or col < 0 or row + n > self.height or col + k > self.width:
-            raise ValueError(
-                f"a block of {k}x{n} pixels at row {row}, column {col} does not fit in a "
-                f"{self.width}x{self.height} image"
-            )
+        planes, batch, n, k = _block(planes, row, col, self.width, self.height, "image")
         if self._sums is None:
             n_cells = self.grid[0] * self.grid[1]
             self._sums = planes.new_zeros(n_cells, *batch, 3, 3, dtype=torch.float64)
