@@ -255,16 +255,12 @@ def step(
     batch, n = gradient.shape
     eye = torch.eye(n, dtype=hessian.dtype, device=hessian.device)
     scale = jacobi_scale(hessian)
+    diagonal = state.damping.view(batch, 1, 1)
     held = problem.held(state.point, gradient)
-    if held is None:
-        system = hessian * scale.unsqueeze(-1) * scale.unsqueeze(-2) + eye * state.damping.view(
-            batch, 1, 1
-        )
-    else:
+    if held is not None:
         scale = scale * (~held).to(scale.dtype)  # held unknowns: a unit row, no step
-        system = hessian * scale.unsqueeze(-1) * scale.unsqueeze(-2) + eye * (
-            state.damping.view(batch, 1, 1) + held.to(scale.dtype).unsqueeze(-1)
-        )
+        diagonal = diagonal + held.to(scale.dtype).unsqueeze(-1)
+    system = hessian * scale.unsqueeze(-1) * scale.unsqueeze(-2) + eye * diagonal
     trial_step = -scale * solve(system, scale * gradient)
     trial = problem.linearize(problem.retract(state.point, trial_step))
     accept, cost, damping, converged = decide(
