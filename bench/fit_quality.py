@@ -1,8 +1,9 @@
 """Fit quality against scipy.optimize.least_squares from 8 starts, on real panoramas.
 
-For every panorama and N in (1, 2, 4, 8): lightfit's fit and the best of 8 scipy fits of the
-same model (same 320 probe targets, same ka) are both scored by rel_rmse on a dense, even set
-of normals (a Fibonacci lattice) against the exact pixel-level IBL of the panorama.
+For every panorama and N in (1, 2, 4, 8): lightfit's fit (on its own probe, ``--faces``,
+default ``fit.FITTING_FACES``) and the best of 8 scipy fits of the same model (probe
+targets on ``--scipy-faces``, default 1280, same ka) are both scored by rel_rmse on a dense,
+even set of normals (a Fibonacci lattice) against the exact pixel-level IBL of the panorama.
 The bar (per N and over all): lightfit at most 5 % above scipy's best on at least 97 % of
 the (panorama, N) pairs, and at most equal to it in the median; a table per N goes to
 stderr. scipy's best is its run with the lowest value of its own objective; the ratio to the
@@ -10,6 +11,7 @@ lowest dense score over all 8 of its runs (a selection scipy cannot make, as it 
 the dense set) is reported as well.
 
     python bench/fit_quality.py [PATH ...] [--lights 1,2,4,8] [--ka 1.0] [--dense 2562]
+        [--faces 1280] [--scipy-faces 1280] [--rotations K]
 
 PATHs default to examples/hdri. ``--rotations K`` also scores every panorama under K random
 rotations (seeded), views of the scene that no default was tuned on. Prints one JSON object
@@ -31,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _reference  # noqa: E402
 from _targets import random_rotations  # noqa: E402
 
-from lightfit_torch.fit import fit_lights, rel_rmse  # noqa: E402
+from lightfit_torch.fit import FITTING_FACES, fit_lights, rel_rmse  # noqa: E402
 from lightfit_torch.frames import fibonacci_sphere, probe_normals  # noqa: E402
 from lightfit_torch.ibl import probe_radiance, probe_radiance_exact  # noqa: E402
 from lightfit_torch.io import find_panoramas, load_panorama  # noqa: E402
@@ -47,6 +49,10 @@ def main() -> int:
     parser.add_argument("--ka", type=float, default=1.0)
     parser.add_argument("--dense", type=int, default=2562, help="normals of the scoring set")
     parser.add_argument("--scipy-starts", type=int, default=8)
+    parser.add_argument(
+        "--faces", type=int, default=FITTING_FACES, help="probe faces lightfit fits on"
+    )
+    parser.add_argument("--scipy-faces", type=int, default=1280, help="probe faces scipy fits on")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument(
         "--rotations", type=int, default=0,
@@ -58,7 +64,7 @@ def main() -> int:
     light_counts = [int(x) for x in args.lights.split(",")]
 
     files = [path for path, error in find_panoramas(args.paths) if error is None]
-    normals = probe_normals(320)
+    normals, scipy_normals = probe_normals(args.faces), probe_normals(args.scipy_faces)
     dense = fibonacci_sphere(args.dense, dtype=torch.float64)
     rows = []
     generator = torch.Generator().manual_seed(args.seed)
@@ -71,6 +77,7 @@ def main() -> int:
         # The environment turned by rotation R is seen by a normal n as the original at R^T n.
         rotation = rotations[turn]
         targets = probe_radiance(pixels[None], normals @ rotation.float())  # (1, P, 3)
+        scipy_targets = probe_radiance(pixels[None], scipy_normals @ rotation.float())
         exact_dense = probe_radiance_exact(pixels[None].double(), dense @ rotation)[0]
         for n_lights in light_counts:
             start = time.perf_counter()
@@ -84,13 +91,14 @@ def main() -> int:
                 )
             )  # fmt: skip
             runs, start = [], time.perf_counter()
-            t_np, n_np = targets[0].double().numpy(), normals.double().numpy()
+            t_np, n_np = scipy_targets[0].double().numpy(), scipy_normals.double().numpy()
             for x0 in _reference.starts(t_np, n_lights, args.scipy_starts):
                 x, _ = _reference.solve(t_np, n_np, x0, n_lights, args.ka)
                 lights = [torch.from_numpy(v) for v in _reference.unpack(x, n_lights)]
                 objective = float(
-                    rel_rmse(shade(normals.double(), *lights, args.ka), targets[0].double())
-                )
+                    rel_rmse(shade(scipy_normals.double(), *lights, args.ka),
+                             scipy_targets[0].double())
+                )  # fmt: skip
                 score = float(rel_rmse(shade(dense, *lights, args.ka), exact_dense))
                 runs.append((objective, score))
             scipy_seconds = time.perf_counter() - start
@@ -152,6 +160,8 @@ def main() -> int:
         "ka": args.ka,
         "dense_normals": args.dense,
         "scipy_starts": args.scipy_starts,
+        "lightfit_probe_faces": args.faces,
+        "scipy_probe_faces": args.scipy_faces,
         "against_scipy_best_by_objective": summary("ratio"),
         "by_lights": {str(n): summary("ratio", n) for n in light_counts},
         "against_scipy_lowest_dense_score": summary("ratio_to_lowest_dense"),

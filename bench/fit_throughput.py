@@ -1,6 +1,7 @@
 """Throughput of the batched fit against scipy.optimize.least_squares one problem at a time.
 
-Targets: probe radiances (P = 320) of the bundled panoramas under random rotations and
+Targets: probe radiances (P = ``--faces``, default the product's ``fit.FITTING_FACES``) of
+the bundled panoramas under random rotations and
 exposures (seeded). The torch fit runs on ``--threads`` threads; scipy runs with one BLAS
 thread and its rate is multiplied by the core count (as if one scipy process ran on every
 core). scipy solves a subset of the same problems from three kinds of start: the paper's
@@ -36,7 +37,7 @@ import _reference  # noqa: E402
 import _targets  # noqa: E402
 
 from lightfit_torch import native  # noqa: E402
-from lightfit_torch.fit import fit_lights, initial_lights, rel_rmse  # noqa: E402
+from lightfit_torch.fit import FITTING_FACES, fit_lights, initial_lights, rel_rmse  # noqa: E402
 from lightfit_torch.frames import luminance  # noqa: E402
 from lightfit_torch.model import shade  # noqa: E402
 
@@ -127,6 +128,9 @@ def main() -> int:
     )
     parser.add_argument("--scipy-problems", type=int, default=32)
     parser.add_argument(
+        "--faces", type=int, default=FITTING_FACES, help="probe faces (both solvers fit on them)"
+    )
+    parser.add_argument(
         "--repeats", type=int, default=3, help="timed runs of each solver (the best is kept)"
     )
     parser.add_argument("--backends", default="native,torch", help="comma-separated backends")
@@ -134,7 +138,7 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     light_counts = [int(x) for x in args.lights.split(",")]
     batches = [int(x) for x in args.batches.split(",")]
-    all_targets, normals = _targets.rotated_targets(max(batches))
+    all_targets, normals = _targets.rotated_targets(max(batches), n_faces=args.faces)
 
     results = []
     for n_lights in light_counts:

@@ -33,6 +33,7 @@ import torch
 
 from lightfit_torch import driver
 from lightfit_torch.backends import choose
+from lightfit_torch.dense import DENSE_POINTS, dense_rel_rmse
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.linalg import cholesky_solve
 from lightfit_torch.model import DIRECTIONAL, LightModel, shade
@@ -42,7 +43,7 @@ from lightfit_torch.starts import grown_start, initial_lights, ka_tensor
 
 __all__ = [
     "MAX_LIGHTS",
-    "fitting_faces",
+    "FITTING_FACES",
     "LightFit",
     "RefineResult",
     "fit_lights",
@@ -53,17 +54,16 @@ __all__ = [
 
 # The most lights a fit takes (the compiled kernel's bound is 64: LF_MAX_LIGHTS).
 MAX_LIGHTS = 32
-# The paper's probe (320 faces), and the finer one beyond GROW_AFTER lights (fitting_faces).
-PAPER_FACES, FINE_FACES = 320, 1280
-
-
-def fitting_faces(n_lights: int) -> int:
-    """The probe faces to fit N lights on: the paper's 320 up to ``search.GROW_AFTER`` lights,
-    1280 beyond. Measured on the samples (dense error, fits of N grown from N - 1): with 320
-    points the dense error rose with N by up to 15 % (a studio, N = 21) as the lights learn
-    the gaps between the points; with 1280 it fell at every N from 10 to 24 and was lower,
-    0.0010 against 0.0023 for the studio at N = 24."""
-    return PAPER_FACES if n_lights <= GROW_AFTER else FINE_FACES
+# The probe faces lightfit fits on: 1280 (the paper's 320, each face split in four), for
+# every N; ``--probe-faces 320`` fits on the paper's probe. Measured against the best of 8
+# scipy fits on 1280 points, both scored on 2562 even normals against the exact IBL (the 8
+# samples and 16 rotated views, ``bench/fit_quality.py``): fitted on 320 points, lightfit was
+# within 5 % on 50 % of the pairs at N = 8 (median ratio 1.043), its median 1.012 at N = 4,
+# as the lights learn the gaps between the points; on 1280 points, 100 % at N = 8 (median
+# 0.999) and medians of 1.000 at N = 1, 2 and 4. Beyond 8 lights (fits of N grown from
+# N - 1), the dense error rose with N by up to 15 % on 320 points (a studio, N = 21) and fell
+# at every N from 10 to 24 on 1280.
+FITTING_FACES = 1280
 
 
 @dataclass
@@ -131,6 +131,7 @@ def fit_lights(
     effort: Effort | None = None,
     starts: torch.Tensor | None = None,
     warm_starts: torch.Tensor | None = None,
+    dense_targets: torch.Tensor | None = None,
     **overrides: int | float,
 ) -> LightFit:
     """Fit ambient + N lights to the probe radiances of B panoramas at once.
@@ -153,6 +154,10 @@ def fit_lights(
             scattered starts.
         warm_starts: optional start directions (B, W, N, 3) searched besides the others
             (``count`` passes the lights of N - 1 and one more where the residual is largest).
+        dense_targets: optional (B, D, 3) true probe radiances at ``dense.dense_normals()``
+            (``pipeline.Prepared.dense_targets``). Where a fit of N is grown from N - 1, it is
+            kept only if its dense error is no higher either; so the dense error, too, never
+            rises with N.
         overrides: fields of :class:`search.Effort` to change (e.g. ``keep=8``).
 
     Returns:
@@ -169,6 +174,11 @@ def fit_lights(
         effort = replace(effort, **overrides)
     except TypeError as error:
         raise LightfitError(f"fit_lights: {error}") from None
+    if dense_targets is not None and dense_targets.shape != (targets.shape[0], DENSE_POINTS, 3):
+        raise LightfitError(
+            f"expected dense_targets of shape ({targets.shape[0]}, {DENSE_POINTS}, 3), "
+            f"got {tuple(dense_targets.shape)}"
+        )
     for name, given in (("starts", starts), ("warm_starts", warm_starts)):
         if given is not None and (given.dim() != 4 or given.shape[0] != targets.shape[0]
                                   or given.shape[2:] != (n_lights, 3)):  # fmt: skip
@@ -179,7 +189,10 @@ def fit_lights(
     normals = normals.to(targets.dtype)
     fewer = None
     if n_lights > GROW_AFTER and starts is None and warm_starts is None and model is DIRECTIONAL:
-        fewer = fit_lights(targets, normals, n_lights - 1, ka, backend=ran, **overrides)
+        fewer = fit_lights(
+            targets, normals, n_lights - 1, ka, backend=ran, dense_targets=dense_targets,
+            **overrides,
+        )  # fmt: skip
         warm_starts = grown_start(
             targets, normals, fewer.ambient, fewer.directions, fewer.radiance, ka
         )
@@ -198,14 +211,23 @@ def fit_lights(
         shape=found.shape.to(dtype),
         backend=ran,
     )
-    return fit if fewer is None else _no_worse(fit, fewer, warm_starts[:, 0, -1])
-
-
-def _no_worse(fit: LightFit, fewer: LightFit, new_direction: torch.Tensor) -> LightFit:
-    """The fit of N, or where it came out worse on the fitting points (the grown start lost
-    its lead in the screening on a subset of them), the fit of N - 1 with one more light at
-    zero radiance, which has exactly its error: the fitted error never rises with N."""
+    if fewer is None:
+        return fit
     worse = fit.rel_rmse > fewer.rel_rmse  # (B,)
+    if dense_targets is not None:
+        worse |= dense_rel_rmse(
+            dense_targets, fit.ambient, fit.directions, fit.radiance, ka
+        ) > dense_rel_rmse(dense_targets, fewer.ambient, fewer.directions, fewer.radiance, ka)
+    return _no_worse(fit, fewer, warm_starts[:, 0, -1], worse)
+
+
+def _no_worse(
+    fit: LightFit, fewer: LightFit, new_direction: torch.Tensor, worse: torch.Tensor
+) -> LightFit:
+    """The fit of N, or where it is ``worse`` (B,) (on the fitting points: the grown start
+    lost its lead in the screening on a subset of them; or between them, by the dense error),
+    the fit of N - 1 with one more light at zero radiance, which has exactly its errors: the
+    errors never rise with N."""
     directions = torch.cat((fewer.directions, new_direction.unsqueeze(1)), dim=1)
     radiance = torch.cat((fewer.radiance, torch.zeros_like(fewer.radiance[:, :1])), dim=1)
     pick = worse.view(-1, 1, 1)

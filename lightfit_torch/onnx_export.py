@@ -50,6 +50,7 @@ import numpy as np
 import torch
 
 from lightfit_torch.errors import LightfitError
+from lightfit_torch.fit import FITTING_FACES
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.linalg import cholesky_solve_unrolled
 from lightfit_torch.model import shade
@@ -126,7 +127,8 @@ CONVERGENCE_START_DEG = 10.0
 # Synthetic parity targets are made and fitted with this ambient coefficient (the real ones
 # with 1), so that ka is seen to flow through the graph.
 SYNTHETIC_KA = 0.5
-PROBE_POINTS = 320
+# The probe the models take: that of `lightfit fit` (fit.FITTING_FACES).
+PROBE_POINTS = FITTING_FACES
 
 _ONNX_FLOAT = 1  # onnx.TensorProto.FLOAT; onnx and onnxruntime are imported where used
 

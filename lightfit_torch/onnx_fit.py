@@ -25,7 +25,7 @@ import torch
 
 from lightfit_torch.dense import dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError
-from lightfit_torch.fit import LightFit, fit_lights
+from lightfit_torch.fit import FITTING_FACES, LightFit, fit_lights
 from lightfit_torch.frames import luminance, probe_normals
 from lightfit_torch.model import shade
 from lightfit_torch.onnx_estimator import Estimator, scattered_directions
@@ -53,7 +53,8 @@ __all__ = [
     "sorted_lights",
 ]
 
-PROBE_POINTS = 320
+# The probe the models take: that of `lightfit fit` (fit.FITTING_FACES).
+PROBE_POINTS = FITTING_FACES
 # probe.onnx against ibl.probe_radiance: elementwise relative difference.
 PROBE_REL = 1e-5
 # fit.onnx against the torch backend (float64), lights in luminance order: radiances relative
@@ -339,13 +340,16 @@ def probe_parity(session: onnxruntime.InferenceSession, panoramas: list[Path]) -
     }
 
 
-def reference_search(targets: torch.Tensor, n_lights: int, ka: float, effort: Effort) -> LightFit:
+def reference_search(
+    targets: torch.Tensor, n_lights: int, ka: float, effort: Effort, faces: int = PROBE_POINTS
+) -> LightFit:
     """What fit.onnx computes: the torch backend's search in float64 with this effort, from
-    its own greedy starts and the scattered starts of ``lightfit fit``."""
+    its own greedy starts and the scattered starts of ``lightfit fit``, on the probe of
+    ``faces`` faces (that of the exported model; the targets are given there)."""
     from lightfit_torch.starts import ka_tensor, screening_points, start_directions
 
     targets = torch.as_tensor(targets).double()
-    normals = probe_normals(PROBE_POINTS, dtype=torch.float64)
+    normals = probe_normals(faces, dtype=torch.float64)
     subset = screening_points(normals, effort.screen_points)
     greedy = start_directions(
         targets[:, subset], normals[subset], n_lights, ka_tensor(ka, targets), effort.n_starts

@@ -29,7 +29,7 @@ from lightfit_torch.backends import BACKENDS
 from lightfit_torch.count import DEFAULT_MAX_LIGHTS, fit_light_count
 from lightfit_torch.dense import dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError, UsageError
-from lightfit_torch.fit import MAX_LIGHTS, PAPER_FACES, fit_lights, fitting_faces
+from lightfit_torch.fit import FITTING_FACES, MAX_LIGHTS, fit_lights
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import MomentAccumulator, ProjectedMomentAccumulator, probe_radiance
 from lightfit_torch.io import Panorama, find_panoramas, open_panorama
@@ -64,8 +64,7 @@ class FitOptions:
             ``count.DEFAULT_MAX_LIGHTS``).
         ka: ambient coefficient of the renderer that will use the lights (>= 0).
         probe_faces: faces of the probe icosphere (20 * 4**k); default
-            ``fit.fitting_faces(n_lights)`` (the paper's 320, 1280 beyond 8 lights; 320 for
-            ``auto``).
+            ``fit.FITTING_FACES`` (1280; 320 is the paper's probe).
         batch_size: panoramas fitted together in one batch.
         readers: processes reading files and computing their probe radiances ahead of the
             fit (default: the CPU count; 1 reads in this process).
@@ -76,7 +75,7 @@ class FitOptions:
 
     n_lights: int | str = 4
     ka: float = 1.0
-    probe_faces: int | None = None
+    probe_faces: int = FITTING_FACES
     batch_size: int = 64
     readers: int | None = None
     solver: str = "auto"
@@ -104,9 +103,6 @@ class FitOptions:
             )
         elif self.max_error is not None or self.max_lights is not None:
             raise UsageError("--max-error and --max-lights go with --lights auto")
-        if self.probe_faces is None:  # resolved once, here: every stage reads the number
-            faces = PAPER_FACES if self.n_lights == AUTO_LIGHTS else fitting_faces(self.n_lights)
-            object.__setattr__(self, "probe_faces", faces)
         if not (isinstance(self.ka, (int, float)) and self.ka >= 0 and self.ka < float("inf")):
             raise UsageError(f"--ka must be a finite number >= 0, got {self.ka}")
         try:
@@ -165,7 +161,7 @@ def _dense_normals() -> torch.Tensor:
     return dense_normals()
 
 
-def prepare(path: str, probe_faces: int = 320, projection: str = AUTO) -> Prepared | dict:
+def prepare(path: str, probe_faces: int = FITTING_FACES, projection: str = AUTO) -> Prepared | dict:
     """Read one file and compute its probe radiances, or its error record.
 
     Runs in the reader processes: only the (P, 3) targets travel back, never the pixels. The
@@ -258,7 +254,10 @@ def fit_prepared(
             )  # fmt: skip
             for c, p in zip(counted, prepared, strict=True)
         ]
-    fit = fit_lights(targets, normals, options.n_lights, options.ka, backend=options.solver)
+    fit = fit_lights(
+        targets, normals, options.n_lights, options.ka, backend=options.solver,
+        dense_targets=dense_targets,
+    )  # fmt: skip
     dense = dense_rel_rmse(dense_targets, fit.ambient, fit.directions, fit.radiance, options.ka)
     return [
         fit_record(

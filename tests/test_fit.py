@@ -7,7 +7,7 @@ from synthetic import SAMPLE_FILES, disc_panorama, spread_directions
 from lightfit_torch import native
 from lightfit_torch.dense import dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError
-from lightfit_torch.fit import fit_lights, fitting_faces, refine_lights
+from lightfit_torch.fit import FITTING_FACES, fit_lights, refine_lights
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import probe_radiance
 from lightfit_torch.io import load_panorama
@@ -15,6 +15,7 @@ from lightfit_torch.linalg import cholesky_solve
 from lightfit_torch.model import shade
 from lightfit_torch.projection import rotate as _rotate
 from lightfit_torch.refine import normal_equations
+from lightfit_torch.search import GROW_AFTER
 
 NORMALS = probe_normals(320)
 
@@ -193,20 +194,24 @@ def test_unknown_backend_and_effort_fields_are_refused() -> None:
         fit_lights(torch.zeros(1, 320, 3), NORMALS, 2, keeep=3)
 
 
-def test_beyond_eight_lights_the_error_never_rises_with_one_light_more() -> None:
-    """Fits of N > 8 grow from N - 1 (on the finer probe of ``fitting_faces``): on the samples
-    whose error curves were the least regular, the error on the fitted points never rises, and
-    the dense error stays within 10 % of that of one light fewer (it rose 5 % at most here)."""
+def test_the_error_never_rises_with_one_light_more() -> None:
+    """On the samples whose error curves were the least regular, N = 1 to 11 on the product's
+    probe (``FITTING_FACES``), with the dense targets as the pipeline passes them: the dense
+    error at N + 1 is never more than 1 % above that at N (the fits of up to 8 lights are
+    searches of their own); beyond 8 lights, grown from N - 1, neither the dense error nor the
+    error on the fitted points rises at all (the studio's dense error rose 5 % from 10 to 11
+    lights before the dense check)."""
     names = ("studio.exr", "city.exr", "night.exr")
     pixels = torch.stack([load_panorama(p) for p in SAMPLE_FILES if p.name in names])
-    normals = probe_normals(fitting_faces(9))
+    normals = probe_normals(FITTING_FACES)
     targets, dense = probe_radiance(pixels, normals), probe_radiance(pixels, dense_normals())
     fitted, curve = [], []
-    for n_lights in (9, 10, 11):
-        fit = fit_lights(targets, normals, n_lights)
+    for n_lights in range(1, 12):
+        fit = fit_lights(targets, normals, n_lights, dense_targets=dense)
         fitted.append(fit.rel_rmse)
         curve.append(dense_rel_rmse(dense, fit.ambient, fit.directions, fit.radiance))
-    for fewer, more in zip(fitted, fitted[1:], strict=False):
-        assert bool((more <= fewer).all()), (fewer, more)
-    for fewer, more in zip(curve, curve[1:], strict=False):
-        assert bool((more <= 1.1 * fewer).all()), (fewer, more)
+    for n_lights, (fewer, more) in enumerate(zip(curve, curve[1:], strict=False), start=1):
+        assert bool((more <= 1.01 * fewer).all()), (n_lights, fewer, more)
+        if n_lights >= GROW_AFTER:
+            assert bool((more <= fewer).all()), (n_lights, fewer, more)
+            assert bool((fitted[n_lights] <= fitted[n_lights - 1]).all()), n_lights

@@ -158,7 +158,7 @@ def test_check_onnx_prints_a_passing_json_report(models, capsys) -> None:
         "lights": LIGHTS,
         "iterations": ITERATIONS,
         "precision": "float64",
-        "probe_normals": 320,
+        "probe_normals": onnx_fit.PROBE_POINTS,
     }
 
 
@@ -284,7 +284,11 @@ def test_probe_and_fit_descriptions_say_what_the_models_compute(models) -> None:
         node for node in onnx.load(str(models / FIT_FILE)).graph.node if node.op_type == "Loop"
     ]
     assert len(loops) == len(plan)
-    assert (fit["lights"], fit["ka"], fit["inputs"][0]["shape"]) == (LIGHTS, 1.0, ["B", 320, 3])
+    assert (fit["lights"], fit["ka"], fit["inputs"][0]["shape"]) == (
+        LIGHTS,
+        1.0,
+        ["B", onnx_fit.PROBE_POINTS, 3],
+    )
     probe = json.loads((models / "probe.json").read_text())
     assert probe["inputs"][0]["shape"] == [1, "H", "W", 3] and "multiple of 64" in probe["accepts"]
 
@@ -295,7 +299,7 @@ def test_probe_onnx_equals_probe_radiance_on_the_samples(models) -> None:
     assert report["panoramas"] == 3 and report["max_rel_diff"] <= 1e-5, report
     # Another size of whole cells, and one the cells do not divide.
     pixels = torch.rand(128, 384, 3, generator=torch.Generator().manual_seed(3))
-    want = probe_radiance(pixels[None], probe_normals(320))[0].numpy()
+    want = probe_radiance(pixels[None], probe_normals(onnx_fit.PROBE_POINTS))[0].numpy()
     assert onnx_fit._relative(onnx_fit.run_probe(session, pixels), want) <= 1e-5
     with pytest.raises(LightfitError, match="multiple of 64"):
         onnx_fit.run_probe(session, torch.rand(100, 200, 3))
@@ -304,7 +308,8 @@ def test_probe_onnx_equals_probe_radiance_on_the_samples(models) -> None:
 def test_traced_estimator_is_the_torch_backends_search() -> None:
     """The traceable estimator in torch against fit_lights (torch backend, float64, the starts
     of lightfit fit), problem by problem, at N = 3 (scattered starts, four refined; fit.onnx's
-    N = 2 is checked by check-onnx): the same starts and budgets give the same lights."""
+    N = 2 is checked by check-onnx): the same starts and budgets give the same lights (on the
+    paper's probe of 320 points, a quarter of the work of the exported one's)."""
     n_lights, normals = 3, probe_normals(320)
     real = torch.cat(
         [probe_radiance(load_panorama(path)[None], normals) for path in _samples()[:4]]
@@ -314,7 +319,7 @@ def test_traced_estimator_is_the_torch_backends_search() -> None:
     estimator = onnx_estimator.Estimator(normals, n_lights)
     with torch.no_grad():
         got = estimator(targets)
-    want = onnx_fit.reference_search(targets, n_lights, 1.0, search_effort(n_lights))
+    want = onnx_fit.reference_search(targets, n_lights, 1.0, search_effort(n_lights), faces=320)
     got_d, got_r = onnx_fit.sorted_lights(got[1], got[2])
     want_d, want_r = onnx_fit.sorted_lights(want.directions, want.radiance)
     scale = np.abs(want_r).max(axis=(1, 2), keepdims=True)

@@ -136,11 +136,12 @@ def test_the_dense_error_of_a_record_is_that_of_its_lights_against_the_exact_ibl
 ) -> None:
     """Read from a file (the streamed moments) or from pixels, the record's rel_rmse_dense is
     the dense error of its lights against the pixel-level IBL at the dense normals, up to the
-    probe step's accuracy; and it is not the error on the fitted points."""
+    probe step's accuracy; and on the paper's probe of 320 points it is not the error on the
+    fitted points (on the default 1280 the two agree to 1e-4 at one light)."""
     latlong = latlong_of(two_lamp_scene, 64)
     path = str(tmp_path / "lamps.exr")
     write_exr(path, latlong.numpy())
-    options = FitOptions(n_lights=1, readers=1)
+    options = FitOptions(n_lights=1, readers=1, probe_faces=320)
     (from_file,) = pipeline.fit_files([path], options)
     (from_pixels,) = pipeline.fit_panoramas([Panorama(path, latlong)], options)
     truth = probe_radiance_exact(latlong[None].double(), dense_normals(torch.float64))

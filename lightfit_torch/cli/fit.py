@@ -16,7 +16,7 @@ from lightfit_torch.cli.options import add_projection_argument
 from lightfit_torch.count import DEFAULT_MAX_LIGHTS
 from lightfit_torch.engines import FORMATS, Exporter
 from lightfit_torch.errors import LightfitError, UsageError
-from lightfit_torch.fit import MAX_LIGHTS
+from lightfit_torch.fit import FITTING_FACES, MAX_LIGHTS
 from lightfit_torch.pipeline import AUTO_LIGHTS, FitOptions, find_work, fit_entries
 from lightfit_torch.ray_engine import connect, fit_entries_on_ray
 from lightfit_torch.records import dumps, resume_output
@@ -52,9 +52,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--out", default="-", help="JSON-lines output file, - for standard output (default)"
     )
     parser.add_argument(
-        "--probe-faces", type=int, default=None, metavar="F",
-        help="faces of the probe icosphere, 20*4^k (default 320, as in the paper; 1280 for "
-        "more than 8 lights)",
+        "--probe-faces", type=int, default=FITTING_FACES, metavar="F",
+        help=f"faces of the probe icosphere the lights are fitted on, 20*4^k (default "
+        f"{FITTING_FACES}; the paper's is 320)",
     )  # fmt: skip
     parser.add_argument(
         "--batch-size", type=int, default=64, help="panoramas fitted together (default 64)"
