@@ -170,7 +170,8 @@ def fit_light_count(
             )
         fit = fit_lights(
             targets[active], normals, n_lights + 1, ka_value, backend=backend,
-            effort=effort(n_lights + 1), warm_starts=warm,
+            effort=effort(n_lights + 1), warm_starts=warm, dense_targets=dense_targets[active],
+            dense_normals=dense_normals,
         )  # fmt: skip
         dense = dense_rel_rmse(
             dense_targets[active], fit.ambient, fit.directions, fit.radiance, ka_value,

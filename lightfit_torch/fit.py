@@ -33,12 +33,13 @@ import torch
 
 from lightfit_torch import driver
 from lightfit_torch.backends import choose
-from lightfit_torch.dense import DENSE_POINTS, dense_rel_rmse
+from lightfit_torch.dense import dense_normals as default_dense_normals
+from lightfit_torch.dense import dense_rel_rmse
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.linalg import cholesky_solve
 from lightfit_torch.model import DIRECTIONAL, LightModel, shade
 from lightfit_torch.refine import FullProblem
-from lightfit_torch.search import GROW_AFTER, Effort, search, search_effort
+from lightfit_torch.search import GROW_AFTER, Effort, Judge, search, search_effort
 from lightfit_torch.starts import grown_start, initial_lights, ka_tensor
 
 __all__ = [
@@ -132,6 +133,7 @@ def fit_lights(
     starts: torch.Tensor | None = None,
     warm_starts: torch.Tensor | None = None,
     dense_targets: torch.Tensor | None = None,
+    dense_normals: torch.Tensor | None = None,
     **overrides: int | float,
 ) -> LightFit:
     """Fit ambient + N lights to the probe radiances of B panoramas at once.
@@ -154,10 +156,11 @@ def fit_lights(
             scattered starts.
         warm_starts: optional start directions (B, W, N, 3) searched besides the others
             (``count`` passes the lights of N - 1 and one more where the residual is largest).
-        dense_targets: optional (B, D, 3) true probe radiances at ``dense.dense_normals()``
-            (``pipeline.Prepared.dense_targets``). Where a fit of N is grown from N - 1, it is
-            kept only if its dense error is no higher either; so the dense error, too, never
-            rises with N.
+        dense_targets: optional (B, D, 3) true probe radiances at ``dense_normals`` (D, 3),
+            default ``dense.dense_normals()`` (``pipeline.Prepared.dense_targets``). The
+            refined start with the lowest dense error wins (``search.Judge``), and where a fit
+            of N is grown from N - 1, it is kept only if its dense error is no higher either;
+            so the dense error, too, never rises with N.
         overrides: fields of :class:`search.Effort` to change (e.g. ``keep=8``).
 
     Returns:
@@ -174,11 +177,17 @@ def fit_lights(
         effort = replace(effort, **overrides)
     except TypeError as error:
         raise LightfitError(f"fit_lights: {error}") from None
-    if dense_targets is not None and dense_targets.shape != (targets.shape[0], DENSE_POINTS, 3):
-        raise LightfitError(
-            f"expected dense_targets of shape ({targets.shape[0]}, {DENSE_POINTS}, 3), "
-            f"got {tuple(dense_targets.shape)}"
-        )
+    judge = None
+    if dense_targets is not None:
+        if dense_normals is None:
+            dense_normals = default_dense_normals(targets.dtype).to(targets.device)
+        want = (targets.shape[0], dense_normals.shape[0], 3)
+        if dense_normals.dim() != 2 or dense_targets.shape != want:
+            raise LightfitError(
+                f"expected dense_targets of shape {want} and dense_normals (D, 3), got "
+                f"{tuple(dense_targets.shape)} and {tuple(dense_normals.shape)}"
+            )
+        judge = Judge(dense_normals, dense_targets)
     for name, given in (("starts", starts), ("warm_starts", warm_starts)):
         if given is not None and (given.dim() != 4 or given.shape[0] != targets.shape[0]
                                   or given.shape[2:] != (n_lights, 3)):  # fmt: skip
@@ -191,12 +200,14 @@ def fit_lights(
     if n_lights > GROW_AFTER and starts is None and warm_starts is None and model is DIRECTIONAL:
         fewer = fit_lights(
             targets, normals, n_lights - 1, ka, backend=ran, dense_targets=dense_targets,
-            **overrides,
+            dense_normals=dense_normals, **overrides,
         )  # fmt: skip
         warm_starts = grown_start(
             targets, normals, fewer.ambient, fewer.directions, fewer.radiance, ka
         )
-    found = search(ran, targets, normals, n_lights, ka, effort, model, starts, warm_starts)
+    found = search(
+        ran, targets, normals, n_lights, ka, effort, model, starts, warm_starts, judge
+    )  # fmt: skip
     dtype = targets.dtype
     # The driver's cost is half the squared residual on every point (in double precision in
     # the kernel): the error without shading the panoramas again.
@@ -214,11 +225,15 @@ def fit_lights(
     if fewer is None:
         return fit
     worse = fit.rel_rmse > fewer.rel_rmse  # (B,)
-    if dense_targets is not None:
-        worse |= dense_rel_rmse(
-            dense_targets, fit.ambient, fit.directions, fit.radiance, ka
-        ) > dense_rel_rmse(dense_targets, fewer.ambient, fewer.directions, fewer.radiance, ka)
+    if judge is not None:
+        worse |= _dense(fit, judge, ka) > _dense(fewer, judge, ka)
     return _no_worse(fit, fewer, warm_starts[:, 0, -1], worse)
+
+
+def _dense(fit: LightFit, judge: Judge, ka: torch.Tensor) -> torch.Tensor:
+    return dense_rel_rmse(
+        judge.targets, fit.ambient, fit.directions, fit.radiance, ka, judge.normals
+    )  # fmt: skip
 
 
 def _no_worse(

@@ -4,8 +4,10 @@ Per block of panoramas: the starts (``starts``) are screened for ``prune_after``
 an even subset of the probe points (all of them until ``halve_after`` iterations, when there
 are more than twice ``keep``; the better half after), then the ``keep`` best of each panorama
 are refined on every point until ``max_iterations`` (screening included, counted per start,
-each start keeping its damping); the lowest cost wins. Every stage is one call of the
-driver (``backends.run_lm``) on all the block's problems at once.
+each start keeping its damping); the lowest cost wins, or, given the panoramas' true IBL at
+dense normals (``judge``), the lowest dense error: a start that fits the probe points a
+little better can shade worse between them. Every stage is one call of the driver
+(``backends.run_lm``) on all the block's problems at once.
 
 Blocks: the compiled kernel releases the GIL, so its blocks run side by side in as many Python
 threads as torch has intra-op threads (read, never set); the torch backend runs its blocks
@@ -27,7 +29,7 @@ from lightfit_torch.backends import Solved, run_lm
 from lightfit_torch.model import LightModel
 from lightfit_torch.starts import screening_points, start_directions
 
-__all__ = ["GROW_AFTER", "Effort", "Found", "search", "search_effort"]
+__all__ = ["GROW_AFTER", "Effort", "Found", "Judge", "search", "search_effort"]
 
 # Panoramas per block of the compiled kernel: bounds the starts' (B, Q) score tables.
 NATIVE_LARGEST_BLOCK = 256
@@ -74,22 +76,36 @@ def search_effort(n_lights: int) -> Effort:
     # quality (after 1 iteration, a start that only wins late is lost in one sample case).
     if n_lights <= 2:
         return Effort()
+    # Measured on the 1280-point probe (fit.FITTING_FACES), choosing by the dense error
+    # (Judge), against scipy's best of 8 on 1280 points, scored densely (bench/fit_quality.py):
+    # on 24 tuning views of the samples and 32 held-out ones (other seeded rotations).
     if n_lights <= 4:
-        return Effort(n_random=8, keep=4)
+        # Six survivors, not four: at N = 4 the worst ratio fell from 1.10 to 1.006 on the
+        # held-out views (one pair had been 10 % above scipy's best, one other 5 %).
+        return Effort(n_random=8, keep=6)
     if n_lights > GROW_AFTER:
         # fit.fit_lights adds the fit of N - 1 grown by one light as a start: that start
         # carries the search, and the 16 starts of N = 4 look for a better basin besides.
         return Effort(n_random=8, keep=4)
-    # 32 scattered starts, not 16: on rotated samples at N = 8 the worst ratio to scipy's best
-    # of 8 fell from 1.30 to 1.16. Screened for 10 iterations on 120 points, the best 12
-    # refined: against refining all 40, at N = 8 on 16 sample views a third of the time, all
-    # within 5 % of scipy's best of 8 by dense error (15 of 16), the worst ratio 1.05 (1.16),
-    # the median 0.977 (0.959); on 64 rotated views the fitted median 4.6 % higher. Long runs
-    # of few starts: the kernel's blocks are single panoramas, which share out evenly.
+    # Many near-equal minima whose order changes late: a start 50 % above the best after 30
+    # iterations still ends best on 2 % of the panoramas (N = 8), so the screening cannot
+    # decide early, and more starts find the lower basins. 48 scattered starts screened for
+    # 10 iterations on 120 points, the best 16 refined: at N = 8, all 56 views within 5 % of
+    # scipy's best (worst 1.047, median 0.998); with 32 and 12, 55 of 56 (worst 1.094). Long
+    # runs of few starts: the kernel's blocks are single panoramas, which share out evenly.
     return Effort(
-        n_random=32, screen_points=120, halve_after=0, prune_after=10, keep=12,
+        n_random=48, screen_points=120, halve_after=0, prune_after=10, keep=16,
         max_iterations=120, native_block=1,
     )  # fmt: skip
+
+
+class Judge(NamedTuple):
+    """What the refined starts are judged by instead of their cost on the probe points: the
+    true probe radiances ``targets`` (B, D, 3) at ``normals`` (D, 3), e.g. the dense targets of
+    ``pipeline.Prepared`` at ``dense.dense_normals()``."""
+
+    normals: torch.Tensor
+    targets: torch.Tensor
 
 
 class Found(NamedTuple):
@@ -114,6 +130,7 @@ def search(
     model: LightModel,
     starts: torch.Tensor | None = None,
     warm_starts: torch.Tensor | None = None,
+    judge: Judge | None = None,
 ) -> Found:
     """The search on B panoramas, in blocks (module docstring).
 
@@ -123,6 +140,8 @@ def search(
         starts: optional explicit start directions (B, S, N, 3) instead of ``starts``'s.
         warm_starts: optional start directions (B, W, N, 3) searched before the others
             (``starts``'s or the explicit ones), e.g. a fit of N - 1 lights and one more.
+        judge: optional :class:`Judge`: the refined start with the lowest error on its points
+            wins (module docstring).
 
     Returns:
         :class:`Found`, on the targets' device.
@@ -143,14 +162,37 @@ def search(
         block = slice(first, first + size)
         block_starts = None if starts is None else starts[block]
         block_warm = None if warm_starts is None else warm_starts[block]
+        block_judge = None if judge is None else Judge(judge.normals, judge.targets[block])
         return _search_block(
             backend, targets[block], normals, n_lights, ka, effort, model, block_starts,
-            block_warm,
+            block_warm, block_judge,
         )  # fmt: skip
 
     firsts = range(0, batch, size)
     parts = _in_threads(one_block, firsts, min(threads, len(firsts)))
     return Found(*(torch.cat(column) for column in zip(*parts, strict=True)))
+
+
+# Problems shaded at once on the judge's normals: bounds a (count, D, 3) float64 tensor.
+JUDGE_CHUNK = 64
+
+
+def _judged(refined: Solved, judge: Judge, ka: torch.Tensor, model: LightModel, alive: int):
+    """(count,) squared error of each refined start's lights (the linear part optimal on the
+    probe points) on the judge's normals against its targets, in float64."""
+    normals = judge.normals.to(torch.float64)
+    which = torch.arange(refined.cost.shape[0], device=refined.cost.device) // alive
+    scores = []
+    for first in range(0, which.shape[0], JUDGE_CHUNK):
+        part = slice(first, first + JUDGE_CHUNK)
+        linear = refined.linear[part].to(torch.float64)
+        shading = model.shade(
+            normals, linear[:, 0], refined.directions[part].to(torch.float64), linear[:, 1:],
+            refined.shape[part].to(torch.float64), ka.to(torch.float64),
+        )  # fmt: skip
+        truth = judge.targets[which[part]].to(torch.float64)
+        scores.append((shading - truth).square().sum(dim=(-1, -2)))
+    return torch.cat(scores)
 
 
 def _in_threads(work: Callable[[int], Found], firsts: range, threads: int) -> list[Found]:
@@ -161,7 +203,9 @@ def _in_threads(work: Callable[[int], Found], firsts: range, threads: int) -> li
         return list(pool.map(work, firsts))
 
 
-def _search_block(backend, targets, normals, n_lights, ka, effort, model, starts, warm) -> Found:
+def _search_block(
+    backend, targets, normals, n_lights, ka, effort, model, starts, warm, judge
+) -> Found:
     batch, device = targets.shape[0], targets.device
     subset = screening_points(normals, effort.screen_points)
     coarse_targets, coarse_normals = targets[:, subset], normals[subset]
@@ -206,7 +250,8 @@ def _search_block(backend, targets, normals, n_lights, ka, effort, model, starts
         backend, normals, targets, panorama.repeat_interleave(alive), directions, shape,
         damping, iterations, ka_value, effort.max_iterations, effort.tolerance, model,
     )  # fmt: skip
-    winner = refined.cost.view(batch, alive).argmin(dim=1) + alive * panorama
+    scores = refined.cost if judge is None else _judged(refined, judge, ka, model, alive)
+    winner = scores.view(batch, alive).argmin(dim=1) + alive * panorama
     best = refined.select(winner)
     return Found(
         best.directions, best.shape, best.linear, best.cost, best.iterations, best.converged

@@ -215,3 +215,26 @@ def test_the_error_never_rises_with_one_light_more() -> None:
         if n_lights >= GROW_AFTER:
             assert bool((more <= fewer).all()), (n_lights, fewer, more)
             assert bool((fitted[n_lights] <= fitted[n_lights - 1]).all()), n_lights
+
+
+def test_with_dense_targets_the_refined_start_that_shades_them_best_wins() -> None:
+    """Given true IBL at dense normals, the search returns the refined start whose lights
+    shade them best, not the one that fits the probe points best: with judge targets made
+    from the worse of two minima, that minimum wins."""
+    pixels = load_panorama(next(p for p in SAMPLE_FILES if p.name == "courtyard.exr"))
+    targets = probe_radiance(pixels[None], NORMALS)
+    generator = torch.Generator().manual_seed(2)
+    starts = torch.randn(1, 6, 3, 3, generator=generator)
+    starts = starts / starts.norm(dim=-1, keepdim=True)
+    alone = [fit_lights(targets, NORMALS, 3, starts=starts[:, s : s + 1]) for s in range(6)]
+    errors = torch.cat([fit.rel_rmse for fit in alone])
+    best, worst = int(errors.argmin()), int(errors.argmax())
+    assert float(errors[worst]) > 1.01 * float(errors[best])  # two distinct minima
+    plain = fit_lights(targets, NORMALS, 3, starts=starts)
+    assert torch.allclose(plain.directions, alone[best].directions, atol=1e-5)
+    dense = dense_normals()
+    loser = alone[worst]
+    judge = shade(dense, loser.ambient, loser.directions, loser.radiance)
+    judged = fit_lights(targets, NORMALS, 3, starts=starts, dense_targets=judge)
+    assert torch.allclose(judged.directions, loser.directions, atol=1e-5)
+    assert float(judged.rel_rmse[0]) == pytest.approx(float(errors[worst]), rel=1e-5)
