@@ -78,10 +78,10 @@ def search_effort(n_lights: int) -> Effort:
         return Effort()
     # Measured on the 1280-point probe (fit.FITTING_FACES), choosing by the dense error
     # (Judge), against scipy's best of 8 on 1280 points, scored densely (bench/fit_quality.py):
-    # on 24 tuning views of the samples and 32 held-out ones (other seeded rotations).
+    # the samples and seeded rotations of them, 24 + 32 + 24 views (--seed 0, 1, 2).
     if n_lights <= 4:
-        # Six survivors, not four: at N = 4 the worst ratio fell from 1.10 to 1.006 on the
-        # held-out views (one pair had been 10 % above scipy's best, one other 5 %).
+        # Six survivors, not four: at N = 4 on the first 56 views the worst ratio fell from
+        # 1.10 to 1.009 (one pair had been 10 % above scipy's best, one other 5 %).
         return Effort(n_random=8, keep=6)
     if n_lights > GROW_AFTER:
         # fit.fit_lights adds the fit of N - 1 grown by one light as a start: that start
@@ -89,12 +89,13 @@ def search_effort(n_lights: int) -> Effort:
         return Effort(n_random=8, keep=4)
     # Many near-equal minima whose order changes late: a start 50 % above the best after 30
     # iterations still ends best on 2 % of the panoramas (N = 8), so the screening cannot
-    # decide early, and more starts find the lower basins. 48 scattered starts screened for
-    # 10 iterations on 120 points, the best 16 refined: at N = 8, all 56 views within 5 % of
-    # scipy's best (worst 1.047, median 0.998); with 32 and 12, 55 of 56 (worst 1.094). Long
-    # runs of few starts: the kernel's blocks are single panoramas, which share out evenly.
+    # decide early. 32 scattered starts screened for 10 iterations on 120 points, the best 16
+    # refined: at N = 8, all 80 views (three seeded sets) within 5 % of scipy's best (worst
+    # 1.049, medians 0.996-0.999); refining 12, 79 of 80 (one at 1.094); 48 scattered starts
+    # and 12 refined, the same. Long runs of few starts: the kernel's blocks are single
+    # panoramas, which share out evenly.
     return Effort(
-        n_random=48, screen_points=120, halve_after=0, prune_after=10, keep=16,
+        n_random=32, screen_points=120, halve_after=0, prune_after=10, keep=16,
         max_iterations=120, native_block=1,
     )  # fmt: skip
 
