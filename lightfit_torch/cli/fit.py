@@ -12,8 +12,7 @@ from pathlib import Path
 
 from lightfit_torch import native
 from lightfit_torch.backends import BACKENDS
-from lightfit_torch.cli.options import add_projection_argument
-from lightfit_torch.count import DEFAULT_MAX_LIGHTS
+from lightfit_torch.cli.options import add_light_count_arguments, add_projection_argument
 from lightfit_torch.engines import FORMATS, Exporter
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.fit import FITTING_FACES, MAX_LIGHTS
@@ -36,15 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help=f"lights per panorama, 1 to {MAX_LIGHTS} (default 4), or auto: per panorama the "
         "fewest whose dense error (rel_rmse_dense) is at most --max-error",
     )  # fmt: skip
-    parser.add_argument(
-        "--max-error", type=float, default=None, metavar="E",
-        help="with --lights auto, the dense relative error to meet, in (0, 1), e.g. 0.02",
-    )  # fmt: skip
-    parser.add_argument(
-        "--max-lights", type=int, default=None, metavar="K",
-        help=f"with --lights auto, the most lights per panorama, 1 to {MAX_LIGHTS} (default "
-        f"{DEFAULT_MAX_LIGHTS}); a panorama that needs more gets K and \"met\": false",
-    )  # fmt: skip
+    add_light_count_arguments(parser)
     parser.add_argument(
         "--ka", type=float, default=1.0, help="ambient coefficient of the renderer (default 1.0)"
     )
