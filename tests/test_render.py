@@ -14,11 +14,13 @@ import OpenEXR
 import pytest
 import torch
 from PIL import Image
-from synthetic import SAMPLE_FILES, STORED_LAYOUTS, disc_panorama
+from synthetic import SAMPLE_FILES, SAMPLES, STORED_LAYOUTS, disc_panorama
 
 from lightfit_torch.cli import main
 from lightfit_torch.frames import azimuth_elevation_to_direction, direction_to_uv
+from lightfit_torch.io import read_panorama
 from lightfit_torch.model import shade
+from lightfit_torch.pipeline import FitOptions, fit_panoramas
 from lightfit_torch.projections import (
     direction_to_image_uv,
     image_uv_to_direction,
@@ -35,7 +37,19 @@ from lightfit_torch.render import (
     probe_image_normals,
     render_probe,
 )
-from lightfit_torch.render.sheet import _panorama_panel, sheet_size
+from lightfit_torch.render.sheet import (
+    CHOSEN,
+    CHOSEN_RING,
+    CURVE,
+    MAX_ERROR_LINE,
+    PLOT_BACKGROUND,
+    ErrorCurve,
+    _CurveAxes,
+    _Layout,
+    _panorama_panel,
+    error_curve_panel,
+    sheet_size,
+)
 
 # The parity bound of the issue: GLSL shade vs torch shade over the probe disc.
 PROBE_REL_TOL = 1e-3
@@ -303,6 +317,100 @@ def test_compare_sheet_shows_every_fit(ctx, tmp_path: Path) -> None:
     pixels = np.asarray(sheet)
     background = pixels[0, 0]
     assert (np.abs(pixels.astype(int) - background).sum(-1) > 30).mean() > 0.3  # mostly panels
+
+
+def colored(pixels: np.ndarray, color: tuple[int, int, int]) -> np.ndarray:
+    """(H, W) mask of the pixels of exactly ``color``."""
+    return (pixels == np.array(color)).all(-1)
+
+
+def assert_curve_drawn(plot: np.ndarray, axes: _CurveAxes, curve: ErrorCurve) -> None:
+    """Every N's point where the axes put it, the chosen one (the last) ringed, and the
+    max_error line at its row."""
+    on_curve = colored(plot, CURVE)
+    for n, error in enumerate(curve.error_by_lights):
+        x, y = round(axes.x(n)), round(axes.y(error))
+        assert on_curve[y - 1 : y + 2, x - 1 : x + 2].all(), f"no point at N = {n}"
+    ys, xs = colored(plot, CHOSEN).nonzero()
+    x, y = round(axes.x(curve.chosen)), round(axes.y(curve.error_by_lights[-1]))
+    distance = np.hypot(xs - x, ys - y)
+    ring = distance <= CHOSEN_RING + 1
+    assert ring.sum() > 4 * CHOSEN_RING and distance[ring].min() >= CHOSEN_RING - 2
+    assert abs(xs[ring].mean() - x) < 0.5 and abs(ys[ring].mean() - y) < 0.5
+    # Elsewhere only the dashed line down to the chosen N's tick and its label, below it.
+    assert np.abs(xs[~ring] - x).max() < 8 and (ys[~ring] > y).all()
+    assert colored(plot, MAX_ERROR_LINE)[round(axes.y(curve.max_error))].mean() > 0.3
+
+
+@pytest.mark.parametrize(
+    "errors",
+    [
+        [0.4, 0.3, 0.08, 0.016],  # met at N = 3
+        [3e-9],  # a uniform panorama: met by the ambient alone, far under the target
+        [0.6, 0.2, 0.1, 0.07, 0.05, 0.04, 0.035, 0.03, 0.027, 0.025, 0.024, 0.023, 0.022],
+        [0.021, 0.0205],  # not met, both just above the line
+    ],
+)
+def test_error_curve_panel_puts_each_n_where_its_axes_say(errors: list[float]) -> None:
+    curve = ErrorCurve(errors, 0.02)
+    layout = _Layout(128, 1, titled=True, curves=True)
+    axes = _CurveAxes(curve, layout.plot_width, 128, layout.small_font)
+    plot = np.asarray(error_curve_panel(curve, layout.plot_width, 128, layout.small_font))
+    assert plot.shape == (128, layout.plot_width, 3)
+    assert_curve_drawn(plot, axes, curve)
+    ys = [axes.y(e) for e in [*errors, 0.02]]
+    assert all(axes.top + CHOSEN_RING <= y <= axes.bottom - CHOSEN_RING for y in ys)
+    assert len(axes.y_ticks) >= 2 and axes.x_ticks[-1] == max(curve.chosen, 1)
+    assert curve.chosen in axes.x_ticks
+
+
+def test_compare_auto_plots_the_curve_of_the_chosen_fit(ctx, tmp_path: Path, capsys) -> None:
+    """The sheet of --lights auto shows the fit lightfit fit --lights auto would choose, one
+    row, with that record's error curve plotted beside the probes."""
+    panorama = SAMPLES / "studio.exr"
+    out = tmp_path / "sheet.png"
+    argv = ["compare", str(panorama), "--lights", "auto", "--max-error", "0.02"]
+    assert main([*argv, "--probe-size", "128", "--out", str(out)]) == 0
+    options = FitOptions(n_lights="auto", max_error=0.02)
+    record = fit_panoramas([read_panorama(str(panorama), "auto")], options)[0]
+    n_lights = len(record["lights"])
+    assert record["met"] and n_lights >= 2  # the curve has a shape to check
+    assert f"auto: N={n_lights}," in capsys.readouterr().out
+
+    sheet = Image.open(out)
+    layout = _Layout(128, 1, titled=True, curves=True)
+    assert sheet.size == sheet_size(1, 128, titled=True, curves=True) == layout.size
+    assert sheet.width == sheet_size(1, 128, titled=True)[0] + layout.plot_width + 10
+    left, top = layout.x_columns[4], layout.top
+    plot = np.asarray(sheet)[top : top + 128, left : left + layout.plot_width]
+    assert colored(plot, PLOT_BACKGROUND).mean() > 0.5 and colored(plot, CURVE).sum() > 200
+    curve = ErrorCurve(record["error_by_lights"], record["max_error"])
+    assert curve.chosen == n_lights
+    assert_curve_drawn(plot, _CurveAxes(curve, layout.plot_width, 128, layout.small_font), curve)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--lights", "auto"], "--lights auto needs --max-error"),
+        (["--lights", "auto", "--max-error", "0"], "--max-error must be in (0, 1)"),
+        (["--lights", "auto", "--max-error", "1.5"], "--max-error must be in (0, 1)"),
+        (["--lights", "auto", "--max-error", "0.1", "--max-lights", "0"], "--max-lights must"),
+        (["--lights", "auto", "--max-error", "0.1", "--max-lights", "33"], "--max-lights must"),
+        (["--lights", "1,2", "--max-error", "0.1"], "go with --lights auto"),
+        (["--max-lights", "8"], "go with --lights auto"),
+        (["--lights", "1,33"], "--lights must be a whole number from 1 to 32 or auto"),
+        (["--lights", "auto", "--max-error", "0.1", "--ka", "-1"], "--ka must be"),
+    ],
+)
+def test_compare_bad_light_counts_are_one_line_usage_errors(
+    tmp_path: Path, capsys, args: list[str], message: str
+) -> None:
+    out = tmp_path / "sheet.png"
+    assert main(["compare", str(SAMPLE_FILES[0]), *args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not out.exists()
 
 
 @pytest.mark.parametrize(

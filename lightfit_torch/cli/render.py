@@ -12,10 +12,10 @@ import os
 import re
 from pathlib import Path
 
-from lightfit_torch.cli.options import add_projection_argument
+from lightfit_torch.cli.options import add_light_count_arguments, add_projection_argument
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.io import Panorama, read_panorama, write_exr
-from lightfit_torch.pipeline import FitOptions, fit_panoramas
+from lightfit_torch.pipeline import AUTO_LIGHTS, FitOptions, fit_panoramas
 from lightfit_torch.projections import to_latlong
 from lightfit_torch.records import LightSet, light_set_from_record, read_records
 from lightfit_torch.render.scene import Camera
@@ -42,15 +42,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     compare = subparsers.add_parser(
         "compare",
-        help="sheet comparing fits with several light counts: lights, probes, error maps",
+        help="sheet comparing fits with several light counts (or the one --lights auto "
+        "chooses, with its error curve): lights, probes, error maps",
         description="Fit the panorama with each light count and write one PNG: per count, the "
         "panorama with the lights marked, the true IBL probe, the fitted probe (same exposure) "
-        "and the error map with its scale and rel_rmse.",
+        "and the error map with its scale and rel_rmse. With --lights auto --max-error E, the "
+        "fit of the fewest lights whose dense error is at most E (as `lightfit fit --lights "
+        "auto` chooses them), with a plot of the dense error against N beside the probes.",
     )
     compare.add_argument("panorama", help="HDR panorama (.exr, .hdr)")
     compare.add_argument(
-        "--lights", default="1,2,4,8", metavar="N,N,...", help="light counts (default 1,2,4,8)"
-    )
+        "--lights", default="1,2,4,8", metavar="N,N,...|auto",
+        help="light counts (default 1,2,4,8), or auto: the fewest lights whose dense error "
+        "(rel_rmse_dense) is at most --max-error, and its error curve",
+    )  # fmt: skip
+    add_light_count_arguments(compare)
     compare.add_argument("--ka", type=float, default=1.0, help="ambient coefficient (default 1.0)")
     add_projection_argument(compare)
     compare.add_argument("--out", required=True, help="PNG file to write")
@@ -167,11 +173,20 @@ def parse_light_counts(text: str) -> list[int]:
         counts = [int(part) for part in text.split(",")]
     except ValueError:
         raise LightfitError(
-            f"--lights: expected light counts such as 1,2,4,8, got {text!r}"
+            f"--lights: expected light counts such as 1,2,4,8, or {AUTO_LIGHTS}, got {text!r}"
         ) from None
     if not counts or min(counts) < 1:
         raise LightfitError(f"--lights: light counts must be whole numbers >= 1, got {text!r}")
     return counts
+
+
+def _compare_options(args: argparse.Namespace) -> list[FitOptions]:
+    """One fit per row of the sheet: that of ``--lights auto``, or one per light count;
+    ``FitOptions`` checks them as for ``lightfit fit`` (``--max-error`` goes with auto)."""
+    bounds = {"ka": args.ka, "max_error": args.max_error, "max_lights": args.max_lights}
+    if args.lights.strip() == AUTO_LIGHTS:
+        return [FitOptions(n_lights=AUTO_LIGHTS, **bounds)]
+    return [FitOptions(n_lights=n, **bounds) for n in parse_light_counts(args.lights)]
 
 
 def _check_camera(args: argparse.Namespace) -> None:
@@ -183,8 +198,8 @@ def _check_camera(args: argparse.Namespace) -> None:
         raise LightfitError(f"--specular: expected a number >= 0, got {args.specular:g}")
 
 
-def _fitted(panorama: Panorama, n_lights: int, ka: float) -> tuple[LightSet, dict]:
-    record = fit_panoramas([panorama], FitOptions(n_lights=n_lights, ka=ka))[0]
+def _fitted(panorama: Panorama, options: FitOptions) -> tuple[LightSet, dict]:
+    record = fit_panoramas([panorama], options)[0]
     if "error" in record:
         raise LightfitError(record["error"])
     return light_set_from_record(record, panorama.path), record
@@ -225,7 +240,8 @@ def _lights(args: argparse.Namespace, panorama: Panorama) -> tuple[LightSet, str
         return _recorded(args.records, args.index, panorama.path), f"lights of {args.records}"
     if args.index is not None:
         raise LightfitError("--index goes with --from")
-    lights, record = _fitted(panorama, 4 if args.lights is None else args.lights, args.ka)
+    n_lights = 4 if args.lights is None else args.lights
+    lights, record = _fitted(panorama, FitOptions(n_lights=n_lights, ka=args.ka))
     return lights, f"{len(record['lights'])} fitted lights, rel_rmse {record['rel_rmse']:.4f}"
 
 
@@ -276,27 +292,46 @@ def run_preview(args: argparse.Namespace) -> int:
 
 
 def run_compare(args: argparse.Namespace) -> int:
-    from lightfit_torch.render import SheetRow, compare_sheet, create_headless_context
+    from lightfit_torch.render import ErrorCurve, SheetRow, compare_sheet, create_headless_context
 
-    counts = parse_light_counts(args.lights)
+    fits = _compare_options(args)
     if not MIN_PROBE_SIZE <= args.probe_size <= MAX_PROBE_SIZE:
         limits = f"{MIN_PROBE_SIZE} to {MAX_PROBE_SIZE}"
         raise LightfitError(f"--probe-size: expected {limits} pixels, got {args.probe_size}")
     ctx = create_headless_context()
     panorama = read_panorama(args.panorama, args.projection)
-    rows = []
-    for n_lights in counts:
-        lights, record = _fitted(panorama, n_lights, args.ka)
-        rows.append(SheetRow(lights, record["rel_rmse"]))
+    rows, records = [], []
+    for options in fits:
+        lights, record = _fitted(panorama, options)
+        curve = None
+        if options.n_lights == AUTO_LIGHTS:
+            curve = ErrorCurve(record["error_by_lights"], record["max_error"])
+        rows.append(SheetRow(lights, record["rel_rmse"], curve))
+        records.append(record)
     title = f"{panorama.path}   ka = {args.ka:g}"
     if panorama.projection != "latlong":
         title += f"   {panorama.projection}"
+    auto = fits[0].n_lights == AUTO_LIGHTS
+    if auto:
+        title += f"   --lights auto, max_error = {args.max_error:g}"
+        if args.max_lights is not None:
+            title += f", max_lights = {args.max_lights}"
     sheet = compare_sheet(
         ctx, panorama.pixels, rows, args.probe_size, title=title, projection=panorama.projection
     )
     _save_png(sheet, args.out)
-    errors = ", ".join(f"N={n}: {row.rel_rmse:.4f}" for n, row in zip(counts, rows, strict=True))
-    print(f"lightfit compare: wrote {args.out} ({sheet.width}x{sheet.height}; rel_rmse {errors})")
+    size = f"{sheet.width}x{sheet.height}"
+    if not auto:
+        errors = ", ".join(f"N={len(r['lights'])}: {r['rel_rmse']:.4f}" for r in records)
+        print(f"lightfit compare: wrote {args.out} ({size}; rel_rmse {errors})")
+        return 0
+    (record,) = records
+    bound = "<=" if record["met"] else ">"
+    print(
+        f"lightfit compare: wrote {args.out} ({size}; auto: N={len(record['lights'])}, "
+        f"rel_rmse {record['rel_rmse']:.4f}, rel_rmse_dense {record['rel_rmse_dense']:.4f} "
+        f"{bound} max_error {record['max_error']:g}{'' if record['met'] else ', not met'})"
+    )
     return 0
 
 

@@ -19,12 +19,13 @@ from lightfit_torch.render.scene import (
     default_stage,
     floor_shadow_fractions,
 )
-from lightfit_torch.render.sheet import SheetRow, compare_sheet
+from lightfit_torch.render.sheet import ErrorCurve, SheetRow, compare_sheet
 from lightfit_torch.render.window import check_display, run_viewer
 
 __all__ = [
     "Box",
     "Camera",
+    "ErrorCurve",
     "PreviewScene",
     "SheetRow",
     "Sphere",

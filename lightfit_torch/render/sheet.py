@@ -25,13 +25,21 @@ import moderngl
 import torch
 from PIL import Image, ImageDraw, ImageFont
 
+from lightfit_torch.errors import LightfitError
 from lightfit_torch.ibl import moment_accumulator
 from lightfit_torch.projections import direction_to_image_uv, to_latlong
 from lightfit_torch.records import LightSet, luminance
 from lightfit_torch.render.display import auto_exposure, to_display
 from lightfit_torch.render.probe import probe_image_normals, render_probe
 
-__all__ = ["SheetRow", "compare_sheet", "sheet_size", "true_probe_image"]
+__all__ = [
+    "ErrorCurve",
+    "SheetRow",
+    "compare_sheet",
+    "error_curve_panel",
+    "sheet_size",
+    "true_probe_image",
+]
 
 # Layout, in pixels at the default probe size (everything scales with it).
 GAP = 10
@@ -43,16 +51,54 @@ DIM_TEXT = (150, 150, 155)
 # The brightest probe radiance of the sheet maps to this display value (linear, before sRGB).
 PROBE_WHITE = 0.85
 ERROR_COLORMAP = "viridis"
+# The error curve's plot: its panel is this many probe sides wide, and its colours.
+PLOT_WIDTH = 1.5
+PLOT_BACKGROUND = (40, 40, 44)
+GRID = (70, 70, 76)
+CURVE = (110, 175, 255)
+MAX_ERROR_LINE = (235, 90, 80)
+CHOSEN = (255, 220, 60)
+# Radius of the ring round the chosen N, and the length of the plot's dashes, in pixels.
+CHOSEN_RING = 7
+PLOT_DASH = 5
+# The plot's y axis spans at least this many decades, and at most this many below max_error.
+PLOT_MIN_DECADES = 1.0
+PLOT_DECADES_BELOW_TARGET = 3.0
 # Normals sent to probe_radiance at once: keeps its (cells x 3 x P) intermediate near 200 MB.
 _NORMALS_PER_CHUNK = 2048
 
 
 @dataclass(frozen=True)
+class ErrorCurve:
+    """How ``--lights auto`` chose N: the fields ``error_by_lights`` and ``max_error`` of
+    its record (``count.CountedLights``).
+
+    Attributes:
+        error_by_lights: dense relative error of N = 0, 1, ..., the chosen N (the last).
+        max_error: the dense relative error to meet.
+    """
+
+    error_by_lights: Sequence[float]
+    max_error: float
+
+    @property
+    def chosen(self) -> int:
+        """The chosen N: the last tried."""
+        return len(self.error_by_lights) - 1
+
+    @property
+    def met(self) -> bool:
+        return self.error_by_lights[-1] <= self.max_error
+
+
+@dataclass(frozen=True)
 class SheetRow:
-    """One fit shown on the sheet: its lights and the ``rel_rmse`` its record reports."""
+    """One fit shown on the sheet: its lights, the ``rel_rmse`` its record reports and,
+    for a fit of ``--lights auto``, the curve its N was chosen by."""
 
     lights: LightSet
     rel_rmse: float
+    curve: ErrorCurve | None = None
 
 
 def true_probe_image(
@@ -186,16 +232,151 @@ def _color_bar(height: int, scale: float, font: ImageFont.ImageFont) -> Image.Im
     return image
 
 
+def _percent(value: float) -> str:
+    return f"{100 * value:.3g}%"
+
+
+class _CurveAxes:
+    """Where :func:`error_curve_panel` puts N (x) and the error (y, log10) in its panel, in
+    PIL's pixel coordinates (pixel (i, j) centred on (i, j); drawn rounded).
+
+    The y axis spans the curve and ``max_error`` with some room, at least PLOT_MIN_DECADES
+    decades; errors more than PLOT_DECADES_BELOW_TARGET decades under ``max_error`` (a
+    uniform panorama's ambient fits it to rounding) sit on the lowest row. The points stay
+    ``CHOSEN_RING`` pixels inside the frame, so the chosen one's ring does too.
+    """
+
+    def __init__(
+        self, curve: ErrorCurve, width: int, height: int, font: ImageFont.ImageFont
+    ) -> None:
+        self.floor = curve.max_error * 10.0**-PLOT_DECADES_BELOW_TARGET
+        values = [max(float(e), self.floor) for e in curve.error_by_lights] + [curve.max_error]
+        low, high = math.log10(min(values)) - 0.05, math.log10(max(values)) + 0.05
+        if high - low < PLOT_MIN_DECADES:
+            middle = (high + low) / 2
+            low, high = middle - PLOT_MIN_DECADES / 2, middle + PLOT_MIN_DECADES / 2
+        self.low, self.high = low, high
+        self.y_ticks = self._y_ticks()
+        self.last = max(curve.chosen, 1)
+        self.text_height = font.getbbox("0%")[3]
+        label_width = max(font.getlength(_percent(t)) for t in self.y_ticks)
+        self.left, self.right = int(label_width) + 8, width - 6
+        self.top, self.bottom = self.text_height // 2 + 2, height - 2 * self.text_height - 10
+        room = self.right - self.left - 2 * CHOSEN_RING
+        step = next(
+            (s for s in (1, 2, 5, 10) if (self.last // s + 1) * (font.getlength("00") + 6) <= room),
+            20,
+        )  # fmt: skip
+        # Every step-th N, and the chosen one in place of any too near it for both labels.
+        spaced = [n for n in range(0, self.last + 1, step) if abs(n - curve.chosen) * 2 >= step]
+        self.x_ticks = sorted({*spaced, curve.chosen})
+
+    def _y_ticks(self) -> list[float]:
+        """Decades inside the axis, with 2 and 5 times them where fewer than two fit."""
+        first, last = math.ceil(self.low), math.floor(self.high)
+        ticks = [10.0**k for k in range(first, last + 1)]
+        if len(ticks) < 2:
+            ticks = [
+                m * 10.0**k for k in range(first - 1, last + 1) for m in (1.0, 2.0, 5.0)
+                if self.low <= math.log10(m * 10.0**k) <= self.high
+            ]  # fmt: skip
+        return ticks
+
+    def x(self, n_lights: float) -> float:
+        """Panel column of N lights (pixels from the left edge)."""
+        inner = self.right - self.left - 2 * CHOSEN_RING
+        return self.left + CHOSEN_RING + inner * n_lights / self.last
+
+    def y(self, error: float) -> float:
+        """Panel row of a relative error (pixels from the top edge; log scale)."""
+        share = (math.log10(max(error, self.floor)) - self.low) / (self.high - self.low)
+        return self.bottom - CHOSEN_RING - (self.bottom - self.top - 2 * CHOSEN_RING) * share
+
+
+def error_curve_panel(
+    curve: ErrorCurve, width: int, height: int, font: ImageFont.ImageFont
+) -> Image.Image:
+    """A plot of the dense relative error against N, as ``--lights auto`` tried them.
+
+    The error on a log axis (percent), N on a linear one; a dashed line at ``max_error``
+    (labelled "not met" where ``max_lights`` came first); the curve's points joined; the
+    chosen N (the last) ringed, with a dashed line down to its tick, whose label is in the
+    ring's colour. Positions follow :class:`_CurveAxes`.
+
+    Returns:
+        a width x height RGB image.
+    """
+    axes = _CurveAxes(curve, width, height, font)
+    panel = Image.new("RGB", (width, height), PLOT_BACKGROUND)
+    draw = ImageDraw.Draw(panel)
+    text_height = axes.text_height
+    for tick in axes.y_ticks:
+        y = round(axes.y(tick))
+        draw.line((axes.left, y, axes.right, y), fill=GRID)
+        label = _percent(tick)
+        left = axes.left - 4 - font.getlength(label)
+        draw.text((left, y - text_height / 2), label, fill=TEXT, font=font)
+    for n in axes.x_ticks:
+        x = round(axes.x(n))
+        color = CHOSEN if n == curve.chosen else TEXT
+        draw.line((x, axes.bottom, x, axes.bottom + 3), fill=color)
+        label = str(n)
+        draw.text((x - font.getlength(label) / 2, axes.bottom + 4), label, fill=color, font=font)
+    title = "number of lights N"
+    left = (axes.left + axes.right - font.getlength(title)) / 2
+    draw.text((left, height - text_height - 4), title, fill=DIM_TEXT, font=font)
+    draw.rectangle((axes.left, axes.top, axes.right, axes.bottom), outline=DIM_TEXT)
+
+    points = [
+        (round(axes.x(n)), round(axes.y(float(e)))) for n, e in enumerate(curve.error_by_lights)
+    ]
+    chosen_x, chosen_y = points[-1]
+    _dashed(draw, (chosen_x, chosen_y + CHOSEN_RING), axes.bottom, CHOSEN, False)
+    if len(points) > 1:
+        draw.line(points, fill=CURVE, width=2)
+    # Over the curve's segments (they show between the dashes), under its points.
+    target = round(axes.y(curve.max_error))
+    _dashed(draw, (axes.left + 1, target), axes.right - 1, MAX_ERROR_LINE, True)
+    label = f"max_error {_percent(curve.max_error)}" + ("" if curve.met else ", not met")
+    # Above the line at the left, where the curve is still high; below it near the top.
+    label_y = target - text_height - 4
+    if label_y < axes.top + 2:
+        label_y = target + 3
+    draw.text((axes.left + 4, label_y), label, fill=MAX_ERROR_LINE, font=font)
+    for x, y in points:
+        draw.ellipse((x - 3, y - 3, x + 3, y + 3), fill=CURVE)
+    box = (
+        chosen_x - CHOSEN_RING, chosen_y - CHOSEN_RING,
+        chosen_x + CHOSEN_RING, chosen_y + CHOSEN_RING,
+    )  # fmt: skip
+    draw.ellipse(box, outline=CHOSEN, width=2)
+    return panel
+
+
+def _dashed(
+    draw: ImageDraw.ImageDraw, start: tuple[int, int], end: int, color: tuple, across: bool
+) -> None:
+    """A dashed line from ``start`` to column ``end`` (``across``) or down to row ``end``."""
+    x, y = start
+    first = x if across else y
+    for position in range(first, end + 1, 2 * PLOT_DASH):
+        stop = min(position + PLOT_DASH - 1, end)
+        draw.line((position, y, stop, y) if across else (x, position, x, stop), fill=color)
+
+
 class _Layout:
     """Where everything goes on a sheet of ``n_rows`` rows of probe images S x S."""
 
-    def __init__(self, probe_size: int, n_rows: int, titled: bool) -> None:
+    def __init__(self, probe_size: int, n_rows: int, titled: bool, curves: bool = False) -> None:
         s = probe_size
         self.font = _font(max(11, s // 16))
         self.small_font = _font(max(10, s // 20))
         self.line = self.font.getbbox("Ag")[3] + 6
         label_width = int(self.font.getlength("N = 10")) + GAP
         columns = [2 * s, s, s, s + GAP // 2 + _color_bar_width(self.small_font)]
+        if curves:
+            self.plot_width = round(PLOT_WIDTH * s)
+            columns.append(self.plot_width)
         self.x_columns = [
             MARGIN + label_width + sum(columns[:i]) + GAP * i for i in range(len(columns))
         ]
@@ -219,13 +400,23 @@ def compare_sheet(
         ctx: an OpenGL >= 3.3 context (the fitted probes are rendered with it).
         panorama: (H, W, 3) linear radiance, world frame of ``frames``; equirectangular or
             in the layout ``projection`` (``projections.PROJECTIONS``), shown as stored.
-        rows: the fits to show.
+        rows: the fits to show; those with a ``curve`` get its plot in a last column.
         probe_size: side of the probe images in pixels; the panorama panel is twice as wide.
         title: a line written above the columns (e.g. the file name).
 
     Returns:
         The sheet, an RGB image.
+
+    Raises:
+        LightfitError: a row's curve does not end at the row's number of lights.
     """
+    curves = any(row.curve is not None for row in rows)
+    for row in rows:
+        if row.curve is not None and row.curve.chosen != row.lights.directions.shape[0]:
+            raise LightfitError(
+                f"expected an error curve ending at the row's {row.lights.directions.shape[0]} "
+                f"lights, got one of N = 0 to {row.curve.chosen}"
+            )
     true_probe, inside = true_probe_image(panorama, probe_size, projection)
     disc_luminance = luminance(true_probe[inside])
     exposure_ev = math.log2(PROBE_WHITE / max(float(disc_luminance.max()), 1e-12))
@@ -234,7 +425,7 @@ def compare_sheet(
     errors = [(probe - true_probe).norm(dim=-1) / max(rms_true, 1e-12) for probe in fitted]
     scales = [_nice_ceiling(float(torch.quantile(e[inside], 0.995))) for e in errors]
 
-    layout = _Layout(probe_size, len(rows), bool(title))
+    layout = _Layout(probe_size, len(rows), bool(title), curves)
     s, font, line = probe_size, layout.font, layout.line
     sheet = Image.new("RGB", layout.size, BACKGROUND)
     draw = ImageDraw.Draw(sheet)
@@ -246,8 +437,9 @@ def compare_sheet(
         "true IBL probe",
         "fitted probe",
         "error |M - L| / rms L",
+        "dense error by N",
     )
-    for x, heading in zip(x_columns, headings, strict=True):
+    for x, heading in zip(x_columns, headings[: len(x_columns)], strict=True):
         draw.text((x, top - line), heading, fill=TEXT, font=font)
 
     true_panel = _probe_panel(true_probe, inside, exposure_ev)
@@ -265,6 +457,9 @@ def compare_sheet(
             (x_columns[3], y), f"rel_rmse {100 * row.rel_rmse:.2f}%", fill=TEXT, font=font,
             stroke_width=3, stroke_fill=BACKGROUND,
         )  # fmt: skip
+        if row.curve is not None:
+            plot = error_curve_panel(row.curve, layout.plot_width, s, layout.small_font)
+            sheet.paste(plot, (x_columns[4], y))
     footer = (
         "probes: white Lambertian sphere seen from +Z, +Y up, "
         f"exposure {exposure_ev:+.2f} EV for both; lights numbered brightest first"
@@ -275,6 +470,9 @@ def compare_sheet(
     return sheet
 
 
-def sheet_size(n_rows: int, probe_size: int = 256, titled: bool = True) -> tuple[int, int]:
-    """(width, height) in pixels of the sheet :func:`compare_sheet` composes."""
-    return _Layout(probe_size, n_rows, titled).size
+def sheet_size(
+    n_rows: int, probe_size: int = 256, titled: bool = True, curves: bool = False
+) -> tuple[int, int]:
+    """(width, height) in pixels of the sheet :func:`compare_sheet` composes (``curves``:
+    some row carries an :class:`ErrorCurve`)."""
+    return _Layout(probe_size, n_rows, titled, curves).size
