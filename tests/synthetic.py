@@ -5,9 +5,13 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from lightfit_torch.frames import equirect_directions, equirect_row_solid_angles
+from lightfit_torch.io import write_exr
+from lightfit_torch.pipeline import FitOptions, fit_files
+from lightfit_torch.records import dumps
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLES = ROOT / "examples" / "hdri"
@@ -191,3 +195,21 @@ STORED_LAYOUTS = {
     "cross-horizontal": (96, 128),
     "strip": (32, 192),
 }
+
+
+def write_auto_records(folder: Path) -> Path:
+    """``lightfit fit --lights auto --max-error 0.01`` records of two small panoramas written
+    into ``folder``: ``uniform.exr`` (the ambient alone, N = 0) and ``spot.exr`` (one bright
+    spot on it, N = 1). Returns the JSON-lines file, ``folder / "auto.jsonl"``."""
+    uniform = np.full((32, 64, 3), 0.5, np.float32)
+    spot = uniform.copy()
+    spot[10:12, 20:22] = 2000.0
+    paths = [folder / "uniform.exr", folder / "spot.exr"]
+    for path, pixels in zip(paths, (uniform, spot), strict=True):
+        write_exr(path, pixels)
+    options = FitOptions(n_lights="auto", max_error=0.01, readers=1)
+    records = list(fit_files([str(p) for p in paths], options))
+    assert [len(r["lights"]) for r in records] == [0, 1], records
+    out = folder / "auto.jsonl"
+    out.write_text("".join(dumps(r) + "\n" for r in records))
+    return out

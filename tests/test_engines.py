@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from synthetic import write_auto_records
 
 from lightfit_torch.cli import main
 from lightfit_torch.engines import Exporter, conventions, export_records
@@ -432,16 +433,32 @@ def test_cli_writes_the_index_and_notes_skipped_records(exported, tmp_path):
     assert code == 1 and len(err.splitlines()) == 1 and "skipped" in err and "c.exr" in err
 
 
-@pytest.mark.parametrize(
-    "case", ["not-json", "no-lights", "empty-lights", "out-is-a-file", "unknown-format"]
-)
+def test_records_of_lights_auto_export_and_one_of_no_light_is_left_out(tmp_path):
+    """--lights auto may choose no light (a uniform panorama): that record is left out with
+    a note, not a failure, and the others are written with the lights of their records."""
+    lines = write_auto_records(tmp_path)
+    code, err = _cli("export", str(lines), "--format", "gltf", "--out", str(tmp_path / "all"))
+    assert code == 0 and len(err.splitlines()) == 1, err
+    assert "not exported" in err and "record 0: holds no lights" in err
+    assert [p.name for p in (tmp_path / "all").iterdir()] == ["spot.gltf"]
+    record = json.loads(lines.read_text().splitlines()[1])
+    recorded = light_set_from_record(record)
+    read = light_set_from_gltf((tmp_path / "all" / "spot.gltf").read_bytes())
+    assert read.directions.shape == recorded.directions.shape == (1, 3)
+    direction = [float(x) for x in read.directions[0]]
+    assert _angle_deg(direction, record["lights"][0]["direction"]) < ANGLE_TOL_DEG
+    code, err = _cli("export", str(lines), "--format", "glb", "--out", str(tmp_path / "none"),
+                     "--index", "0")  # fmt: skip
+    assert code == 0 and "holds no lights" in err and list((tmp_path / "none").iterdir()) == []
+
+
+@pytest.mark.parametrize("case", ["not-json", "no-lights", "out-is-a-file", "unknown-format"])
 def test_bad_input_gives_one_line_and_writes_nothing(case, tmp_path):
     lines = tmp_path / "lights.jsonl"
     good = json.dumps(_record("p.exr"))
     bad = {
         "not-json": good + "\n{not json\n",
         "no-lights": good + "\n" + json.dumps({"file": "q.exr", "ambient": [0, 0, 0], "ka": 1}),
-        "empty-lights": json.dumps({**_record("q.exr"), "lights": []}),
     }
     lines.write_text(bad.get(case, good) + "\n")
     out = tmp_path / "out"

@@ -14,7 +14,7 @@ import OpenEXR
 import pytest
 import torch
 from PIL import Image
-from synthetic import SAMPLE_FILES, SAMPLES, STORED_LAYOUTS, disc_panorama
+from synthetic import SAMPLE_FILES, SAMPLES, STORED_LAYOUTS, disc_panorama, write_auto_records
 
 from lightfit_torch.cli import main
 from lightfit_torch.frames import azimuth_elevation_to_direction, direction_to_uv
@@ -293,6 +293,33 @@ def test_preview_cli_writes_the_png(tmp_path: Path) -> None:
     assert shadowed.std() > 5
     darker = (flat - shadowed).sum(-1)
     assert (darker > 10).mean() > 0.01 and (darker < -3).mean() < 0.001  # shadows only darken
+
+
+def test_preview_and_render_probe_take_records_of_lights_auto(ctx, tmp_path: Path) -> None:
+    """Records of --lights auto hold N lights each, 0 for a uniform panorama: render-probe
+    draws each as shade() at the probe normals, preview finds each panorama's record."""
+    lines = write_auto_records(tmp_path)
+    for index, record in enumerate(read_records(lines)):
+        probe = tmp_path / f"probe-{index}.exr"
+        argv = ["render-probe", str(lines), "--index", str(index), "--size", "48"]
+        assert main([*argv, "--out", str(probe)]) == 0
+        with OpenEXR.File(str(probe)) as exr:
+            image = torch.from_numpy(np.asarray(exr.channels()["RGBA"].pixels))
+        lights = light_set_from_record(record)
+        assert lights.directions.shape[0] == index  # uniform.exr: none; spot.exr: one
+        normals, inside = probe_image_normals(48)
+        expected = shade(
+            normals[inside], lights.ambient, lights.directions, lights.radiance, lights.ka
+        )
+        got = image[inside][:, :3]
+        assert float(((got - expected).abs() / expected.abs()).max()) <= PROBE_REL_TOL
+        matched, chosen = tmp_path / f"preview-{index}.png", tmp_path / "preview-index.png"
+        argv = ["preview", record["file"], "--from", str(lines), "--size", "96x64"]
+        assert main([*argv, "--out", str(matched)]) == 0
+        assert main([*argv, "--index", str(index), "--out", str(chosen)]) == 0
+        pixels = np.asarray(Image.open(matched))
+        assert pixels.shape == (64, 96, 3)
+        np.testing.assert_array_equal(pixels, np.asarray(Image.open(chosen)))
 
 
 def test_compare_sheet_shows_every_fit(ctx, tmp_path: Path) -> None:

@@ -18,7 +18,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Write one file per fitted record of a `lightfit fit` JSON-lines file, "
         "named after its panorama, holding the ambient, every light and the panorama's path, "
         "aligned with the panorama and in the target's units. Error records are skipped "
-        "with a note (exit status 1).",
+        "with a note (exit status 1); records of no light (the ambient alone, which --lights "
+        "auto may choose) are left out with a note.",
     )
     parser.add_argument("records", metavar="LIGHTS.jsonl", help="output of `lightfit fit`")
     parser.add_argument(
@@ -40,6 +41,6 @@ def run(args: argparse.Namespace) -> int:
     result = export_records(args.records, args.format, args.out, args.units, args.index)
     for path in result.written:
         print(path)
-    for note in result.skipped:
+    for note in result.skipped + result.without_lights:
         print(f"lightfit export: {note}", file=sys.stderr)
     return 1 if result.skipped else 0

@@ -13,7 +13,7 @@ from pathlib import Path
 from lightfit_torch import native
 from lightfit_torch.backends import BACKENDS
 from lightfit_torch.cli.options import add_light_count_arguments, add_projection_argument
-from lightfit_torch.engines import FORMATS, Exporter
+from lightfit_torch.engines import FORMATS, Exporter, NoLightsError
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.fit import FITTING_FACES, MAX_LIGHTS
 from lightfit_torch.pipeline import AUTO_LIGHTS, FitOptions, find_work, fit_entries
@@ -218,9 +218,7 @@ def run(args: argparse.Namespace) -> int:
             if exporter is not None:  # as written: a non-finite fit is an error record
                 try:
                     exporter.export(json.loads(dumps(record)), str(record.get("file")))
-                except LightfitError as error:  # e.g. an ambient-only record of --lights auto
-                    if "error" in record or "holds no lights" not in str(error):
-                        raise
+                except NoLightsError as error:  # an ambient-only record of --lights auto
                     print(f"lightfit fit: not exported: {error}", file=sys.stderr)
             progress.step()
             if "error" in record:

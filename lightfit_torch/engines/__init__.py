@@ -20,7 +20,7 @@ from typing import Any
 
 from lightfit_torch.engines import blender, gltf, threejs, usd
 from lightfit_torch.engines.conventions import UNIT_FACTORS
-from lightfit_torch.engines.scene import ExportScene, scene_from_record
+from lightfit_torch.engines.scene import ExportScene, NoLightsError, scene_from_record
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.records import read_records
 
@@ -29,6 +29,7 @@ __all__ = [
     "UNITS",
     "ExportResult",
     "Exporter",
+    "NoLightsError",
     "check_format",
     "export_records",
 ]
@@ -72,10 +73,12 @@ def _write_atomic(path: Path, data: bytes) -> None:
 
 @dataclass
 class ExportResult:
-    """What an export did: the files written and a one-line note per record skipped."""
+    """What an export did: the files written, a one-line note per error record skipped and
+    one per record of no light left out (not a failure: there is nothing to export)."""
 
     written: list[Path] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
+    without_lights: list[str] = field(default_factory=list)
 
 
 class Exporter:
@@ -135,7 +138,11 @@ class Exporter:
         return path
 
     def export(self, record: Any, where: str) -> Path | None:
-        """Write one record, or skip an error record with a note in ``result.skipped``."""
+        """Write one record, or skip an error record with a note in ``result.skipped``.
+
+        Raises:
+            NoLightsError: a record of no light, for the caller to note (see ``export_records``).
+        """
         if isinstance(record, dict) and "error" in record:
             self.result.skipped.append(
                 f"{where}: skipped {record.get('file', '?')}: {record['error']}"
@@ -154,7 +161,9 @@ def export_records(
     """Export the records of a ``lightfit fit`` JSON-lines file, one file per fitted record.
 
     Every record is checked before anything is written: a line that is not JSON or a
-    record without lights fails the whole export. Error records are skipped with a note.
+    malformed record fails the whole export. Error records are skipped with a note in
+    ``skipped``; records of no light (``--lights auto``'s ambient alone) are left out with
+    one in ``without_lights``.
 
     Args:
         records_path: the JSON-lines file.
@@ -180,12 +189,17 @@ def export_records(
         where = f"{records_path} record {number}"
         if isinstance(record, dict) and "error" in record:
             checked.append((where, record))
-        else:
+            continue
+        try:
             checked.append((where, scene_from_record(record, where, units, out_dir)))
+        except NoLightsError as error:
+            checked.append((where, error))
     exporter = Exporter(format, out_dir, units)
     for where, item in checked:
         if isinstance(item, ExportScene):
             exporter.write(item)
+        elif isinstance(item, NoLightsError):
+            exporter.result.without_lights.append(f"not exported: {item}")
         else:
             exporter.export(item, where)
     return exporter.result

@@ -16,9 +16,14 @@ from lightfit_torch.engines.conventions import UNIT_FACTORS
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.records import light_set_from_record
 
-__all__ = ["ExportLight", "ExportScene", "scene_from_record"]
+__all__ = ["ExportLight", "ExportScene", "NoLightsError", "scene_from_record"]
 
 Vector = tuple[float, float, float]
+
+
+class NoLightsError(LightfitError):
+    """A record of the ambient alone (``--lights auto`` chooses N = 0 for a uniform
+    panorama): an engine file is made of lights, so it is left out, with a note."""
 
 
 @dataclass(frozen=True)
@@ -77,13 +82,14 @@ def scene_from_record(record: Any, where: str, units: str, out_dir: str | Path) 
             relative ``file`` in the record is taken from the current directory).
 
     Raises:
-        LightfitError: a malformed record or one without lights, in one line.
+        NoLightsError: a record of no light.
+        LightfitError: a malformed record, in one line.
     """
     if units not in UNIT_FACTORS:
         raise UsageError(f"unknown --units {units!r} (expected {', '.join(UNIT_FACTORS)})")
     lights = light_set_from_record(record, where)
     if lights.directions.shape[0] == 0:
-        raise LightfitError(f"{where}: holds no lights")
+        raise NoLightsError(f"{where}: holds no lights")
     file = record.get("file")
     if not isinstance(file, str) or not file:
         raise LightfitError(f"{where}: expected 'file' to name the panorama")
