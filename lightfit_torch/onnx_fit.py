@@ -1,8 +1,9 @@
 """probe.onnx and fit.onnx: panorama pixels to lights in ONNX Runtime, and their checks.
 
-- ``probe.onnx``: :class:`lightfit_torch.onnx_probe.ProbeStep` (the probe step of
-  ``ibl.probe_radiance``), pixels (1, H, W, 3) -> probe radiances (1, P, 3), H and W dynamic
-  multiples of the 64 x 128 cells.
+- ``probe.onnx``: :class:`lightfit_torch.onnx_probe.ProbeAndDense` (the probe step of
+  ``ibl.probe_radiance``), pixels (1, H, W, 3) -> probe radiances (1, P, 3) and the dense
+  targets (1, D, 3) at ``dense.dense_normals()``, H and W dynamic multiples of the 64 x 128
+  cells.
 - ``fit.onnx``: :class:`lightfit_torch.onnx_estimator.Estimator` (lightfit's starts, screening
   and refinement at fixed budgets from ``search.search_effort``), probe radiances (B, P, 3)
   -> ambient, directions, radiance, rel_rmse; each stage's driver steps are one ONNX Loop
@@ -23,13 +24,13 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 import torch
 
-from lightfit_torch.dense import dense_normals, dense_rel_rmse
+from lightfit_torch.dense import DENSE_POINTS, dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.fit import FITTING_FACES, LightFit, fit_lights
 from lightfit_torch.frames import luminance, probe_normals
 from lightfit_torch.model import shade
 from lightfit_torch.onnx_estimator import Estimator, scattered_directions
-from lightfit_torch.onnx_probe import CELLS, ProbeStep, accepts
+from lightfit_torch.onnx_probe import CELLS, ProbeAndDense, accepts
 from lightfit_torch.search import Effort
 
 if TYPE_CHECKING:
@@ -38,6 +39,7 @@ if TYPE_CHECKING:
 __all__ = [
     "EstimatorModel",
     "Lights",
+    "Probe",
     "describe_estimator",
     "describe_probe",
     "estimator_parity",
@@ -63,6 +65,8 @@ PARITY = {"radiance_rel": 1e-4, "direction_deg": 0.01, "rel_rmse_abs": 1e-6}
 # A problem outside them has met a rounding-level flip of a decision (an accepted step, the
 # order of two starts) and ended in another minimum: it may be at most this far above torch's.
 PARITY_REL_RMSE_EXCESS = 1e-4
+# The dense normals of probe.onnx's second output and of fit.onnx's judge.
+_DENSE_NORMALS = "lightfit_torch.dense.dense_normals()"
 # The quality bar: fit.onnx's dense error at most 2 % above lightfit fit's on 95 % of pairs.
 QUALITY_RATIO = 1.02
 QUALITY_FRACTION = 0.95
@@ -74,7 +78,12 @@ def _shapes(n_lights: int | str) -> dict[str, list]:
     return {
         "probe_in": [_spec("pixels", (1, "H", "W", 3), "linear RGB radiance, equirectangular")],
         "probe_out": [
-            _spec("probe_radiance", (1, PROBE_POINTS, 3), "true probe radiance at the normals")
+            _spec("probe_radiance", (1, PROBE_POINTS, 3), "true probe radiance at the normals"),
+            _spec(
+                "dense_radiance",
+                (1, DENSE_POINTS, 3),
+                "true probe radiance at the dense normals (fit.onnx's judge)",
+            ),
         ],
         "fit_in": [_spec("probe_radiance", ("B", PROBE_POINTS, 3), "probe radiances (probe.onnx)")],
         "fit_out": [
@@ -111,18 +120,20 @@ def describe_probe(opset: int) -> dict[str, Any]:
         _common("probe", PROBE_FILE, opset),
         equation=(
             "probe_radiance[p] = sum over cells of max(0, dot(normals[p], m_cell)) / pi, cells "
-            "wholly lit by normals[p] summed before the product (METHOD.md, eqs. 1-3, 3a, 3b)"
+            "wholly lit by normals[p] summed before the product (METHOD.md, eqs. 1-3, 3a, 3b); "
+            "dense_radiance the same at dense_normals[p]"
         ),
         method=(
             f"lightfit_torch.ibl.probe_radiance with its {rows} x {cols} cells: flux-weighted "
             "direction moments per cell in float64, lit cells as runs of prefix sums, crossed "
-            "cells clamped one by one"
+            "cells clamped one by one; one step over the normals and the dense normals, split"
         ),
         accepts=(
             f"H a multiple of {rows} and W a multiple of {cols} (e.g. 1024 x 512, 2048 x 1024), "
             "any such size; other sizes give a wrong answer or an error"
         ),
         normals=f"lightfit_torch.frames.probe_normals({PROBE_POINTS})",
+        dense_normals=_DENSE_NORMALS,
         inputs=shapes["probe_in"],
         outputs=shapes["probe_out"],
         dynamic_axes={"H": "panorama rows", "W": "panorama columns"},
@@ -164,15 +175,16 @@ def export_probe(path: str | Path, opset: int) -> Path:
     module on an example (``probe_parity`` checks it against ``ibl.probe_radiance``)."""
     from lightfit_torch.onnx_export import _export
 
-    module = ProbeStep(probe_normals(PROBE_POINTS)).eval()
+    module = ProbeAndDense(probe_normals(PROBE_POINTS), dense_normals()).eval()
     generator = torch.Generator().manual_seed(0)
     rows, cols = CELLS
     example = torch.rand(1, 2 * rows, 2 * cols, 3, generator=generator)
     path = _export(module, (example,), Path(path), describe_probe(opset))
     got = run_probe(load_probe(path), example[0])
     with torch.no_grad():
-        want = module(example)[0].numpy()
-    _refuse_unless(path, _relative(got, want) <= PROBE_REL, "the probe step")
+        want = [radiance[0].numpy() for radiance in module(example)]
+    worst = max(_relative(g, w) for g, w in zip(got, want, strict=True))
+    _refuse_unless(path, worst <= PROBE_REL, "the probe step")
     return path
 
 
@@ -270,8 +282,16 @@ def load_estimator(
     return EstimatorModel(_session(path, threads, spinning), description, path)
 
 
-def run_probe(session: onnxruntime.InferenceSession, pixels) -> np.ndarray:
-    """Run a probe.onnx on one panorama's pixels (H, W, 3): (P, 3) float32 probe radiances.
+class Probe(NamedTuple):
+    """probe.onnx's outputs for one panorama, float32: probe_radiance (P, 3) at the probe
+    normals, dense_radiance (D, 3) at ``dense.dense_normals()``."""
+
+    probe_radiance: np.ndarray
+    dense_radiance: np.ndarray
+
+
+def run_probe(session: onnxruntime.InferenceSession, pixels) -> Probe:
+    """Run a probe.onnx on one panorama's pixels (H, W, 3): its :class:`Probe`.
 
     Raises:
         LightfitError: a size the probe step does not take.
@@ -282,7 +302,8 @@ def run_probe(session: onnxruntime.InferenceSession, pixels) -> np.ndarray:
             f"probe.onnx takes (H, W, 3) pixels with H a multiple of {CELLS[0]} and W of "
             f"{CELLS[1]}, got {pixels.shape}"
         )
-    return session.run(["probe_radiance"], {"pixels": pixels[None]})[0][0]
+    outputs = session.run(list(Probe._fields), {"pixels": pixels[None]})
+    return Probe(*(output[0] for output in outputs))
 
 
 class Lights(NamedTuple):
@@ -317,26 +338,30 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def probe_parity(session: onnxruntime.InferenceSession, panoramas: list[Path]) -> dict[str, Any]:
-    """probe.onnx against ``ibl.probe_radiance`` on each panorama (those of whole cells)."""
+    """probe.onnx against ``ibl.probe_radiance`` on each panorama (those of whole cells), at
+    the probe normals and at the dense normals."""
     from lightfit_torch.ibl import probe_radiance
     from lightfit_torch.io import load_panorama
 
-    normals = probe_normals(PROBE_POINTS)
-    worst, checked, skipped = 0.0, 0, []
+    normals = {"probe_radiance": probe_normals(PROBE_POINTS), "dense_radiance": dense_normals()}
+    worst, checked, skipped = dict.fromkeys(normals, 0.0), 0, []
     for path in panoramas:
         pixels = load_panorama(path)
         if not accepts(*pixels.shape[:2]):
             skipped.append(path.name)
             continue
-        want = probe_radiance(pixels[None], normals)[0].numpy()
-        worst = max(worst, _relative(run_probe(session, pixels), want))
+        got = run_probe(session, pixels)._asdict()
+        for name, at in normals.items():
+            want = probe_radiance(pixels[None], at)[0].numpy()
+            worst[name] = max(worst[name], _relative(got[name], want))
         checked += 1
     return {
         "panoramas": checked,
         "skipped_sizes": skipped,
-        "max_rel_diff": worst,
+        "max_rel_diff": worst["probe_radiance"],
+        "max_rel_diff_dense": worst["dense_radiance"],
         "tolerance": PROBE_REL,
-        "passed": checked > 0 and worst <= PROBE_REL,
+        "passed": checked > 0 and max(worst.values()) <= PROBE_REL,
     }
 
 

@@ -29,7 +29,7 @@ import torch
 
 from lightfit_torch.ibl import DEFAULT_CELLS, _terminator_split
 
-__all__ = ["CELLS", "ProbeStep", "accepts"]
+__all__ = ["CELLS", "ProbeAndDense", "ProbeStep", "accepts"]
 
 CELLS = DEFAULT_CELLS
 
@@ -53,7 +53,7 @@ class ProbeStep(torch.nn.Module):
     """Panorama pixels (1, H, W, 3) float32 -> probe radiances (1, P, 3) float32 at ``normals``.
 
     Args:
-        normals: (P, 3) unit probe normals, world frame (``frames.probe_normals(320)``).
+        normals: (P, 3) unit probe normals, world frame (``frames.probe_normals``).
     """
 
     def __init__(self, normals: torch.Tensor) -> None:
@@ -108,3 +108,25 @@ class ProbeStep(torch.nn.Module):
         crossed = (padded[self.crossed_cells] * normals[:, None, None, :]).sum(dim=-1)
         radiance = lit + torch.relu(crossed).sum(dim=1)
         return (radiance / math.pi).to(torch.float32).unsqueeze(0)
+
+
+class ProbeAndDense(torch.nn.Module):
+    """What probe.onnx computes: pixels (1, H, W, 3) float32 -> the probe radiances (1, P, 3)
+    at ``normals`` and the dense targets (1, D, 3) at ``dense_normals``, float32.
+
+    One :class:`ProbeStep` over both sets of normals, its output split: each normal's radiance
+    is the same sum whichever other normals share the step (their padding adds exact zeros).
+
+    Args:
+        normals: (P, 3) unit probe normals (``frames.probe_normals``).
+        dense_normals: (D, 3) unit normals of the dense targets (``dense.dense_normals()``).
+    """
+
+    def __init__(self, normals: torch.Tensor, dense_normals: torch.Tensor) -> None:
+        super().__init__()
+        self.points = int(normals.shape[0])
+        self.step = ProbeStep(torch.cat((normals, dense_normals.to(normals.dtype))))
+
+    def forward(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        radiance = self.step(pixels)
+        return radiance[:, : self.points], radiance[:, self.points :]

@@ -16,7 +16,7 @@ import torch
 
 from lightfit_torch import onnx_estimator, onnx_export, onnx_fit
 from lightfit_torch.cli import main
-from lightfit_torch.dense import dense_normals, dense_rel_rmse
+from lightfit_torch.dense import DENSE_POINTS, dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import probe_radiance
@@ -291,16 +291,30 @@ def test_probe_and_fit_descriptions_say_what_the_models_compute(models) -> None:
     )
     probe = json.loads((models / "probe.json").read_text())
     assert probe["inputs"][0]["shape"] == [1, "H", "W", 3] and "multiple of 64" in probe["accepts"]
+    assert [spec["shape"] for spec in probe["outputs"]] == [
+        [1, onnx_fit.PROBE_POINTS, 3],
+        [1, DENSE_POINTS, 3],
+    ]
+    assert [value.name for value in onnx.load(str(models / PROBE_FILE)).graph.output] == [
+        "probe_radiance",
+        "dense_radiance",
+    ]
 
 
 def test_probe_onnx_equals_probe_radiance_on_the_samples(models) -> None:
     session = onnx_fit.load_probe(models / PROBE_FILE, threads=THREADS)
     report = onnx_fit.probe_parity(session, _samples()[:3])
-    assert report["panoramas"] == 3 and report["max_rel_diff"] <= 1e-5, report
+    assert report["panoramas"] == 3 and report["passed"], report
+    assert max(report["max_rel_diff"], report["max_rel_diff_dense"]) <= 1e-5, report
     # Another size of whole cells, and one the cells do not divide.
     pixels = torch.rand(128, 384, 3, generator=torch.Generator().manual_seed(3))
-    want = probe_radiance(pixels[None], probe_normals(onnx_fit.PROBE_POINTS))[0].numpy()
-    assert onnx_fit._relative(onnx_fit.run_probe(session, pixels), want) <= 1e-5
+    got = onnx_fit.run_probe(session, pixels)
+    for radiance, normals in (
+        (got.probe_radiance, probe_normals(onnx_fit.PROBE_POINTS)),
+        (got.dense_radiance, dense_normals()),
+    ):
+        want = probe_radiance(pixels[None], normals)[0].numpy()
+        assert onnx_fit._relative(radiance, want) <= 1e-5
     with pytest.raises(LightfitError, match="multiple of 64"):
         onnx_fit.run_probe(session, torch.rand(100, 200, 3))
 
