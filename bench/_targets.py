@@ -11,6 +11,7 @@ from pathlib import Path
 
 import torch
 
+from lightfit_torch.dense import dense_normals
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import probe_radiance
 from lightfit_torch.io import find_panoramas, load_panorama
@@ -30,13 +31,27 @@ def rotated_targets(
     count: int, n_faces: int = 320, seed: int = 0
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``count`` probe targets (count, P, 3) and the probe normals (P, 3)."""
+    targets, normals = _rotated(count, probe_normals(n_faces), seed)
+    return targets, normals
+
+
+def rotated_targets_with_dense(
+    count: int, n_faces: int, seed: int = 0
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The targets of :func:`rotated_targets` (count, P, 3), their dense targets (count, D, 3)
+    at ``dense.dense_normals()`` (the same views, what the judge sees) and the normals (P, 3)."""
+    normals = probe_normals(n_faces)
+    both, _ = _rotated(count, torch.cat((normals, dense_normals())), seed)
+    return both[:, :n_faces], both[:, n_faces:], normals
+
+
+def _rotated(count: int, normals: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     generator = torch.Generator().manual_seed(seed)
     files = [path for path, error in find_panoramas([str(SAMPLES)]) if error is None]
     panoramas = [load_panorama(path) for path in files]
-    normals = probe_normals(n_faces)
     rotations = random_rotations(count, generator).float()
     exposure = torch.exp2(4.0 * torch.rand(count, generator=generator) - 2.0)
-    targets = torch.empty(count, n_faces, 3)
+    targets = torch.empty(count, normals.shape[0], 3)
     for i in range(count):
         pixels = panoramas[i % len(panoramas)]
         targets[i] = probe_radiance(pixels[None], normals @ rotations[i])[0] * exposure[i]

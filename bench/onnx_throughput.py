@@ -1,12 +1,14 @@
 """Throughput of fit.onnx and probe.onnx in onnxruntime against the package, in the same run.
 
-Estimator: B probe radiances (P = 320) of the bundled panoramas under random rotations and
-exposures (``_targets.rotated_targets``, seeded), fitted by fit.onnx (lightfit's search at
-``search_effort(N)``'s budgets) in onnxruntime (CPU execution provider), and by
-``fit_lights`` with the torch backend on the same targets, in float32 (the package's default
-dtype) and in float64 (fit.onnx's arithmetic), and with the compiled kernel (``native``) for
-scale. Probe step: probe.onnx on one bundled 1024 x 512 panorama against
-``ibl.probe_radiance`` (its operator cached, as in a run over many files). Everything on
+Estimator: B probe radiances (P = 1280, the models' probe) of the bundled panoramas under
+random rotations and exposures and their dense targets
+(``_targets.rotated_targets_with_dense``, seeded), fitted by fit.onnx (lightfit's search at
+``search_effort(N)``'s budgets, judged by the dense targets) in onnxruntime (CPU execution
+provider), and by ``fit_lights`` with the same dense targets and the torch backend, in float32
+(the package's default dtype) and in float64 (fit.onnx's arithmetic), and with the compiled
+kernel (``native``) for scale. Probe step: probe.onnx (both its outputs) on one bundled
+1024 x 512 panorama against ``ibl.probe_radiance`` at the probe and the dense normals (its
+operators cached, as in a run over many files). Everything on
 ``--threads`` threads; the best of ``--repeats`` timed runs after a warm-up.
 
     python bench/onnx_throughput.py [--model FOLDER] [--batch 1024] [--threads 2]
@@ -33,11 +35,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _targets  # noqa: E402
 from _timing import best_seconds  # noqa: E402
 
+from lightfit_torch.dense import dense_normals  # noqa: E402
 from lightfit_torch.fit import fit_lights  # noqa: E402
 from lightfit_torch.ibl import probe_radiance  # noqa: E402
 from lightfit_torch.io import load_panorama  # noqa: E402
 from lightfit_torch.onnx_export import DEFAULT_LIGHTS, FIT_FILE, PROBE_FILE  # noqa: E402
 from lightfit_torch.onnx_fit import (  # noqa: E402
+    PROBE_POINTS,
     export_estimator,
     export_probe,
     load_estimator,
@@ -66,15 +70,18 @@ def main() -> int:
         model = load_estimator(folder / FIT_FILE, threads=args.threads, spinning=True)
         probe = load_probe(folder / PROBE_FILE, threads=args.threads)
 
-    targets, normals = _targets.rotated_targets(args.batch)
+    targets, dense_targets, normals = _targets.rotated_targets_with_dense(args.batch, PROBE_POINTS)
     ka = float(model.description["ka"])
     outputs = {}
 
     def onnx_run() -> None:
-        outputs["onnx"] = run_estimator(model, targets).rel_rmse.astype(np.float64)
+        outputs["onnx"] = run_estimator(model, targets, dense_targets).rel_rmse.astype(np.float64)
 
     def package_run(name: str, dtype: torch.dtype, backend: str) -> None:
-        fit = fit_lights(targets.to(dtype), normals.to(dtype), model.n_lights, ka, backend=backend)
+        fit = fit_lights(
+            targets.to(dtype), normals.to(dtype), model.n_lights, ka, backend=backend,
+            dense_targets=dense_targets.to(dtype),
+        )  # fmt: skip
         outputs[name] = fit.rel_rmse.double().numpy()
 
     seconds = {"onnx": best_seconds(onnx_run, args.repeats)}
@@ -88,7 +95,9 @@ def main() -> int:
 
     pixels = load_panorama(sorted(_targets.SAMPLES.glob("*.exr"))[0])
     probe_seconds = best_seconds(lambda: run_probe(probe, pixels), 5)
-    package_probe_seconds = best_seconds(lambda: probe_radiance(pixels[None], normals), 5)
+    package_probe_seconds = best_seconds(
+        lambda: [probe_radiance(pixels[None], at) for at in (normals, dense_normals())], 5
+    )
     report = {
         "benchmark": "onnx_throughput",
         "batch": args.batch,

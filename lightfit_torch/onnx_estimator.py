@@ -12,7 +12,9 @@ fixed at export, with the search effort of :func:`lightfit_torch.search.search_e
    for ``halve_after`` driver steps; the better half on for the rest of ``prune_after``; the
    ``keep`` best of each panorama (``TopK``).
 3. Refinement on every normal until ``max_iterations`` steps per start, screening included;
-   the lowest cost wins (``ArgMin``).
+   the start whose lights shade the panorama's true IBL at the dense normals best wins
+   (``search._judged``: the squared error at ``dense.dense_normals()``, in float64; ``ArgMin``),
+   as in ``lightfit fit``, which gives ``fit_lights`` the panoramas' dense targets.
 
 Fixed budgets, the results of ``driver.run``: it stops when every problem has finished; here
 each stage runs the largest number of steps any start can take in it (``until`` in the first
@@ -40,6 +42,7 @@ import torch
 from torch import Tensor
 
 from lightfit_torch import driver
+from lightfit_torch.dense import dense_normals as default_dense_normals
 from lightfit_torch.frames import luminance, tangent_basis
 from lightfit_torch.linalg import (
     cholesky_solve_unrolled,
@@ -47,6 +50,7 @@ from lightfit_torch.linalg import (
     factor_solve_unrolled,
     lower_solve_unrolled,
 )
+from lightfit_torch.model import shade
 from lightfit_torch.projection import Projected
 from lightfit_torch.search import Effort, search_effort
 from lightfit_torch.starts import _lobe_tables, ka_tensor, screening_points
@@ -190,14 +194,18 @@ def _problems(
 
 
 class Estimator(torch.nn.Module):
-    """Probe radiances (B, P, 3) float32 -> ambient (B, 3), directions (B, N, 3), radiance
-    (B, N, 3) and rel_rmse (B,), float32, by lightfit's search (module docstring).
+    """Probe radiances (B, P, 3) and dense targets (B, D, 3) float32 -> ambient (B, 3),
+    directions (B, N, 3), radiance (B, N, 3) and rel_rmse (B,), float32, by lightfit's search
+    (module docstring).
 
     Args:
         normals: (P, 3) unit probe normals the targets are given at.
         n_lights: N; ka: ambient coefficient (0: no ambient).
         effort: the search effort (default ``search_effort(n_lights)``).
-        dtype: the arithmetic inside (float64: the torch backend's reference precision).
+        dtype: the arithmetic inside (float64: the torch backend's reference precision); the
+            judge is float64 whatever it is, as ``search._judged``.
+        dense_normals: (D, 3) unit normals the dense targets are given at (default
+            ``dense.dense_normals()``).
     """
 
     def __init__(
@@ -207,10 +215,14 @@ class Estimator(torch.nn.Module):
         ka: float = 1.0,
         effort: Effort | None = None,
         dtype: torch.dtype = torch.float64,
+        dense_normals: torch.Tensor | None = None,
     ) -> None:
         super().__init__()
         self.effort = search_effort(n_lights) if effort is None else effort
         self.n_lights, self.ka, self.dtype = n_lights, float(ka), dtype
+        if dense_normals is None:
+            dense_normals = default_dense_normals(torch.float64)
+        self.register_buffer("dense_normals", dense_normals.to(torch.float64))
         normals = normals.to(dtype)
         subset = screening_points(normals, self.effort.screen_points)
         coarse = normals[subset]
@@ -315,14 +327,28 @@ class Estimator(torch.nn.Module):
         state.converged = state.converged & ~(capped & ~really)
         return _flat(state)
 
-    def stage_end(self, index: int, *flat) -> tuple[torch.Tensor, ...]:
-        """The survivors of stage ``index`` (the best start of each panorama after the
-        refinement): directions, damping, iterations, linear (B', 1 + N, 3) and cost."""
+    def judged(self, dense: torch.Tensor, directions, linear) -> torch.Tensor:
+        """``search._judged``: (B, S) squared error, in float64, of each refined start's lights
+        on the dense normals against the dense targets ``dense`` (B, D, 3) of its panorama;
+        ``directions`` (B S, N, 3), ``linear`` (B S, 1 + N, 3), panorama-major."""
+        linear = linear.to(torch.float64)
+        shading = shade(
+            self.dense_normals, linear[:, 0], directions.to(torch.float64), linear[:, 1:], self.ka
+        )  # fmt: skip
+        shading = shading.view(dense.shape[0], -1, *shading.shape[1:])  # (B, S, D, 3)
+        return (shading - dense.to(torch.float64).unsqueeze(1)).square().sum(dim=(-1, -2))
+
+    def stage_end(self, index: int, dense: torch.Tensor, *flat) -> tuple[torch.Tensor, ...]:
+        """The survivors of stage ``index`` (after the refinement, the best start of each
+        panorama by :meth:`judged` on the dense targets ``dense`` (B, D, 3), which the
+        screening stages ignore): directions, damping, iterations, linear (B', 1 + N, 3) and
+        cost."""
         stage = self.plan[index]
         state = _state(flat)
         costs = state.cost.view(-1, stage.starts)
         if stage.refine:
-            best = costs.argmin(dim=-1, keepdim=True)
+            directions, _, linear = state.point
+            best = self.judged(dense, directions, linear).argmin(dim=-1, keepdim=True)
         else:
             best = torch.topk(costs, stage.survivors, dim=1, largest=False).indices
         panorama = torch.arange(costs.shape[0]).unsqueeze(1)
@@ -340,7 +366,7 @@ class Estimator(torch.nn.Module):
             x.to(torch.float32) for x in (linear[:, 0], directions, linear[:, 1:], rel_rmse)
         )
 
-    def forward(self, targets: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    def forward(self, targets: torch.Tensor, dense: torch.Tensor) -> tuple[torch.Tensor, ...]:
         full, coarse, directions, damping, iterations = self.begin(targets)
         for index, stage in enumerate(self.plan):
             problem_and_state = self.stage_start(
@@ -349,7 +375,7 @@ class Estimator(torch.nn.Module):
             problem, flat = problem_and_state[:3], problem_and_state[3:]
             for _ in range(stage.steps):
                 flat = self.stage_step(index, *problem, *flat)
-            directions, damping, iterations, linear, cost = self.stage_end(index, *flat)
+            directions, damping, iterations, linear, cost = self.stage_end(index, dense, *flat)
         return self.finish(full, directions, linear, cost)
 
 
@@ -405,7 +431,13 @@ class _StageLoop(torch.nn.Module):
         self.register_buffer("steps", torch.tensor(steps))
 
     def forward(
-        self, full: Tensor, coarse: Tensor, directions: Tensor, damping: Tensor, iterations: Tensor
+        self,
+        full: Tensor,
+        coarse: Tensor,
+        dense: Tensor,
+        directions: Tensor,
+        damping: Tensor,
+        iterations: Tensor,
     ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         begun = self.start(full, coarse, directions, damping, iterations)
         targets_t, goal, sums = begun[0], begun[1], begun[2]
@@ -416,7 +448,7 @@ class _StageLoop(torch.nn.Module):
             d, lin, c, g, h, dm, cv, it = self.step(
                 targets_t, goal, sums, d, lin, c, g, h, dm, cv, it
             )
-        return self.end(d, lin, c, g, h, dm, cv, it)
+        return self.end(dense, d, lin, c, g, h, dm, cv, it)
 
 
 class _Looped(torch.nn.Module):
@@ -426,21 +458,24 @@ class _Looped(torch.nn.Module):
         super().__init__()
         self.begin, self.stages, self.finish = begin, torch.nn.ModuleList(stages), finish
 
-    def forward(self, targets: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def forward(self, targets: Tensor, dense: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         full, coarse, directions, damping, iterations = self.begin(targets)
         linear, cost = directions, damping
         for stage in self.stages:
             directions, damping, iterations, linear, cost = stage(
-                full, coarse, directions, damping, iterations
+                full, coarse, dense, directions, damping, iterations
             )
         return self.finish(full, directions, linear, cost)
 
 
-def looped(estimator: Estimator, example: torch.Tensor) -> torch.jit.ScriptModule:
+def looped(
+    estimator: Estimator, example: torch.Tensor, dense: torch.Tensor
+) -> torch.jit.ScriptModule:
     """The estimator as a script module whose stages loop over traced driver steps.
 
-    Each piece is traced on the intermediate values of an eager run on ``example`` (B, P, 3);
-    the loops stay loops, so the exported graph holds one copy of each stage's step.
+    Each piece is traced on the intermediate values of an eager run on ``example`` (B, P, 3)
+    and its dense targets ``dense`` (B, D, 3); the loops stay loops, so the exported graph
+    holds one copy of each stage's step.
     """
 
     def trace(piece: _Piece, inputs: tuple) -> torch.jit.ScriptModule:
@@ -462,8 +497,8 @@ def looped(estimator: Estimator, example: torch.Tensor) -> torch.jit.ScriptModul
             step = trace(_Piece(estimator, "stage_step", index), (*problem, *flat))
             for _ in range(stage.steps):
                 flat = estimator.stage_step(index, *problem, *flat)
-            end = trace(_Piece(estimator, "stage_end", index), tuple(flat))
-            directions, damping, iterations, linear, cost = estimator.stage_end(index, *flat)
+            end = trace(_Piece(estimator, "stage_end", index), (dense, *flat))
+            directions, damping, iterations, linear, cost = estimator.stage_end(index, dense, *flat)
             loops.append(_StageLoop(start, step, end, stage.steps))
         finish = trace(_Piece(estimator, "finish"), (full, directions, linear, cost))
     with warnings.catch_warnings():

@@ -49,6 +49,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from lightfit_torch.dense import dense_normals
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.fit import FITTING_FACES
 from lightfit_torch.frames import probe_normals
@@ -811,6 +812,7 @@ def parity_problems(
     rotations: int = 16,
     synthetic: int = 128,
     seed: int = 0,
+    dense_normals: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Probe targets for the fit parity: real panoramas under rotations, and synthetic ones.
 
@@ -824,29 +826,38 @@ def parity_problems(
             were turned about the probe.
         synthetic: number of synthetic problems: ambient (with ``SYNTHETIC_KA``) plus random
             lights through :func:`shade`.
+        dense_normals: optional (D, 3) unit normals at which the same problems' dense targets
+            are given too (``dense.dense_normals()``, for fit.onnx's judge).
 
     Returns:
-        ``{"real": (R, P, 3), "synthetic": (S, P, 3)}`` float32 targets.
+        ``{"real": (R, P, 3), "synthetic": (S, P, 3)}`` float32 targets, and with
+        ``dense_normals`` also ``"real_dense"`` (R, D, 3) and ``"synthetic_dense"`` (S, D, 3).
     """
     generator = torch.Generator().manual_seed(seed)
-    real = []
+    kinds = {"": normals} if dense_normals is None else {"": normals, "_dense": dense_normals}
+    real: dict[str, list[torch.Tensor]] = {kind: [] for kind in kinds}
     if panoramas is not None:
         from lightfit_torch.ibl import probe_radiance
         from lightfit_torch.io import load_panorama
 
         turns = _random_rotations(rotations, generator)
-        turned = (normals.double() @ turns.transpose(-1, -2)).reshape(-1, 3).float()
         for path in _panorama_files(Path(panoramas)):
-            targets = probe_radiance(load_panorama(path).unsqueeze(0), turned)
-            real.append(targets.reshape(rotations, normals.shape[0], 3))
+            pixels = load_panorama(path).unsqueeze(0)
+            for kind, at in kinds.items():
+                turned = (at.double() @ turns.transpose(-1, -2)).reshape(-1, 3).float()
+                targets = probe_radiance(pixels, turned)
+                real[kind].append(targets.reshape(rotations, at.shape[0], 3))
     max_lights = 2 * n_lights
     ambient, directions, radiance = _random_light_sets(synthetic, max_lights, generator)
     used = torch.randint(1, max_lights + 1, (synthetic, 1, 1), generator=generator)
     radiance = radiance * (torch.arange(max_lights).view(1, -1, 1) < used)
-    return {
-        "real": torch.cat(real) if real else torch.zeros(0, normals.shape[0], 3),
-        "synthetic": shade(normals, ambient, directions, radiance, SYNTHETIC_KA),
-    }
+    problems = {}
+    for kind, at in kinds.items():
+        problems["real" + kind] = (
+            torch.cat(real[kind]) if real[kind] else torch.zeros(0, at.shape[0], 3)
+        )
+        problems["synthetic" + kind] = shade(at, ambient, directions, radiance, SYNTHETIC_KA)
+    return problems
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1036,7 +1047,9 @@ def check_models(
 
     files = _panorama_files(Path(panoramas)) if panoramas is not None else []
     normals = probe_normals(PROBE_POINTS)
-    problems = parity_problems(normals, fit.n_lights, panoramas, rotations, synthetic)
+    problems = parity_problems(
+        normals, fit.n_lights, panoramas, rotations, synthetic, dense_normals=dense_normals()
+    )
     real = refine_parity(fit, problems["real"], normals, 1.0)
     synthetic_report = refine_parity(fit, problems["synthetic"], normals, SYNTHETIC_KA)
     total = real["problems"] + synthetic_report["problems"]
@@ -1076,7 +1089,9 @@ def check_models(
         "probe": onnx_fit.probe_parity(probe, files),
         "fit": {
             "parity": onnx_fit.estimator_parity(
-                estimator, torch.cat((problems["real"], problems["synthetic"]))
+                estimator,
+                torch.cat((problems["real"], problems["synthetic"])),
+                torch.cat((problems["real_dense"], problems["synthetic_dense"])),
             ),
             "quality": onnx_fit.estimator_quality(estimator, files, rotations)
             if files

@@ -5,9 +5,10 @@
   targets (1, D, 3) at ``dense.dense_normals()``, H and W dynamic multiples of the 64 x 128
   cells.
 - ``fit.onnx``: :class:`lightfit_torch.onnx_estimator.Estimator` (lightfit's starts, screening
-  and refinement at fixed budgets from ``search.search_effort``), probe radiances (B, P, 3)
-  -> ambient, directions, radiance, rel_rmse; each stage's driver steps are one ONNX Loop
-  (``onnx_estimator.looped``).
+  and refinement at fixed budgets from ``search.search_effort``, the refined starts judged by
+  their dense error as ``search._judged``), probe radiances (B, P, 3) and dense targets
+  (B, D, 3) -> ambient, directions, radiance, rel_rmse; each stage's driver steps are one ONNX
+  Loop (``onnx_estimator.looped``).
 
 Checks (``lightfit check-onnx``): :func:`probe_parity` against ``ibl.probe_radiance``,
 :func:`estimator_parity` against the torch backend's search in float64 problem by problem, and
@@ -63,8 +64,9 @@ PROBE_REL = 1e-5
 # to max(|value|, 1 % of the problem's largest), directions in degrees, rel_rmse absolute.
 PARITY = {"radiance_rel": 1e-4, "direction_deg": 0.01, "rel_rmse_abs": 1e-6}
 # A problem outside them has met a rounding-level flip of a decision (an accepted step, the
-# order of two starts) and ended in another minimum: it may be at most this far above torch's.
-PARITY_REL_RMSE_EXCESS = 1e-4
+# order of two starts) and ended in another minimum: its dense error, which the judge chooses
+# by, may be at most this far above torch's.
+PARITY_DENSE_EXCESS = 1e-4
 # The dense normals of probe.onnx's second output and of fit.onnx's judge.
 _DENSE_NORMALS = "lightfit_torch.dense.dense_normals()"
 # The quality bar: fit.onnx's dense error at most 2 % above lightfit fit's on 95 % of pairs.
@@ -85,7 +87,14 @@ def _shapes(n_lights: int | str) -> dict[str, list]:
                 "true probe radiance at the dense normals (fit.onnx's judge)",
             ),
         ],
-        "fit_in": [_spec("probe_radiance", ("B", PROBE_POINTS, 3), "probe radiances (probe.onnx)")],
+        "fit_in": [
+            _spec("probe_radiance", ("B", PROBE_POINTS, 3), "probe radiances (probe.onnx)"),
+            _spec(
+                "dense_radiance",
+                ("B", DENSE_POINTS, 3),
+                "true probe radiances at the dense normals (probe.onnx), for the judge",
+            ),
+        ],
         "fit_out": [
             _spec("ambient", ("B", 3), "ambient RGB radiance, >= 0"),
             _spec("directions", ("B", n_lights, 3), "unit vectors towards the lights"),
@@ -155,14 +164,22 @@ def describe_estimator(opset: int, estimator: Estimator) -> dict[str, Any]:
             "lightfit's search for the default model, as the torch backend runs it in float64 "
             "(lightfit_torch.search): greedy matching-pursuit and scattered starts, screening "
             "on an even subset of the probe points, refinement of the best on all of them by "
-            "variable-projection Levenberg-Marquardt, the lowest cost kept; each stage runs "
-            "the fixed number of driver steps below (a start that has converged or used its "
-            "iterations stays put), as one ONNX Loop"
+            "variable-projection Levenberg-Marquardt, the refined start with the lowest dense "
+            "error kept (judge); each stage runs the fixed number of driver steps below (a "
+            "start that has converged or used its iterations stays put), as one ONNX Loop"
+        ),
+        judge=(
+            "of each panorama's refined starts (the last stage's), the one whose lights (their "
+            "radiances the optimum on the probe points) minimise sum_p,c (shade(dense_normals"
+            "[p]) - dense_radiance[p, c])^2, in float64, wins, as lightfit fit chooses with "
+            "its panoramas' dense targets (lightfit_torch.search._judged): a start that fits "
+            "the probe points a little better can shade worse between them"
         ),
         lights=estimator.n_lights,
         ka=estimator.ka,
         precision="float64",
         normals=f"lightfit_torch.frames.probe_normals({PROBE_POINTS})",
+        dense_normals=_DENSE_NORMALS,
         inputs=shapes["fit_in"],
         outputs=shapes["fit_out"],
         dynamic_axes={"B": "panoramas"},
@@ -201,14 +218,14 @@ def export_estimator(
 
     estimator = Estimator(probe_normals(PROBE_POINTS), n_lights, ka, effort).eval()
     generator = torch.Generator().manual_seed(0)
-    example = shade(
-        probe_normals(PROBE_POINTS), *_random_light_sets(2, n_lights, generator), ka
-    )  # fmt: skip
-    module = looped(estimator, example)
-    path = _export(module, (example,), Path(path), describe_estimator(opset, estimator))
-    got = run_estimator(load_estimator(path), example)
+    lights = _random_light_sets(2, n_lights, generator)
+    example = shade(probe_normals(PROBE_POINTS), *lights, ka)
+    dense = shade(dense_normals(), *lights, ka)
+    module = looped(estimator, example, dense)
+    path = _export(module, (example, dense), Path(path), describe_estimator(opset, estimator))
+    got = run_estimator(load_estimator(path), example, dense)
     with torch.no_grad():
-        want = [x.numpy() for x in estimator(example)]
+        want = [x.numpy() for x in estimator(example, dense)]
     agree = np.abs(got.rel_rmse - want[3]).max() <= PARITY["rel_rmse_abs"]
     _refuse_unless(path, bool(agree), "the estimator")
     return path
@@ -316,13 +333,16 @@ class Lights(NamedTuple):
     rel_rmse: np.ndarray
 
 
-def run_estimator(model: EstimatorModel, targets) -> Lights:
-    """Run a fit.onnx on probe radiances (B, P, 3)."""
-    if isinstance(targets, torch.Tensor):
-        targets = targets.detach().cpu().numpy()
-    feeds = {"probe_radiance": np.ascontiguousarray(targets, dtype=np.float32)}
-    names = ["ambient", "directions", "radiance", "rel_rmse"]
-    return Lights(*model.session.run(names, feeds))
+def run_estimator(model: EstimatorModel, targets, dense_targets) -> Lights:
+    """Run a fit.onnx on probe radiances (B, P, 3) and dense targets (B, D, 3) (the true probe
+    radiances at ``dense.dense_normals()``, e.g. probe.onnx's ``dense_radiance``)."""
+    feeds = {
+        name: np.ascontiguousarray(
+            x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else x, dtype=np.float32
+        )
+        for name, x in (("probe_radiance", targets), ("dense_radiance", dense_targets))
+    }
+    return Lights(*model.session.run(list(Lights._fields), feeds))
 
 
 def sorted_lights(directions, radiance) -> tuple[np.ndarray, np.ndarray]:
@@ -366,14 +386,21 @@ def probe_parity(session: onnxruntime.InferenceSession, panoramas: list[Path]) -
 
 
 def reference_search(
-    targets: torch.Tensor, n_lights: int, ka: float, effort: Effort, faces: int = PROBE_POINTS
+    targets: torch.Tensor,
+    dense_targets: torch.Tensor,
+    n_lights: int,
+    ka: float,
+    effort: Effort,
+    faces: int = PROBE_POINTS,
 ) -> LightFit:
     """What fit.onnx computes: the torch backend's search in float64 with this effort, from
     its own greedy starts and the scattered starts of ``lightfit fit``, on the probe of
-    ``faces`` faces (that of the exported model; the targets are given there)."""
+    ``faces`` faces (that of the exported model; the targets (B, P, 3) are given there),
+    judged by the dense targets (B, D, 3) at ``dense.dense_normals()``."""
     from lightfit_torch.starts import ka_tensor, screening_points, start_directions
 
     targets = torch.as_tensor(targets).double()
+    dense_targets = torch.as_tensor(dense_targets).double()
     normals = probe_normals(faces, dtype=torch.float64)
     subset = screening_points(normals, effort.screen_points)
     greedy = start_directions(
@@ -382,20 +409,25 @@ def reference_search(
     scattered = scattered_directions(effort.n_random, n_lights).double()
     starts = torch.cat((greedy, scattered.expand(len(targets), -1, -1, -1)), dim=1)
     return fit_lights(
-        targets, normals, n_lights, ka, backend="torch", effort=effort, starts=starts
+        targets, normals, n_lights, ka, backend="torch", effort=effort, starts=starts,
+        dense_targets=dense_targets,
     )  # fmt: skip
 
 
-def estimator_parity(model: EstimatorModel, targets: torch.Tensor) -> dict[str, Any]:
-    """fit.onnx against :func:`reference_search`, problem by problem, lights sorted.
+def estimator_parity(
+    model: EstimatorModel, targets: torch.Tensor, dense_targets: torch.Tensor
+) -> dict[str, Any]:
+    """fit.onnx against :func:`reference_search`, problem by problem, lights sorted, on probe
+    radiances (B, P, 3) and their dense targets (B, D, 3).
 
-    Passed when every problem is within :data:`PARITY` or ends at most
-    :data:`PARITY_REL_RMSE_EXCESS` above torch's rel_rmse (another minimum as good)."""
+    Passed when every problem is within :data:`PARITY` or ends with a dense error at most
+    :data:`PARITY_DENSE_EXCESS` above torch's (another minimum as good to the judge)."""
     count = int(targets.shape[0])
     if not count:
         return {"problems": 0, "passed": True}
-    got = run_estimator(model, targets)
-    want = reference_search(targets, model.n_lights, float(model.description["ka"]), model.effort)
+    ka = float(model.description["ka"])
+    got = run_estimator(model, targets, dense_targets)
+    want = reference_search(targets, dense_targets, model.n_lights, ka, model.effort)
     got_d, got_r = sorted_lights(got.directions, got.radiance)
     want_d, want_r = sorted_lights(want.directions.numpy(), want.radiance.numpy())
     values_got = np.concatenate((got.ambient, got_r.reshape(count, -1)), axis=1)
@@ -410,7 +442,9 @@ def estimator_parity(model: EstimatorModel, targets: torch.Tensor) -> dict[str, 
         & (direction_deg <= PARITY["direction_deg"])
         & (rel_rmse_abs <= PARITY["rel_rmse_abs"])
     )
-    excess = np.nan_to_num(got.rel_rmse - want.rel_rmse.numpy(), nan=np.inf)
+    excess = np.nan_to_num(
+        _dense_error(dense_targets, got, ka) - _dense_error(dense_targets, want, ka), nan=np.inf
+    )
     others = excess[~within]
     return {
         "problems": count,
@@ -419,20 +453,31 @@ def estimator_parity(model: EstimatorModel, targets: torch.Tensor) -> dict[str, 
         "max_radiance_rel_diff": float(radiance_rel.max()),
         "max_direction_diff_deg": float(direction_deg.max()),
         "max_rel_rmse_abs_diff": float(rel_rmse_abs.max()),
-        "max_rel_rmse_excess_out_of_tolerance": float(others.max()) if others.size else None,
-        "tolerances": dict(PARITY, rel_rmse_excess_out_of_tolerance=PARITY_REL_RMSE_EXCESS),
-        "passed": bool((others <= PARITY_REL_RMSE_EXCESS).all()),
+        "max_dense_excess_out_of_tolerance": float(others.max()) if others.size else None,
+        "tolerances": dict(PARITY, dense_excess_out_of_tolerance=PARITY_DENSE_EXCESS),
+        "passed": bool((others <= PARITY_DENSE_EXCESS).all()),
     }
+
+
+def _dense_error(dense_targets, lights: Lights | LightFit, ka: float) -> np.ndarray:
+    """(B,) ``dense.dense_rel_rmse`` of lights (fit.onnx's or a fit's) on dense targets."""
+    ambient, directions, radiance = (
+        torch.as_tensor(x).double() for x in (lights.ambient, lights.directions, lights.radiance)
+    )
+    truth = torch.as_tensor(dense_targets).double()
+    return dense_rel_rmse(truth, ambient, directions, radiance, ka).numpy()
 
 
 def estimator_quality(
     model: EstimatorModel, panoramas: list[Path], rotations: int, seed: int = 0
 ) -> dict[str, Any]:
     """The quality bar: fit.onnx's dense error against ``lightfit fit``'s (``fit_lights`` with
-    its defaults) on each panorama under ``rotations`` rotations (the first the identity).
+    its defaults and the dense targets, as the CLI calls it) on each panorama under
+    ``rotations`` rotations (the first the identity).
 
-    Both fits see the same targets, the probe radiances of the turned view; both are scored
-    by ``dense.dense_rel_rmse`` against the same true IBL at the dense normals.
+    Both fits see the same targets, the probe radiances of the turned view, and judge their
+    refined starts by the same dense targets of the turned view; both are scored by
+    ``dense.dense_rel_rmse`` against the same true IBL at the panorama's dense normals.
 
     Returns:
         ``pairs``, ``within`` (pairs whose ratio is at most :data:`QUALITY_RATIO`), the
@@ -450,10 +495,11 @@ def estimator_quality(
     # panorama's own dense truth (computed once; the same even normals for both fits).
     truth = probe_radiance(pixels, dense).repeat(rotations, 1, 1)
     targets = torch.cat([probe_radiance(pixels, normals @ turn.T) for turn in turns])
+    view_dense = torch.cat([probe_radiance(pixels, dense @ turn.T) for turn in turns])
     back = turns.repeat_interleave(len(panoramas), dim=0)  # (pairs, 3, 3), rotation-major
     ka = float(model.description["ka"])
-    cli = fit_lights(targets, normals, model.n_lights, ka)
-    onnx = run_estimator(model, targets)
+    cli = fit_lights(targets, normals, model.n_lights, ka, dense_targets=view_dense)
+    onnx = run_estimator(model, targets, view_dense)
     cli_dense = dense_rel_rmse(
         truth, cli.ambient, cli.directions @ back.transpose(-1, -2), cli.radiance, ka
     )

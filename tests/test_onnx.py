@@ -276,6 +276,8 @@ def test_probe_and_fit_descriptions_say_what_the_models_compute(models) -> None:
         ops = {node.op_type for node in model.graph.node}
         assert not ops & BRANCH_CUT_OPS
     fit = json.loads((models / "fit.json").read_text())
+    assert [spec["name"] for spec in fit["inputs"]] == ["probe_radiance", "dense_radiance"]
+    assert fit["inputs"][1]["shape"] == ["B", DENSE_POINTS, 3] and "float64" in fit["judge"]
     # The budgets are search_effort's, read at export, and each stage's steps are one Loop.
     assert fit["effort"] == asdict(search_effort(LIGHTS))
     plan = stages(search_effort(LIGHTS), fit["starts"]["greedy"] + fit["starts"]["scattered"])
@@ -321,26 +323,33 @@ def test_probe_onnx_equals_probe_radiance_on_the_samples(models) -> None:
 
 def test_traced_estimator_is_the_torch_backends_search() -> None:
     """The traceable estimator in torch against fit_lights (torch backend, float64, the starts
-    of lightfit fit), problem by problem, at N = 3 (scattered starts, four refined; fit.onnx's
-    N = 2 is checked by check-onnx): the same starts and budgets give the same lights (on the
-    paper's probe of 320 points, a quarter of the work of the exported one's)."""
-    n_lights, normals = 3, probe_normals(320)
-    real = torch.cat(
-        [probe_radiance(load_panorama(path)[None], normals) for path in _samples()[:4]]
+    of lightfit fit, judged by the dense targets), problem by problem, at N = 3 (scattered
+    starts, six refined; fit.onnx's N = 2 is checked by check-onnx): the same starts and
+    budgets give the same lights (on the paper's probe of 320 points, a quarter of the work of
+    the exported one's)."""
+    n_lights, normals, dense = 3, probe_normals(320), dense_normals()
+    pixels = [load_panorama(path)[None] for path in _samples()[:4]]
+    synthetic = parity_problems(normals, n_lights, None, synthetic=4, dense_normals=dense)
+    targets = torch.cat([probe_radiance(p, normals) for p in pixels] + [synthetic["synthetic"]])
+    dense_targets = torch.cat(
+        [probe_radiance(p, dense) for p in pixels] + [synthetic["synthetic_dense"]]
     )
-    synthetic = parity_problems(normals, n_lights, None, synthetic=4)["synthetic"]
-    targets = torch.cat((real, synthetic))
     estimator = onnx_estimator.Estimator(normals, n_lights)
     with torch.no_grad():
-        got = estimator(targets)
-    want = onnx_fit.reference_search(targets, n_lights, 1.0, search_effort(n_lights), faces=320)
+        got = estimator(targets, dense_targets)
+    want = onnx_fit.reference_search(
+        targets, dense_targets, n_lights, 1.0, search_effort(n_lights), faces=320
+    )
     got_d, got_r = onnx_fit.sorted_lights(got[1], got[2])
     want_d, want_r = onnx_fit.sorted_lights(want.directions, want.radiance)
     scale = np.abs(want_r).max(axis=(1, 2), keepdims=True)
     same = (np.abs(got_r - want_r) <= 1e-5 * scale).all(axis=(1, 2))
     same &= (np.abs(got_d - want_d) <= 1e-5).all(axis=(1, 2))
-    excess = got[3].double().numpy() - want.rel_rmse.numpy()
-    assert (same | (excess <= onnx_fit.PARITY_REL_RMSE_EXCESS)).all(), (same, excess)
+    truth = dense_targets.double()
+    excess = dense_rel_rmse(truth, *(x.double() for x in got[:3])) - dense_rel_rmse(
+        truth, want.ambient, want.directions, want.radiance
+    )
+    assert (same | (excess.numpy() <= onnx_fit.PARITY_DENSE_EXCESS)).all(), (same, excess)
     assert same.sum() >= 1
 
 

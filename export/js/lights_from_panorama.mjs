@@ -19,8 +19,10 @@ const pixels = new Float32Array(bytes.buffer.slice(bytes.byteOffset, bytes.byteO
 const probe = await ort.InferenceSession.create(`${models}/probe.onnx`);
 const fit = await ort.InferenceSession.create(`${models}/fit.onnx`);
 const image = new ort.Tensor("float32", pixels, [1, Number(height), Number(width), 3]);
-const { probe_radiance } = await probe.run({ pixels: image });
-const { ambient, directions, radiance, rel_rmse } = await fit.run({ probe_radiance });
+// probe.onnx's second output, the true IBL at the dense normals, is what fit.onnx judges its
+// refined starts by (as `lightfit fit` does).
+const { probe_radiance, dense_radiance } = await probe.run({ pixels: image });
+const { ambient, directions, radiance, rel_rmse } = await fit.run({ probe_radiance, dense_radiance });
 
 const lights = [];
 for (let k = 0; k < directions.dims[1]; k++) {
