@@ -403,13 +403,21 @@ def _export(
     _declare_shapes(model, description)
     model.doc_string = description.get("equation", _EQUATION)
     model.producer_name = "lightfit_torch"
+    _describe(model, path, description)
+    return path
+
+
+def _describe(model: onnx.ModelProto, path: Path, description: dict[str, Any]) -> None:
+    """Write ``description`` into the model's metadata (key ``lightfit``), save the model at
+    ``path`` and the description beside it (``<stem>.json``)."""
+    import onnx
+
     del model.metadata_props[:]
     entry = model.metadata_props.add()
     entry.key, entry.value = "lightfit", json.dumps(description, sort_keys=True)
     onnx.checker.check_model(model)
     onnx.save(model, str(path))
     path.with_suffix(".json").write_text(json.dumps(description, indent=2) + "\n")
-    return path
 
 
 def export_shading(path: str | Path, opset: int = DEFAULT_OPSET) -> Path:
@@ -497,15 +505,20 @@ def export_models(
     opset: int = DEFAULT_OPSET,
     precision: str = DEFAULT_PRECISION,
     ka: float = 1.0,
+    quality_rotations: int = 0,
 ) -> list[Path]:
     """Write ``probe.onnx``, ``fit.onnx`` (the estimator, ``n_lights`` lights, ambient
     coefficient ``ka``, the search effort of ``search.search_effort``), ``refine.onnx`` (the
     polish: ``iterations``, ``precision``), ``shading.onnx`` and their JSON into ``folder``.
 
+    With ``quality_rotations`` > 0, fit.onnx's quality bar is measured on the bundled
+    panoramas under that many rotations and written in its description
+    (``onnx_fit.record_quality``); 0: not measured, and fit.json says nothing of it.
+
     Returns:
         The eight paths written.
     """
-    from lightfit_torch.onnx_fit import export_estimator, export_probe
+    from lightfit_torch.onnx_fit import export_estimator, export_probe, record_quality
 
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
@@ -513,9 +526,19 @@ def export_models(
     opset = _check_opset(opset)
     if isinstance(ka, bool) or not math.isfinite(float(ka)) or float(ka) < 0:
         raise LightfitError(f"expected ka to be a finite number >= 0, got {ka}")
+    samples = []
+    if quality_rotations:
+        bundled = _bundled_panoramas()
+        samples = _panorama_files(bundled) if bundled.is_dir() else []
+        if not samples:
+            raise LightfitError(
+                f"no bundled panoramas at {bundled} to measure fit.onnx's quality on"
+            )
     refine = export_refine(folder / REFINE_FILE, n_lights, iterations, opset, precision)
     probe = export_probe(folder / PROBE_FILE, opset)
     fit = export_estimator(folder / FIT_FILE, n_lights, float(ka), opset)
+    if quality_rotations:
+        record_quality(fit, samples, quality_rotations)
     shading = export_shading(folder / SHADING_FILE, opset)
     return [
         path

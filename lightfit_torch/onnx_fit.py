@@ -50,6 +50,7 @@ __all__ = [
     "load_estimator",
     "load_probe",
     "probe_parity",
+    "record_quality",
     "reference_search",
     "run_estimator",
     "run_probe",
@@ -466,6 +467,26 @@ def _dense_error(dense_targets, lights: Lights | LightFit, ka: float) -> np.ndar
     )
     truth = torch.as_tensor(dense_targets).double()
     return dense_rel_rmse(truth, ambient, directions, radiance, ka).numpy()
+
+
+def record_quality(path: str | Path, panoramas: list[Path], rotations: int) -> dict[str, Any]:
+    """Measure a fit.onnx's quality bar (:func:`estimator_quality` on ``panoramas`` under
+    ``rotations`` rotations) and write it in its description as ``measured_quality``, in its
+    metadata and in the JSON beside it. Returns the description."""
+    import onnx
+
+    from lightfit_torch.onnx_export import _describe
+
+    path = Path(path)
+    model = load_estimator(path)
+    quality = estimator_quality(model, panoramas, rotations)
+    quality["measured_by"] = (
+        f"lightfit export-onnx --quality-rotations {rotations}: "
+        f"lightfit_torch.onnx_fit.estimator_quality on {', '.join(p.name for p in panoramas)}"
+    )
+    description = dict(model.description, measured_quality=quality)
+    _describe(onnx.load(str(path)), path, description)
+    return description
 
 
 def estimator_quality(

@@ -51,8 +51,8 @@ BRANCH_CUT_OPS = {"Atan", "Acos", "Asin", "Atan2"}
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
     folder = tmp_path_factory.mktemp("models")
-    args = ["export-onnx", "--out", str(folder), "--lights", str(LIGHTS)]
-    assert main(args + ["--iterations", str(ITERATIONS)]) == 0
+    args = ["export-onnx", "--out", str(folder), "--lights", str(LIGHTS), "--quality-rotations"]
+    assert main(args + ["1", "--iterations", str(ITERATIONS)]) == 0
     return folder
 
 
@@ -226,7 +226,13 @@ def test_check_models_refuses_a_folder_without_panoramas(tmp_path, models) -> No
 
 @pytest.mark.parametrize(
     "args",
-    [["--lights", "0"], ["--lights", "11"], ["--iterations", "0"], ["--opset", "9"]],
+    [
+        ["--lights", "0"],
+        ["--lights", "11"],
+        ["--iterations", "0"],
+        ["--opset", "9"],
+        ["--quality-rotations", "-1"],
+    ],
 )
 def test_export_onnx_refuses_bad_options(capsys, args) -> None:
     with pytest.raises(SystemExit) as exit_info:
@@ -278,6 +284,12 @@ def test_probe_and_fit_descriptions_say_what_the_models_compute(models) -> None:
     fit = json.loads((models / "fit.json").read_text())
     assert [spec["name"] for spec in fit["inputs"]] == ["probe_radiance", "dense_radiance"]
     assert fit["inputs"][1]["shape"] == ["B", DENSE_POINTS, 3] and "float64" in fit["judge"]
+    # The quality bar, measured at export because it was asked for (8 samples x 1 rotation).
+    quality = fit["measured_quality"]
+    assert quality["pairs"] == 8 and quality["fraction_within"] >= 0.95, quality
+    assert "--quality-rotations 1" in quality["measured_by"]
+    estimator = onnx_estimator.Estimator(probe_normals(onnx_fit.PROBE_POINTS), LIGHTS)
+    assert "measured_quality" not in onnx_fit.describe_estimator(17, estimator)
     # The budgets are search_effort's, read at export, and each stage's steps are one Loop.
     assert fit["effort"] == asdict(search_effort(LIGHTS))
     plan = stages(search_effort(LIGHTS), fit["starts"]["greedy"] + fit["starts"]["scattered"])

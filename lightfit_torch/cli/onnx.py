@@ -73,6 +73,15 @@ def register(subparsers: Any) -> None:
         help=f"Levenberg-Marquardt iterations of refine.onnx (default {DEFAULT_ITERATIONS})",
     )
     export.add_argument(
+        "--quality-rotations",
+        type=_int_in(0, None, "rotations"),
+        default=0,
+        metavar="R",
+        help="measure fit.onnx's quality bar on the bundled panoramas under R rotations each "
+        "(16: the bar's 128 pairs; minutes at N = 8) and write it in fit.json as "
+        "measured_quality (default 0: not measured)",
+    )
+    export.add_argument(
         "--opset",
         type=_int_in(SUPPORTED_OPSETS.start, SUPPORTED_OPSETS.stop - 1, "opset"),
         default=DEFAULT_OPSET,
@@ -121,8 +130,9 @@ def register(subparsers: Any) -> None:
 
 def run_export(args: argparse.Namespace) -> int:
     paths = export_models(
-        args.out, args.lights, args.iterations, args.opset, args.precision, args.ka
-    )
+        args.out, args.lights, args.iterations, args.opset, args.precision, args.ka,
+        args.quality_rotations,
+    )  # fmt: skip
     for path in paths:
         print(path)
     return 0
