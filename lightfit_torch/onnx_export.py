@@ -49,6 +49,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from lightfit_torch.dense import dense_normals
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.fit import FITTING_FACES
 from lightfit_torch.frames import probe_normals
@@ -402,13 +403,21 @@ def _export(
     _declare_shapes(model, description)
     model.doc_string = description.get("equation", _EQUATION)
     model.producer_name = "lightfit_torch"
+    _describe(model, path, description)
+    return path
+
+
+def _describe(model: onnx.ModelProto, path: Path, description: dict[str, Any]) -> None:
+    """Write ``description`` into the model's metadata (key ``lightfit``), save the model at
+    ``path`` and the description beside it (``<stem>.json``)."""
+    import onnx
+
     del model.metadata_props[:]
     entry = model.metadata_props.add()
     entry.key, entry.value = "lightfit", json.dumps(description, sort_keys=True)
     onnx.checker.check_model(model)
     onnx.save(model, str(path))
     path.with_suffix(".json").write_text(json.dumps(description, indent=2) + "\n")
-    return path
 
 
 def export_shading(path: str | Path, opset: int = DEFAULT_OPSET) -> Path:
@@ -496,15 +505,20 @@ def export_models(
     opset: int = DEFAULT_OPSET,
     precision: str = DEFAULT_PRECISION,
     ka: float = 1.0,
+    quality_rotations: int = 0,
 ) -> list[Path]:
     """Write ``probe.onnx``, ``fit.onnx`` (the estimator, ``n_lights`` lights, ambient
     coefficient ``ka``, the search effort of ``search.search_effort``), ``refine.onnx`` (the
     polish: ``iterations``, ``precision``), ``shading.onnx`` and their JSON into ``folder``.
 
+    With ``quality_rotations`` > 0, fit.onnx's quality bar is measured on the bundled
+    panoramas under that many rotations and written in its description
+    (``onnx_fit.record_quality``); 0: not measured, and fit.json says nothing of it.
+
     Returns:
         The eight paths written.
     """
-    from lightfit_torch.onnx_fit import export_estimator, export_probe
+    from lightfit_torch.onnx_fit import export_estimator, export_probe, record_quality
 
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
@@ -512,9 +526,19 @@ def export_models(
     opset = _check_opset(opset)
     if isinstance(ka, bool) or not math.isfinite(float(ka)) or float(ka) < 0:
         raise LightfitError(f"expected ka to be a finite number >= 0, got {ka}")
+    samples = []
+    if quality_rotations:
+        bundled = _bundled_panoramas()
+        samples = _panorama_files(bundled) if bundled.is_dir() else []
+        if not samples:
+            raise LightfitError(
+                f"no bundled panoramas at {bundled} to measure fit.onnx's quality on"
+            )
     refine = export_refine(folder / REFINE_FILE, n_lights, iterations, opset, precision)
     probe = export_probe(folder / PROBE_FILE, opset)
     fit = export_estimator(folder / FIT_FILE, n_lights, float(ka), opset)
+    if quality_rotations:
+        record_quality(fit, samples, quality_rotations)
     shading = export_shading(folder / SHADING_FILE, opset)
     return [
         path
@@ -811,6 +835,7 @@ def parity_problems(
     rotations: int = 16,
     synthetic: int = 128,
     seed: int = 0,
+    dense_normals: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Probe targets for the fit parity: real panoramas under rotations, and synthetic ones.
 
@@ -824,29 +849,38 @@ def parity_problems(
             were turned about the probe.
         synthetic: number of synthetic problems: ambient (with ``SYNTHETIC_KA``) plus random
             lights through :func:`shade`.
+        dense_normals: optional (D, 3) unit normals at which the same problems' dense targets
+            are given too (``dense.dense_normals()``, for fit.onnx's judge).
 
     Returns:
-        ``{"real": (R, P, 3), "synthetic": (S, P, 3)}`` float32 targets.
+        ``{"real": (R, P, 3), "synthetic": (S, P, 3)}`` float32 targets, and with
+        ``dense_normals`` also ``"real_dense"`` (R, D, 3) and ``"synthetic_dense"`` (S, D, 3).
     """
     generator = torch.Generator().manual_seed(seed)
-    real = []
+    kinds = {"": normals} if dense_normals is None else {"": normals, "_dense": dense_normals}
+    real: dict[str, list[torch.Tensor]] = {kind: [] for kind in kinds}
     if panoramas is not None:
         from lightfit_torch.ibl import probe_radiance
         from lightfit_torch.io import load_panorama
 
         turns = _random_rotations(rotations, generator)
-        turned = (normals.double() @ turns.transpose(-1, -2)).reshape(-1, 3).float()
         for path in _panorama_files(Path(panoramas)):
-            targets = probe_radiance(load_panorama(path).unsqueeze(0), turned)
-            real.append(targets.reshape(rotations, normals.shape[0], 3))
+            pixels = load_panorama(path).unsqueeze(0)
+            for kind, at in kinds.items():
+                turned = (at.double() @ turns.transpose(-1, -2)).reshape(-1, 3).float()
+                targets = probe_radiance(pixels, turned)
+                real[kind].append(targets.reshape(rotations, at.shape[0], 3))
     max_lights = 2 * n_lights
     ambient, directions, radiance = _random_light_sets(synthetic, max_lights, generator)
     used = torch.randint(1, max_lights + 1, (synthetic, 1, 1), generator=generator)
     radiance = radiance * (torch.arange(max_lights).view(1, -1, 1) < used)
-    return {
-        "real": torch.cat(real) if real else torch.zeros(0, normals.shape[0], 3),
-        "synthetic": shade(normals, ambient, directions, radiance, SYNTHETIC_KA),
-    }
+    problems = {}
+    for kind, at in kinds.items():
+        problems["real" + kind] = (
+            torch.cat(real[kind]) if real[kind] else torch.zeros(0, at.shape[0], 3)
+        )
+        problems["synthetic" + kind] = shade(at, ambient, directions, radiance, SYNTHETIC_KA)
+    return problems
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1036,7 +1070,9 @@ def check_models(
 
     files = _panorama_files(Path(panoramas)) if panoramas is not None else []
     normals = probe_normals(PROBE_POINTS)
-    problems = parity_problems(normals, fit.n_lights, panoramas, rotations, synthetic)
+    problems = parity_problems(
+        normals, fit.n_lights, panoramas, rotations, synthetic, dense_normals=dense_normals()
+    )
     real = refine_parity(fit, problems["real"], normals, 1.0)
     synthetic_report = refine_parity(fit, problems["synthetic"], normals, SYNTHETIC_KA)
     total = real["problems"] + synthetic_report["problems"]
@@ -1076,7 +1112,9 @@ def check_models(
         "probe": onnx_fit.probe_parity(probe, files),
         "fit": {
             "parity": onnx_fit.estimator_parity(
-                estimator, torch.cat((problems["real"], problems["synthetic"]))
+                estimator,
+                torch.cat((problems["real"], problems["synthetic"])),
+                torch.cat((problems["real_dense"], problems["synthetic_dense"])),
             ),
             "quality": onnx_fit.estimator_quality(estimator, files, rotations)
             if files

@@ -16,7 +16,7 @@ import torch
 
 from lightfit_torch import onnx_estimator, onnx_export, onnx_fit
 from lightfit_torch.cli import main
-from lightfit_torch.dense import dense_normals, dense_rel_rmse
+from lightfit_torch.dense import DENSE_POINTS, dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import probe_radiance
@@ -51,8 +51,8 @@ BRANCH_CUT_OPS = {"Atan", "Acos", "Asin", "Atan2"}
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
     folder = tmp_path_factory.mktemp("models")
-    args = ["export-onnx", "--out", str(folder), "--lights", str(LIGHTS)]
-    assert main(args + ["--iterations", str(ITERATIONS)]) == 0
+    args = ["export-onnx", "--out", str(folder), "--lights", str(LIGHTS), "--quality-rotations"]
+    assert main(args + ["1", "--iterations", str(ITERATIONS)]) == 0
     return folder
 
 
@@ -226,7 +226,13 @@ def test_check_models_refuses_a_folder_without_panoramas(tmp_path, models) -> No
 
 @pytest.mark.parametrize(
     "args",
-    [["--lights", "0"], ["--lights", "11"], ["--iterations", "0"], ["--opset", "9"]],
+    [
+        ["--lights", "0"],
+        ["--lights", "11"],
+        ["--iterations", "0"],
+        ["--opset", "9"],
+        ["--quality-rotations", "-1"],
+    ],
 )
 def test_export_onnx_refuses_bad_options(capsys, args) -> None:
     with pytest.raises(SystemExit) as exit_info:
@@ -276,6 +282,14 @@ def test_probe_and_fit_descriptions_say_what_the_models_compute(models) -> None:
         ops = {node.op_type for node in model.graph.node}
         assert not ops & BRANCH_CUT_OPS
     fit = json.loads((models / "fit.json").read_text())
+    assert [spec["name"] for spec in fit["inputs"]] == ["probe_radiance", "dense_radiance"]
+    assert fit["inputs"][1]["shape"] == ["B", DENSE_POINTS, 3] and "float64" in fit["judge"]
+    # The quality bar, measured at export because it was asked for (8 samples x 1 rotation).
+    quality = fit["measured_quality"]
+    assert quality["pairs"] == 8 and quality["fraction_within"] >= 0.95, quality
+    assert "--quality-rotations 1" in quality["measured_by"]
+    estimator = onnx_estimator.Estimator(probe_normals(onnx_fit.PROBE_POINTS), LIGHTS)
+    assert "measured_quality" not in onnx_fit.describe_estimator(17, estimator)
     # The budgets are search_effort's, read at export, and each stage's steps are one Loop.
     assert fit["effort"] == asdict(search_effort(LIGHTS))
     plan = stages(search_effort(LIGHTS), fit["starts"]["greedy"] + fit["starts"]["scattered"])
@@ -291,42 +305,63 @@ def test_probe_and_fit_descriptions_say_what_the_models_compute(models) -> None:
     )
     probe = json.loads((models / "probe.json").read_text())
     assert probe["inputs"][0]["shape"] == [1, "H", "W", 3] and "multiple of 64" in probe["accepts"]
+    assert [spec["shape"] for spec in probe["outputs"]] == [
+        [1, onnx_fit.PROBE_POINTS, 3],
+        [1, DENSE_POINTS, 3],
+    ]
+    assert [value.name for value in onnx.load(str(models / PROBE_FILE)).graph.output] == [
+        "probe_radiance",
+        "dense_radiance",
+    ]
 
 
 def test_probe_onnx_equals_probe_radiance_on_the_samples(models) -> None:
     session = onnx_fit.load_probe(models / PROBE_FILE, threads=THREADS)
     report = onnx_fit.probe_parity(session, _samples()[:3])
-    assert report["panoramas"] == 3 and report["max_rel_diff"] <= 1e-5, report
+    assert report["panoramas"] == 3 and report["passed"], report
+    assert max(report["max_rel_diff"], report["max_rel_diff_dense"]) <= 1e-5, report
     # Another size of whole cells, and one the cells do not divide.
     pixels = torch.rand(128, 384, 3, generator=torch.Generator().manual_seed(3))
-    want = probe_radiance(pixels[None], probe_normals(onnx_fit.PROBE_POINTS))[0].numpy()
-    assert onnx_fit._relative(onnx_fit.run_probe(session, pixels), want) <= 1e-5
+    got = onnx_fit.run_probe(session, pixels)
+    for radiance, normals in (
+        (got.probe_radiance, probe_normals(onnx_fit.PROBE_POINTS)),
+        (got.dense_radiance, dense_normals()),
+    ):
+        want = probe_radiance(pixels[None], normals)[0].numpy()
+        assert onnx_fit._relative(radiance, want) <= 1e-5
     with pytest.raises(LightfitError, match="multiple of 64"):
         onnx_fit.run_probe(session, torch.rand(100, 200, 3))
 
 
 def test_traced_estimator_is_the_torch_backends_search() -> None:
     """The traceable estimator in torch against fit_lights (torch backend, float64, the starts
-    of lightfit fit), problem by problem, at N = 3 (scattered starts, four refined; fit.onnx's
-    N = 2 is checked by check-onnx): the same starts and budgets give the same lights (on the
-    paper's probe of 320 points, a quarter of the work of the exported one's)."""
-    n_lights, normals = 3, probe_normals(320)
-    real = torch.cat(
-        [probe_radiance(load_panorama(path)[None], normals) for path in _samples()[:4]]
+    of lightfit fit, judged by the dense targets), problem by problem, at N = 3 (scattered
+    starts, six refined; fit.onnx's N = 2 is checked by check-onnx): the same starts and
+    budgets give the same lights (on the paper's probe of 320 points, a quarter of the work of
+    the exported one's)."""
+    n_lights, normals, dense = 3, probe_normals(320), dense_normals()
+    pixels = [load_panorama(path)[None] for path in _samples()[:4]]
+    synthetic = parity_problems(normals, n_lights, None, synthetic=4, dense_normals=dense)
+    targets = torch.cat([probe_radiance(p, normals) for p in pixels] + [synthetic["synthetic"]])
+    dense_targets = torch.cat(
+        [probe_radiance(p, dense) for p in pixels] + [synthetic["synthetic_dense"]]
     )
-    synthetic = parity_problems(normals, n_lights, None, synthetic=4)["synthetic"]
-    targets = torch.cat((real, synthetic))
     estimator = onnx_estimator.Estimator(normals, n_lights)
     with torch.no_grad():
-        got = estimator(targets)
-    want = onnx_fit.reference_search(targets, n_lights, 1.0, search_effort(n_lights), faces=320)
+        got = estimator(targets, dense_targets)
+    want = onnx_fit.reference_search(
+        targets, dense_targets, n_lights, 1.0, search_effort(n_lights), faces=320
+    )
     got_d, got_r = onnx_fit.sorted_lights(got[1], got[2])
     want_d, want_r = onnx_fit.sorted_lights(want.directions, want.radiance)
     scale = np.abs(want_r).max(axis=(1, 2), keepdims=True)
     same = (np.abs(got_r - want_r) <= 1e-5 * scale).all(axis=(1, 2))
     same &= (np.abs(got_d - want_d) <= 1e-5).all(axis=(1, 2))
-    excess = got[3].double().numpy() - want.rel_rmse.numpy()
-    assert (same | (excess <= onnx_fit.PARITY_REL_RMSE_EXCESS)).all(), (same, excess)
+    truth = dense_targets.double()
+    excess = dense_rel_rmse(truth, *(x.double() for x in got[:3])) - dense_rel_rmse(
+        truth, want.ambient, want.directions, want.radiance
+    )
+    assert (same | (excess.numpy() <= onnx_fit.PARITY_DENSE_EXCESS)).all(), (same, excess)
     assert same.sum() >= 1
 
 
