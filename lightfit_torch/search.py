@@ -89,13 +89,15 @@ def search_effort(n_lights: int) -> Effort:
         return Effort(n_random=8, keep=4)
     # Many near-equal minima whose order changes late: a start 50 % above the best after 30
     # iterations still ends best on 2 % of the panoramas (N = 8), so the screening cannot
-    # decide early. 32 scattered starts screened for 10 iterations on 120 points, the best 16
-    # refined: at N = 8, all 80 views (three seeded sets) within 5 % of scipy's best (worst
-    # 1.049, medians 0.996-0.999); refining 12, 79 of 80 (one at 1.094); 48 scattered starts
-    # and 12 refined, the same. Long runs of few starts: the kernel's blocks are single
+    # decide early, and more starts find the lower basins. 48 scattered starts screened for
+    # 10 iterations on 120 points, the best 16 refined: at N = 8, all 80 views (three seeded
+    # sets) within 5 % of scipy's best (worst 1.047, medians 0.996-0.998); refining 12 of 40,
+    # 79 of 80 (one at 1.094). 16 of 40 also gave 80 of 80, but fit.onnx, whose float64
+    # search flips between near-equal minima, then met its 2 % bar on 121 of 128 views (123
+    # with 56 starts; the bar is 122). Long runs of few starts: the kernel's blocks are single
     # panoramas, which share out evenly.
     return Effort(
-        n_random=32, screen_points=120, halve_after=0, prune_after=10, keep=16,
+        n_random=48, screen_points=120, halve_after=0, prune_after=10, keep=16,
         max_iterations=120, native_block=1,
     )  # fmt: skip
 
