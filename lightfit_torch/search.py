@@ -80,9 +80,10 @@ def search_effort(n_lights: int) -> Effort:
     # (Judge), against scipy's best of 8 on 1280 points, scored densely (bench/fit_quality.py):
     # the samples and seeded rotations of them, 24 + 32 + 24 views (--seed 0, 1, 2).
     if n_lights <= 4:
-        # Six survivors, not four: at N = 4 on the first 56 views the worst ratio fell from
-        # 1.10 to 1.009 (one pair had been 10 % above scipy's best, one other 5 %).
-        return Effort(n_random=8, keep=6)
+        # Five survivors, not four: at N = 4 on the first 56 views the worst ratio fell from
+        # 1.10 to 1.009 (one pair had been 10 % above scipy's best, one other 5 %); all 80
+        # within 5 % (worst 1.011), as with six, for a tenth less time.
+        return Effort(n_random=8, keep=5)
     if n_lights > GROW_AFTER:
         # fit.fit_lights adds the fit of N - 1 grown by one light as a start: that start
         # carries the search, and the 16 starts of N = 4 look for a better basin besides.
