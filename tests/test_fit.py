@@ -230,11 +230,11 @@ def test_with_dense_targets_the_refined_start_that_shades_them_best_wins() -> No
     errors = torch.cat([fit.rel_rmse for fit in alone])
     best, worst = int(errors.argmin()), int(errors.argmax())
     assert float(errors[worst]) > 1.01 * float(errors[best])  # two distinct minima
-    plain = fit_lights(targets, NORMALS, 3, starts=starts)
+    plain = fit_lights(targets, NORMALS, 3, starts=starts, keep=0)  # every start refined
     assert torch.allclose(plain.directions, alone[best].directions, atol=1e-5)
     dense = dense_normals()
     loser = alone[worst]
     judge = shade(dense, loser.ambient, loser.directions, loser.radiance)
-    judged = fit_lights(targets, NORMALS, 3, starts=starts, dense_targets=judge)
+    judged = fit_lights(targets, NORMALS, 3, starts=starts, dense_targets=judge, keep=0)
     assert torch.allclose(judged.directions, loser.directions, atol=1e-5)
     assert float(judged.rel_rmse[0]) == pytest.approx(float(errors[worst]), rel=1e-5)
