@@ -42,7 +42,7 @@ GLOBAL_SEARCH_LIGHTS = 4
 def count_effort(n_lights: int) -> Effort:
     """The search effort at N when the lights of N - 1 plus one are among the starts: the
     global search of ``search.search_effort`` up to GLOBAL_SEARCH_LIGHTS lights, and that of
-    GLOBAL_SEARCH_LIGHTS beyond (16 starts, the best 4 refined, not 40 all refined).
+    GLOBAL_SEARCH_LIGHTS beyond (16 starts, the best 5 refined, not 16 of 56).
 
     Measured with ``bench/auto_lights.py`` (64 rotated samples): at max_error 0.02 the same
     count as the full search for 61 of 64 panoramas in 0.6 of its time; at 0.005 (many need

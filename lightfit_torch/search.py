@@ -69,9 +69,9 @@ class Effort:
 def search_effort(n_lights: int) -> Effort:
     """Default search effort by light count, measured on rotated sample panoramas against
     scipy's best of 8 (see the README): one or two lights find their optimum from the greedy
-    starts alone; three or four need scattered starts too and four survivors of the screening;
+    starts alone; three or four need scattered starts too and five survivors of the screening;
     with more lights the landscape holds many near-equal minima whose order changes late, so
-    every start of many is refined."""
+    many starts are screened longer and 16 of them refined."""
     # Screening halves the starts after 2 of its 4 iterations: 10 % fewer evaluations, the same
     # quality (after 1 iteration, a start that only wins late is lost in one sample case).
     if n_lights <= 2:
