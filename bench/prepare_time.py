@@ -2,8 +2,11 @@
 
 ``pipeline.prepare`` streams a file through ``io.PanoramaReader.blocks`` (decode and
 validation) into ``ibl.MomentAccumulator`` (cell moments), then
-``ibl.probe_radiance_from_moments`` (the probe step's end). Each part is timed on its own, as
-is the whole ``prepare`` and the whole-image API (``read_panorama`` + ``probe_radiance``), on
+``ibl.probe_radiance_from_moments`` (the probe step's end) at the fitting normals
+(``fit.FITTING_FACES``) and the dense ones (``dense.dense_normals``). Each part is timed on its
+own (the probe step's end also by the torch operator, which the compiled loops stand in for
+where the library is built: ``from_moments_torch_ms``), as is the whole ``prepare`` and the
+whole-image API (``read_panorama`` + ``probe_radiance``), on
 the bundled samples (float DWAB) and on half-float ZIP and PIZ copies of them. Times are the
 best of ``--repeats`` runs per file, the parts taking turns (the machine may be shared),
 averaged over the files, in milliseconds, with ``torch.set_num_threads(1)`` as in the reader
@@ -31,6 +34,9 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from lightfit_torch import ibl, native  # noqa: E402
+from lightfit_torch.dense import dense_normals  # noqa: E402
+from lightfit_torch.fit import FITTING_FACES  # noqa: E402
 from lightfit_torch.frames import probe_normals  # noqa: E402
 from lightfit_torch.ibl import (  # noqa: E402
     MomentAccumulator,
@@ -83,8 +89,16 @@ def _moments(blocks: list, height: int, width: int) -> torch.Tensor:
     return accumulator.moments()[None]
 
 
+def _by_torch(moments: torch.Tensor, height: int, width: int, normals: torch.Tensor) -> None:
+    """The probe step's end by the torch operator, whatever the library."""
+    grid = ibl._grid_shape(height, width, ibl.DEFAULT_CELLS)
+    ibl._probe_operator(height, width, grid, normals, moments.dtype, moments.device).torch_product(
+        moments
+    )
+
+
 def _measure(files: list[Path], repeats: int) -> dict[str, float]:
-    normals = probe_normals(320)
+    normal_sets = (probe_normals(FITTING_FACES), dense_normals())
     decoded = {path: _decoded(path) for path in files}
     size = {path: read_panorama(path).pixels.shape[:2] for path in files}
     moments = {path: _moments(decoded[path], *size[path]) for path in files}
@@ -92,10 +106,17 @@ def _measure(files: list[Path], repeats: int) -> dict[str, float]:
     parts = {
         "decode_ms": _decode,
         "moments_ms": lambda p: _moments(decoded[p], *size[p]),
-        "from_moments_ms": lambda p: probe_radiance_from_moments(moments[p], *size[p], normals),
+        "from_moments_ms": lambda p: [
+            probe_radiance_from_moments(moments[p], *size[p], normals) for normals in normal_sets
+        ],
+        "from_moments_torch_ms": lambda p: [
+            _by_torch(moments[p], *size[p], normals) for normals in normal_sets
+        ],
         "prepare_ms": lambda p: prepare(str(p)),
         "read_panorama_ms": lambda p: read_panorama(p),
-        "probe_radiance_ms": lambda p: probe_radiance(pixels[p], normals),
+        "probe_radiance_ms": lambda p: [
+            probe_radiance(pixels[p], normals) for normals in normal_sets
+        ],
     }
     report = _best_ms(parts, files, repeats)
     report["probe_step_ms"] = report["moments_ms"] + report["from_moments_ms"]
@@ -107,7 +128,12 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=15)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    report: dict[str, object] = {"benchmark": "prepare_time", "torch_threads": 1}
+    report: dict[str, object] = {
+        "benchmark": "prepare_time",
+        "torch_threads": 1,
+        "probe_normals": [FITTING_FACES, len(dense_normals())],
+        "compiled_probe_step": native.built(),
+    }
     with tempfile.TemporaryDirectory() as scratch:
         sets = {"float_dwab": SAMPLES}
         for compression in ("zip", "piz"):

@@ -28,6 +28,9 @@ product reads every pixel once), then each cell's columns with ``sin(phi)``, 1 a
 ``-cos(phi)``. From the moments, the cells wholly lit for a normal form runs along the grid,
 summed from prefix sums; the crossed ones are gathered, dotted and clamped: both are sparse
 products whose pattern depends only on the grid and the normals, built once and cached.
+Where the compiled library is built (``native.built``: never compiled from here, as this runs
+in the reader processes), the same sums run as one sweep over the cells in C
+(``native/probe.c``), a few times faster on one thread.
 
 Other layouts (angular maps, mirror balls, cube crosses and strips, ``projections``) have no
 row structure to exploit: :class:`ProjectedMomentAccumulator` takes each pixel's direction and
@@ -49,6 +52,7 @@ from functools import lru_cache
 import numpy as np
 import torch
 
+from lightfit_torch import native
 from lightfit_torch.frames import equirect_directions, equirect_row_solid_angles
 from lightfit_torch.projections import check_shape, pixel_geometry
 
@@ -253,9 +257,12 @@ class MomentAccumulator:
         moments = moments.view(rows * cols, 3, *batch, 3)
         return moments.permute(*range(2, 2 + lead), 0, lead + 2, 1)
 
-    def probe_radiance(self, normals: torch.Tensor) -> torch.Tensor:
-        """(..., P, 3) probe radiance of the pixels added, for (P, 3) unit normals."""
-        return _radiance_of(self.moments(), self.height, self.width, normals, self.grid)
+    def probe_radiance(self, *normals: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, ...]:
+        """(..., P, 3) probe radiance of the pixels added, for (P, 3) unit normals; given
+        several sets of normals, a tuple, one each (from one copy of the moments)."""
+        moments = self.moments()
+        out = tuple(_radiance_of(moments, self.height, self.width, n, self.grid) for n in normals)
+        return out[0] if len(out) == 1 else out
 
 
 class ProjectedMomentAccumulator:
@@ -320,10 +327,13 @@ class ProjectedMomentAccumulator:
         lead = self._sums.dim() - 3
         return self._sums.to(self._dtype).permute(*range(1, 1 + lead), 0, lead + 1, lead + 2)
 
-    def probe_radiance(self, normals: torch.Tensor) -> torch.Tensor:
-        """(..., P, 3) probe radiance of the pixels added, for (P, 3) unit normals."""
+    def probe_radiance(self, *normals: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, ...]:
+        """(..., P, 3) probe radiance of the pixels added, for (P, 3) unit normals; given
+        several sets of normals, a tuple, one each (from one copy of the moments)."""
         rows, cols = self.grid
-        return _radiance_of(self.moments(), rows, cols, normals, self.grid)
+        moments = self.moments()
+        out = tuple(_radiance_of(moments, rows, cols, n, self.grid) for n in normals)
+        return out[0] if len(out) == 1 else out
 
 
 def moment_accumulator(
@@ -477,6 +487,11 @@ class _ProbeOperator:
     ((C + 1) * 3xyz, channels) in float64. Crossed part: a (K, C * 3) matrix holding n_p at
     the K (normal, crossed cell) pairs gives every pair's n . m; clamped, a (P, K) matrix of
     ones sums them per normal.
+
+    :meth:`torch_product` is that definition. On the CPU, where the compiled library is built,
+    :meth:`native_product` (``native.probe``: the same sums as loops, all in float64) is used
+    instead, about four times faster (``bench/prepare_time.py``); ``tests/test_ibl.py`` checks
+    the two against each other.
     """
 
     def __init__(self, lit: torch.Tensor, crossed: torch.Tensor, normals: torch.Tensor) -> None:
@@ -494,6 +509,15 @@ class _ProbeOperator:
         )
         ones = torch.ones(len(cell), 1, dtype=torch.float64)
         self.gather = _csr(normal, torch.arange(len(cell)), ones, (n_normals, len(cell)))
+        # For native.probe, by cell boundary (prefix index) then normal: p where a run of
+        # normal p ends (+n_p), -1 - p where one starts (-n_p); the crossed normals by cell.
+        prefix, normal = torch.nonzero(edges.T, as_tuple=True)
+        signed = torch.where(edges.T[prefix, normal] < 0, normal, -1 - normal)
+        cell, crossing = torch.nonzero(crossed.T, as_tuple=True)
+        self.plan = native.probe_plan(
+            n_cells, normals64, _starts(prefix, n_cells + 1), signed, _starts(cell, n_cells),
+            crossing,
+        )  # fmt: skip
 
     def to(self, dtype: torch.dtype, device: torch.device) -> _ProbeOperator:
         self.lit = self.lit.to(device)
@@ -502,7 +526,17 @@ class _ProbeOperator:
         return self
 
     def __call__(self, moments: torch.Tensor) -> torch.Tensor:
-        """(B, C, 3c, 3xyz) moments -> (B, P, 3) probe radiance."""
+        """(B, C, 3c, 3xyz) moments -> (B, P, 3) probe radiance (float64)."""
+        if moments.device.type == "cpu" and native.built():
+            return self.native_product(moments)
+        return self.torch_product(moments)
+
+    def native_product(self, moments: torch.Tensor) -> torch.Tensor:
+        """:meth:`torch_product` by the compiled loops (CPU, float64)."""
+        return native.probe(moments, self.plan)
+
+    def torch_product(self, moments: torch.Tensor) -> torch.Tensor:
+        """(B, C, 3c, 3xyz) moments -> (B, P, 3) probe radiance (float64): the definition."""
         batch, n_cells = moments.shape[:2]
         # Rows (cell, xyz), columns (panorama, channel): a view of MomentAccumulator.moments.
         columns = moments.permute(1, 3, 0, 2).reshape(n_cells * 3, batch * 3)
@@ -518,6 +552,13 @@ class _ProbeOperator:
         crossed = torch.relu_(_sparse_product(self.crossed, columns.to(self.crossed.dtype)))
         radiance += _sparse_product(self.gather, crossed)
         return (radiance / math.pi).view(-1, batch, 3).transpose(0, 1)
+
+
+def _starts(rows: torch.Tensor, n_rows: int) -> torch.Tensor:
+    """(n_rows + 1,) int32 offsets of each row's entries, for sorted row indices ``rows``."""
+    starts = torch.zeros(n_rows + 1, dtype=torch.int32)
+    torch.cumsum(torch.bincount(rows, minlength=n_rows), dim=0, out=starts[1:])
+    return starts
 
 
 def _sparse_product(sparse: torch.Tensor, dense: torch.Tensor) -> torch.Tensor:

@@ -182,8 +182,7 @@ def prepare(path: str, probe_faces: int = FITTING_FACES, projection: str = AUTO)
         return error_record(path, str(error))
     except MemoryError:
         return error_record(path, f"{path}: not enough memory to read this panorama")
-    targets = moments.probe_radiance(_probe_normals(probe_faces))
-    dense = moments.probe_radiance(_dense_normals())
+    targets, dense = moments.probe_radiance(_probe_normals(probe_faces), _dense_normals())
     return Prepared(
         path, reader.width, reader.height, targets, dense, reader.warnings, reader.projection
     )

@@ -13,7 +13,8 @@ from synthetic import (
     two_lamp_scene,
 )
 
-from lightfit_torch import ibl
+from lightfit_torch import ibl, native
+from lightfit_torch.dense import dense_normals
 from lightfit_torch.frames import fibonacci_sphere, probe_normals, uv_to_direction
 from lightfit_torch.ibl import (
     DEFAULT_CELLS,
@@ -178,6 +179,57 @@ def test_terminator_split_matches_sampling_every_cell() -> None:
     dots = torch.einsum("pk,csk->pcs", normals.double(), samples)
     assert torch.equal(lit, (dots > 0).all(-1))
     assert torch.equal(crossed, ~lit & (dots > 0).any(-1))
+
+
+@pytest.mark.skipif(not native.available(), reason="the compiled library is unavailable")
+@pytest.mark.parametrize(
+    ("shape", "cells", "normals"),
+    [
+        ((512, 1024), DEFAULT_CELLS, probe_normals(1280)),
+        ((512, 1024), DEFAULT_CELLS, dense_normals()),
+        ((37, 70), DEFAULT_CELLS, fibonacci_sphere(101)),  # grid clipped to the image, odd
+        (
+            (24, 48),
+            (8, 16),
+            fibonacci_sphere(40)[torch.randperm(40, generator=torch.Generator().manual_seed(5))],
+        ),
+    ],
+    ids=["1280", "dense", "odd", "coarse"],
+)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_compiled_probe_step_equals_the_torch_operator(shape, cells, normals, dtype) -> None:
+    """Problem by problem, on real moments and on signed random ones (cells of every sign on
+    both sides of every terminator), to the rounding of the moments' dtype: the torch
+    operator's crossed products are in that dtype, the compiled ones in float64, so they
+    differ by at most a few hundred roundings of the flux they sum."""
+    h, w = shape
+    grid = ibl._grid_shape(h, w, cells)
+    pano = _hdr_panorama((h, w), seed=3).to(dtype)
+    g = torch.Generator().manual_seed(11)
+    moments = torch.cat((
+        direction_moments(pano, cells),
+        torch.randn(2, grid[0] * grid[1], 3, 3, generator=g, dtype=torch.float64).to(dtype),
+    ))  # fmt: skip
+    operator = ibl._probe_operator(h, w, grid, normals.to(dtype), dtype, torch.device("cpu"))
+    compiled, reference = operator.native_product(moments), operator.torch_product(moments)
+    assert compiled.dtype == reference.dtype == torch.float64
+    flux = moments.double().abs().sum(dim=(1, 3)) / math.pi  # (B, 3c): bounds every |term|
+    bound = 256 * torch.finfo(dtype).eps * flux[:, None, :]
+    assert bool(((compiled - reference).abs() <= bound).all())
+    assert compiled.abs().max() > 1e-3 * flux.max()  # not trivially zero
+
+
+def test_the_probe_step_falls_back_to_torch_where_the_library_is_not_built(monkeypatch) -> None:
+    pano = _hdr_panorama((32, 64), seed=4)
+    normals = probe_normals(80)
+    expected = probe_radiance(pano, normals)
+    monkeypatch.setattr(native, "built", lambda: False)
+
+    def refuse(*args: object) -> None:
+        raise AssertionError("native.probe called although the library is not built")
+
+    monkeypatch.setattr(native, "probe", refuse)
+    torch.testing.assert_close(probe_radiance(pano, normals), expected, rtol=1e-6, atol=0)
 
 
 def test_accumulator_checks_blocks() -> None:

@@ -741,6 +741,77 @@ def test_every_entry_point_validates_its_arguments() -> None:
     assert native.run_lm(**{**a, **empty})[0].shape == (0, 2, 3)
 
 
+def _plan(**change):
+    """A valid probe plan for 2 cells and 2 normals, with ``change``d arguments."""
+    arguments = dict(
+        n_cells=2, normals=torch.eye(3, dtype=F64)[:2], edge_start=torch.tensor([0, 1, 1, 2]),
+        edges=torch.tensor([-1, 0]), crossed_start=torch.tensor([0, 1, 2]),
+        crossed=torch.tensor([1, 1]),
+    )  # fmt: skip
+    arguments.update(change)
+    return native.probe_plan(**arguments)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (dict(n_cells=0), "n_cells must be in"),
+        (dict(normals=torch.ones(2, 4, dtype=F64)), "normals must be (P, 3)"),
+        (dict(normals=torch.full((2, 3), math.nan, dtype=F64)), "normals must be finite"),
+        (dict(edges=torch.tensor([-3, 0])), "edges must be in [-2, 2)"),
+        (dict(edges=torch.tensor([-1, 2])), "edges must be in [-2, 2)"),
+        (dict(edges=torch.tensor([-1.0, 0.0])), "edges must be an integer"),
+        (dict(crossed=torch.tensor([1, -1])), "crossed must be in [0, 2)"),
+        (dict(edge_start=torch.tensor([0, 1, 2])), "edge_start must be (4,)"),
+        (dict(edge_start=torch.tensor([0, 2, 1, 2])), "edge_start must ascend from 0 to 2"),
+        (dict(edge_start=torch.tensor([0, 1, 1, 1])), "edge_start must ascend from 0 to 2"),
+        (dict(crossed_start=torch.tensor([1, 1, 2])), "crossed_start must ascend from 0 to 2"),
+    ],
+)
+def test_probe_plan_refuses_bad_arguments(change, message) -> None:
+    with pytest.raises(ValueError, match=re.escape(message)):
+        _plan(**change)
+
+
+def test_probe_sums_a_plan_by_hand() -> None:
+    """Normal 0 (x): cell 0 wholly lit (edges -1 then 0 around it); normal 1 (y): both cells
+    crossed, clamped one by one."""
+    moments = torch.zeros(1, 2, 3, 3, dtype=F64)
+    moments[0, 0, :, 0] = torch.tensor([1.0, 2.0, 3.0])  # cell 0: x = (1, 2, 3) per channel
+    moments[0, 0, :, 1] = torch.tensor([1.0, -1.0, 0.5])  # cell 0: y
+    moments[0, 1, :, 1] = torch.tensor([-2.0, 4.0, 1.0])  # cell 1: y
+    out = native.probe(moments, _plan())
+    expected = torch.tensor([[[1.0, 2.0, 3.0], [1.0, 4.0, 1.5]]], dtype=F64) / math.pi
+    torch.testing.assert_close(out, expected, rtol=1e-15, atol=0)
+    with pytest.raises(ValueError, match=re.escape("moments must be (B, 2, 3, 3) for the plan")):
+        native.probe(torch.zeros(1, 3, 3, 3, dtype=F64), _plan())
+    with pytest.raises(ValueError, match="plan must be a ProbePlan"):
+        native.probe(moments, None)
+
+
+def test_the_probe_step_never_compiles_the_library(tmp_path) -> None:
+    """Readers call the probe step: it uses the library only where it is built, and leaves the
+    compile to the command (a fresh process, an empty cache: no library appears)."""
+    code = (
+        "import torch\n"
+        "from lightfit_torch import native\n"
+        "from lightfit_torch.frames import probe_normals\n"
+        "from lightfit_torch.ibl import probe_radiance, probe_radiance_exact\n"
+        "assert not native.built() and native.needs_build()\n"
+        "pano, normals = torch.rand(1, 16, 32, 3), probe_normals(20)\n"
+        "radiance = probe_radiance(pano, normals, cells=(16, 32))  # every pixel a cell: exact\n"
+        "assert torch.allclose(radiance, probe_radiance_exact(pano, normals), rtol=1e-5)\n"
+        "assert 'library' not in native._loaded\n"
+    )
+    env = dict(os.environ, LIGHTFIT_CACHE=str(tmp_path / "cache"), TMPDIR=str(tmp_path))
+    env.pop("LIGHTFIT_LIBRARY", None)
+    done = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    assert not list(tmp_path.glob("**/*.so"))
+
+
 # --- the sanitizer run ------------------------------------------------------------------------
 
 SANITIZED = r"""
@@ -773,6 +844,12 @@ for n_lights in (1, 4, 9):
     panorama = torch.arange(3).repeat_interleave(4)
     lights = native.greedy_lobes(chosen, panorama, tables, per, 0.5, n_lights % 2 == 0, 37)
     assert ((lights >= 0) & (lights < 29)).all()
+from lightfit_torch import ibl
+for h, w, normals in ((64, 128, probe_normals(80)[:37]), (37, 70, probe_normals(20))):
+    grid = ibl._grid_shape(h, w, ibl.DEFAULT_CELLS)
+    operator = ibl._probe_operator(h, w, grid, normals.double(), f64, torch.device("cpu"))
+    moments = torch.randn(3, grid[0] * grid[1], 3, 3, generator=g, dtype=f64)
+    assert torch.allclose(operator.native_product(moments), operator.torch_product(moments))
 print("sanitized run clean")
 """
 
@@ -798,7 +875,7 @@ def test_the_kernel_runs_clean_under_address_and_undefined_behaviour_sanitizers(
     command = [
         compiler, "-O1", "-g", "-fsanitize=address,undefined", "-fno-sanitize-recover=all",
         "-fno-omit-frame-pointer", "-Wall", "-Wextra", "-Werror", *flags,
-        str(native.SOURCE), "-o", str(library), "-lm",
+        *map(str, native.SOURCES), "-o", str(library), "-lm",
     ]  # fmt: skip
     subprocess.run(command, check=True, timeout=1800)
     env = dict(

@@ -1,4 +1,5 @@
-"""The fused solver kernel (``projected.c``), compiled on first use and cached per machine.
+"""The compiled kernels (``projected.c``, ``probe.c``), compiled on first use and cached per
+machine.
 
 ``projected.c`` is the driver's step (:mod:`lightfit_torch.driver`) on the
 variable-projection problem of :mod:`lightfit_torch.projection`, for the default light model,
@@ -11,17 +12,23 @@ Gauss-Newton matrix are single (the head of ``projected.c`` says why). The torch
 (``torch.func`` derivatives) is the definition; ``tests/test_native.py`` checks the two
 against each other, problem by problem.
 
+``probe.c`` is the end of the probe step (``ibl._ProbeOperator``: cell moments to probe
+radiance) as loops instead of three sparse products; ``tests/test_ibl.py`` checks it against
+the torch operator.
+
 Entry points: :func:`run_lm` (Levenberg-Marquardt to convergence or an iteration budget),
 :func:`linearize` (cost, linear part, gradient and Gauss-Newton matrix at given directions),
-:func:`first_lobes` and :func:`greedy_lobes` (the greedy starts of ``starts.start_directions``).
+:func:`first_lobes` and :func:`greedy_lobes` (the greedy starts of ``starts.start_directions``),
+:func:`probe` (``probe.c``, on a :func:`probe_plan`; :func:`built` says whether it can run
+without compiling).
 Every argument is checked here (dtype, shape, index ranges, finiteness) before a pointer goes
 to C, which checks its sizes again and returns a status rather than abort.
 
-The source is compiled with the system C compiler (``$CC``, else ``cc``) into a private cache
-directory, once per source, compiler flags and CPU (the code is tuned to the CPU it is built
-on), then loaded with :mod:`ctypes`, which releases the GIL during the call: Python threads
-solve their blocks side by side. The directories, in order: ``$LIGHTFIT_CACHE`` (else
-``$XDG_CACHE_HOME/lightfit``, else ``~/.cache/lightfit``), then ``$TMPDIR/lightfit-<uid>``
+The sources are compiled with the system C compiler (``$CC``, else ``cc``) into one library in
+a private cache directory, once per source, compiler flags and CPU (the code is tuned to the
+CPU it is built on), then loaded with :mod:`ctypes`, which releases the GIL during the call:
+Python threads solve their blocks side by side. The directories, in order: ``$LIGHTFIT_CACHE``
+(else ``$XDG_CACHE_HOME/lightfit``, else ``~/.cache/lightfit``), then ``$TMPDIR/lightfit-<uid>``
 (for a read-only home). Loading a shared library runs its code, so a directory is used only
 if it is a real directory (not a symlink) owned by this user that neither group nor others
 can write, and a library only if it is a regular file (not a symlink) with the same owner and
@@ -51,6 +58,7 @@ import tempfile
 import threading
 import warnings
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -62,12 +70,18 @@ __all__ = [
     "first_lobes",
     "greedy_lobes",
     "linearize",
+    "built",
     "needs_build",
+    "ProbePlan",
+    "probe",
+    "probe_plan",
     "run_lm",
     "unavailable_reason",
 ]
 
 SOURCE = Path(__file__).with_name("projected.c")
+# Every source of the library, compiled together.
+SOURCES = (SOURCE, Path(__file__).with_name("probe.c"))
 # Reassociation lets the compiler vectorise the dot products, and contraction fuse their
 # multiply-adds (which ISO C mode leaves apart: 25 % of an evaluation); NaN and infinity keep
 # their IEEE meaning (no -ffinite-math-only): failed solves are detected by their NaNs.
@@ -187,9 +201,10 @@ def _compiler() -> str:
 
 
 def _library_name() -> str:
-    """The library's file name: a digest of the source, the compiler, its flags and the CPU."""
+    """The library's file name: a digest of the sources, the compiler, its flags and the CPU."""
     key = repr((_compiler(), FLAGS, TUNING, _extra_flags(), _cpu_signature())).encode()
-    return f"projected-{hashlib.sha256(SOURCE.read_bytes() + key).hexdigest()[:16]}.so"
+    digest = hashlib.sha256(b"".join(source.read_bytes() for source in SOURCES) + key)
+    return f"projected-{digest.hexdigest()[:16]}.so"
 
 
 def _disabled() -> bool:
@@ -214,7 +229,7 @@ def needs_build() -> bool:
 
 
 def _compile(compiler: str, directory: Path, target: Path) -> None:
-    """Compile the source into ``target`` in the private ``directory``, under a temporary name
+    """Compile the sources into ``target`` in the private ``directory``, under a temporary name
     there then renamed (``os.replace``, which also replaces a rejected file or symlink at that
     name): processes building at once never load a half-written library."""
     handle, temporary = tempfile.mkstemp(suffix=".so.tmp", dir=directory)
@@ -224,7 +239,8 @@ def _compile(compiler: str, directory: Path, target: Path) -> None:
         # vectors of the architecture, the same solver.
         reasons = []
         for flags in (FLAGS + TUNING, FLAGS):
-            command = [compiler, *flags, *_extra_flags(), str(SOURCE), "-o", temporary, "-lm"]
+            sources = [str(source) for source in SOURCES]
+            command = [compiler, *flags, *_extra_flags(), *sources, "-o", temporary, "-lm"]
             done = subprocess.run(command, capture_output=True, text=True, timeout=600)
             if done.returncode == 0:
                 break
@@ -302,6 +318,10 @@ def _declare(library: ctypes.CDLL) -> None:
     library.lf_first_lobes.argtypes = [i64, i32, i32, pointer, pointer, pointer]
     library.lf_greedy_lobes.restype = ctypes.c_int
     library.lf_greedy_lobes.argtypes = [i64, i32, i32, i32, i64, f64, i32, *[pointer] * 9]
+    library.lf_probe.restype = ctypes.c_int
+    library.lf_probe.argtypes = [
+        i64, i32, i32, pointer, pointer, i64, pointer, pointer, i64, pointer, pointer, pointer,
+    ]  # fmt: skip
 
 
 def _library() -> ctypes.CDLL | None:
@@ -334,6 +354,18 @@ def _library() -> ctypes.CDLL | None:
 
 def available() -> bool:
     """Whether the compiled solver can be used (built and loaded now if need be)."""
+    return _library() is not None
+
+
+def built() -> bool:
+    """Whether the library is loaded, or can be without compiling (cached, or named by
+    ``$LIGHTFIT_LIBRARY``), and loads it then. The probe step uses :func:`probe` only then: it
+    runs in reader processes, which should not each compile the library."""
+    with _lock:
+        if "library" in _loaded:
+            return _loaded["library"] is not None
+    if _disabled() or not (os.environ.get("LIGHTFIT_LIBRARY") or _cached() is not None):
+        return False
     return _library() is not None
 
 
@@ -694,3 +726,102 @@ def greedy_lobes(
         count, n_lights, n_lobes, n_points, n_panoramas, ka, int(bool(with_ambient)), *pointers,
     ), "greedy_lobes")  # fmt: skip
     return chosen
+
+
+@dataclass(frozen=True)
+class ProbePlan:
+    """Which sums :func:`probe` makes, checked once (:func:`probe_plan`) and kept as private
+    contiguous int32 / float64 copies."""
+
+    n_cells: int
+    normals: torch.Tensor  # (P, 3) float64
+    edge_start: torch.Tensor  # (C + 2,) int32
+    edges: torch.Tensor  # (E,) int32 in [-P, P)
+    crossed_start: torch.Tensor  # (C + 1,) int32
+    crossed: torch.Tensor  # (K,) int32 in [0, P)
+
+
+def probe_plan(
+    n_cells: int,
+    normals: torch.Tensor,
+    edge_start: torch.Tensor,
+    edges: torch.Tensor,
+    crossed_start: torch.Tensor,
+    crossed: torch.Tensor,
+) -> ProbePlan:
+    """The sums of ``ibl._ProbeOperator`` for :func:`probe`, checked.
+
+    Args:
+        n_cells: C >= 1, the cells of the moments.
+        normals: (P, 3) probe normals (used in float64, finite).
+        edge_start: (C + 2,) int, where each cell boundary's entries begin in ``edges`` (0
+            first, the length last, ascending); edges: int entries in [-P, P): p where a run
+            of normal p's wholly lit cells ends, -1 - p where one starts.
+        crossed_start: (C + 1,) int, likewise for each cell into ``crossed``; crossed: int
+            normals in [0, P) whose terminator crosses the cell.
+
+    Raises:
+        ValueError: an argument of the wrong dtype, shape or range.
+    """
+    n_cells = _integer("n_cells", n_cells)
+    _size("n_cells", n_cells, 1)
+    normals = _tensor("normals", normals, "float", 2)
+    n_normals = normals.shape[0]
+    _size("P (normals.shape[0])", n_normals, 0)
+    _shape("normals", normals, (n_normals, 3), "(P, 3)")
+    normals = _copy(normals, torch.float64, own=True)
+    if not bool(torch.isfinite(normals).all()):
+        raise ValueError("native: normals must be finite")
+    lists = []
+    for name, x, start, boundaries, low in (
+        ("edges", edges, edge_start, n_cells + 1, -n_normals),
+        ("crossed", crossed, crossed_start, n_cells, 0),
+    ):
+        start_name = "edge_start" if name == "edges" else "crossed_start"
+        x, start = _tensor(name, x, "int", 1), _tensor(start_name, start, "int", 1)
+        _size(f"{name}'s length", x.shape[0], 0)
+        _shape(start_name, start, (boundaries + 1,), f"({boundaries + 1},) for {n_cells} cells")
+        if x.numel() and not (int(x.min()) >= low and int(x.max()) < n_normals):
+            raise ValueError(f"native: {name} must be in [{low}, {n_normals}) for P normals")
+        if start[0] != 0 or start[-1] != x.shape[0] or bool((start.diff() < 0).any()):
+            raise ValueError(f"native: {start_name} must ascend from 0 to {x.shape[0]}")
+        lists += [_copy(start, torch.int32, own=True), _copy(x, torch.int32, own=True)]
+    return ProbePlan(n_cells, normals, *lists)
+
+
+def probe(moments: torch.Tensor, plan: ProbePlan) -> torch.Tensor:
+    """Probe radiance from cell moments by ``probe.c`` (``ibl._ProbeOperator``'s sums).
+
+    Args:
+        moments: (B, C, 3c, 3xyz) cell moments (used in float64), C = ``plan.n_cells``.
+        plan: the sums to make (:func:`probe_plan`).
+
+    Returns:
+        (B, P, 3) float64 probe radiance.
+
+    Raises:
+        ValueError: moments of the wrong dtype or shape.
+    """
+    if not isinstance(plan, ProbePlan):
+        raise ValueError(f"native: plan must be a ProbePlan, got {type(plan).__name__}")
+    moments = _tensor("moments", moments, "float", 4)
+    batch, n_cells, n_normals = moments.shape[0], plan.n_cells, plan.normals.shape[0]
+    _shape("moments", moments, (batch, n_cells, 3, 3), f"(B, {n_cells}, 3, 3) for the plan")
+    # The channels in the first three of four lanes (probe.c's layout).
+    lanes = torch.zeros(batch, n_cells, 3, 4, dtype=torch.float64)
+    lanes[..., :3] = moments.transpose(-1, -2)
+    library = _required()
+    out = torch.empty(batch, n_normals, 3, dtype=torch.float64)
+    n_edges, n_crossed = plan.edges.shape[0], plan.crossed.shape[0]
+    pointers = _pointers(
+        (lanes, torch.float64, (batch, n_cells, 3, 4)),
+        (plan.normals, torch.float64, (n_normals, 3)),
+        (plan.edge_start, torch.int32, (n_cells + 2,)), (plan.edges, torch.int32, (n_edges,)),
+        (plan.crossed_start, torch.int32, (n_cells + 1,)),
+        (plan.crossed, torch.int32, (n_crossed,)), (out, torch.float64, (batch, n_normals, 3)),
+    )  # fmt: skip
+    _check(library.lf_probe(
+        batch, n_cells, n_normals, pointers[0], pointers[1], n_edges, pointers[2], pointers[3],
+        n_crossed, pointers[4], pointers[5], pointers[6],
+    ), "probe")  # fmt: skip
+    return out
