@@ -60,10 +60,11 @@ __all__ = ["Estimator", "Stage", "TracedProjected", "scattered_directions", "sta
 
 class Stage(NamedTuple):
     """One stage of the search: its starts per panorama run ``steps`` driver steps (each start
-    at most until its count reaches ``until``) on the screening points or on all of them, and
-    the ``survivors`` best of each panorama go on."""
+    at most until its count reaches ``until``) on ``points`` (``screen``: the screening
+    points; ``narrow``: the narrowing stage's; ``all``), and the ``survivors`` best of each
+    panorama go on (after the last stage, the one the judge prefers)."""
 
-    refine: bool
+    points: str
     starts: int
     until: int
     steps: int
@@ -83,10 +84,14 @@ def stages(effort: Effort, n_starts: int) -> list[Stage]:
     for until, survivors in screening:
         if until == 0 and survivors >= alive:
             break  # nothing to screen
-        plan.append(Stage(False, alive, until, max(0, until - taken), survivors))
+        plan.append(Stage("screen", alive, until, max(0, until - taken), survivors))
         alive, taken = survivors, max(taken, min(until, 1))
+    if effort.narrow_points and 0 < effort.narrow_keep < alive:
+        until = min(effort.narrow_until, effort.max_iterations)
+        plan.append(Stage("narrow", alive, until, max(0, until - taken), effort.narrow_keep))
+        alive, taken = effort.narrow_keep, max(taken, min(until, 1))
     until = effort.max_iterations
-    return plan + [Stage(True, alive, until, max(0, until - taken), 1)]
+    return plan + [Stage("all", alive, until, max(0, until - taken), 1)]
 
 
 def scattered_directions(n_random: int, n_lights: int, seed: int = 0) -> torch.Tensor:
@@ -230,6 +235,9 @@ class Estimator(torch.nn.Module):
         self.register_buffer("subset", subset)
         self.register_buffer("normals", normals)
         self.register_buffer("coarse_normals", coarse)
+        narrow = screening_points(normals, max(1, self.effort.narrow_points))
+        self.register_buffer("narrow", narrow)
+        self.register_buffer("narrow_normals", normals[narrow])
         for name in ("candidates", "basis", "lobes", "lobe_scores", "ambient_scores", "near"):
             self.register_buffer(name, getattr(tables, name).clone())
         self.register_buffer(
@@ -244,8 +252,7 @@ class Estimator(torch.nn.Module):
             "effort": asdict(self.effort),
             "starts": {"greedy": self.effort.n_starts, "scattered": self.effort.n_random},
             "stages": [
-                dict(stage._asdict(), points="all" if stage.refine else int(self.subset.numel()))
-                for stage in self.plan
+                dict(stage._asdict(), points=self.stage_points(stage)) for stage in self.plan
             ],
         }
 
@@ -296,8 +303,20 @@ class Estimator(torch.nn.Module):
         iterations = torch.zeros_like(directions[:, 0, 0], dtype=torch.int64)
         return full, coarse, directions, damping, iterations
 
+    def stage_points(self, stage: Stage) -> str | int:
+        """The points a stage fits, for the description: ``all`` or how many."""
+        subsets = {"screen": self.subset, "narrow": self.narrow}
+        return "all" if stage.points == "all" else int(subsets[stage.points].numel())
+
+    def stage_targets(self, index: int, full: torch.Tensor, coarse: torch.Tensor):
+        """The targets stage ``index`` fits, from those of :meth:`begin`."""
+        points = self.plan[index].points
+        return {"screen": coarse, "all": full}.get(points, full[:, self.narrow])
+
     def _problem(self, stage: Stage, targets_t, goal, target_sums) -> TracedProjected:
-        normals = self.normals if stage.refine else self.coarse_normals
+        normals = {"screen": self.coarse_normals, "narrow": self.narrow_normals}.get(
+            stage.points, self.normals
+        )
         return TracedProjected(normals, targets_t, self.ka, self.ka == 0.0, goal, target_sums)
 
     def stage_start(
@@ -346,7 +365,7 @@ class Estimator(torch.nn.Module):
         stage = self.plan[index]
         state = _state(flat)
         costs = state.cost.view(-1, stage.starts)
-        if stage.refine:
+        if index == len(self.plan) - 1:
             directions, _, linear = state.point
             best = self.judged(dense, directions, linear).argmin(dim=-1, keepdim=True)
         else:
@@ -370,7 +389,7 @@ class Estimator(torch.nn.Module):
         full, coarse, directions, damping, iterations = self.begin(targets)
         for index, stage in enumerate(self.plan):
             problem_and_state = self.stage_start(
-                index, full if stage.refine else coarse, directions, damping, iterations
+                index, self.stage_targets(index, full, coarse), directions, damping, iterations
             )
             problem, flat = problem_and_state[:3], problem_and_state[3:]
             for _ in range(stage.steps):
@@ -415,7 +434,7 @@ class _Piece(torch.nn.Module):
     def forward(self, *args):
         if self.method == "stage_start":
             full, coarse, *rest = args
-            points = full if self.estimator.plan[self.index].refine else coarse
+            points = self.estimator.stage_targets(self.index, full, coarse)
             return self.estimator.stage_start(self.index, points, *rest)
         method = getattr(self.estimator, self.method)
         return method(*args) if self.index is None else method(self.index, *args)

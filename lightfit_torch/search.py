@@ -4,10 +4,12 @@ Per block of panoramas: the starts (``starts``) are screened for ``prune_after``
 an even subset of the probe points (all of them until ``halve_after`` iterations, when there
 are more than twice ``keep``; the better half after), then the ``keep`` best of each panorama
 are refined on every point until ``max_iterations`` (screening included, counted per start,
-each start keeping its damping); the lowest cost wins, or, given the panoramas' true IBL at
-dense normals (``judge``), the lowest dense error: a start that fits the probe points a
-little better can shade worse between them. Every stage is one call of the driver
-(``backends.run_lm``) on all the block's problems at once.
+each start keeping its damping). Where the effort narrows (``narrow_points``), the ``keep``
+are first refined on a larger even subset until ``narrow_until`` iterations, and only the
+``narrow_keep`` of lowest cost there go on to every point. The lowest cost wins, or, given
+the panoramas' true IBL at dense normals (``judge``), the lowest dense error: a start that
+fits the probe points a little better can shade worse between them. Every stage is one call
+of the driver (``backends.run_lm``) on all the block's problems at once.
 
 Blocks: the compiled kernel releases the GIL, so its blocks run side by side in as many Python
 threads as torch has intra-op threads (read, never set); the torch backend runs its blocks
@@ -50,6 +52,9 @@ class Effort:
         halve_after: screening iterations after which only the better half of the starts go
             on (0: all of them throughout); prune_after: screening iterations in all.
         keep: starts refined per panorama (0: all of them).
+        narrow_points: probe points (an even subset) on which the kept starts are refined
+            first, until ``narrow_until`` iterations, after which the ``narrow_keep`` best of
+            each panorama go on to every point (0: no such stage).
         max_iterations: iteration limit per start, screening included.
         tolerance: the driver's stopping tolerance.
         native_block: smallest block of the compiled kernel (panoramas).
@@ -61,6 +66,9 @@ class Effort:
     halve_after: int = 2
     prune_after: int = 4
     keep: int = 2
+    narrow_points: int = 0
+    narrow_until: int = 0
+    narrow_keep: int = 0
     max_iterations: int = 30
     tolerance: float = 1e-6
     native_block: int = 16
@@ -95,11 +103,17 @@ def search_effort(n_lights: int) -> Effort:
     # sets) within 5 % of scipy's best (worst 1.047, medians 0.996-0.998); refining 12 of 40,
     # 79 of 80 (one at 1.094). 16 of 40 also gave 80 of 80, but fit.onnx, whose float64
     # search flips between near-equal minima, then met its 2 % bar on 121 of 128 views (123
-    # with 56 starts; the bar is 122). Long runs of few starts: the kernel's blocks are single
-    # panoramas, which share out evenly.
+    # with 56 starts; the bar is 122). The 16 are narrowed on 320 points until 40 iterations
+    # and 4 go on to all 1280: 2.8 times as fast (the refinement on 1280 was 80 % of the
+    # work), and on 112 views (8 samples x 14 rotations, seeds 0-4) 110 within 5 % of
+    # scipy's best of 8, as without the narrowing (median 0.9994 against 0.9983, worst 1.104
+    # against 1.082). 6 kept until 60 gave 109; choosing the kept by their dense error was
+    # no better than by their cost on the 320 points (61 of the first 64 views against 62).
+    # Long runs of few starts: the kernel's blocks are single panoramas, which share out
+    # evenly.
     return Effort(
         n_random=48, screen_points=120, halve_after=0, prune_after=10, keep=16,
-        max_iterations=120, native_block=1,
+        narrow_points=320, narrow_until=40, narrow_keep=4, max_iterations=120, native_block=1,
     )  # fmt: skip
 
 
@@ -233,15 +247,20 @@ def _search_block(
     iterations = torch.zeros(count, dtype=torch.int64, device=device)
     ka_value = float(ka.item())
 
-    stages = [(min(effort.prune_after, effort.max_iterations), n_alive)]
-    if 0 < effort.halve_after < stages[0][0] and n_starts > 2 * n_alive:
-        stages.insert(0, (effort.halve_after, 2 * n_alive))
+    screen = (coarse_normals, coarse_targets)
+    stages = [(screen, min(effort.prune_after, effort.max_iterations), n_alive)]
+    if 0 < effort.halve_after < stages[0][1] and n_starts > 2 * n_alive:
+        stages.insert(0, (screen, effort.halve_after, 2 * n_alive))
+    if effort.narrow_points and 0 < effort.narrow_keep < n_alive:
+        narrow = screening_points(normals, effort.narrow_points)
+        until = min(effort.narrow_until, effort.max_iterations)
+        stages.append(((normals[narrow], targets[:, narrow]), until, effort.narrow_keep))
     alive = n_starts
-    for until, survivors in stages:
+    for (stage_normals, stage_targets), until, survivors in stages:
         if until == 0 and survivors >= alive:
-            break  # nothing to screen
+            continue  # nothing to do
         screened = run_lm(
-            backend, coarse_normals, coarse_targets, panorama.repeat_interleave(alive),
+            backend, stage_normals, stage_targets, panorama.repeat_interleave(alive),
             directions, shape, damping, iterations, ka_value, until, effort.tolerance, model,
         )  # fmt: skip
         best = torch.topk(screened.cost.view(batch, alive), survivors, dim=1, largest=False)

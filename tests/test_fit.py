@@ -4,7 +4,7 @@ import pytest
 import torch
 from synthetic import SAMPLE_FILES, disc_panorama, spread_directions
 
-from lightfit_torch import native
+from lightfit_torch import native, search
 from lightfit_torch.dense import dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.fit import FITTING_FACES, fit_lights, refine_lights
@@ -15,7 +15,7 @@ from lightfit_torch.linalg import cholesky_solve
 from lightfit_torch.model import shade
 from lightfit_torch.projection import rotate as _rotate
 from lightfit_torch.refine import normal_equations
-from lightfit_torch.search import GROW_AFTER
+from lightfit_torch.search import GROW_AFTER, search_effort
 
 NORMALS = probe_normals(320)
 
@@ -238,3 +238,34 @@ def test_with_dense_targets_the_refined_start_that_shades_them_best_wins() -> No
     judged = fit_lights(targets, NORMALS, 3, starts=starts, dense_targets=judge, keep=0)
     assert torch.allclose(judged.directions, loser.directions, atol=1e-5)
     assert float(judged.rel_rmse[0]) == pytest.approx(float(errors[worst]), rel=1e-5)
+
+
+def test_five_to_eight_lights_narrow_the_refined_starts_on_320_points(monkeypatch) -> None:
+    """N = 5-8 (``search_effort``): 56 starts screened on 120 points, the best 16 refined on
+    320 until 40 iterations, the best 4 of those by their cost there go on to all 1280."""
+    effort = search_effort(5)
+    calls = []
+
+    def recorded(backend, normals, targets, which, directions, *rest):
+        solved = run_lm(backend, normals, targets, which, directions, *rest)
+        calls.append((normals.shape[0], which.shape[0], rest[-3], directions, solved))
+        return solved
+
+    run_lm = search.run_lm
+    monkeypatch.setattr(search, "run_lm", recorded)
+    normals = probe_normals(FITTING_FACES)
+    pixels = [load_panorama(p) for p in SAMPLE_FILES if p.name in ("city.exr", "studio.exr")]
+    targets = probe_radiance(torch.stack(pixels), normals)
+    fit = fit_lights(targets, normals, 5, native_block=2)  # one block: the calls in order
+    starts = effort.n_starts + effort.n_random
+    assert [call[:3] for call in calls] == [
+        (effort.screen_points, 2 * starts, effort.prune_after),
+        (320, 2 * 16, 40),
+        (1280, 2 * 4, effort.max_iterations),
+    ]
+    narrowed, final = calls[1][4], calls[2]
+    best = narrowed.cost.view(2, 16).argsort(dim=1)[:, :4] + 16 * torch.arange(2)[:, None]
+    assert torch.equal(final[3], narrowed.directions[best.reshape(-1)].to(final[3].dtype))
+    # The lowest cost on all the points wins (no judge given).
+    winner = final[4].cost.view(2, 4).argmin(dim=1) + 4 * torch.arange(2)
+    assert torch.allclose(fit.directions, final[4].directions[winner].float(), atol=1e-6)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -333,12 +333,18 @@ def test_probe_onnx_equals_probe_radiance_on_the_samples(models) -> None:
         onnx_fit.run_probe(session, torch.rand(100, 200, 3))
 
 
-def test_traced_estimator_is_the_torch_backends_search() -> None:
+# N = 3's effort, and one with a narrowing stage as N = 5-8's (refined on 160 of the 320
+# points first, the best two of each panorama then on all of them).
+NARROWING = replace(search_effort(3), keep=4, narrow_points=160, narrow_until=12, narrow_keep=2)
+
+
+@pytest.mark.parametrize("effort", [search_effort(3), NARROWING], ids=["n3", "narrowing"])
+def test_traced_estimator_is_the_torch_backends_search(effort) -> None:
     """The traceable estimator in torch against fit_lights (torch backend, float64, the starts
     of lightfit fit, judged by the dense targets), problem by problem, at N = 3 (scattered
-    starts, six refined; fit.onnx's N = 2 is checked by check-onnx): the same starts and
-    budgets give the same lights (on the paper's probe of 320 points, a quarter of the work of
-    the exported one's)."""
+    starts, five refined; fit.onnx's N = 2 is checked by check-onnx), with N = 3's effort and
+    with a narrowing stage: the same starts and budgets give the same lights (on the paper's
+    probe of 320 points, a quarter of the work of the exported one's)."""
     n_lights, normals, dense = 3, probe_normals(320), dense_normals()
     pixels = [load_panorama(path)[None] for path in _samples()[:4]]
     synthetic = parity_problems(normals, n_lights, None, synthetic=4, dense_normals=dense)
@@ -346,12 +352,13 @@ def test_traced_estimator_is_the_torch_backends_search() -> None:
     dense_targets = torch.cat(
         [probe_radiance(p, dense) for p in pixels] + [synthetic["synthetic_dense"]]
     )
-    estimator = onnx_estimator.Estimator(normals, n_lights)
+    estimator = onnx_estimator.Estimator(normals, n_lights, effort=effort)
+    assert [stage.points for stage in estimator.plan][-2:] == (
+        ["narrow", "all"] if effort.narrow_points else ["screen", "all"]
+    )
     with torch.no_grad():
         got = estimator(targets, dense_targets)
-    want = onnx_fit.reference_search(
-        targets, dense_targets, n_lights, 1.0, search_effort(n_lights), faces=320
-    )
+    want = onnx_fit.reference_search(targets, dense_targets, n_lights, 1.0, effort, faces=320)
     got_d, got_r = onnx_fit.sorted_lights(got[1], got[2])
     want_d, want_r = onnx_fit.sorted_lights(want.directions, want.radiance)
     scale = np.abs(want_r).max(axis=(1, 2), keepdims=True)
