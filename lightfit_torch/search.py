@@ -103,17 +103,19 @@ def search_effort(n_lights: int) -> Effort:
     # sets) within 5 % of scipy's best (worst 1.047, medians 0.996-0.998); refining 12 of 40,
     # 79 of 80 (one at 1.094). 16 of 40 also gave 80 of 80, but fit.onnx, whose float64
     # search flips between near-equal minima, then met its 2 % bar on 121 of 128 views (123
-    # with 56 starts; the bar is 122). The 16 are narrowed on 320 points until 40 iterations
-    # and 4 go on to all 1280: 2.8 times as fast (the refinement on 1280 was 80 % of the
-    # work), and on 112 views (8 samples x 14 rotations, seeds 0-4) 110 within 5 % of
-    # scipy's best of 8, as without the narrowing (median 0.9994 against 0.9983, worst 1.104
-    # against 1.082). 6 kept until 60 gave 109; choosing the kept by their dense error was
-    # no better than by their cost on the 320 points (61 of the first 64 views against 62).
+    # with 56 starts; the bar is 122). The 16 are narrowed on 320 points until 50 iterations
+    # and 5 go on to all 1280: 2.4 times as fast (the refinement on 1280 was 80 % of the
+    # work). On 144 views (8 samples x 18 rotations, seeds 0-5) 142 within 5 % of scipy's
+    # best of 8, as without the narrowing; medians 0.9990, 0.9987, 0.9996 on the three sets
+    # (0.9975, 1.0000, 0.9984 without). 4 kept until 40, 15 % faster, also gave 142, but a
+    # median of 1.0007 on the seed-5 views (the bench's bar is 1.0005); 6 kept until 60
+    # gave 141. Choosing the kept by their dense error was no better than by their cost on
+    # the 320 points (61 of the first 64 views against 62, 4 kept).
     # Long runs of few starts: the kernel's blocks are single panoramas, which share out
     # evenly.
     return Effort(
         n_random=48, screen_points=120, halve_after=0, prune_after=10, keep=16,
-        narrow_points=320, narrow_until=40, narrow_keep=4, max_iterations=120, native_block=1,
+        narrow_points=320, narrow_until=50, narrow_keep=5, max_iterations=120, native_block=1,
     )  # fmt: skip
 
 

@@ -242,7 +242,7 @@ def test_with_dense_targets_the_refined_start_that_shades_them_best_wins() -> No
 
 def test_five_to_eight_lights_narrow_the_refined_starts_on_320_points(monkeypatch) -> None:
     """N = 5-8 (``search_effort``): 56 starts screened on 120 points, the best 16 refined on
-    320 until 40 iterations, the best 4 of those by their cost there go on to all 1280."""
+    320 until 50 iterations, the best 5 of those by their cost there go on to all 1280."""
     effort = search_effort(5)
     calls = []
 
@@ -260,12 +260,12 @@ def test_five_to_eight_lights_narrow_the_refined_starts_on_320_points(monkeypatc
     starts = effort.n_starts + effort.n_random
     assert [call[:3] for call in calls] == [
         (effort.screen_points, 2 * starts, effort.prune_after),
-        (320, 2 * 16, 40),
-        (1280, 2 * 4, effort.max_iterations),
+        (320, 2 * 16, 50),
+        (1280, 2 * 5, effort.max_iterations),
     ]
     narrowed, final = calls[1][4], calls[2]
-    best = narrowed.cost.view(2, 16).argsort(dim=1)[:, :4] + 16 * torch.arange(2)[:, None]
+    best = narrowed.cost.view(2, 16).argsort(dim=1)[:, :5] + 16 * torch.arange(2)[:, None]
     assert torch.equal(final[3], narrowed.directions[best.reshape(-1)].to(final[3].dtype))
     # The lowest cost on all the points wins (no judge given).
-    winner = final[4].cost.view(2, 4).argmin(dim=1) + 4 * torch.arange(2)
+    winner = final[4].cost.view(2, 5).argmin(dim=1) + 5 * torch.arange(2)
     assert torch.allclose(fit.directions, final[4].directions[winner].float(), atol=1e-6)
