@@ -311,7 +311,9 @@ class Estimator(torch.nn.Module):
     def stage_targets(self, index: int, full: torch.Tensor, coarse: torch.Tensor):
         """The targets stage ``index`` fits, from those of :meth:`begin`."""
         points = self.plan[index].points
-        return {"screen": coarse, "all": full}.get(points, full[:, self.narrow])
+        if points == "narrow":
+            return full[:, self.narrow]
+        return coarse if points == "screen" else full
 
     def _problem(self, stage: Stage, targets_t, goal, target_sums) -> TracedProjected:
         normals = {"screen": self.coarse_normals, "narrow": self.narrow_normals}.get(
