@@ -36,7 +36,6 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import asdict, replace
-from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -52,46 +51,10 @@ from lightfit_torch.linalg import (
 )
 from lightfit_torch.model import shade
 from lightfit_torch.projection import Projected
-from lightfit_torch.search import Effort, search_effort
+from lightfit_torch.search import Effort, Stage, search_effort, stages
 from lightfit_torch.starts import _lobe_tables, ka_tensor, screening_points
 
 __all__ = ["Estimator", "Stage", "TracedProjected", "scattered_directions", "stages"]
-
-
-class Stage(NamedTuple):
-    """One stage of the search: its starts per panorama run ``steps`` driver steps (each start
-    at most until its count reaches ``until``) on ``points`` (``screen``: the screening
-    points; ``narrow``: the narrowing stage's; ``all``), and the ``survivors`` best of each
-    panorama go on (after the last stage, the one the judge prefers)."""
-
-    points: str
-    starts: int
-    until: int
-    steps: int
-    survivors: int
-
-
-def stages(effort: Effort, n_starts: int) -> list[Stage]:
-    """The stages of ``search._search_block`` for this effort, as fixed budgets.
-
-    A stage runs the most steps any start can take in it: ``until`` in the first, ``until - 1``
-    after a stage of at least one step (every start has then taken one)."""
-    n_alive = min(effort.keep or n_starts, n_starts)
-    screening = [(min(effort.prune_after, effort.max_iterations), n_alive)]
-    if 0 < effort.halve_after < screening[0][0] and n_starts > 2 * n_alive:
-        screening.insert(0, (effort.halve_after, 2 * n_alive))
-    plan, alive, taken = [], n_starts, 0
-    for until, survivors in screening:
-        if until == 0 and survivors >= alive:
-            break  # nothing to screen
-        plan.append(Stage("screen", alive, until, max(0, until - taken), survivors))
-        alive, taken = survivors, max(taken, min(until, 1))
-    if effort.narrow_points and 0 < effort.narrow_keep < alive:
-        until = min(effort.narrow_until, effort.max_iterations)
-        plan.append(Stage("narrow", alive, until, max(0, until - taken), effort.narrow_keep))
-        alive, taken = effort.narrow_keep, max(taken, min(until, 1))
-    until = effort.max_iterations
-    return plan + [Stage("all", alive, until, max(0, until - taken), 1)]
 
 
 def scattered_directions(n_random: int, n_lights: int, seed: int = 0) -> torch.Tensor:

@@ -119,6 +119,42 @@ def search_effort(n_lights: int) -> Effort:
     )  # fmt: skip
 
 
+class Stage(NamedTuple):
+    """One stage of the search: its starts per panorama run ``steps`` driver steps (each start
+    at most until its count reaches ``until``) on ``points`` (``screen``: the screening
+    points; ``narrow``: the narrowing stage's; ``all``), and the ``survivors`` best of each
+    panorama go on (after the last stage, the one the judge prefers)."""
+
+    points: str
+    starts: int
+    until: int
+    steps: int
+    survivors: int
+
+
+def stages(effort: Effort, n_starts: int) -> list[Stage]:
+    """The stages of :func:`_search_block` (and of fit.onnx) for this effort, as fixed budgets.
+
+    A stage runs the most steps any start can take in it: ``until`` in the first, ``until - 1``
+    after a stage of at least one step (every start has then taken one)."""
+    n_alive = min(effort.keep or n_starts, n_starts)
+    screening = [(min(effort.prune_after, effort.max_iterations), n_alive)]
+    if 0 < effort.halve_after < screening[0][0] and n_starts > 2 * n_alive:
+        screening.insert(0, (effort.halve_after, 2 * n_alive))
+    plan, alive, taken = [], n_starts, 0
+    for until, survivors in screening:
+        if until == 0 and survivors >= alive:
+            break  # nothing to screen
+        plan.append(Stage("screen", alive, until, max(0, until - taken), survivors))
+        alive, taken = survivors, max(taken, min(until, 1))
+    if effort.narrow_points and 0 < effort.narrow_keep < alive:
+        until = min(effort.narrow_until, effort.max_iterations)
+        plan.append(Stage("narrow", alive, until, max(0, until - taken), effort.narrow_keep))
+        alive, taken = effort.narrow_keep, max(taken, min(until, 1))
+    until = effort.max_iterations
+    return plan + [Stage("all", alive, until, max(0, until - taken), 1)]
+
+
 class Judge(NamedTuple):
     """What the refined starts are judged by instead of their cost on the probe points: the
     true probe radiances ``targets`` (B, D, 3) at ``normals`` (D, 3), e.g. the dense targets of
@@ -238,7 +274,6 @@ def _search_block(
         starts = torch.cat((warm.to(starts.dtype), starts), dim=1)
     n_starts = starts.shape[1]
     count = batch * n_starts
-    n_alive = min(effort.keep or n_starts, n_starts)
     panorama = torch.arange(batch, device=device)
     dtype = torch.float64 if backend == "native" else targets.dtype
     directions = starts.reshape(count, n_lights, 3)
@@ -249,31 +284,28 @@ def _search_block(
     iterations = torch.zeros(count, dtype=torch.int64, device=device)
     ka_value = float(ka.item())
 
-    screen = (coarse_normals, coarse_targets)
-    stages = [(screen, min(effort.prune_after, effort.max_iterations), n_alive)]
-    if 0 < effort.halve_after < stages[0][1] and n_starts > 2 * n_alive:
-        stages.insert(0, (screen, effort.halve_after, 2 * n_alive))
-    if effort.narrow_points and 0 < effort.narrow_keep < n_alive:
+    plan = stages(effort, n_starts)
+    points = {"screen": (coarse_normals, coarse_targets)}
+    if any(stage.points == "narrow" for stage in plan):
         narrow = screening_points(normals, effort.narrow_points)
-        until = min(effort.narrow_until, effort.max_iterations)
-        stages.append(((normals[narrow], targets[:, narrow]), until, effort.narrow_keep))
-    alive = n_starts
-    for (stage_normals, stage_targets), until, survivors in stages:
-        if until == 0 and survivors >= alive:
-            continue  # nothing to do
+        points["narrow"] = (normals[narrow], targets[:, narrow])
+    for stage in plan[:-1]:
+        stage_normals, stage_targets = points[stage.points]
         screened = run_lm(
-            backend, stage_normals, stage_targets, panorama.repeat_interleave(alive),
-            directions, shape, damping, iterations, ka_value, until, effort.tolerance, model,
+            backend, stage_normals, stage_targets, panorama.repeat_interleave(stage.starts),
+            directions, shape, damping, iterations, ka_value, stage.until, effort.tolerance,
+            model,
         )  # fmt: skip
-        best = torch.topk(screened.cost.view(batch, alive), survivors, dim=1, largest=False)
-        index = (best.indices + alive * panorama.unsqueeze(1)).reshape(-1)
+        costs = screened.cost.view(batch, stage.starts)
+        best = torch.topk(costs, stage.survivors, dim=1, largest=False)
+        index = (best.indices + stage.starts * panorama.unsqueeze(1)).reshape(-1)
         chosen = screened.select(index)
         directions, shape = chosen.directions, chosen.shape
         damping, iterations = chosen.damping, chosen.iterations
-        alive = survivors
+    alive = plan[-1].starts
     refined: Solved = run_lm(
         backend, normals, targets, panorama.repeat_interleave(alive), directions, shape,
-        damping, iterations, ka_value, effort.max_iterations, effort.tolerance, model,
+        damping, iterations, ka_value, plan[-1].until, effort.tolerance, model,
     )  # fmt: skip
     scores = refined.cost if judge is None else _judged(refined, judge, ka, model, alive)
     winner = scores.view(batch, alive).argmin(dim=1) + alive * panorama
