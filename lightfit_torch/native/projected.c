@@ -95,6 +95,17 @@ static inline vec load(const double *p) {
     return v;
 }
 
+/* GCC 12 left the eight loaded vectors of a tile step in memory and loaded each again for
+ * every multiply-add it fed (32 loads for 16 multiply-adds, the loop bound by its loads); an
+ * empty asm that takes them in registers keeps them there. It changes no arithmetic. (Only
+ * where a vector is one register: with AVX; the baseline build splits it in two.) */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__AVX__)
+#define KEEP_IN_REGISTERS(a, b, c, d, e, f, g, h)                                              \
+    __asm__("" : "+v"(a), "+v"(b), "+v"(c), "+v"(d), "+v"(e), "+v"(f), "+v"(g), "+v"(h))
+#else
+#define KEEP_IN_REGISTERS(a, b, c, d, e, f, g, h) ((void)0)
+#endif
+
 /* The 4 x 4 tile out[r][c] = x_(ib + r) . x_(jb + c) of the rows of x (stride apart), in
  * register accumulators: each step loads eight vectors for sixteen multiply-adds. Written once
  * for double and once for float rows (summed in double at the end). */
@@ -113,6 +124,7 @@ static inline vec load(const double *p) {
                           u3 = load_fn(a3 + v);                                                \
             vec##type##_t w0 = load_fn(b0 + v), w1 = load_fn(b1 + v), w2 = load_fn(b2 + v),    \
                           w3 = load_fn(b3 + v);                                                \
+            KEEP_IN_REGISTERS(u0, u1, u2, u3, w0, w1, w2, w3);                                 \
             c00 += u0 * w0; c01 += u0 * w1; c02 += u0 * w2; c03 += u0 * w3;                    \
             c10 += u1 * w0; c11 += u1 * w1; c12 += u1 * w2; c13 += u1 * w3;                    \
             c20 += u2 * w0; c21 += u2 * w1; c22 += u2 * w2; c23 += u2 * w3;                    \
