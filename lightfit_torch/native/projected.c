@@ -108,7 +108,7 @@ static inline vec load(const double *p) {
 
 /* The 4 x 4 tile out[r][c] = x_(ib + r) . x_(jb + c) of the rows of x (stride apart), in
  * register accumulators: each step loads eight vectors for sixteen multiply-adds. Written once
- * for double and once for float rows (summed in double at the end). */
+ * for double and once for float rows (their lanes summed by reduce_double, reduce_float). */
 #define DEFINE_TILE(name, type, load_fn, lanes)                                                 \
     static void name(const type *x, size_t stride, int length, int ib, int jb, double *out) {  \
         const type *a0 = x + ib * stride, *a1 = a0 + stride, *a2 = a1 + stride,                \
@@ -132,14 +132,97 @@ static inline vec load(const double *p) {
         }                                                                                      \
         vec##type##_t tile[16] = {c00, c01, c02, c03, c10, c11, c12, c13,                      \
                                   c20, c21, c22, c23, c30, c31, c32, c33};                     \
-        for (int t = 0; t < 16; t++) {                                                         \
-            double total = 0.0;                                                                \
-            for (int l = 0; l < lanes; l++) total += tile[t][l];                               \
-            out[t] = total;                                                                    \
-        }                                                                                      \
+        reduce_##type(tile, out);                                                              \
     }
 typedef vec vecdouble_t;
 typedef vecf vecfloat_t;
+
+/* out[t] = the sum of the lanes of tile[t] (a tile's sixteen accumulators), by a transposing
+ * butterfly: each level adds the halves of two vectors' lane groups into one vector, so some
+ * fifteen adds and thirty shuffles make all sixteen sums (lane by lane they took about 200
+ * instructions for a float tile, with its conversions: most of a tile's time on the
+ * screening's 120 points). A float tile is summed in float, as its products were accumulated
+ * (they only choose steps). Without __builtin_shufflevector (GCC before 12) the lanes are
+ * summed in turn. */
+#if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
+#define SHUFFLE __builtin_shufflevector
+/* Sixteen vectors of 8 lanes: after three levels, lane i of the h-th of two vectors holds the
+ * sum of entry 8 h + bitreverse3(i); a last shuffle puts them in order. */
+#define DEFINE_REDUCE_8(name, type)                                                            \
+    static inline void name(const type *c, double *out) {                                      \
+        type d[8], e[4];                                                                       \
+        for (int k = 0; k < 8; k++)                                                            \
+            d[k] = SHUFFLE(c[2 * k], c[2 * k + 1], 0, 1, 2, 3, 8, 9, 10, 11)                   \
+                   + SHUFFLE(c[2 * k], c[2 * k + 1], 4, 5, 6, 7, 12, 13, 14, 15);              \
+        for (int k = 0; k < 4; k++)                                                            \
+            e[k] = SHUFFLE(d[2 * k], d[2 * k + 1], 0, 1, 8, 9, 4, 5, 12, 13)                   \
+                   + SHUFFLE(d[2 * k], d[2 * k + 1], 2, 3, 10, 11, 6, 7, 14, 15);              \
+        for (int h = 0; h < 2; h++) {                                                          \
+            type g = SHUFFLE(e[2 * h], e[2 * h + 1], 0, 8, 2, 10, 4, 12, 6, 14)                \
+                     + SHUFFLE(e[2 * h], e[2 * h + 1], 1, 9, 3, 11, 5, 13, 7, 15);             \
+            g = SHUFFLE(g, g, 0, 4, 2, 6, 1, 5, 3, 7);                                         \
+            for (int t = 0; t < 8; t++) out[8 * h + t] = g[t];                                 \
+        }                                                                                      \
+    }
+#if LANES == 8
+DEFINE_REDUCE_8(reduce_double, vec)
+/* Sixteen vectors of 16 lanes: after four levels lane i holds entry bitreverse4(i). */
+static inline void reduce_float(const vecf *c, double *out) {
+    vecf d[8], e[4], f[2];
+    for (int k = 0; k < 8; k++)
+        d[k] = SHUFFLE(c[2 * k], c[2 * k + 1], 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21,
+                       22, 23)
+               + SHUFFLE(c[2 * k], c[2 * k + 1], 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27,
+                         28, 29, 30, 31);
+    for (int k = 0; k < 4; k++)
+        e[k] = SHUFFLE(d[2 * k], d[2 * k + 1], 0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24,
+                       25, 26, 27)
+               + SHUFFLE(d[2 * k], d[2 * k + 1], 4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28,
+                         29, 30, 31);
+    for (int k = 0; k < 2; k++)
+        f[k] = SHUFFLE(e[2 * k], e[2 * k + 1], 0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12,
+                       13, 28, 29)
+               + SHUFFLE(e[2 * k], e[2 * k + 1], 2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14,
+                         15, 30, 31);
+    vecf g = SHUFFLE(f[0], f[1], 0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30)
+             + SHUFFLE(f[0], f[1], 1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31);
+    g = SHUFFLE(g, g, 0, 8, 4, 12, 2, 10, 6, 14, 1, 9, 5, 13, 3, 11, 7, 15);
+    for (int t = 0; t < 16; t++) out[t] = g[t];
+}
+#else
+DEFINE_REDUCE_8(reduce_float, vecf)
+/* Sixteen vectors of 4 lanes: after two levels lane i of the h-th of four holds entry
+ * 4 h + bitreverse2(i). */
+static inline void reduce_double(const vec *c, double *out) {
+    vec d[8];
+    for (int k = 0; k < 8; k++)
+        d[k] = SHUFFLE(c[2 * k], c[2 * k + 1], 0, 1, 4, 5)
+               + SHUFFLE(c[2 * k], c[2 * k + 1], 2, 3, 6, 7);
+    for (int h = 0; h < 4; h++) {
+        vec g = SHUFFLE(d[2 * h], d[2 * h + 1], 0, 4, 2, 6)
+                + SHUFFLE(d[2 * h], d[2 * h + 1], 1, 5, 3, 7);
+        g = SHUFFLE(g, g, 0, 2, 1, 3);
+        for (int t = 0; t < 4; t++) out[4 * h + t] = g[t];
+    }
+}
+#endif
+#undef SHUFFLE
+#else
+static inline void reduce_double(const vec *tile, double *out) {
+    for (int t = 0; t < 16; t++) {
+        double total = 0.0;
+        for (int l = 0; l < LANES; l++) total += tile[t][l];
+        out[t] = total;
+    }
+}
+static inline void reduce_float(const vecf *tile, double *out) {
+    for (int t = 0; t < 16; t++) {
+        double total = 0.0;
+        for (int l = 0; l < LANES_F; l++) total += tile[t][l];
+        out[t] = total;
+    }
+}
+#endif
 
 static inline vecf loadf(const float *p) {
     vecf v;
@@ -180,34 +263,36 @@ static int sweep_inverse(double *a, int m, double *column) {
     return positive;
 }
 
-/* Solve a x = b in place (b <- x) for a symmetric positive definite (n, n) matrix (destroyed)
- * by Cholesky; x is NaN when a pivot is not positive (what the sweep inverse of
- * driver.step gives, for a third of the work). */
-INLINE void cholesky_solve(double *a, int n, double *b) {
-    double inverse[n]; /* of the factor's diagonal: one division a column */
+/* Solve a x = b in place (b <- x) for a symmetric positive definite (n, n) matrix (destroyed);
+ * x is NaN when a pivot is not positive (what the sweep inverse of driver.step gives, for a
+ * third of the work). Gaussian elimination without exchanges, whose pivots are the squares of
+ * Cholesky's (the same test, and as stable on such a matrix), on whole rows: the entries left
+ * of a pivot are exact zeros, so every row operation is the same fixed-length vector operation
+ * (n is a constant in each light count's copy), and the back substitution goes by columns,
+ * one multiply-add a step on its critical path. */
+INLINE void solve_positive(double *a, const int n, double *b) {
+    double pivot_row[n], inverse[n]; /* locals, which nothing else can alias */
     for (int j = 0; j < n; j++) {
-        double pivot = a[j * n + j];
-        for (int k = 0; k < j; k++) pivot -= a[j * n + k] * a[j * n + k];
+        memcpy(pivot_row, a + j * n, sizeof(double) * n);
+        const double pivot = pivot_row[j];
         if (!(pivot > 0.0)) {
             for (int i = 0; i < n; i++) b[i] = NAN;
             return;
         }
-        inverse[j] = 1.0 / sqrt(pivot);
+        inverse[j] = 1.0 / pivot;
+        const double bj = b[j];
         for (int i = j + 1; i < n; i++) {
-            double total = a[i * n + j];
-            for (int k = 0; k < j; k++) total -= a[i * n + k] * a[j * n + k];
-            a[i * n + j] = total * inverse[j];
+            double *ai = a + i * n;
+            const double f = ai[j] * inverse[j];
+            for (int k = 0; k < n; k++) ai[k] -= f * pivot_row[k];
+            ai[j] = 0.0; /* exactly, not the rounding of ai[j] - f * pivot */
+            b[i] -= f * bj;
         }
     }
-    for (int i = 0; i < n; i++) { /* L y = b */
-        double total = b[i];
-        for (int k = 0; k < i; k++) total -= a[i * n + k] * b[k];
-        b[i] = total * inverse[i];
-    }
-    for (int i = n - 1; i >= 0; i--) { /* L^T x = y */
-        double total = b[i];
-        for (int k = i + 1; k < n; k++) total -= a[k * n + i] * b[k];
-        b[i] = total * inverse[i];
+    for (int i = n - 1; i >= 0; i--) {
+        const double x = b[i] * inverse[i];
+        b[i] = x;
+        for (int k = 0; k < i; k++) b[k] -= a[k * n + i] * x;
     }
 }
 
@@ -284,6 +369,7 @@ INLINE int solve_linear(Problem *q, double *linear, const int m) {
     if (hold) first[0] = first[1] = first[2] = 0.0;
     forward(q->factor, size, first + 3 * hold, 3, 3);
     backward(q->factor, size, first + 3 * hold, 3, 3);
+    int last_index[m], last_count = -1, last_ok = 0; /* the free set factored last */
     for (int c = 0; c < 3; c++) {
         int free_[m], held = 0;
         for (int i = 0; i < m; i++) {
@@ -294,14 +380,21 @@ INLINE int solve_linear(Problem *q, double *linear, const int m) {
             for (int i = 0; i < m; i++) linear[i * 3 + c] = first[i * 3 + c];
             continue;
         }
-        /* One active-set exchange: the negative ones held at zero, the rest solved again. */
+        /* One active-set exchange: the negative ones held at zero, the rest solved again (by
+         * the factor of the channel before where its free set is the same, as it mostly is). */
         int index[m], count = 0;
         for (int i = 0; i < m; i++)
             if (free_[i]) index[count++] = i;
-        for (int i = 0; i < count; i++)
-            for (int j = 0; j < count; j++) work[i * count + j] = gram[index[i] * m + index[j]];
         double *l = q->lower, solution[m];
-        int ok = cholesky_block(work, count, 0, l);
+        if (count != last_count || memcmp(index, last_index, sizeof(int) * count)) {
+            for (int i = 0; i < count; i++)
+                for (int j = 0; j < count; j++)
+                    work[i * count + j] = gram[index[i] * m + index[j]];
+            last_ok = cholesky_block(work, count, 0, l);
+            last_count = count;
+            memcpy(last_index, index, sizeof(int) * count);
+        }
+        const int ok = last_ok;
         for (int i = 0; i < count; i++) solution[i] = rhs[index[i] * 3 + c];
         if (ok) {
             forward(l, count, solution, 1, 1);
@@ -658,7 +751,7 @@ INLINE void solve_problems(Workspace *w, int64_t count, const int64_t *which, in
                     system[i * n + j] = here.hessian[i * n + j] * scale[i] * scale[j]
                                         + (i == j ? lambda : 0.0);
             for (int i = 0; i < n; i++) column[i] = scale[i] * here.gradient[i];
-            cholesky_solve(system, n, column);
+            solve_positive(system, n, column);
             int finite = 1;
             for (int i = 0; i < n; i++) {
                 step[i] = -scale[i] * column[i];
