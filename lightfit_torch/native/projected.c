@@ -208,20 +208,16 @@ static inline void reduce_double(const vec *c, double *out) {
 #endif
 #undef SHUFFLE
 #else
-static inline void reduce_double(const vec *tile, double *out) {
-    for (int t = 0; t < 16; t++) {
-        double total = 0.0;
-        for (int l = 0; l < LANES; l++) total += tile[t][l];
-        out[t] = total;
+#define DEFINE_REDUCE_IN_TURN(name, type, lanes)                                               \
+    static inline void name(const type *tile, double *out) {                                   \
+        for (int t = 0; t < 16; t++) {                                                         \
+            double total = 0.0;                                                                \
+            for (int l = 0; l < lanes; l++) total += tile[t][l];                               \
+            out[t] = total;                                                                    \
+        }                                                                                      \
     }
-}
-static inline void reduce_float(const vecf *tile, double *out) {
-    for (int t = 0; t < 16; t++) {
-        double total = 0.0;
-        for (int l = 0; l < LANES_F; l++) total += tile[t][l];
-        out[t] = total;
-    }
-}
+DEFINE_REDUCE_IN_TURN(reduce_double, vec, LANES)
+DEFINE_REDUCE_IN_TURN(reduce_float, vecf, LANES_F)
 #endif
 
 static inline vecf loadf(const float *p) {
