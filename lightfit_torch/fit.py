@@ -224,10 +224,15 @@ def fit_lights(
     )
     if fewer is None:
         return fit
-    worse = fit.rel_rmse > fewer.rel_rmse  # (B,)
+    worse = _worse(fit.rel_rmse, fewer.rel_rmse)  # (B,)
     if judge is not None:
-        worse |= _dense(fit, judge, ka) > _dense(fewer, judge, ka)
+        worse |= _worse(_dense(fit, judge, ka), _dense(fewer, judge, ka))
     return _no_worse(fit, fewer, warm_starts[:, 0, -1], worse)
+
+
+def _worse(error: torch.Tensor, before: torch.Tensor) -> torch.Tensor:
+    """Where ``error`` is above ``before``, or failed (NaN) where ``before`` did not."""
+    return (error > before) | (error.isnan() & ~before.isnan())
 
 
 def _dense(fit: LightFit, judge: Judge, ka: torch.Tensor) -> torch.Tensor:

@@ -308,6 +308,8 @@ def _search_block(
         damping, iterations, ka_value, plan[-1].until, effort.tolerance, model,
     )  # fmt: skip
     scores = refined.cost if judge is None else _judged(refined, judge, ka, model, alive)
+    # A failed start (NaN: its linear solve broke down) never wins: argmin would take a NaN.
+    scores = torch.where(scores.isnan(), torch.inf, scores)
     winner = scores.view(batch, alive).argmin(dim=1) + alive * panorama
     best = refined.select(winner)
     return Found(

@@ -269,3 +269,30 @@ def test_five_to_eight_lights_narrow_the_refined_starts_on_320_points(monkeypatc
     # The lowest cost on all the points wins (no judge given).
     winner = final[4].cost.view(2, 5).argmin(dim=1) + 5 * torch.arange(2)
     assert torch.allclose(fit.directions, final[4].directions[winner].float(), atol=1e-6)
+
+
+@pytest.mark.parametrize("judged", [False, True])
+def test_a_failed_refined_start_never_wins(monkeypatch, judged) -> None:
+    """A refined start whose linear solve broke down (NaN cost and linear part) loses to any
+    finite one, by cost and by the dense judge alike: argmin alone would pick the NaN."""
+    normals = probe_normals(320)
+    pixels = torch.stack([load_panorama(SAMPLE_FILES[0]), load_panorama(SAMPLE_FILES[1])])
+    targets = probe_radiance(pixels, normals)
+    dense = probe_radiance(pixels, dense_normals()) if judged else None
+    real_run_lm = search.run_lm
+
+    def failing_first(backend, stage_normals, *args, **kwargs):
+        solved = real_run_lm(backend, stage_normals, *args, **kwargs)
+        if stage_normals.shape[0] != normals.shape[0]:
+            return solved  # a screening or narrowing stage
+        alive = solved.cost.shape[0] // targets.shape[0]
+        broken = torch.arange(solved.cost.shape[0]) % alive == 0  # each panorama's first
+        return solved._replace(
+            cost=torch.where(broken, torch.nan, solved.cost),
+            linear=torch.where(broken.view(-1, 1, 1), torch.nan, solved.linear),
+        )
+
+    monkeypatch.setattr(search, "run_lm", failing_first)
+    fit = fit_lights(targets, normals, 4, dense_targets=dense, backend="torch")
+    assert bool(fit.rel_rmse.isfinite().all()), fit.rel_rmse
+    assert bool(fit.radiance.isfinite().all()) and bool(fit.ambient.isfinite().all())
