@@ -16,7 +16,8 @@
  * G only make the gradient and the Gauss-Newton matrix, which choose a step and predict its
  * gain but never judge a trial (the cost decides whether a step is kept): those are
  * multiplied in single precision, twice the lanes per instruction (relative error ~1e-6, as
- * in the float32 torch solver). All else is double.
+ * in the float32 torch solver), and with AVX the rows G are made in it too. All else is
+ * double.
  *
  * Layout: normals (P, 3), targets (T, P, 3), directions (count, N, 3), linear (count, 1 + N, 3)
  * (ambient row first), all row-major and contiguous. Angle unknowns are ordered as in
@@ -59,12 +60,14 @@ typedef int64_t mask __attribute__((vector_size(LANES * sizeof(double))));
 typedef float vecf __attribute__((vector_size(LANES * sizeof(double)))); /* 2 LANES floats */
 #define LANES_F (2 * LANES)
 typedef float halff __attribute__((vector_size(LANES * sizeof(float)))); /* LANES floats */
+typedef int32_t maskf __attribute__((vector_size(LANES * sizeof(double)))); /* per float */
 #define TILE 4 /* rows per register tile of the Gram product (DEFINE_TILE is written for 4) */
 
 typedef struct {
     int n_lights, n_points;
     int padded;                      /* P rounded up to LANES_F */
     const double *nx, *ny, *nz;      /* (padded,) normals by component, zero past P */
+    const float *fx, *fy, *fz;       /* the same in single precision (the tangent rows) */
     /* X in two parts. Double: [L_R, L_G, L_B, 1, C, zeros] (d_rows), for Phi^T Phi, Phi^T L
      * and the cost. Float: [G1, G2, zeros, C, zeros, L_R, L_G, L_B, 1] (f_rows), whose products
      * with G only make the gradient and the Gauss-Newton matrix (they choose steps; the cost
@@ -224,6 +227,24 @@ static inline vecf loadf(const float *p) {
     vecf v;
     memcpy(&v, p, sizeof(vecf));
     return v;
+}
+
+/* The float vector of two halves, low lanes first (by a shuffle in registers where the
+ * compiler has one: a copy through memory stalls the load that follows it). */
+static inline vecf joined(halff low, halff high) {
+#if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
+#if LANES == 8
+    return __builtin_shufflevector(low, high, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14,
+                                   15);
+#else
+    return __builtin_shufflevector(low, high, 0, 1, 2, 3, 4, 5, 6, 7);
+#endif
+#else
+    vecf v;
+    memcpy(&v, &low, sizeof(halff));
+    memcpy((char *)&v + sizeof(halff), &high, sizeof(halff));
+    return v;
+#endif
 }
 
 DEFINE_TILE(tile_double, double, load, LANES)
@@ -477,9 +498,14 @@ INLINE void evaluate_cost(Problem *q, Point *at, const int N) {
 INLINE void evaluate_slopes(Problem *q, Point *at, const int N) {
     const int P = q->padded, m = N + 1, n = 2 * N;
     const double ka = q->ka;
-    const double *nx = q->nx, *ny = q->ny, *nz = q->nz;
     const size_t stride = (size_t)P;
     const int C0 = 4, FC0 = q->g_rows, FL0 = q->g_rows + q->c_rows; /* first rows of C, L */
+    /* The float rows: C rounded from its double row, and G1, G2 (the normals along each
+     * tangent) kept where C is lit. Where a float vector is one register (AVX), G is made in
+     * single precision from float normals and tangents (relative error ~1e-7, below that of
+     * its products; 5-7 % of a step at 320 and 1280 points); where it is split in two (SSE,
+     * NEON), in double and rounded, which GCC compiles better there (the float version was
+     * 12-19 % slower in an x86-64 baseline build). */
     for (int k = 0; k < N; k++) {
         const double *d = at->directions + 3 * k;
         double *t1 = q->t1 + 3 * k, *t2 = q->t2 + 3 * k;
@@ -487,12 +513,30 @@ INLINE void evaluate_slopes(Problem *q, Point *at, const int N) {
         const double *restrict ck = q->xd + (C0 + k) * stride;
         float *restrict g1 = q->xf + k * stride, *restrict g2 = q->xf + (N + k) * stride,
                         *restrict cf = q->xf + (FC0 + k) * stride;
+#if defined(__AVX__)
+        const float *fx = q->fx, *fy = q->fy, *fz = q->fz;
+        const float u0 = (float)t1[0], u1 = (float)t1[1], u2 = (float)t1[2];
+        const float w0 = (float)t2[0], w1 = (float)t2[1], w2 = (float)t2[2];
+        const vecf zero = {0};
+        for (int p = 0; p < P; p += LANES_F) {
+            const vecf cosine = joined(__builtin_convertvector(load(ck + p), halff),
+                                       __builtin_convertvector(load(ck + p + LANES), halff));
+            const maskf lit = cosine > zero; /* all ones where lit */
+            const vecf ux = loadf(fx + p), uy = loadf(fy + p), uz = loadf(fz + p);
+            const vecf along1 = (vecf)((maskf)(ux * u0 + uy * u1 + uz * u2) & lit),
+                       along2 = (vecf)((maskf)(ux * w0 + uy * w1 + uz * w2) & lit);
+            memcpy(cf + p, &cosine, sizeof(vecf));
+            memcpy(g1 + p, &along1, sizeof(vecf));
+            memcpy(g2 + p, &along2, sizeof(vecf));
+        }
+#else
+        const double *nx = q->nx, *ny = q->ny, *nz = q->nz;
         const double u0 = t1[0], u1 = t1[1], u2 = t1[2], w0 = t2[0], w1 = t2[1], w2 = t2[2];
         const vec zero = {0};
         for (int p = 0; p < P; p += LANES) {
             vec ux = load(nx + p), uy = load(ny + p), uz = load(nz + p);
             vec cosine = load(ck + p);
-            mask lit = cosine > zero; /* all ones where lit: the products keep only lit points */
+            mask lit = cosine > zero; /* all ones where lit */
             halff rows[3] = {
                 __builtin_convertvector(cosine, halff),
                 __builtin_convertvector((vec)((mask)(ux * u0 + uy * u1 + uz * u2) & lit), halff),
@@ -502,6 +546,7 @@ INLINE void evaluate_slopes(Problem *q, Point *at, const int N) {
             memcpy(g1 + p, &rows[1], sizeof(halff));
             memcpy(g2 + p, &rows[2], sizeof(halff));
         }
+#endif
     }
     /* Products of G with every float row. */
     double tile[TILE * TILE];
@@ -639,7 +684,7 @@ static int open_workspace(Workspace *w, int N, int P, const double *normals,
     const int padded = (P + LANES_F - 1) / LANES_F * LANES_F;
     const int c_rows = (N + TILE - 1) / TILE * TILE, g_rows = (2 * N + TILE - 1) / TILE * TILE;
     const int d_rows = 4 + c_rows, f_rows = g_rows + c_rows + 4;
-    const size_t doubles = 3 * (size_t)padded + (size_t)d_rows * padded
+    const size_t doubles = 3 * (size_t)padded + 3 * (size_t)padded / 2 + (size_t)d_rows * padded
                            + ((size_t)f_rows * padded + 1) / 2
                            + (size_t)d_rows * d_rows + (size_t)g_rows * f_rows
                            + 6 * (size_t)N + 4 * (size_t)m * m + 6 * (size_t)m
@@ -660,8 +705,11 @@ static int open_workspace(Workspace *w, int N, int P, const double *normals,
     q->d_rows = d_rows; q->f_rows = f_rows; q->g_rows = g_rows; q->c_rows = c_rows;
     q->xd = TAKE((size_t)d_rows * padded);
     double *nx = TAKE(padded), *ny = TAKE(padded), *nz = TAKE(padded);
+    float *fx = (float *)TAKE(padded / 2), *fy = (float *)TAKE(padded / 2),
+          *fz = (float *)TAKE(padded / 2); /* padded is even (a multiple of LANES_F) */
     q->xf = (float *)TAKE(((size_t)f_rows * padded + 1) / 2);
     q->nx = nx; q->ny = ny; q->nz = nz;
+    q->fx = fx; q->fy = fy; q->fz = fz;
     q->dd = TAKE((size_t)d_rows * d_rows);
     q->ff = TAKE((size_t)g_rows * f_rows);
     q->t1 = TAKE(3 * N); q->t2 = TAKE(3 * N);
@@ -684,6 +732,7 @@ static int open_workspace(Workspace *w, int N, int P, const double *normals,
     const int ones_f = g_rows + c_rows + 3;
     for (int p = 0; p < P; p++) {
         nx[p] = normals[3 * p]; ny[p] = normals[3 * p + 1]; nz[p] = normals[3 * p + 2];
+        fx[p] = (float)nx[p]; fy[p] = (float)ny[p]; fz[p] = (float)nz[p];
         q->xd[3 * (size_t)padded + p] = 1.0; /* the ones rows; zero past P */
         q->xf[ones_f * (size_t)padded + p] = 1.0f;
     }
@@ -879,8 +928,6 @@ int lf_linearize(int64_t count, int32_t n_lights, int32_t n_points, int64_t n_ta
     free(w.memory);
     return LF_OK;
 }
-
-typedef int32_t maskf __attribute__((vector_size(LANES * sizeof(double)))); /* per float */
 
 /* The first index of the largest of x (length a multiple of LANES_F; NaN never the largest,
  * 0 where all are -inf or NaN): every lane keeps its largest and where it first saw it. */
