@@ -7,8 +7,9 @@ thread and its rate is multiplied by the core count (as if one scipy process ran
 core). scipy solves a subset of the same problems from three kinds of start: the paper's
 (radiances 0.5 x the mean target, directions spread evenly), lightfit's own first start, and
 the best of 8 (the paper's and 7 random ones: what scipy needs to reach lightfit's error).
-Both rates are the best of ``--repeats`` timed passes. Errors are rel_rmse on the probe
-points; medians are over the same subset. Every backend of ``fit_lights`` is timed on the same
+Both rates are the best of ``--repeats`` timed passes, scipy's and the fit's taken in turn
+(so that a drift of the machine's speed during the run falls on both). Errors are rel_rmse
+on the probe points; medians are over the same subset. Every backend of ``fit_lights`` is timed on the same
 problems in the same run (``--backends``; ``native`` is skipped where the kernel cannot be
 built), and their records are compared: the largest relative difference of the rel_rmse and
 the share of panoramas whose lights agree within 1e-4 relative.
@@ -40,15 +41,6 @@ from lightfit_torch import native  # noqa: E402
 from lightfit_torch.fit import FITTING_FACES, fit_lights, initial_lights, rel_rmse  # noqa: E402
 from lightfit_torch.frames import luminance  # noqa: E402
 from lightfit_torch.model import shade  # noqa: E402
-
-
-def scipy_run(targets, normals, n_lights, ka, start_kind, repeats=1):
-    """scipy's rate (problems per second, the best of ``repeats`` passes) and its errors."""
-    rates = []
-    for _ in range(repeats):
-        rate, errors = _scipy_pass(targets, normals, n_lights, ka, start_kind)
-        rates.append(rate)
-    return max(rates), errors
 
 
 def _scipy_pass(targets, normals, n_lights, ka, start_kind):
@@ -141,30 +133,42 @@ def main() -> int:
     all_targets, normals = _targets.rotated_targets(max(batches), n_faces=args.faces)
 
     results = []
+    kinds = ("paper", "lightfit_start", "best_of_8")
     for n_lights in light_counts:
         fit_lights(all_targets[:8], normals, n_lights, args.ka)  # warm-up
         subset = all_targets[: args.scipy_problems]
-        scipy = {}
-        for kind in ("paper", "lightfit_start", "best_of_8"):
-            rate, errors = scipy_run(subset, normals, n_lights, args.ka, kind, args.repeats)
-            scipy[kind] = {
-                "panoramas_per_second_one_core": rate,
-                "panoramas_per_second_all_cores": rate * args.threads,
-                "median_rel_rmse": statistics.median(errors),
-            }
         backends = [b for b in args.backends.split(",") if b != "native" or native.available()]
-        for batch in batches:
-            targets = all_targets[:batch]
-            row = {"lights": n_lights, "batch": batch, "scipy": scipy, "backends": {}}
-            fits = {}
-            for backend in backends:
-                fit_lights(all_targets[:8], normals, n_lights, args.ka, backend=backend)
-                best = float("inf")
-                for _ in range(args.repeats):
+        for backend in backends:
+            fit_lights(all_targets[:8], normals, n_lights, args.ka, backend=backend)
+        # The passes alternate, scipy's and then each fit's, and each rate is the best of its
+        # passes: a change of the machine's speed during the run (a shared VM's moved scipy's
+        # rate by 30 % between runs) falls on both sides of a ratio alike.
+        scipy_rates = {kind: [] for kind in kinds}
+        scipy_errors, seconds, fits = {}, {}, {}
+        for _ in range(args.repeats):
+            for kind in kinds:
+                rate, scipy_errors[kind] = _scipy_pass(subset, normals, n_lights, args.ka, kind)
+                scipy_rates[kind].append(rate)
+            for batch in batches:
+                for backend in backends:
                     start = time.perf_counter()
-                    fit = fit_lights(targets, normals, n_lights, args.ka, backend=backend)
-                    best = min(best, time.perf_counter() - start)
-                fits[backend] = fit
+                    fit = fit_lights(all_targets[:batch], normals, n_lights, args.ka,
+                                     backend=backend)  # fmt: skip
+                    elapsed = time.perf_counter() - start
+                    seconds[batch, backend] = min(seconds.get((batch, backend), elapsed), elapsed)
+                    fits[batch, backend] = fit
+        scipy = {
+            kind: {
+                "panoramas_per_second_one_core": max(scipy_rates[kind]),
+                "panoramas_per_second_all_cores": max(scipy_rates[kind]) * args.threads,
+                "median_rel_rmse": statistics.median(scipy_errors[kind]),
+            }
+            for kind in kinds
+        }
+        for batch in batches:
+            row = {"lights": n_lights, "batch": batch, "scipy": scipy, "backends": {}}
+            for backend in backends:
+                fit, best = fits[batch, backend], seconds[batch, backend]
                 rate = batch / best
                 sub = fit.rel_rmse[: args.scipy_problems]
                 entry = {
@@ -185,8 +189,8 @@ def main() -> int:
                     f"{entry['speedup_vs_scipy_lightfit_start']:.1f}x scipy (lightfit start)",
                     file=sys.stderr,
                 )
-            if len(fits) > 1:
-                row["agreement"] = _agreement(*fits.values())
+            if len(backends) > 1:
+                row["agreement"] = _agreement(*(fits[batch, b] for b in backends))
             results.append(row)
     report = {
         "benchmark": "fit_throughput",
