@@ -50,6 +50,12 @@ typedef struct {
 } Damping;
 
 /* Vectors of the widest SIMD the compiler targets (GCC / Clang vector extensions). */
+/* Whether the compiler has __builtin_shufflevector (Clang; GCC from 12). */
+#if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
+#define HAVE_SHUFFLE 1
+#else
+#define HAVE_SHUFFLE 0
+#endif
 #if defined(__AVX512F__)
 #define LANES 8
 #else
@@ -147,7 +153,7 @@ typedef vecf vecfloat_t;
  * screening's 120 points). A float tile is summed in float, as its products were accumulated
  * (they only choose steps). Without __builtin_shufflevector (GCC before 12) the lanes are
  * summed in turn. */
-#if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
+#if HAVE_SHUFFLE
 #define SHUFFLE __builtin_shufflevector
 /* Sixteen vectors of 8 lanes: after three levels, lane i of the h-th of two vectors holds the
  * sum of entry 8 h + bitreverse3(i); a last shuffle puts them in order. */
@@ -229,23 +235,24 @@ static inline vecf loadf(const float *p) {
     return v;
 }
 
-/* The float vector of two halves, low lanes first (by a shuffle in registers where the
- * compiler has one: a copy through memory stalls the load that follows it). */
+/* Whether evaluate_slopes makes the tangent rows in single precision (see there). */
+#if defined(__AVX__) && HAVE_SHUFFLE
+#define FLOAT_TANGENTS 1
+#else
+#define FLOAT_TANGENTS 0
+#endif
+
+#if FLOAT_TANGENTS
+/* The float vector of two halves, low lanes first, in registers (evaluate_slopes). */
 static inline vecf joined(halff low, halff high) {
-#if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
 #if LANES == 8
     return __builtin_shufflevector(low, high, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14,
                                    15);
 #else
     return __builtin_shufflevector(low, high, 0, 1, 2, 3, 4, 5, 6, 7);
 #endif
-#else
-    vecf v;
-    memcpy(&v, &low, sizeof(halff));
-    memcpy((char *)&v + sizeof(halff), &high, sizeof(halff));
-    return v;
-#endif
 }
+#endif
 
 DEFINE_TILE(tile_double, double, load, LANES)
 DEFINE_TILE(tile_float, float, loadf, LANES_F)
@@ -501,11 +508,12 @@ INLINE void evaluate_slopes(Problem *q, Point *at, const int N) {
     const size_t stride = (size_t)P;
     const int C0 = 4, FC0 = q->g_rows, FL0 = q->g_rows + q->c_rows; /* first rows of C, L */
     /* The float rows: C rounded from its double row, and G1, G2 (the normals along each
-     * tangent) kept where C is lit. Where a float vector is one register (AVX), G is made in
-     * single precision from float normals and tangents (relative error ~1e-7, below that of
-     * its products; 5-7 % of a step at 320 and 1280 points); where it is split in two (SSE,
-     * NEON), in double and rounded, which GCC compiles better there (the float version was
-     * 12-19 % slower in an x86-64 baseline build). */
+     * tangent) kept where C is lit. Where a float vector is one register (AVX) and its halves
+     * join in registers (joined), G is made in single precision from float normals and
+     * tangents (relative error ~1e-7, below that of its products; 5-7 % of a step at 320 and
+     * 1280 points); elsewhere, as where a vector is split in two (SSE, NEON), in double and
+     * rounded, which GCC compiles better there (the float version was 12-19 % slower in an
+     * x86-64 baseline build; joined through memory stalls the load that follows). */
     for (int k = 0; k < N; k++) {
         const double *d = at->directions + 3 * k;
         double *t1 = q->t1 + 3 * k, *t2 = q->t2 + 3 * k;
@@ -513,7 +521,7 @@ INLINE void evaluate_slopes(Problem *q, Point *at, const int N) {
         const double *restrict ck = q->xd + (C0 + k) * stride;
         float *restrict g1 = q->xf + k * stride, *restrict g2 = q->xf + (N + k) * stride,
                         *restrict cf = q->xf + (FC0 + k) * stride;
-#if defined(__AVX__)
+#if FLOAT_TANGENTS
         const float *fx = q->fx, *fy = q->fy, *fz = q->fz;
         const float u0 = (float)t1[0], u1 = (float)t1[1], u2 = (float)t1[2];
         const float w0 = (float)t2[0], w1 = (float)t2[1], w2 = (float)t2[2];
