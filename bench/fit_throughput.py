@@ -9,10 +9,10 @@ core). scipy solves a subset of the same problems from three kinds of start: the
 the best of 8 (the paper's and 7 random ones: what scipy needs to reach lightfit's error).
 Both rates are the best of ``--repeats`` timed passes, scipy's and the fit's taken in turn
 (so that a drift of the machine's speed during the run falls on both). Errors are rel_rmse
-on the probe points; medians are over the same subset. Every backend of ``fit_lights`` is timed on the same
-problems in the same run (``--backends``; ``native`` is skipped where the kernel cannot be
-built), and their records are compared: the largest relative difference of the rel_rmse and
-the share of panoramas whose lights agree within 1e-4 relative.
+on the probe points; medians are over the same subset. Every backend of ``fit_lights`` is
+timed on the same problems in the same run (``--backends``; ``native`` is skipped where the
+kernel cannot be built), and their records are compared: the largest relative difference of
+the rel_rmse and the share of panoramas whose lights agree within 1e-4 relative.
 
     python bench/fit_throughput.py [--lights 4] [--batches 1024] [--scipy-problems 32]
         [--backends native,torch]
@@ -135,10 +135,9 @@ def main() -> int:
     results = []
     kinds = ("paper", "lightfit_start", "best_of_8")
     for n_lights in light_counts:
-        fit_lights(all_targets[:8], normals, n_lights, args.ka)  # warm-up
         subset = all_targets[: args.scipy_problems]
         backends = [b for b in args.backends.split(",") if b != "native" or native.available()]
-        for backend in backends:
+        for backend in backends:  # warm-up
             fit_lights(all_targets[:8], normals, n_lights, args.ka, backend=backend)
         # The passes alternate, scipy's and then each fit's, and each rate is the best of its
         # passes: a change of the machine's speed during the run (a shared VM's moved scipy's
