@@ -37,10 +37,11 @@ import _reference  # noqa: E402
 from _targets import random_rotations  # noqa: E402
 
 from lightfit_torch.dense import dense_normals  # noqa: E402
-from lightfit_torch.fit import FITTING_FACES, fit_lights, rel_rmse  # noqa: E402
+from lightfit_torch.fit import fit_lights, rel_rmse  # noqa: E402
 from lightfit_torch.frames import fibonacci_sphere, probe_normals  # noqa: E402
 from lightfit_torch.ibl import probe_radiance, probe_radiance_exact  # noqa: E402
 from lightfit_torch.io import find_panoramas, load_panorama  # noqa: E402
+from lightfit_torch.limits import FITTING_FACES  # noqa: E402
 from lightfit_torch.model import shade  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent

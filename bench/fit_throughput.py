@@ -38,8 +38,9 @@ import _reference  # noqa: E402
 import _targets  # noqa: E402
 
 from lightfit_torch import native  # noqa: E402
-from lightfit_torch.fit import FITTING_FACES, fit_lights, initial_lights, rel_rmse  # noqa: E402
+from lightfit_torch.fit import fit_lights, initial_lights, rel_rmse  # noqa: E402
 from lightfit_torch.frames import luminance  # noqa: E402
+from lightfit_torch.limits import FITTING_FACES  # noqa: E402
 from lightfit_torch.model import shade  # noqa: E402
 
 

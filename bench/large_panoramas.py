@@ -43,13 +43,14 @@ sys.path.insert(0, str(ROOT / "bench"))
 from _memory import run_measured  # noqa: E402
 
 from lightfit_torch import io as lio  # noqa: E402
+from lightfit_torch.io.write import float_to_rgbe, rle_encode  # noqa: E402
 
 SAMPLE = ROOT / "examples" / "hdri" / "courtyard.exr"
 # A reader's work on one file (or, given "", only the imports), in a process of its own.
 _PREPARE = """
 import json, sys, time
 import torch
-from lightfit_torch.pipeline import Prepared, prepare
+from lightfit_torch.batch.pipeline import Prepared, prepare
 torch.set_num_threads(1)
 if sys.argv[1]:
     start = time.perf_counter()
@@ -106,7 +107,7 @@ def _write_hdr(path: Path, height: int, seed: int) -> None:
     with open(path, "wb") as file:
         file.write(f"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y {height} +X {2 * height}\n".encode())
         for strip in _strips(height, seed):
-            file.write(lio._rle_encode(lio._float_to_rgbe(strip, str(path))))
+            file.write(rle_encode(float_to_rgbe(strip, str(path))))
 
 
 def main() -> int:

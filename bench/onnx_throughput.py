@@ -39,16 +39,14 @@ from lightfit_torch.dense import dense_normals  # noqa: E402
 from lightfit_torch.fit import fit_lights  # noqa: E402
 from lightfit_torch.ibl import probe_radiance  # noqa: E402
 from lightfit_torch.io import load_panorama  # noqa: E402
-from lightfit_torch.onnx_export import DEFAULT_LIGHTS, FIT_FILE, PROBE_FILE  # noqa: E402
-from lightfit_torch.onnx_fit import (  # noqa: E402
+from lightfit_torch.onnx.common import (  # noqa: E402
+    DEFAULT_LIGHTS,
+    FIT_FILE,
+    PROBE_FILE,
     PROBE_POINTS,
-    export_estimator,
-    export_probe,
-    load_estimator,
-    load_probe,
-    run_estimator,
-    run_probe,
 )
+from lightfit_torch.onnx.fit import export_estimator, load_estimator, run_estimator  # noqa: E402
+from lightfit_torch.onnx.probe import export_probe, load_probe, run_probe  # noqa: E402
 
 
 def main() -> int:

@@ -35,8 +35,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from lightfit_torch import ibl, native  # noqa: E402
+from lightfit_torch.batch.pipeline import prepare  # noqa: E402
 from lightfit_torch.dense import dense_normals  # noqa: E402
-from lightfit_torch.fit import FITTING_FACES  # noqa: E402
 from lightfit_torch.frames import probe_normals  # noqa: E402
 from lightfit_torch.ibl import (  # noqa: E402
     MomentAccumulator,
@@ -44,7 +44,7 @@ from lightfit_torch.ibl import (  # noqa: E402
     probe_radiance_from_moments,
 )
 from lightfit_torch.io import load_panorama, open_panorama, read_panorama, write_exr  # noqa: E402
-from lightfit_torch.pipeline import prepare  # noqa: E402
+from lightfit_torch.limits import FITTING_FACES  # noqa: E402
 
 SAMPLES = sorted((ROOT / "examples" / "hdri").glob("*.exr"))
 

@@ -25,9 +25,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _targets  # noqa: E402
 
 from lightfit_torch import native  # noqa: E402
-from lightfit_torch.backends import run_lm  # noqa: E402
-from lightfit_torch.fit import FITTING_FACES  # noqa: E402
-from lightfit_torch.starts import screening_points, start_directions  # noqa: E402
+from lightfit_torch.limits import FITTING_FACES  # noqa: E402
+from lightfit_torch.solver.backends import run_lm  # noqa: E402
+from lightfit_torch.solver.starts import screening_points, start_directions  # noqa: E402
 
 
 def main() -> int:

@@ -33,7 +33,7 @@ import _targets  # noqa: E402
 from _timing import best_seconds  # noqa: E402
 
 from lightfit_torch.fit import fit_lights  # noqa: E402
-from lightfit_torch.projection import Projected  # noqa: E402
+from lightfit_torch.solver.varpro import Projected  # noqa: E402
 
 
 def main() -> int:

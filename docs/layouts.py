@@ -15,7 +15,7 @@ import torch
 from PIL import Image, ImageDraw, ImageFont
 
 from lightfit_torch.frames import direction_to_azimuth_elevation
-from lightfit_torch.projections import direction_to_image_uv, image_uv_to_direction
+from lightfit_torch.io.layouts import direction_to_image_uv, image_uv_to_direction
 
 LAYOUTS = {
     "latlong": (180, 360),

@@ -25,16 +25,16 @@ import torch
 from lightfit_torch.dense import dense_normals as default_dense_normals
 from lightfit_torch.dense import dense_rel_rmse
 from lightfit_torch.errors import LightfitError
-from lightfit_torch.fit import MAX_LIGHTS, LightFit, fit_lights, rel_rmse
+from lightfit_torch.fit import LightFit, fit_lights, rel_rmse
+from lightfit_torch.limits import DEFAULT_MAX_LIGHTS, MAX_LIGHTS
 from lightfit_torch.model import shade
-from lightfit_torch.search import Effort, search_effort
-from lightfit_torch.starts import grown_start, ka_tensor
+from lightfit_torch.solver.search import Effort, search_effort
+from lightfit_torch.solver.starts import grown_start, ka_tensor
 
 __all__ = [
-    "DEFAULT_MAX_LIGHTS", "CountedLights", "ambient_only", "count_effort", "fit_light_count",
+    "CountedLights", "ambient_only", "count_effort", "fit_light_count",
 ]  # fmt: skip
 
-DEFAULT_MAX_LIGHTS = 16
 # Beyond this many lights the warm start carries the search (``count_effort``).
 GLOBAL_SEARCH_LIGHTS = 4
 
@@ -116,7 +116,7 @@ def fit_light_count(
         dense_targets: (B, D, 3) true probe radiances at ``dense_normals`` (D, 3), from the
             same moments (default normals: ``dense.dense_normals``).
         max_error: the dense relative error to meet, in (0, 1).
-        max_lights: K, the most lights tried (1 to ``fit.MAX_LIGHTS``).
+        max_lights: K, the most lights tried (1 to ``limits.MAX_LIGHTS``).
         ka, backend: as for ``fit_lights``.
         effort: the search effort of each N (default :func:`count_effort`).
 

@@ -15,9 +15,9 @@ from functools import lru_cache
 import torch
 
 from lightfit_torch.frames import icosphere
-from lightfit_torch.model import shade
+from lightfit_torch.model import DIRECTIONAL, LightModel
 
-__all__ = ["DENSE_POINTS", "dense_normals", "dense_rel_rmse"]
+__all__ = ["DENSE_POINTS", "dense_normals", "dense_rel_rmse", "dense_squared_error"]
 
 # Vertices of the icosphere subdivided 4 times: 10 * 4**4 + 2.
 DENSE_SUBDIVISIONS = 4
@@ -34,6 +34,46 @@ def dense_normals(dtype: torch.dtype = torch.float32) -> torch.Tensor:
     return _dense_normals(dtype).clone()
 
 
+def dense_squared_error(
+    dense_targets: torch.Tensor,
+    ambient: torch.Tensor,
+    directions: torch.Tensor,
+    radiance: torch.Tensor,
+    ka: float | torch.Tensor = 1.0,
+    normals: torch.Tensor | None = None,
+    shape: torch.Tensor | None = None,
+    model: LightModel = DIRECTIONAL,
+) -> torch.Tensor:
+    """||shade - true IBL||^2 on the dense normals, summed over normals and channels, in float64.
+
+    The one dense error of the package: the search's judge ranks refined starts by it, the fit
+    of N grown from N - 1 and the light count compare fits by it (through
+    :func:`dense_rel_rmse`), and records report it. Everything is shaded in float64, so two
+    fits are ranked by their lights, not by the rounding of their shading.
+
+    Args:
+        dense_targets: (..., D, 3) true probe radiance at ``normals`` (``ibl.probe_radiance``
+            or a moment accumulator's ``probe_radiance(dense_normals())``).
+        ambient (..., 3), directions (..., N, 3), radiance (..., N, 3): the lights; N may be 0.
+        ka: the ambient coefficient.
+        normals: (D, 3); default :func:`dense_normals` in the targets' dtype.
+        shape: (..., N, E) the lights' shape parameters, for a ``model`` that has some.
+        model: the light model the lights belong to (``model.DIRECTIONAL``: the paper's).
+
+    Returns:
+        (...) float64.
+    """
+    if normals is None:
+        normals = _dense_normals(dense_targets.dtype).to(dense_targets.device)
+    wide = torch.float64
+    prediction = model.shade(
+        normals.to(wide), ambient.to(wide), directions.to(wide), radiance.to(wide),
+        None if shape is None else shape.to(wide),
+        ka.to(wide) if isinstance(ka, torch.Tensor) else ka,
+    )  # fmt: skip
+    return (prediction - dense_targets.to(wide)).square().sum(dim=(-1, -2))
+
+
 def dense_rel_rmse(
     dense_targets: torch.Tensor,
     ambient: torch.Tensor,
@@ -41,22 +81,20 @@ def dense_rel_rmse(
     radiance: torch.Tensor,
     ka: float | torch.Tensor = 1.0,
     normals: torch.Tensor | None = None,
+    shape: torch.Tensor | None = None,
+    model: LightModel = DIRECTIONAL,
 ) -> torch.Tensor:
     """||shade - true IBL|| / ||true IBL|| on the dense normals (0 where both are 0).
 
     Args:
-        dense_targets: (..., D, 3) true probe radiance at ``normals`` (``ibl.probe_radiance``
-            or a moment accumulator's ``probe_radiance(dense_normals())``).
-        ambient (..., 3), directions (..., N, 3), radiance (..., N, 3): the lights; N may be 0.
-        normals: (D, 3); default :func:`dense_normals` in the targets' dtype.
+        as :func:`dense_squared_error`.
 
     Returns:
         (...) the dense relative error, in float64.
     """
-    if normals is None:
-        normals = _dense_normals(dense_targets.dtype).to(dense_targets.device)
-    prediction = shade(normals, ambient, directions, radiance, ka).to(torch.float64)
-    truth = dense_targets.to(torch.float64)
-    error = (prediction - truth).square().sum(dim=(-1, -2)).sqrt()
-    scale = truth.square().sum(dim=(-1, -2)).sqrt()
+    squared = dense_squared_error(
+        dense_targets, ambient, directions, radiance, ka, normals, shape, model
+    )  # fmt: skip
+    error = squared.sqrt()
+    scale = dense_targets.to(torch.float64).square().sum(dim=(-1, -2)).sqrt()
     return torch.where(scale > 0, error / scale.clamp_min(torch.finfo(torch.float64).tiny), error)

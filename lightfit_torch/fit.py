@@ -31,20 +31,19 @@ from typing import NamedTuple
 
 import torch
 
-from lightfit_torch import driver
-from lightfit_torch.backends import choose
 from lightfit_torch.dense import dense_normals as default_dense_normals
 from lightfit_torch.dense import dense_rel_rmse
 from lightfit_torch.errors import LightfitError
-from lightfit_torch.linalg import cholesky_solve
+from lightfit_torch.limits import MAX_LIGHTS
 from lightfit_torch.model import DIRECTIONAL, LightModel, shade
-from lightfit_torch.refine import FullProblem
-from lightfit_torch.search import GROW_AFTER, Effort, Judge, search, search_effort
-from lightfit_torch.starts import grown_start, initial_lights, ka_tensor
+from lightfit_torch.solver import driver
+from lightfit_torch.solver.backends import choose
+from lightfit_torch.solver.full import FullProblem
+from lightfit_torch.solver.linalg import cholesky_solve
+from lightfit_torch.solver.search import GROW_AFTER, Effort, Judge, search, search_effort
+from lightfit_torch.solver.starts import grown_start, initial_lights, ka_tensor
 
 __all__ = [
-    "MAX_LIGHTS",
-    "FITTING_FACES",
     "LightFit",
     "RefineResult",
     "fit_lights",
@@ -52,19 +51,6 @@ __all__ = [
     "refine_lights",
     "rel_rmse",
 ]
-
-# The most lights a fit takes (the compiled kernel's bound is 64: LF_MAX_LIGHTS).
-MAX_LIGHTS = 32
-# The probe faces lightfit fits on: 1280 (the paper's 320, each face split in four), for
-# every N; ``--probe-faces 320`` fits on the paper's probe. Measured against the best of 8
-# scipy fits on 1280 points, both scored on 2562 even normals against the exact IBL (the 8
-# samples and 16 rotated views, ``bench/fit_quality.py``): fitted on 320 points, lightfit was
-# within 5 % on 50 % of the pairs at N = 8 (median ratio 1.043), its median 1.012 at N = 4,
-# as the lights learn the gaps between the points; on 1280 points, 100 % at N = 8 (median
-# 0.999) and medians of 1.000 at N = 1, 2 and 4. Beyond 8 lights (fits of N grown from
-# N - 1), the dense error rose with N by up to 15 % on 320 points (a studio, N = 21) and fell
-# at every N from 10 to 24 on 1280.
-FITTING_FACES = 1280
 
 
 @dataclass

@@ -20,7 +20,7 @@ Convention:
     ``elevation_deg`` is 90 - theta in degrees, +90 straight up.
 
     Other layouts of a light probe (Debevec's angular map, the mirror ball, cube crosses and
-    strips) are stated in :mod:`lightfit_torch.projections`: the same world frame, their pixel
+    strips) are stated in :mod:`lightfit_torch.io.layouts`: the same world frame, their pixel
     directions and exact per-pixel solid angles. Everything above holds for ``latlong``.
 """
 

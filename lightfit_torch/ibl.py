@@ -33,7 +33,7 @@ in the reader processes), the same sums run as one sweep over the cells in C
 (``native/probe.c``), a few times faster on one thread.
 
 Other layouts (angular maps, mirror balls, cube crosses and strips, ``projections``) have no
-row structure to exploit: :class:`ProjectedMomentAccumulator` takes each pixel's direction and
+row structure to exploit: :class:`LayoutMomentAccumulator` takes each pixel's direction and
 exact solid angle from ``projections.pixel_geometry`` (a block of rows at a time, so memory
 stays bounded as for latlong) and adds its moment ``L omega l`` to the cell of a 64 x 128
 equirectangular grid of the sphere that holds its direction. Every cell's moment is then a sum
@@ -54,12 +54,13 @@ import torch
 
 from lightfit_torch import native
 from lightfit_torch.frames import equirect_directions, equirect_row_solid_angles
-from lightfit_torch.projections import check_shape, pixel_geometry
+from lightfit_torch.io.layouts import check_shape, pixel_geometry
 
 __all__ = [
     "DEFAULT_CELLS",
+    "LayoutMomentAccumulator",
     "MomentAccumulator",
-    "ProjectedMomentAccumulator",
+    "MomentSums",
     "moment_accumulator",
     "direction_moments",
     "probe_radiance",
@@ -143,8 +144,77 @@ def _block(
     return planes, batch, n, k
 
 
-class MomentAccumulator:
-    """Cell moments of panoramas gathered from blocks of their pixels (see :meth:`add`).
+class MomentSums:
+    """The accumulator core: cell moments of images gathered from blocks of their pixels.
+
+    Every accumulator checks a block the same way, keeps its sums in float64 from the first
+    block on, and turns them into probe radiances the same way; what differs is how a block's
+    pixels reach their cells (:meth:`_accumulate`) and how the sums are laid out
+    (:meth:`moments`).
+
+    Args:
+        height, width: size of the image(s) in pixels.
+        grid: (rows, columns) of the cell grid the moments are kept on.
+        probe_size: the (height, width) :func:`probe_radiance_from_moments` takes the moments
+            with: the panorama's own for latlong, the grid's for the other layouts.
+    """
+
+    # What an image is called in the messages of :meth:`add`.
+    image = "image"
+
+    def __init__(
+        self, height: int, width: int, grid: tuple[int, int], probe_size: tuple[int, int]
+    ) -> None:
+        self.height, self.width = height, width
+        self.grid = (int(grid[0]), int(grid[1]))
+        self._probe_size = probe_size
+        self._sums: torch.Tensor | None = None  # float64, laid out by the subclass
+        self._dtype = torch.float32
+
+    def add(self, planes: torch.Tensor | np.ndarray, row: int, col: int = 0) -> None:
+        """Add the moments of a block of pixels.
+
+        Args:
+            planes: (..., 3, n, k) channel planes (R, G, B) of linear radiance, float32 or
+                float64, of the pixels in rows [row, row + n) and columns [col, col + k);
+                any leading dimensions are a batch of images. Not checked: finite, >= 0.
+            row, col: where the block's first pixel sits (row 0 is the top, column 0 left).
+        """
+        planes, batch, n, k = _block(planes, row, col, self.width, self.height, self.image)
+        if self._sums is None:
+            self._sums = self._zeros(planes, batch)
+            self._dtype = planes.dtype
+        if n and k:
+            self._accumulate(planes, row, col)
+
+    def _zeros(self, planes: torch.Tensor, batch: list[int]) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _accumulate(self, planes: torch.Tensor, row: int, col: int) -> None:
+        raise NotImplementedError
+
+    def moments(self) -> torch.Tensor:
+        """(..., C, 3, 3) moments so far, C = rows * columns of the grid, in the dtype of the
+        blocks: ``[..., cell, channel] = sum_j L_j omega_j l_j`` over the pixels added, a
+        vector in the world frame."""
+        raise NotImplementedError
+
+    def probe_radiance(self, *normals: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, ...]:
+        """(..., P, 3) probe radiance of the pixels added, for (P, 3) unit normals; given
+        several sets of normals, a tuple, one each (from one copy of the moments)."""
+        moments = self.moments()
+        height, width = self._probe_size
+        out = tuple(_radiance_of(moments, height, width, n, self.grid) for n in normals)
+        return out[0] if len(out) == 1 else out
+
+    def _checked_sums(self) -> torch.Tensor:
+        if self._sums is None:
+            raise ValueError("no pixels were added")
+        return self._sums
+
+
+class MomentAccumulator(MomentSums):
+    """Cell moments of equirectangular panoramas, gathered from blocks of their pixels.
 
     The moments of the whole are those of :func:`direction_moments`, up to float rounding;
     they are summed in float64.
@@ -154,27 +224,21 @@ class MomentAccumulator:
         cells: (rows, columns) of the grid; clipped to (H, W).
     """
 
+    image = "panorama"
+
     def __init__(self, height: int, width: int, cells: tuple[int, int] = DEFAULT_CELLS) -> None:
         if height < 1 or width < 1:
             raise ValueError(f"expected a panorama of at least 1 x 1 pixels, got {width}x{height}")
-        self.height, self.width = height, width
-        self.grid = _grid_shape(height, width, cells)
+        grid = _grid_shape(height, width, cells)
+        super().__init__(height, width, grid, (height, width))
         self._geometry = _grid(height, width, self.grid)
-        self._sums: torch.Tensor | None = None  # (cols, ..., 3c, rows, 3xyz) float64
-        self._dtype = torch.float32
 
-    def add(self, planes: torch.Tensor | np.ndarray, row: int, col: int = 0) -> None:
-        """Add the moments of a block of pixels.
+    def _zeros(self, planes: torch.Tensor, batch: list[int]) -> torch.Tensor:
+        rows, cols = self.grid
+        return planes.new_zeros(cols, *batch, 3, rows, 3, dtype=torch.float64)
 
-        Args:
-            planes: (..., 3, n, k) channel planes (R, G, B) of linear radiance, float32 or
-                float64, of the pixels in rows [row, row + n) and columns [col, col + k);
-                any leading dimensions are a batch of panoramas. Not checked: finite, >= 0.
-            row, col: where the block's first pixel sits (row 0 is up, column 0 left).
-        """
-        planes, batch, n, k = _block(planes, row, col, self.width, self.height, "panorama")
-        if n == 0 or k == 0:
-            return
+    def _accumulate(self, planes: torch.Tensor, row: int, col: int) -> None:
+        *batch, _, n, k = planes.shape
         dtype = planes.dtype
         geometry = self._geometry
         row_weights, sin_weights = (
@@ -197,10 +261,6 @@ class MomentAccumulator:
                 weights = row_weights[:, row + start : row + end]
                 reduced[..., i, :, :] = torch.matmul(weights, planes[..., start:end, :])
         sums, first_col, last_col = self._column_sums(reduced, col, sin_weights)
-        if self._sums is None:
-            rows, cols = self.grid
-            self._sums = planes.new_zeros(cols, *batch, 3, rows, 3, dtype=torch.float64)
-            self._dtype = dtype
         target = self._sums[first_col:last_col, ..., first_row:last_row, :]
         target += sums.view(target.shape)
 
@@ -246,9 +306,7 @@ class MomentAccumulator:
         the world frame. (A view, not contiguous: laid out as :func:`probe_radiance_from_moments`
         reads it.)
         """
-        if self._sums is None:
-            raise ValueError("no pixels were added")
-        cols, *batch, _, rows, _ = self._sums.shape
+        cols, *batch, _, rows, _ = self._checked_sums().shape
         lead = len(batch)
         # One copy, into the layout the probe operator reads: (cell, xyz) rows, (..., channel)
         # columns; the moments are a view of it.
@@ -257,16 +315,9 @@ class MomentAccumulator:
         moments = moments.view(rows * cols, 3, *batch, 3)
         return moments.permute(*range(2, 2 + lead), 0, lead + 2, 1)
 
-    def probe_radiance(self, *normals: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, ...]:
-        """(..., P, 3) probe radiance of the pixels added, for (P, 3) unit normals; given
-        several sets of normals, a tuple, one each (from one copy of the moments)."""
-        moments = self.moments()
-        out = tuple(_radiance_of(moments, self.height, self.width, n, self.grid) for n in normals)
-        return out[0] if len(out) == 1 else out
 
-
-class ProjectedMomentAccumulator:
-    """Cell moments of images in any layout of ``projections``, gathered from blocks of pixels.
+class LayoutMomentAccumulator(MomentSums):
+    """Cell moments of images in any layout of ``io.layouts``, gathered from blocks of pixels.
 
     Each pixel's moment ``L omega l`` (exact solid angle, direction of its centre) goes to the
     cell of a ``cells`` equirectangular grid of the sphere that holds its direction; pixels
@@ -277,7 +328,7 @@ class ProjectedMomentAccumulator:
 
     Args:
         height, width: size of the image(s) in pixels; the shape must fit ``projection``.
-        projection: one of ``projections.PROJECTIONS``.
+        projection: one of ``io.layouts.PROJECTIONS``.
         cells: (rows, columns) of the grid on the sphere.
     """
 
@@ -285,27 +336,16 @@ class ProjectedMomentAccumulator:
         self, height: int, width: int, projection: str, cells: tuple[int, int] = DEFAULT_CELLS
     ) -> None:
         check_shape(projection, height, width)
-        self.height, self.width, self.projection = height, width, projection
-        self.grid = (int(cells[0]), int(cells[1]))
-        self._sums: torch.Tensor | None = None  # (C, ..., 3c, 3xyz) float64
-        self._dtype = torch.float32
+        grid = (int(cells[0]), int(cells[1]))
+        super().__init__(height, width, grid, grid)
+        self.projection = projection
 
-    def add(self, planes: torch.Tensor | np.ndarray, row: int, col: int = 0) -> None:
-        """Add the moments of a block of pixels.
+    def _zeros(self, planes: torch.Tensor, batch: list[int]) -> torch.Tensor:
+        n_cells = self.grid[0] * self.grid[1]
+        return planes.new_zeros(n_cells, *batch, 3, 3, dtype=torch.float64)
 
-        Args:
-            planes: (..., 3, n, k) channel planes (R, G, B) of linear radiance, float32 or
-                float64, of the pixels in rows [row, row + n) and columns [col, col + k);
-                any leading dimensions are a batch of images. Not checked: finite, >= 0.
-            row, col: where the block's first pixel sits (row 0 is the top, column 0 left).
-        """
-        planes, batch, n, k = _block(planes, row, col, self.width, self.height, "image")
-        if self._sums is None:
-            n_cells = self.grid[0] * self.grid[1]
-            self._sums = planes.new_zeros(n_cells, *batch, 3, 3, dtype=torch.float64)
-            self._dtype = planes.dtype
-        if n == 0 or k == 0:
-            return
+    def _accumulate(self, planes: torch.Tensor, row: int, col: int) -> None:
+        n, k = planes.shape[-2:]
         pixel, cell, weighted = _binning(
             self.projection, self.height, self.width, self.grid, row, n, col, k
         )
@@ -320,29 +360,18 @@ class ProjectedMomentAccumulator:
             sums.index_add_(0, cell[start:stop], terms.double())
 
     def moments(self) -> torch.Tensor:
-        """(..., C, 3, 3) moments so far, C = rows * columns of the grid, in the blocks' dtype:
-        ``[..., cell, channel] = sum_j L_j omega_j l_j`` (world frame)."""
-        if self._sums is None:
-            raise ValueError("no pixels were added")
-        lead = self._sums.dim() - 3
-        return self._sums.to(self._dtype).permute(*range(1, 1 + lead), 0, lead + 1, lead + 2)
-
-    def probe_radiance(self, *normals: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, ...]:
-        """(..., P, 3) probe radiance of the pixels added, for (P, 3) unit normals; given
-        several sets of normals, a tuple, one each (from one copy of the moments)."""
-        rows, cols = self.grid
-        moments = self.moments()
-        out = tuple(_radiance_of(moments, rows, cols, n, self.grid) for n in normals)
-        return out[0] if len(out) == 1 else out
+        sums = self._checked_sums()
+        lead = sums.dim() - 3
+        return sums.to(self._dtype).permute(*range(1, 1 + lead), 0, lead + 1, lead + 2)
 
 
 def moment_accumulator(
     height: int, width: int, projection: str = "latlong", cells: tuple[int, int] = DEFAULT_CELLS
-) -> MomentAccumulator | ProjectedMomentAccumulator:
+) -> MomentSums:
     """The accumulator for an image of ``projection``: by rows for latlong, by pixel otherwise."""
     if projection == "latlong":
         return MomentAccumulator(height, width, cells)
-    return ProjectedMomentAccumulator(height, width, projection, cells)
+    return LayoutMomentAccumulator(height, width, projection, cells)
 
 
 @lru_cache(maxsize=4)
@@ -471,7 +500,7 @@ def probe_radiance(
     """
     _, h, w, _ = panoramas.shape
     if projection != "latlong":
-        accumulator = ProjectedMomentAccumulator(h, w, projection, cells)
+        accumulator = LayoutMomentAccumulator(h, w, projection, cells)
         accumulator.add(panoramas.permute(0, 3, 1, 2), row=0)
         return accumulator.probe_radiance(normals.to(panoramas.dtype))
     moments = direction_moments(panoramas, cells)
@@ -602,12 +631,12 @@ def _probe_operator(
     if key not in _OPERATOR_CACHE:
         if len(_OPERATOR_CACHE) >= _OPERATOR_CACHE_SIZE:
             _OPERATOR_CACHE.clear()
-        lit, crossed = _terminator_split(h, w, grid, normals)
+        lit, crossed = terminator_split(h, w, grid, normals)
         _OPERATOR_CACHE[key] = _ProbeOperator(lit, crossed, normals).to(dtype, device)
     return _OPERATOR_CACHE[key]
 
 
-def _terminator_split(
+def terminator_split(
     h: int, w: int, grid: tuple[int, int], normals: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Which cells lie wholly on the lit side of each normal, and which its terminator crosses.

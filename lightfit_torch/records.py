@@ -33,7 +33,7 @@ import torch
 
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.frames import direction_to_azimuth_elevation, luminance
-from lightfit_torch.projections import direction_to_image_uv
+from lightfit_torch.io.layouts import direction_to_image_uv
 
 __all__ = [
     "LightSet",

@@ -2,7 +2,7 @@
 
 import os
 
-from lightfit_torch.pipeline import prepare
+from lightfit_torch.batch.pipeline import prepare
 
 
 def prepare_or_die(path: str, probe_faces: int):

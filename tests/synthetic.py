@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lightfit_torch.batch.pipeline import FitOptions, fit_files
 from lightfit_torch.frames import equirect_directions, equirect_row_solid_angles
 from lightfit_torch.io import write_exr
-from lightfit_torch.pipeline import FitOptions, fit_files
 from lightfit_torch.records import dumps
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -162,7 +162,7 @@ def reproject(
         (height, width, 3) float32.
     """
     from lightfit_torch.frames import direction_to_uv
-    from lightfit_torch.projections import image_uv_to_direction
+    from lightfit_torch.io.layouts import image_uv_to_direction
 
     s = supersample
     v = (torch.arange(height * s, dtype=torch.float64) + 0.5) / (height * s)

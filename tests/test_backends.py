@@ -13,11 +13,11 @@ from torch.utils._pytree import tree_flatten
 
 import lightfit_torch
 from lightfit_torch import native
-from lightfit_torch.backends import choose
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.fit import fit_lights
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.model import shade
+from lightfit_torch.solver.backends import choose
 
 NORMALS = probe_normals(320)
 

@@ -4,18 +4,20 @@ import pytest
 import torch
 from synthetic import SAMPLE_FILES, disc_panorama, spread_directions
 
-from lightfit_torch import native, search
+from lightfit_torch import native
 from lightfit_torch.dense import dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError
-from lightfit_torch.fit import FITTING_FACES, fit_lights, refine_lights
+from lightfit_torch.fit import fit_lights, refine_lights
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import probe_radiance
 from lightfit_torch.io import load_panorama
-from lightfit_torch.linalg import cholesky_solve
+from lightfit_torch.limits import FITTING_FACES
 from lightfit_torch.model import shade
-from lightfit_torch.projection import rotate as _rotate
-from lightfit_torch.refine import normal_equations
-from lightfit_torch.search import GROW_AFTER, search_effort
+from lightfit_torch.solver import search
+from lightfit_torch.solver.full import normal_equations
+from lightfit_torch.solver.linalg import cholesky_solve
+from lightfit_torch.solver.search import GROW_AFTER, search_effort
+from lightfit_torch.solver.varpro import rotate as _rotate
 
 NORMALS = probe_normals(320)
 

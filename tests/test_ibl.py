@@ -170,7 +170,7 @@ def test_terminator_split_matches_sampling_every_cell() -> None:
     h, w, grid = 24, 48, (8, 16)
     g = torch.Generator().manual_seed(5)
     normals = torch.nn.functional.normalize(torch.randn(40, 3, generator=g), dim=-1)
-    lit, crossed = ibl._terminator_split(h, w, grid, normals)
+    lit, crossed = ibl.terminator_split(h, w, grid, normals)
     edges = torch.linspace(0.0, 1.0, 5, dtype=torch.float64)
     v = (torch.arange(grid[0], dtype=torch.float64)[:, None] + edges) / grid[0]  # (rows, 5)
     u = (torch.arange(grid[1], dtype=torch.float64)[:, None] + edges) / grid[1]  # (cols, 5)

@@ -1,4 +1,4 @@
-"""Tests of lightfit_torch/io.py: reading, validating and writing .exr / .hdr panoramas."""
+"""Tests of lightfit_torch/io/: reading, validating and writing .exr / .hdr panoramas."""
 
 from __future__ import annotations
 
@@ -13,6 +13,8 @@ import torch
 
 from lightfit_torch import io as lio
 from lightfit_torch.errors import LightfitError
+from lightfit_torch.io import hdr, read
+from lightfit_torch.io.write import rle_encode
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples" / "hdri"
 H, W = 16, 32
@@ -412,8 +414,8 @@ def test_hdr_old_style_rle_repeats(tmp_path: Path) -> None:
 def test_hdr_mixed_rle_and_flat_scanlines(tmp_path: Path) -> None:
     """Radiance decides per scanline: a flat scanline may sit between RLE ones."""
     stored = random_rgbe((H, W))
-    rle = lio._rle_encode(stored)
-    per_line = [lio._rle_encode(stored[i : i + 1]) for i in range(H)]
+    rle = rle_encode(stored)
+    per_line = [rle_encode(stored[i : i + 1]) for i in range(H)]
     assert b"".join(per_line) == rle
     per_line[5] = stored[5].tobytes()  # first byte is >= 128: not a (2, 2) header
     path = tmp_path / "mixed.hdr"
@@ -743,7 +745,7 @@ def test_exr_header_and_chunk_table_beyond_the_first_bytes(tmp_path: Path, monke
     image = hdr_image(64, 128)
     lio.write_exr(tmp_path / "pano.exr", image, compression="none")
     data = (tmp_path / "pano.exr").read_bytes()
-    monkeypatch.setattr(lio, "_HEAD_BYTES", 24)
+    monkeypatch.setattr(read, "_HEAD_BYTES", 24)
     np.testing.assert_array_equal(lio.load_panorama(tmp_path / "pano.exr").numpy(), image)
     (tmp_path / "cut.exr").write_bytes(data[: len(data) - 100])
     assert "truncated" in read_error(tmp_path / "cut.exr")
@@ -769,8 +771,8 @@ def test_hdr_streams_in_scanline_blocks(
     path = tmp_path / "pano.hdr"
     lio.write_hdr(path, image, rle=rle, orientation=orientation)
     whole = lio.load_panorama(path).numpy()
-    monkeypatch.setattr(lio, "_READ_BYTES", 61)
-    monkeypatch.setattr(lio, "_RLE_EXPAND_SAMPLES", 4 * 64 * 3)
+    monkeypatch.setattr(hdr, "_READ_BYTES", 61)
+    monkeypatch.setattr(hdr, "_RLE_EXPAND_SAMPLES", 4 * 64 * 3)
     gathered, blocks, _ = streamed(path, 64 * 5)
     np.testing.assert_array_equal(gathered, whole)
     column_major = orientation.startswith(("+X", "-X"))
@@ -785,7 +787,7 @@ def test_hdr_old_style_repeats_stream_across_blocks_and_reads(tmp_path: Path, mo
     path = tmp_path / "old.hdr"
     path.write_bytes(hdr_bytes("-Y 32 +X 64", body))
     stored = np.array([first] * 1024 + [second] * 1024, dtype=np.uint8).reshape(32, 64, 4)
-    monkeypatch.setattr(lio, "_READ_BYTES", 8)
+    monkeypatch.setattr(hdr, "_READ_BYTES", 8)
     for max_pixels in (64, 64 * 3, 64 * 32):
         gathered, _, _ = streamed(path, max_pixels)
         np.testing.assert_array_equal(gathered, rgbe_to_float(stored))
@@ -793,11 +795,11 @@ def test_hdr_old_style_repeats_stream_across_blocks_and_reads(tmp_path: Path, mo
 
 def test_hdr_mixed_rle_and_flat_scanlines_stream(tmp_path: Path, monkeypatch) -> None:
     stored = random_rgbe((H, W))
-    per_line = [lio._rle_encode(stored[i : i + 1]) for i in range(H)]
+    per_line = [rle_encode(stored[i : i + 1]) for i in range(H)]
     per_line[5] = stored[5].tobytes()
     path = tmp_path / "mixed.hdr"
     path.write_bytes(hdr_bytes(f"-Y {H} +X {W}", b"".join(per_line)))
-    monkeypatch.setattr(lio, "_READ_BYTES", 50)
+    monkeypatch.setattr(hdr, "_READ_BYTES", 50)
     gathered, _, _ = streamed(path, W * 3)
     np.testing.assert_array_equal(gathered, rgbe_to_float(stored))
 
@@ -806,7 +808,7 @@ def test_hdr_mixed_rle_and_flat_scanlines_stream(tmp_path: Path, monkeypatch) ->
 def test_hdr_truncated_while_streaming(tmp_path: Path, monkeypatch, rle: bool) -> None:
     lio.write_hdr(tmp_path / "whole.hdr", hdr_image(32, 64), rle=rle)
     data = (tmp_path / "whole.hdr").read_bytes()
-    monkeypatch.setattr(lio, "_READ_BYTES", 100)
+    monkeypatch.setattr(hdr, "_READ_BYTES", 100)
     for cut in np.linspace(len(data) // 3, len(data) - 1, 5).astype(int):
         (tmp_path / "cut.hdr").write_bytes(data[:cut])
         with pytest.raises(LightfitError) as excinfo, lio.open_panorama(tmp_path / "cut.hdr") as r:

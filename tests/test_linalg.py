@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from lightfit_torch.frames import probe_normals
-from lightfit_torch.linalg import cholesky_solve_unrolled, cholesky_unrolled
 from lightfit_torch.model import shade
-from lightfit_torch.refine import normal_equations
+from lightfit_torch.solver.full import normal_equations
+from lightfit_torch.solver.linalg import cholesky_solve_unrolled, cholesky_unrolled
 
 # The fitter's normal equations have n = 3 + 5N unknowns for N = 1..10 lights.
 SIZES = [3 + 5 * n_lights for n_lights in range(1, 11)]

@@ -27,28 +27,30 @@ from pathlib import Path
 import pytest
 import torch
 
-from lightfit_torch import driver, native
-from lightfit_torch.driver import LM, jacobi_scale
+from lightfit_torch import native
 from lightfit_torch.fit import fit_lights
 from lightfit_torch.frames import luminance, probe_normals, tangent_basis
 from lightfit_torch.model import shade
-from lightfit_torch.projection import Projected, rotate
-from lightfit_torch.starts import (
+from lightfit_torch.native import build
+from lightfit_torch.solver import driver
+from lightfit_torch.solver.driver import LM, jacobi_scale
+from lightfit_torch.solver.starts import (
     _first_lobes_torch as _firsts_torch,
 )
-from lightfit_torch.starts import (
+from lightfit_torch.solver.starts import (
     _greedy_lobes_native as _greedy_native,
 )
-from lightfit_torch.starts import (
+from lightfit_torch.solver.starts import (
     _greedy_lobes_torch as _greedy_torch,
 )
-from lightfit_torch.starts import (
-    _lobe_tables,
-    screening_points,
-)
-from lightfit_torch.starts import (
+from lightfit_torch.solver.starts import (
     ka_tensor as _ka_tensor,
 )
+from lightfit_torch.solver.starts import (
+    lobe_tables,
+    screening_points,
+)
+from lightfit_torch.solver.varpro import Projected, rotate
 
 NORMALS = probe_normals(320, dtype=torch.float64)
 pytestmark = pytest.mark.skipif(not native.available(), reason="no C compiler here")
@@ -399,7 +401,7 @@ def test_greedy_starts_match_the_torch_version() -> None:
     coarse, coarse_normals = targets[:, subset], normals[subset]
     for ka_value in (1.0, 0.0):
         ka = _ka_tensor(ka_value, coarse)
-        tables = _lobe_tables(coarse_normals, ka)
+        tables = lobe_tables(coarse_normals, ka)
         lum = luminance(coarse).unsqueeze(-1)
         first_scores = lum[..., 0] @ tables.basis
         n_lobes = tables.candidates.shape[0]
@@ -416,7 +418,7 @@ def test_first_lobes_match_the_torch_version() -> None:
     normals = NORMALS.float()
     subset = screening_points(normals, 60)
     ka = _ka_tensor(1.0, targets)
-    tables = _lobe_tables(normals[subset], ka)
+    tables = lobe_tables(normals[subset], ka)
     first_scores = luminance(targets[:, subset]) @ tables.basis  # (64, Q)
     for n_starts in (1, 8):
         a = _firsts_torch(first_scores, tables.near, n_starts)
@@ -495,27 +497,27 @@ def test_the_library_is_built_once_into_the_cache(tmp_path, monkeypatch) -> None
     # -O1: flow analysis for the warnings, in 10 s instead of the minute of -O3 (the last -O wins).
     monkeypatch.setenv("LIGHTFIT_NATIVE_CFLAGS", "-O1 -Wall -Wextra -Werror")
     monkeypatch.delenv("LIGHTFIT_LIBRARY", raising=False)
-    monkeypatch.setattr(native, "_loaded", {})
+    monkeypatch.setattr(build, "_loaded", {})
     assert native.needs_build()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert native.available()
     calls = log.read_text().splitlines()
     assert len(calls) == 1, calls  # the first try, with the tuning, passed the strict flags
-    strict = ("-Wall", "-Wextra", "-Werror", *native.FLAGS, *native.TUNING)
+    strict = ("-Wall", "-Wextra", "-Werror", *build.FLAGS, *build.TUNING)
     assert all(flag in calls[0].split() for flag in strict)
     assert stat.S_IMODE(cache.stat().st_mode) == 0o700
     built = list(cache.glob("projected-*.so"))
     assert len(built) == 1 and not list(cache.glob("*.tmp")) and not list(cache.glob("tmp*"))
     assert not built[0].stat().st_mode & 0o022
     stamp = built[0].stat().st_mtime_ns
-    monkeypatch.setattr(native, "_loaded", {})
+    monkeypatch.setattr(build, "_loaded", {})
     assert not native.needs_build()
     assert native.available() and native.unavailable_reason() is None
     assert built[0].stat().st_mtime_ns == stamp  # loaded, not rebuilt
     assert len(log.read_text().splitlines()) == 1
     monkeypatch.setenv("LIGHTFIT_NATIVE", "0")
-    monkeypatch.setattr(native, "_loaded", {})
+    monkeypatch.setattr(build, "_loaded", {})
     assert not native.available()
     assert native.unavailable_reason() == "disabled by LIGHTFIT_NATIVE=0"
 
@@ -560,7 +562,7 @@ def sandbox(tmp_path, monkeypatch):
     tested is the choice of directories and files and the rebuild, not the compile), with
     the user's cache under tmp_path and tmp_path/tmp as the system's temporary directory."""
     assert native.available()
-    real = native._loaded["path"]
+    real = build._loaded["path"]
     log = tmp_path / "builds.log"
     fake = tmp_path / "copying-cc"
     fake.write_text(
@@ -578,14 +580,14 @@ def sandbox(tmp_path, monkeypatch):
         monkeypatch.delenv(name, raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     monkeypatch.setattr(tempfile, "tempdir", str(box.temporary))
-    monkeypatch.setattr(native, "_loaded", {})
+    monkeypatch.setattr(build, "_loaded", {})
     yield box
-    monkeypatch.setattr(native, "_loaded", {})
+    monkeypatch.setattr(build, "_loaded", {})
 
 
 def _loaded_from() -> Path:
     assert native.available(), native.unavailable_reason()
-    return Path(native._loaded["path"])
+    return Path(build._loaded["path"])
 
 
 def test_a_library_planted_in_the_shared_temporary_directory_is_not_loaded(
@@ -597,7 +599,7 @@ def test_a_library_planted_in_the_shared_temporary_directory_is_not_loaded(
     monkeypatch.setenv("XDG_CACHE_HOME", str(sandbox.tmp / "blocked" / "cache"))
     sandbox.shared.mkdir()
     sandbox.shared.chmod(0o777)
-    planted = sandbox.plant(sandbox.shared / native._library_name())
+    planted = sandbox.plant(sandbox.shared / build._library_name())
     assert native.needs_build()
     path = _loaded_from()
     assert not sandbox.marker.exists()
@@ -611,7 +613,7 @@ def test_a_cache_directory_others_can_write_is_skipped(sandbox, monkeypatch) -> 
     cache = sandbox.tmp / "cache"
     cache.mkdir()
     cache.chmod(0o777)
-    sandbox.plant(cache / native._library_name())
+    sandbox.plant(cache / build._library_name())
     monkeypatch.setenv("LIGHTFIT_CACHE", str(cache))
     path = _loaded_from()
     assert not sandbox.marker.exists()
@@ -625,7 +627,7 @@ def test_a_library_that_fails_the_checks_is_rebuilt(sandbox, monkeypatch, how: s
     cache = sandbox.tmp / "cache"
     cache.mkdir(mode=0o700)
     monkeypatch.setenv("LIGHTFIT_CACHE", str(cache))
-    name = cache / native._library_name()
+    name = cache / build._library_name()
     if how == "a symlink":  # to a library that would itself pass
         elsewhere = sandbox.tmp / "elsewhere"
         elsewhere.mkdir(mode=0o700)
@@ -660,7 +662,7 @@ def test_a_named_library_goes_through_the_same_checks(sandbox, monkeypatch) -> N
     link.symlink_to(sandbox.plant(private / "planted.so"))
     for named in (sandbox.plant(open_dir / "planted.so"), link):
         monkeypatch.setenv("LIGHTFIT_LIBRARY", str(named))
-        monkeypatch.setattr(native, "_loaded", {})
+        monkeypatch.setattr(build, "_loaded", {})
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             assert not native.available()
@@ -795,13 +797,14 @@ def test_the_probe_step_never_compiles_the_library(tmp_path) -> None:
     code = (
         "import torch\n"
         "from lightfit_torch import native\n"
+        "from lightfit_torch.native import build\n"
         "from lightfit_torch.frames import probe_normals\n"
         "from lightfit_torch.ibl import probe_radiance, probe_radiance_exact\n"
         "assert not native.built() and native.needs_build()\n"
         "pano, normals = torch.rand(1, 16, 32, 3), probe_normals(20)\n"
         "radiance = probe_radiance(pano, normals, cells=(16, 32))  # every pixel a cell: exact\n"
         "assert torch.allclose(radiance, probe_radiance_exact(pano, normals), rtol=1e-5)\n"
-        "assert 'library' not in native._loaded\n"
+        "assert 'library' not in build._loaded\n"
     )
     env = dict(os.environ, LIGHTFIT_CACHE=str(tmp_path / "cache"), TMPDIR=str(tmp_path))
     env.pop("LIGHTFIT_LIBRARY", None)
@@ -871,11 +874,11 @@ def test_the_kernel_runs_clean_under_address_and_undefined_behaviour_sanitizers(
             pytest.skip(f"{compiler} has no {name}")
         runtimes.append(done.stdout.strip())
     library = tmp_path / "projected-sanitized.so"
-    flags = [f for f in native.FLAGS if f != "-O3"] + list(native.TUNING)
+    flags = [f for f in build.FLAGS if f != "-O3"] + list(build.TUNING)
     command = [
         compiler, "-O1", "-g", "-fsanitize=address,undefined", "-fno-sanitize-recover=all",
         "-fno-omit-frame-pointer", "-Wall", "-Wextra", "-Werror", *flags,
-        *map(str, native.SOURCES), "-o", str(library), "-lm",
+        *map(str, build.SOURCES), "-o", str(library), "-lm",
     ]  # fmt: skip
     subprocess.run(command, check=True, timeout=1800)
     env = dict(

@@ -1,5 +1,5 @@
 """ONNX export: refine.onnx and shading.onnx against torch in onnxruntime, and the commands
-and probe.onnx and fit.onnx (lightfit_torch.onnx_fit) against the package."""
+and probe.onnx and fit.onnx (lightfit_torch.onnx.probe, .fit) against the package."""
 
 from __future__ import annotations
 
@@ -14,31 +14,37 @@ import onnx
 import pytest
 import torch
 
-from lightfit_torch import onnx_estimator, onnx_export, onnx_fit
 from lightfit_torch.cli import main
 from lightfit_torch.dense import DENSE_POINTS, dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError
+from lightfit_torch.fit import RefineResult, fit_lights
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import probe_radiance
 from lightfit_torch.io import load_panorama
 from lightfit_torch.model import shade
-from lightfit_torch.onnx_estimator import stages
-from lightfit_torch.onnx_export import (
+from lightfit_torch.onnx import common, polish
+from lightfit_torch.onnx import estimator as onnx_estimator
+from lightfit_torch.onnx import fit as onnx_fit
+from lightfit_torch.onnx import probe as onnx_probe
+from lightfit_torch.onnx.check import check_models
+from lightfit_torch.onnx.common import (
     FIT_FILE,
     PROBE_FILE,
+    PROBE_POINTS,
     REFINE_FILE,
     SHADING_FILE,
     TOLERANCES,
-    check_models,
+    parity_problems,
+)
+from lightfit_torch.onnx.estimator import stages
+from lightfit_torch.onnx.polish import (
     convergence_check,
     load_refine_model,
-    load_shading_model,
-    parity_problems,
     refine_parity,
     run_refine,
-    shading_parity,
 )
-from lightfit_torch.search import search_effort
+from lightfit_torch.onnx.shading import load_shading_model, shading_parity
+from lightfit_torch.solver.search import search_effort
 
 # A small refine.onnx keeps the export (the slow part) near ten seconds; the default N = 4 is
 # the same graph with wider blocks.
@@ -101,10 +107,10 @@ def test_shading_onnx_matches_shade_on_the_whole_grid(models) -> None:
 
 def test_fit_onnx_matches_torch_on_real_and_synthetic_targets(refine_model) -> None:
     normals = probe_normals(320)
-    panoramas = onnx_export._bundled_panoramas()
+    panoramas = common.bundled_panoramas()
     problems = parity_problems(normals, LIGHTS, panoramas, rotations=2, synthetic=32)
     assert problems["real"].shape == (16, 320, 3)
-    for kind, ka in (("real", 1.0), ("synthetic", onnx_export.SYNTHETIC_KA)):
+    for kind, ka in (("real", 1.0), ("synthetic", common.SYNTHETIC_KA)):
         report = refine_parity(refine_model, problems[kind], normals, ka)
         assert report["fraction_within_tolerance"] >= TOLERANCES["fit_fraction"], report
         assert report["passed"], report
@@ -116,7 +122,7 @@ def test_fit_onnx_matches_torch_on_real_and_synthetic_targets(refine_model) -> N
 def test_fit_onnx_serves_any_batch_and_probe_size(refine_model, batch, points, ka) -> None:
     normals = probe_normals(points)
     generator = torch.Generator().manual_seed(points)
-    lights = onnx_export._random_light_sets(batch, LIGHTS + 1, generator)
+    lights = common.random_light_sets(batch, LIGHTS + 1, generator)
     targets = shade(normals, *lights, ka)
     report = refine_parity(refine_model, targets, normals, ka)
     assert report["problems"] == batch and report["passed"], report
@@ -130,8 +136,8 @@ def test_fit_onnx_converges_from_within_10_degrees(refine_model) -> None:
 def test_fit_onnx_keeps_radiances_non_negative_and_directions_unit(refine_model) -> None:
     normals = probe_normals(320)
     generator = torch.Generator().manual_seed(5)
-    targets = shade(normals, *onnx_export._random_light_sets(8, 5, generator))
-    start = onnx_export.start_lights(targets, normals, LIGHTS)
+    targets = shade(normals, *common.random_light_sets(8, 5, generator))
+    start = polish.start_lights(targets, normals, LIGHTS)
     ambient, directions, radiance, rel_rmse = run_refine(
         refine_model, targets, normals, *start, 1.0
     )
@@ -158,7 +164,7 @@ def test_check_onnx_prints_a_passing_json_report(models, capsys) -> None:
         "lights": LIGHTS,
         "iterations": ITERATIONS,
         "precision": "float64",
-        "probe_normals": onnx_fit.PROBE_POINTS,
+        "probe_normals": PROBE_POINTS,
     }
 
 
@@ -242,27 +248,25 @@ def test_export_onnx_refuses_bad_options(capsys, args) -> None:
 
 
 def test_export_refuses_a_fitter_that_does_not_trace(tmp_path, monkeypatch) -> None:
-    from lightfit_torch import fit
-
     def mistraced(targets, normals, ambient, directions, radiance, ka, iterations, solve=None):
         residual = shade(normals, ambient, directions, radiance, ka) - targets
         residual.view(-1).mul_(0.0)  # torch sees a perfect fit; the tracer loses the write
         rel_rmse = (
             residual.square().sum(dim=(-1, -2)).sqrt() / targets.square().sum(dim=(-1, -2)).sqrt()
         )
-        return fit.RefineResult(ambient, directions, radiance, rel_rmse)
+        return RefineResult(ambient, directions, radiance, rel_rmse)
 
-    monkeypatch.setattr(fit, "refine_lights", mistraced)
+    monkeypatch.setattr(polish, "refine_lights", mistraced)
     with pytest.raises(LightfitError, match="disagrees with torch"):
-        onnx_export.export_refine(tmp_path / REFINE_FILE, n_lights=1, iterations=1)
+        polish.export_refine(tmp_path / REFINE_FILE, n_lights=1, iterations=1)
     assert not list(tmp_path.iterdir())
 
 
-# probe.onnx and fit.onnx (lightfit_torch.onnx_fit, onnx_probe, onnx_estimator)
+# probe.onnx and fit.onnx (lightfit_torch.onnx.probe, .estimator and .fit)
 
 
 def _samples():
-    return onnx_export._panorama_files(onnx_export._bundled_panoramas())
+    return common.panorama_files(common.bundled_panoramas())
 
 
 @pytest.fixture(scope="module")
@@ -288,7 +292,7 @@ def test_probe_and_fit_descriptions_say_what_the_models_compute(models) -> None:
     quality = fit["measured_quality"]
     assert quality["pairs"] == 8 and quality["fraction_within"] >= 0.95, quality
     assert "--quality-rotations 1" in quality["measured_by"]
-    estimator = onnx_estimator.Estimator(probe_normals(onnx_fit.PROBE_POINTS), LIGHTS)
+    estimator = onnx_estimator.Estimator(probe_normals(PROBE_POINTS), LIGHTS)
     assert "measured_quality" not in onnx_fit.describe_estimator(17, estimator)
     # The budgets are search_effort's, read at export, and each stage's steps are one Loop.
     assert fit["effort"] == asdict(search_effort(LIGHTS))
@@ -301,12 +305,12 @@ def test_probe_and_fit_descriptions_say_what_the_models_compute(models) -> None:
     assert (fit["lights"], fit["ka"], fit["inputs"][0]["shape"]) == (
         LIGHTS,
         1.0,
-        ["B", onnx_fit.PROBE_POINTS, 3],
+        ["B", PROBE_POINTS, 3],
     )
     probe = json.loads((models / "probe.json").read_text())
     assert probe["inputs"][0]["shape"] == [1, "H", "W", 3] and "multiple of 64" in probe["accepts"]
     assert [spec["shape"] for spec in probe["outputs"]] == [
-        [1, onnx_fit.PROBE_POINTS, 3],
+        [1, PROBE_POINTS, 3],
         [1, DENSE_POINTS, 3],
     ]
     assert [value.name for value in onnx.load(str(models / PROBE_FILE)).graph.output] == [
@@ -316,21 +320,21 @@ def test_probe_and_fit_descriptions_say_what_the_models_compute(models) -> None:
 
 
 def test_probe_onnx_equals_probe_radiance_on_the_samples(models) -> None:
-    session = onnx_fit.load_probe(models / PROBE_FILE, threads=THREADS)
-    report = onnx_fit.probe_parity(session, _samples()[:3])
+    session = onnx_probe.load_probe(models / PROBE_FILE, threads=THREADS)
+    report = onnx_probe.probe_parity(session, _samples()[:3])
     assert report["panoramas"] == 3 and report["passed"], report
     assert max(report["max_rel_diff"], report["max_rel_diff_dense"]) <= 1e-5, report
     # Another size of whole cells, and one the cells do not divide.
     pixels = torch.rand(128, 384, 3, generator=torch.Generator().manual_seed(3))
-    got = onnx_fit.run_probe(session, pixels)
+    got = onnx_probe.run_probe(session, pixels)
     for radiance, normals in (
-        (got.probe_radiance, probe_normals(onnx_fit.PROBE_POINTS)),
+        (got.probe_radiance, probe_normals(PROBE_POINTS)),
         (got.dense_radiance, dense_normals()),
     ):
         want = probe_radiance(pixels[None], normals)[0].numpy()
-        assert onnx_fit._relative(radiance, want) <= 1e-5
+        assert common.relative_diff(radiance, want) <= 1e-5
     with pytest.raises(LightfitError, match="multiple of 64"):
-        onnx_fit.run_probe(session, torch.rand(100, 200, 3))
+        onnx_probe.run_probe(session, torch.rand(100, 200, 3))
 
 
 # N = 3's effort, and one with a narrowing stage as N = 5-8's (refined on 160 of the 320
@@ -364,12 +368,103 @@ def test_traced_estimator_is_the_torch_backends_search(effort) -> None:
     scale = np.abs(want_r).max(axis=(1, 2), keepdims=True)
     same = (np.abs(got_r - want_r) <= 1e-5 * scale).all(axis=(1, 2))
     same &= (np.abs(got_d - want_d) <= 1e-5).all(axis=(1, 2))
-    truth = dense_targets.double()
-    excess = dense_rel_rmse(truth, *(x.double() for x in got[:3])) - dense_rel_rmse(
-        truth, want.ambient, want.directions, want.radiance
-    )
-    assert (same | (excess.numpy() <= onnx_fit.PARITY_DENSE_EXCESS)).all(), (same, excess)
+    verdict = onnx_fit.parity_verdict(
+        onnx_fit.Lights(*(x.numpy() for x in got)), want, targets, dense_targets, n_lights, 1.0,
+        effort, faces=320,
+    )  # fmt: skip
+    assert verdict.passed.all(), verdict
     assert same.sum() >= 1
+
+
+# fit.onnx's parity check: it passes the answers a right model gives where a rounding flip
+# changed which start won, and fails the answers of wrong models.
+
+
+def _flip_problems():
+    """Four sample panoramas at the paper's 320 points (N = 2), the torch reference's answers,
+    and for each problem the torch answer of the start that ends farthest from it (what
+    fit.onnx gives where a rounding flip lets that start win)."""
+    n_lights, normals, effort = LIGHTS, probe_normals(320), search_effort(LIGHTS)
+    pixels = [load_panorama(path)[None] for path in _samples()[:4]]
+    targets = torch.cat([probe_radiance(p, normals) for p in pixels])
+    dense_targets = torch.cat([probe_radiance(p, dense_normals()) for p in pixels])
+    want = onnx_fit.reference_search(targets, dense_targets, n_lights, 1.0, effort, faces=320)
+    starts = onnx_fit.reference_starts(targets, n_lights, 1.0, effort, faces=320)
+    count = starts.shape[1]
+    alone = fit_lights(
+        targets.double().repeat_interleave(count, dim=0), probe_normals(320, torch.float64),
+        n_lights, 1.0,
+        backend="torch", effort=effort, starts=starts.reshape(-1, 1, n_lights, 3),
+    )  # fmt: skip
+    repeated = onnx_fit.Lights(
+        *(np.asarray(x).repeat(count, axis=0)
+          for x in (want.ambient, want.directions, want.radiance, want.rel_rmse))
+    )  # fmt: skip
+    radiance_rel = onnx_fit.lights_diff(alone, repeated)[0].reshape(len(targets), count)
+    pick = radiance_rel.argmax(axis=1) + count * np.arange(len(targets))
+    flipped = onnx_fit.Lights(
+        *(x[pick].float().numpy()
+          for x in (alone.ambient, alone.directions, alone.radiance, alone.rel_rmse))
+    )  # fmt: skip
+    return targets, dense_targets, want, flipped, effort
+
+
+def test_fit_parity_passes_the_answer_of_another_start_and_fails_a_missing_ambient() -> None:
+    targets, dense_targets, want, flipped, effort = _flip_problems()
+    verdict = onnx_fit.parity_verdict(
+        flipped, want, targets, dense_targets, LIGHTS, 1.0, effort, faces=320
+    )
+    assert (~verdict.within).any(), verdict  # the flip really moved some answers
+    assert verdict.passed.all() and verdict.own_start[~verdict.within].all(), verdict
+    # The same answers without their ambient: no start's answer, and not a minimum.
+    broken = flipped._replace(ambient=np.zeros_like(flipped.ambient))
+    verdict = onnx_fit.parity_verdict(
+        broken, want, targets, dense_targets, LIGHTS, 1.0, effort, faces=320
+    )
+    assert not verdict.passed.any(), verdict
+
+
+def _without_ambient(self, stage, targets_t, goal, target_sums):
+    """``Estimator._problem`` with the ambient term left out of the model (held at 0)."""
+    normals = {"screen": self.coarse_normals, "narrow": self.narrow_normals}.get(
+        stage.points, self.normals
+    )
+    return onnx_estimator.TracedProjected(normals, targets_t, 0.0, True, goal, target_sums)
+
+
+def _slopes_negated(original):
+    def rows(self, directions, shape):
+        """``TracedProjected.rows`` with the sign of the clamped cosine's slopes wrong."""
+        rows = original(self, directions, shape)
+        n_lights = directions.shape[1]
+        return torch.cat((rows[:, :n_lights], -rows[:, n_lights:]), dim=1)
+
+    return rows
+
+
+@pytest.mark.parametrize("fault", ["missing ambient", "wrong slope sign"])
+def test_fit_parity_fails_a_wrong_estimator(tmp_path, monkeypatch, fault) -> None:
+    """A fit.onnx exported from a broken estimator (it traces and exports, and agrees with
+    its own broken torch code) fails the parity check against the torch backend."""
+    if fault == "missing ambient":
+        monkeypatch.setattr(onnx_estimator.Estimator, "_problem", _without_ambient)
+    else:
+        original = onnx_estimator.TracedProjected.rows
+        monkeypatch.setattr(onnx_estimator.TracedProjected, "rows", _slopes_negated(original))
+    path = onnx_fit.export_estimator(tmp_path / FIT_FILE, LIGHTS, 1.0, 17)
+    monkeypatch.undo()
+    model = onnx_fit.load_estimator(path, threads=THREADS)
+    problems = parity_problems(
+        probe_normals(PROBE_POINTS), LIGHTS, common.bundled_panoramas(), rotations=1,
+        synthetic=8, dense_normals=dense_normals(),
+    )  # fmt: skip
+    report = onnx_fit.estimator_parity(
+        model,
+        torch.cat((problems["real"], problems["synthetic"])),
+        torch.cat((problems["real_dense"], problems["synthetic_dense"])),
+    )
+    assert not report["passed"], report
+    assert report["out_of_tolerance"]["unexplained"] >= 4, report
 
 
 NODE = shutil.which("node")

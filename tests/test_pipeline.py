@@ -8,19 +8,19 @@ import torch
 from crashing_reader import prepare_or_die
 from synthetic import STORED_LAYOUTS, latlong_of, reproject, two_lamp_scene
 
-from lightfit_torch import pipeline
+from lightfit_torch.batch import pipeline
+from lightfit_torch.batch.pipeline import (
+    FitOptions,
+    Prepared,
+    fit_or_explain,
+    prepare,
+    prepared_in_order,
+)
 from lightfit_torch.dense import DENSE_POINTS, dense_normals, dense_rel_rmse
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import probe_radiance_exact
 from lightfit_torch.io import Panorama, write_exr
-from lightfit_torch.pipeline import (
-    FitOptions,
-    Prepared,
-    _fit_or_explain,
-    prepare,
-    prepared_in_order,
-)
-from lightfit_torch.projections import direction_to_image_uv
+from lightfit_torch.io.layouts import direction_to_image_uv
 
 
 def _files(folder: Path, names: list[str]) -> list[str]:
@@ -85,8 +85,8 @@ def test_a_failing_fit_costs_only_its_culprit(monkeypatch) -> None:
     monkeypatch.setattr(pipeline, "fit_prepared", fit_or_fail)
     options = FitOptions(n_lights=2)
     with pytest.raises(ValueError):
-        _fit_or_explain(prepared, options, normals)
-    records = _fit_or_explain(prepared, options, normals, any_fault=True)
+        fit_or_explain(prepared, options, normals)
+    records = fit_or_explain(prepared, options, normals, any_fault=True)
     assert [r["file"] for r in records] == ["p0.exr", "p1.exr", "p2.exr", "p3.exr"]
     assert records[2]["error"] == "p2.exr: the fit failed on this panorama (ValueError: hostile)"
     assert all("error" not in r for i, r in enumerate(records) if i != 2)

@@ -11,9 +11,10 @@ import pytest
 import torch
 
 from lightfit_torch import io as lio
-from lightfit_torch import pipeline
+from lightfit_torch.batch import pipeline
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import MomentAccumulator, probe_radiance
+from lightfit_torch.io import hdr, read
 
 H, W = 256, 512
 
@@ -70,7 +71,7 @@ def test_streamed_targets_equal_the_whole_image(
 ) -> None:
     path = tmp_path / f"pano.{'hdr' if kind.startswith('hdr') else 'exr'}"
     _write(path, kind, _panorama(H, W))
-    monkeypatch.setattr(lio, "BLOCK_PIXELS", W * block_rows)
+    monkeypatch.setattr(read, "BLOCK_PIXELS", W * block_rows)
     prepared = pipeline.prepare(str(path), 80)
     assert isinstance(prepared, pipeline.Prepared), prepared
     whole = probe_radiance(lio.load_panorama(path)[None], probe_normals(80))[0]
@@ -84,9 +85,9 @@ def test_a_large_panorama_is_never_held_whole(tmp_path: Path, monkeypatch, kind:
     h, w = 1024, 2048
     path = tmp_path / f"large.{'hdr' if kind.startswith('hdr') else 'exr'}"
     _write(path, kind, _panorama(h, w, seed=1))
-    monkeypatch.setattr(lio, "BLOCK_PIXELS", w * 16)
-    monkeypatch.setattr(lio, "_READ_BYTES", 1 << 18)
-    monkeypatch.setattr(lio, "_RLE_EXPAND_SAMPLES", 1 << 16)
+    monkeypatch.setattr(read, "BLOCK_PIXELS", w * 16)
+    monkeypatch.setattr(hdr, "_READ_BYTES", 1 << 18)
+    monkeypatch.setattr(hdr, "_RLE_EXPAND_SAMPLES", 1 << 16)
     pipeline.prepare(str(path), 20)  # probe operator and imports ready: only pixels count
     tracemalloc.start()
     try:

@@ -15,10 +15,10 @@ import pytest
 import torch
 from synthetic import SAMPLE_FILES
 
+from lightfit_torch.batch.pipeline import FitOptions, find_work
+from lightfit_torch.batch.ray import _threads_per_actor, fit_entries_on_ray
 from lightfit_torch.cli import main
 from lightfit_torch.io import write_exr
-from lightfit_torch.pipeline import FitOptions, find_work
-from lightfit_torch.ray_engine import _threads_per_actor, fit_entries_on_ray
 
 
 @pytest.fixture(scope="module")
@@ -172,8 +172,9 @@ def test_actors_share_the_cpus_of_each_node() -> None:
 
 
 def test_a_worker_without_the_compiled_solver_says_so(monkeypatch) -> None:
-    from lightfit_torch import native, ray_engine
-    from lightfit_torch.pipeline import prepare
+    from lightfit_torch import native
+    from lightfit_torch.batch import ray as ray_engine
+    from lightfit_torch.batch.pipeline import prepare
 
     monkeypatch.setattr(native, "available", lambda: False)
     monkeypatch.setattr(native, "unavailable_reason", lambda: "no C compiler ('cc' not found)")

@@ -16,17 +16,17 @@ import torch
 from PIL import Image
 from synthetic import SAMPLE_FILES, SAMPLES, STORED_LAYOUTS, disc_panorama, write_auto_records
 
+from lightfit_torch.batch.pipeline import FitOptions, fit_panoramas
 from lightfit_torch.cli import main
 from lightfit_torch.frames import azimuth_elevation_to_direction, direction_to_uv
 from lightfit_torch.io import read_panorama
-from lightfit_torch.model import shade
-from lightfit_torch.pipeline import FitOptions, fit_panoramas
-from lightfit_torch.projections import (
+from lightfit_torch.io.layouts import (
     direction_to_image_uv,
     image_uv_to_direction,
     pixel_geometry,
     to_latlong,
 )
+from lightfit_torch.model import shade
 from lightfit_torch.records import LightSet, fit_record, light_set_from_record, read_records
 from lightfit_torch.render import (
     Camera,

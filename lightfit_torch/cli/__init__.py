@@ -1,8 +1,12 @@
 """The ``lightfit`` command: argument parsing and printing only, no maths.
 
 Each sub-command lives in a module of this package exposing ``register(subparsers)``, which
-adds its parser and sets ``run`` (a callable taking the parsed namespace and returning the
+adds its parsers and sets ``run`` (a callable taking the parsed namespace and returning the
 exit status). The commands call the same public functions a Python user would.
+
+Only the module of the command being run is imported (``options.COMMANDS`` names it); the
+others are listed by their help line alone, and the command modules import torch and the
+rest where a command runs, so ``lightfit --help`` and ``lightfit fit --help`` are quick.
 """
 
 from __future__ import annotations
@@ -12,31 +16,44 @@ import importlib
 import os
 import sys
 
+from lightfit_torch import __version__
+from lightfit_torch.cli.options import COMMANDS
 from lightfit_torch.errors import LightfitError
 
-# Sub-command modules, in the order their commands are listed by ``lightfit --help``.
-_COMMAND_MODULES = ("fit", "export", "onnx", "render")
 
-
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of ``lightfit``: the full parser of ``command`` (of its module's commands),
+    and a help line alone for every other command (for all, when ``command`` is None)."""
     parser = argparse.ArgumentParser(
         prog="lightfit",
         description="Fit ambient + N directional lights to HDR panoramas (Madsen et al. 2003).",
     )
+    parser.add_argument("--version", action="version", version=f"lightfit {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in _COMMAND_MODULES:
-        try:
-            module = importlib.import_module(f"{__name__}.{name}")
-        except ModuleNotFoundError as error:
-            if error.name != f"{__name__}.{name}":
-                raise
-            continue
+    registered: set[str] = set()
+    if command is not None:
+        module = importlib.import_module(f"{__name__}.{COMMANDS[command][0]}")
         module.register(subparsers)
+        registered = set(subparsers.choices)
+    for name, (_, line) in COMMANDS.items():
+        if name not in registered:
+            subparsers.add_parser(name, help=line, add_help=False)
+    # List the commands in the order of COMMANDS, whichever were registered first.
+    subparsers._choices_actions.sort(key=lambda action: list(COMMANDS).index(action.dest))
     return parser
 
 
+def _command(argv: list[str]) -> str | None:
+    """The command named on the command line, if any (the first argument not an option)."""
+    for arg in argv:
+        if not arg.startswith("-"):
+            return arg if arg in COMMANDS else None
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_command(argv))
     args = parser.parse_args(argv)
     try:
         return int(args.run(args))

@@ -8,13 +8,13 @@ from __future__ import annotations
 import argparse
 import sys
 
-from lightfit_torch.engines import FORMATS, UNITS, export_records
+from lightfit_torch.cli.options import add_command
+from lightfit_torch.limits import EXPORT_FORMATS, UNITS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        "export",
-        help="write the fitted lights as glTF, GLB, USD, three.js or Blender files",
+    parser = add_command(
+        subparsers, "export",
         description="Write one file per fitted record of a `lightfit fit` JSON-lines file, "
         "named after its panorama, holding the ambient, every light and the panorama's path, "
         "aligned with the panorama and in the target's units. Error records are skipped "
@@ -23,7 +23,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("records", metavar="LIGHTS.jsonl", help="output of `lightfit fit`")
     parser.add_argument(
-        "--format", required=True, metavar="FORMAT", help=f"one of {', '.join(FORMATS)}"
+        "--format", required=True, metavar="FORMAT", help=f"one of {', '.join(EXPORT_FORMATS)}"
     )
     parser.add_argument("--out", required=True, metavar="DIR", help="folder to write to")
     parser.add_argument(
@@ -38,6 +38,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from lightfit_torch.engines import export_records
+
     result = export_records(args.records, args.format, args.out, args.units, args.index)
     for path in result.written:
         print(path)

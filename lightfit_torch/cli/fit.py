@@ -10,21 +10,18 @@ import warnings
 from contextlib import nullcontext
 from pathlib import Path
 
-from lightfit_torch import native
-from lightfit_torch.backends import BACKENDS
-from lightfit_torch.cli.options import add_light_count_arguments, add_projection_argument
-from lightfit_torch.engines import FORMATS, Exporter, NoLightsError
+from lightfit_torch.cli.options import (
+    add_command,
+    add_light_count_arguments,
+    add_projection_argument,
+)
 from lightfit_torch.errors import LightfitError, UsageError
-from lightfit_torch.fit import FITTING_FACES, MAX_LIGHTS
-from lightfit_torch.pipeline import AUTO_LIGHTS, FitOptions, find_work, fit_entries
-from lightfit_torch.ray_engine import connect, fit_entries_on_ray
-from lightfit_torch.records import dumps, resume_output
+from lightfit_torch.limits import AUTO_LIGHTS, BACKENDS, EXPORT_FORMATS, FITTING_FACES, MAX_LIGHTS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        "fit",
-        help="fit ambient + N directional lights to panoramas, one JSON line per file",
+    parser = add_command(
+        subparsers, "fit",
         description="Fit ambient + N directional lights to HDR panoramas (.exr, .hdr). "
         "Directories are searched recursively. One JSON record per file, in input order "
         "(with --engine ray, in the order the files are done).",
@@ -90,7 +87,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     parser.add_argument(
         "--export", default=None, metavar="FORMAT",
-        help=f"also write each fitted record to --export-dir as {', '.join(FORMATS)} "
+        help=f"also write each fitted record to --export-dir as {', '.join(EXPORT_FORMATS)} "
         "(see `lightfit export`)",
     )  # fmt: skip
     parser.add_argument(
@@ -139,6 +136,13 @@ class _Progress:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Loaded here, not at the top: parsing the command line (and --help) needs none of it.
+    from lightfit_torch import native
+    from lightfit_torch.batch.pipeline import FitOptions, find_work, fit_entries
+    from lightfit_torch.batch.ray import connect, fit_entries_on_ray
+    from lightfit_torch.engines import Exporter, NoLightsError
+    from lightfit_torch.records import dumps, resume_output
+
     options = FitOptions(
         n_lights=args.lights,
         ka=args.ka,

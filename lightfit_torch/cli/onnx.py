@@ -1,6 +1,6 @@
 """``lightfit export-onnx`` and ``lightfit check-onnx``: parsing and printing only.
 
-The work is done by :mod:`lightfit_torch.onnx_export`, the functions a Python user calls.
+The work is done by :mod:`lightfit_torch.onnx.check`, the functions a Python user calls.
 """
 
 from __future__ import annotations
@@ -9,17 +9,15 @@ import argparse
 import json
 from typing import Any
 
-from lightfit_torch.onnx_export import (
-    DEFAULT_ITERATIONS,
+from lightfit_torch.cli.options import add_command
+from lightfit_torch.onnx.check import check_models, export_models
+from lightfit_torch.onnx.common import (
     DEFAULT_LIGHTS,
     DEFAULT_OPSET,
-    DEFAULT_PRECISION,
-    MAX_LIGHTS,
-    PRECISIONS,
+    MAX_EXPORT_LIGHTS,
     SUPPORTED_OPSETS,
-    check_models,
-    export_models,
 )
+from lightfit_torch.onnx.polish import DEFAULT_ITERATIONS, DEFAULT_PRECISION, PRECISIONS
 
 DEFAULT_OUT = "models"
 
@@ -39,9 +37,8 @@ def _int_in(low: int, high: int | None, what: str):
 
 
 def register(subparsers: Any) -> None:
-    export = subparsers.add_parser(
-        "export-onnx",
-        help="write probe.onnx, fit.onnx, refine.onnx and shading.onnx (and their JSON)",
+    export = add_command(
+        subparsers, "export-onnx",
         description=(
             "Export the probe step, the estimator, the polish and the shading model to ONNX, "
             "each with a JSON description of its inputs, outputs, frame, units and budgets."
@@ -55,9 +52,9 @@ def register(subparsers: Any) -> None:
     )
     export.add_argument(
         "--lights",
-        type=_int_in(1, MAX_LIGHTS, "lights"),
+        type=_int_in(1, MAX_EXPORT_LIGHTS, "lights"),
         default=DEFAULT_LIGHTS,
-        help=f"light count of fit.onnx and refine.onnx, 1 to {MAX_LIGHTS} "
+        help=f"light count of fit.onnx and refine.onnx, 1 to {MAX_EXPORT_LIGHTS} "
         f"(default {DEFAULT_LIGHTS})",
     )
     export.add_argument(
@@ -96,9 +93,8 @@ def register(subparsers: Any) -> None:
     )
     export.set_defaults(run=run_export)
 
-    check = subparsers.add_parser(
-        "check-onnx",
-        help="check exported models against torch in onnxruntime, print a JSON report",
+    check = add_command(
+        subparsers, "check-onnx",
         description=(
             "Run the parity suite and the quality bar on the models in FOLDER (onnxruntime, "
             "CPU) and print a JSON report; exit status 1 if a figure is out of tolerance."

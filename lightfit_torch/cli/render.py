@@ -1,8 +1,8 @@
 """``lightfit preview | compare | render-probe | view``: step 3, the lights put to use.
 
 Parsing and printing only: the pictures come from :mod:`lightfit_torch.render`, the lights
-from ``lightfit fit`` records (``--from``) or from :func:`lightfit_torch.pipeline.fit_panoramas`
-run on the spot (``--lights``).
+from ``lightfit fit`` records (``--from``) or from
+:func:`lightfit_torch.batch.pipeline.fit_panoramas` run on the spot (``--lights``).
 """
 
 from __future__ import annotations
@@ -12,11 +12,15 @@ import os
 import re
 from pathlib import Path
 
-from lightfit_torch.cli.options import add_light_count_arguments, add_projection_argument
+from lightfit_torch.batch.pipeline import AUTO_LIGHTS, FitOptions, fit_panoramas
+from lightfit_torch.cli.options import (
+    add_command,
+    add_light_count_arguments,
+    add_projection_argument,
+)
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.io import Panorama, read_panorama, write_exr
-from lightfit_torch.pipeline import AUTO_LIGHTS, FitOptions, fit_panoramas
-from lightfit_torch.projections import to_latlong
+from lightfit_torch.io.layouts import to_latlong
 from lightfit_torch.records import LightSet, light_set_from_record, read_records
 from lightfit_torch.render.scene import Camera
 
@@ -27,9 +31,8 @@ MIN_PROBE_SIZE, MAX_PROBE_SIZE = 128, 1024
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    preview = subparsers.add_parser(
-        "preview",
-        help="render virtual objects lit and shadowed by the fitted lights inside the panorama",
+    preview = add_command(
+        subparsers, "preview",
         description="Render white spheres and a box standing on the floor of the panorama, "
         "shaded by ambient + N directional lights and casting one projected shadow per light, "
         "over the panorama seen through a perspective camera, to a PNG (headless, OpenGL).",
@@ -40,10 +43,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _add_view_arguments(preview)
     preview.set_defaults(run=run_preview)
 
-    compare = subparsers.add_parser(
-        "compare",
-        help="sheet comparing fits with several light counts (or the one --lights auto "
-        "chooses, with its error curve): lights, probes, error maps",
+    compare = add_command(
+        subparsers, "compare",
         description="Fit the panorama with each light count and write one PNG: per count, the "
         "panorama with the lights marked, the true IBL probe, the fitted probe (same exposure) "
         "and the error map with its scale and rel_rmse. With --lights auto --max-error E, the "
@@ -65,9 +66,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     compare.set_defaults(run=run_compare)
 
-    probe = subparsers.add_parser(
-        "render-probe",
-        help="render the probe sphere under a record's lights with the GLSL shader, to EXR",
+    probe = add_command(
+        subparsers, "render-probe",
         description="Render the white Lambertian probe under the lights of a `lightfit fit` "
         "record with the renderer's GLSL shader, into a float framebuffer, and write linear "
         "radiance and alpha to an EXR: orthographic, camera on +Z looking towards -Z, +Y up.",
@@ -82,9 +82,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     probe.add_argument("--out", required=True, help="EXR file to write (channels R, G, B, A)")
     probe.set_defaults(run=run_render_probe)
 
-    view = subparsers.add_parser(
-        "view",
-        help="interactive window of the preview scene (drag to look around)",
+    view = add_command(
+        subparsers, "view",
         description="Open a window showing the preview scene in real time: drag with the mouse "
         "to look around, scroll to zoom, +/- (or up/down) to change exposure, S to toggle "
         "shadows, R to reset the view, Esc or Q to quit. Needs a display and glfw.",

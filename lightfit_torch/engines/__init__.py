@@ -22,6 +22,7 @@ from lightfit_torch.engines import blender, gltf, threejs, usd
 from lightfit_torch.engines.conventions import UNIT_FACTORS
 from lightfit_torch.engines.scene import ExportScene, NoLightsError, scene_from_record
 from lightfit_torch.errors import LightfitError, UsageError
+from lightfit_torch.limits import EXPORT_FORMATS
 from lightfit_torch.records import read_records
 
 __all__ = [
@@ -34,13 +35,16 @@ __all__ = [
     "export_records",
 ]
 
-# format -> (file suffix, writer)
+_WRITERS: dict[str, Callable[[ExportScene], bytes]] = {
+    "gltf": gltf.gltf_bytes,
+    "glb": gltf.glb_bytes,
+    "usd": usd.usda_bytes,
+    "threejs": threejs.threejs_bytes,
+    "blender": blender.blender_script_bytes,
+}
+# format -> (file suffix, writer), in the order and with the suffixes of limits.EXPORT_FORMATS.
 FORMATS: dict[str, tuple[str, Callable[[ExportScene], bytes]]] = {
-    "gltf": (".gltf", gltf.gltf_bytes),
-    "glb": (".glb", gltf.glb_bytes),
-    "usd": (".usda", usd.usda_bytes),
-    "threejs": (".json", threejs.threejs_bytes),
-    "blender": (".py", blender.blender_script_bytes),
+    name: (suffix, _WRITERS[name]) for name, suffix in EXPORT_FORMATS.items()
 }
 UNITS = tuple(UNIT_FACTORS)
 

@@ -36,6 +36,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+from lightfit_torch.limits import UNITS
+
 __all__ = [
     "BLENDER_MAPPING_ROTATION_DEG",
     "SUN_ANGLE_DEG",
@@ -48,8 +50,9 @@ __all__ = [
     "unit_factor",
 ]
 
-# k per --units: relative keeps the panorama's units; photometric turns W into lm.
-UNIT_FACTORS = {"relative": 1.0, "photometric": 683.0}
+# k per --units (``limits.UNITS``): relative keeps the panorama's units; photometric turns W
+# into lm.
+UNIT_FACTORS = dict(zip(UNITS, (1.0, 683.0), strict=True))
 
 # A fitted light has no size; written as the sun's angular diameter (degrees), which gives
 # the sharp shadows of a small source.

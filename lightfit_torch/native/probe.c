@@ -30,7 +30,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-/* Statuses (native/__init__.py maps them to exceptions), as in projected.c. */
+/* Statuses (native/kernels.py maps them to exceptions), as in projected.c. */
 #define LF_OK 0
 #define LF_NO_MEMORY -1
 #define LF_BAD_ARGUMENT -2

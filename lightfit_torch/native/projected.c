@@ -1,5 +1,6 @@
-/* The driver's Levenberg-Marquardt step (lightfit_torch/driver.py) on the variable-projection
- * problem of lightfit_torch/projection.py, for the default (clamped-cosine) model, fused.
+/* The driver's Levenberg-Marquardt step (lightfit_torch/solver/driver.py) on the
+ * variable-projection problem of lightfit_torch/solver/varpro.py, for the default
+ * (clamped-cosine) model, fused.
  *
  * The same solver, problem by problem: at every trial point the ambient and radiances come
  * from the (1 + N)-unknown non-negative least-squares solve (unconstrained, then one active-set
@@ -21,7 +22,7 @@
  *
  * Layout: normals (P, 3), targets (T, P, 3), directions (count, N, 3), linear (count, 1 + N, 3)
  * (ambient row first), all row-major and contiguous. Angle unknowns are ordered as in
- * projection.Projected: along t1 of every light, then along t2.
+ * varpro.Projected: along t1 of every light, then along t2.
  */
 #include <math.h>
 #include <stdint.h>
@@ -31,20 +32,23 @@
 /* Inlined into every light count's copy of evaluate (see evaluate's dispatch). */
 #define INLINE static inline __attribute__((always_inline))
 
-/* Statuses of the entry points (native/__init__.py maps them to exceptions). */
+/* Statuses of the entry points (native/kernels.py maps them to exceptions). */
 #define LF_OK 0
 #define LF_NO_MEMORY -1     /* an allocation failed */
 #define LF_BAD_ARGUMENT -2  /* a count, size, index or constant out of range */
 #define LF_WORKSPACE -3     /* the workspace layout outgrew its allocation (a bug here) */
 
-/* The most lights: the per-light scratch of an evaluation lives on the stack (variable-length
- * arrays of up to (2N)^2 doubles, 128 KiB at 64), and a thread's stack is not unbounded. */
-#define LF_MAX_LIGHTS 64
+/* The most lights, lightfit_torch.limits.MAX_LIGHTS, passed by native/build.py rather than
+ * copied here: the per-light scratch of an evaluation lives on the stack (variable-length arrays
+ * of up to (2N)^2 doubles, 32 KiB at 32), and a thread's stack is not unbounded. */
+#ifndef LF_MAX_LIGHTS
+#error "LF_MAX_LIGHTS is undefined: build with -DLF_MAX_LIGHTS=<lightfit_torch.limits.MAX_LIGHTS>"
+#endif
 
-/* The driver's constants (lightfit_torch.driver.Constants, in its field order: damping_start,
- * down, up, min, max, converged), passed by the caller on every call rather than copied here,
- * so that one definition serves every backend. The start damping is the caller's: it comes in
- * with each problem's damping. */
+/* The driver's constants (lightfit_torch.solver.driver.Constants, in its field order:
+ * damping_start, down, up, min, max, converged), passed by the caller on every call rather than
+ * copied here, so that one definition serves every backend. The start damping is the caller's:
+ * it comes in with each problem's damping. */
 typedef struct {
     double down, up, min, max, converged;
 } Damping;
@@ -378,7 +382,7 @@ INLINE void backward(const double *l, int size, double *y, int count, int ld) {
     }
 }
 
-/* projection.nonnegative_linear for one problem: linear (m, 3) >= 0, and q->factor, the Cholesky
+/* solver.linalg.nonnegative_linear for one problem: linear (m, 3) >= 0, and q->factor, the Cholesky
  * factor of Phi^T Phi with only the held ambient removed (for Kaufman's matrix). Returns 0 (all
  * NaN) where Phi^T Phi is not positive definite. */
 INLINE int solve_linear(Problem *q, double *linear, const int m) {
@@ -433,7 +437,7 @@ INLINE int solve_linear(Problem *q, double *linear, const int m) {
     return 1;
 }
 
-/* projection.Projected.linearize for one problem at at->directions, in two parts: evaluate_cost fills
+/* varpro.Projected.linearize for one problem at at->directions, in two parts: evaluate_cost fills
  * linear and cost, evaluate_slopes then the gradient and hessian. A trial point needs only the
  * first until it is kept: a rejected trial, or the last point of a call, never pays for the
  * tangent products. N is a parameter so that evaluate can make a copy for each common light
@@ -641,7 +645,7 @@ static void evaluate(Problem *q, Point *at) {
     }
 }
 
-/* projection.rotate for one problem: exponential map by tangent steps (2, N). */
+/* varpro.rotate for one problem: exponential map by tangent steps (2, N). */
 INLINE void rotate(Problem *q, const double *directions, const double *step, double *moved) {
     const int N = q->n_lights;
     for (int k = 0; k < N; k++) {
@@ -909,7 +913,7 @@ int lf_run_lm(int64_t count, int32_t n_lights, int32_t n_points, int64_t n_targe
     return LF_OK;
 }
 
-/* The linearisation at given directions, one per problem (projection.Projected.linearize): linear
+/* The linearisation at given directions, one per problem (varpro.Projected.linearize): linear
  * (count, 1 + N, 3), cost (count,), gradient (count, 2N) and Gauss-Newton matrix (count, 2N,
  * 2N) at directions (count, N, 3); layout and statuses as lf_run_lm. */
 int lf_linearize(int64_t count, int32_t n_lights, int32_t n_points, int64_t n_targets,
@@ -999,7 +1003,7 @@ int lf_first_lobes(int64_t count, int32_t n_starts, int32_t n_lobes, const float
  * lobe_sums (Q,), lobe_scores (Q, Q) and ambient_scores (Q,) (scores of each column against the
  * centred, normalised basis); per panorama: target_lobes (B, Q) lobes^T lum, target_sums (B,)
  * and target_scores (B, Q). The refit of [ambient, chosen lobes] to the luminance is
- * starts._nonnegative_least_squares (ridge 1e-6 times the mean diagonal, clipped at zero).
+ * solver.linalg.ridge_least_squares (ridge 1e-6 times the mean diagonal, clipped at zero).
  * n_panoramas: B, the rows of the per-panorama arrays (panorama indexes them).
  * Returns LF_OK, LF_BAD_ARGUMENT (sizes, a panorama or first lobe out of range) or
  * LF_NO_MEMORY. */

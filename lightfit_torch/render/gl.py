@@ -6,12 +6,11 @@ import moderngl
 import numpy as np
 
 from lightfit_torch.errors import LightfitError
+from lightfit_torch.limits import MAX_LIGHTS
 from lightfit_torch.records import LightSet
 
-__all__ = ["MAX_LIGHTS", "check_light_count", "read_pixels", "set_light_uniforms", "set_uniform"]
+__all__ = ["check_light_count", "read_pixels", "set_light_uniforms", "set_uniform"]
 
-# More lights than the method ever fits (1 to 10), well inside GL's uniform limits.
-MAX_LIGHTS = 64
 
 
 def set_uniform(program: moderngl.Program, name: str, value) -> None:

@@ -27,7 +27,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.ibl import moment_accumulator
-from lightfit_torch.projections import direction_to_image_uv, to_latlong
+from lightfit_torch.io.layouts import direction_to_image_uv, to_latlong
 from lightfit_torch.records import LightSet, luminance
 from lightfit_torch.render.display import auto_exposure, to_display
 from lightfit_torch.render.probe import probe_image_normals, render_probe

@@ -82,6 +82,7 @@ import numpy as np
 import torch
 
 from lightfit_torch.frames import direction_to_uv, equirect_row_solid_angles, uv_to_direction
+from lightfit_torch.limits import AUTO_PROJECTION, PROJECTION_CHOICES, PROJECTIONS
 
 __all__ = [
     "AUTO",
@@ -95,17 +96,8 @@ __all__ = [
     "to_latlong",
 ]
 
-AUTO = "auto"
-PROJECTIONS = (
-    "latlong",
-    "angular",
-    "mirrorball",
-    "mirrorball-photo",
-    "cross-vertical",
-    "cross-horizontal",
-    "strip",
-)
-CHOICES = (AUTO, *PROJECTIONS)
+AUTO = AUTO_PROJECTION
+CHOICES = PROJECTION_CHOICES
 _DISCS = ("angular", "mirrorball", "mirrorball-photo")
 
 

@@ -37,7 +37,7 @@ from typing import NamedTuple, Protocol
 
 import torch
 
-from lightfit_torch.linalg import cholesky_solve
+from lightfit_torch.solver.linalg import cholesky_solve
 
 __all__ = [
     "LM",
@@ -249,7 +249,7 @@ def step(
         state: the B problems' state; problem: their data.
         tolerance: relative cost decrease below which a problem has converged.
         solve: ``solve(A (B, n, n), rhs (B, n)) -> x (B, n)`` for SPD A, non-finite where it
-            fails (default :func:`lightfit_torch.linalg.cholesky_solve`).
+            fails (default :func:`lightfit_torch.solver.linalg.cholesky_solve`).
     """
     hessian, gradient = state.hessian, state.gradient
     batch, n = gradient.shape

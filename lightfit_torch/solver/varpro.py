@@ -43,11 +43,12 @@ from dataclasses import dataclass
 import torch
 from torch.func import jvp
 
-from lightfit_torch.driver import Linearization
 from lightfit_torch.frames import tangent_basis
 from lightfit_torch.model import DIRECTIONAL, LightModel
+from lightfit_torch.solver.driver import Linearization
+from lightfit_torch.solver.linalg import nonnegative_linear
 
-__all__ = ["Projected", "nonnegative_linear", "rotate"]
+__all__ = ["Projected", "rotate"]
 
 # torch.func's forward-mode levels are global to the process: jvp in two Python threads at
 # once fails ("Trying to access a forward AD level with an invalid index"), so fits in several
@@ -64,33 +65,6 @@ def rotate(directions: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
     moved = torch.cos(angle) * directions + torch.sin(angle) * tangent / safe
     moved = torch.where(angle > 1e-12, moved, directions + tangent)
     return moved / moved.norm(dim=-1, keepdim=True)
-
-
-def nonnegative_linear(
-    gram: torch.Tensor, rhs: torch.Tensor, fixed: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Non-negative least squares for the ambient and radiances of every channel.
-
-    Args:
-        gram: (B, m, m) = Phi^T Phi, shared by the channels; rhs: (B, m, 3) = Phi^T L.
-        fixed: (m,) bool, unknowns held at zero for every problem (the ambient when ka = 0).
-
-    Returns:
-        linear (B, m, 3) >= 0 (NaN where the Gram matrix is singular), and the Cholesky factor
-        (B, m, m) of the Gram matrix with only the ``fixed`` unknowns held (identity rows),
-        from which the Gauss-Newton matrix is made.
-    """
-    eye = torch.eye(gram.shape[-1], dtype=torch.bool, device=gram.device)
-    free0 = ~fixed
-    factor, info = torch.linalg.cholesky_ex(torch.where(free0[:, None] & free0, gram, eye))
-    first = torch.cholesky_solve(rhs * free0[:, None], factor)  # (B, m, 3) unconstrained
-    free = ((first >= 0) & free0[:, None]).transpose(-1, -2)  # (B, 3, m)
-    held = free.unsqueeze(-1) & free.unsqueeze(-2)  # (B, 3, m, m)
-    per_channel, info_c = torch.linalg.cholesky_ex(torch.where(held, gram.unsqueeze(1), eye))
-    linear = torch.cholesky_solve((rhs.transpose(-1, -2) * free).unsqueeze(-1), per_channel)
-    linear = (linear.squeeze(-1) * free).clamp_min(0.0).transpose(-1, -2)  # (B, m, 3)
-    singular = (info != 0) | (info_c != 0).any(dim=-1)
-    return torch.where(singular[:, None, None], torch.nan, linear), factor
 
 
 @dataclass

@@ -24,9 +24,9 @@ from dataclasses import dataclass
 
 import torch
 
-from lightfit_torch.driver import Linearization
 from lightfit_torch.frames import tangent_basis
-from lightfit_torch.projection import rotate
+from lightfit_torch.solver.driver import Linearization
+from lightfit_torch.solver.varpro import rotate
 
 __all__ = ["FullProblem", "normal_equations"]
 

@@ -25,19 +25,24 @@ from functools import lru_cache, partial
 
 import torch
 
-from lightfit_torch.backends import BACKENDS
-from lightfit_torch.count import DEFAULT_MAX_LIGHTS, fit_light_count
+from lightfit_torch.count import fit_light_count
 from lightfit_torch.dense import dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError, UsageError
-from lightfit_torch.fit import FITTING_FACES, MAX_LIGHTS, fit_lights
+from lightfit_torch.fit import fit_lights
 from lightfit_torch.frames import probe_normals
-from lightfit_torch.ibl import MomentAccumulator, ProjectedMomentAccumulator, probe_radiance
+from lightfit_torch.ibl import LayoutMomentAccumulator, MomentAccumulator, probe_radiance
 from lightfit_torch.io import Panorama, find_panoramas, open_panorama
-from lightfit_torch.projections import AUTO, CHOICES
+from lightfit_torch.io.layouts import AUTO, CHOICES
+from lightfit_torch.limits import (
+    AUTO_LIGHTS,
+    BACKENDS,
+    DEFAULT_MAX_LIGHTS,
+    FITTING_FACES,
+    MAX_LIGHTS,
+)
 from lightfit_torch.records import error_record, fit_record
 
 __all__ = [
-    "AUTO_LIGHTS",
     "FitOptions",
     "Prepared",
     "find_work",
@@ -56,15 +61,15 @@ class FitOptions:
     """What to fit and how.
 
     Attributes:
-        n_lights: N directional lights per panorama (1 to ``fit.MAX_LIGHTS``), or ``auto``:
+        n_lights: N directional lights per panorama (1 to ``limits.MAX_LIGHTS``), or ``auto``:
             per panorama the fewest whose dense error is at most ``max_error``
             (``count.fit_light_count``), at most ``max_lights``.
         max_error: with ``auto``, the dense relative error to meet, in (0, 1).
-        max_lights: with ``auto``, the most lights tried (1 to ``fit.MAX_LIGHTS``; default
-            ``count.DEFAULT_MAX_LIGHTS``).
+        max_lights: with ``auto``, the most lights tried (1 to ``limits.MAX_LIGHTS``; default
+            ``limits.DEFAULT_MAX_LIGHTS``).
         ka: ambient coefficient of the renderer that will use the lights (>= 0).
         probe_faces: faces of the probe icosphere (20 * 4**k); default
-            ``fit.FITTING_FACES`` (1280; 320 is the paper's probe).
+            ``limits.FITTING_FACES`` (1280; 320 is the paper's probe).
         batch_size: panoramas fitted together in one batch.
         readers: processes reading files and computing their probe radiances ahead of the
             fit (default: the CPU count; 1 reads in this process).
@@ -121,8 +126,6 @@ class FitOptions:
             )
 
 
-# ``FitOptions.n_lights`` (and ``--lights``) asking for the fewest lights that meet max_error.
-AUTO_LIGHTS = "auto"
 
 
 def _whole_in(value: object, low: int, high: int) -> bool:
@@ -174,7 +177,7 @@ def prepare(path: str, probe_faces: int = FITTING_FACES, projection: str = AUTO)
             if reader.projection == "latlong":
                 moments = MomentAccumulator(reader.height, reader.width)
             else:
-                moments = ProjectedMomentAccumulator(reader.height, reader.width, reader.projection)
+                moments = LayoutMomentAccumulator(reader.height, reader.width, reader.projection)
             for block in reader.blocks():
                 moments.add(block.planes, block.row, block.col)
                 del block  # not alive while the next one is read: one block in memory
@@ -281,7 +284,7 @@ def fit_prepared(
 _FIT_FAULTS = (LightfitError, RuntimeError, MemoryError)  # what a fit may raise on bad input
 
 
-def _fit_or_explain(
+def fit_or_explain(
     prepared: Sequence[Prepared],
     options: FitOptions,
     normals: torch.Tensor,
@@ -301,7 +304,7 @@ def _fit_or_explain(
         if len(prepared) > 1:
             return [
                 record for p in prepared
-                for record in _fit_or_explain([p], options, normals, any_fault)
+                for record in fit_or_explain([p], options, normals, any_fault)
             ]  # fmt: skip
         path = prepared[0].path
         reason = "" if expected else f" ({type(error).__name__}: {error})"
@@ -336,7 +339,7 @@ def _exit_without(owner: int) -> None:
 
 def _reader_pool(workers: int) -> ProcessPoolExecutor:
     context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(["lightfit_torch.pipeline"])
+    context.set_forkserver_preload(["lightfit_torch.batch.pipeline"])
     return ProcessPoolExecutor(
         workers, mp_context=context, initializer=_start_reader, initargs=(os.getpid(),)
     )
@@ -452,7 +455,7 @@ def fit_entries(entries: Sequence[tuple[str, str | None]], options: FitOptions) 
     slots: list[dict | None] = []
 
     def flush() -> Iterator[dict]:
-        fitted = _fit_or_explain([p for _, p in batch], options, normals)
+        fitted = fit_or_explain([p for _, p in batch], options, normals)
         for (slot, _), record in zip(batch, fitted, strict=True):
             slots[slot] = record
         batch.clear()

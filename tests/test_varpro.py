@@ -10,7 +10,8 @@ from torch.func import grad, jacfwd
 
 from lightfit_torch.frames import fibonacci_sphere
 from lightfit_torch.model import shade
-from lightfit_torch.projection import Projected, nonnegative_linear, rotate
+from lightfit_torch.solver.linalg import nonnegative_linear
+from lightfit_torch.solver.varpro import Projected, rotate
 
 
 def _problem(n_lights: int, ka: float, seed: int):

@@ -21,9 +21,11 @@ from lightfit_torch import native
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.frames import icosphere, luminance
 from lightfit_torch.model import shade
+from lightfit_torch.solver.linalg import ridge_least_squares
 
 __all__ = [
-    "grown_start", "initial_lights", "residual_direction", "screening_points", "start_directions",
+    "LobeTables", "grown_start", "initial_lights", "lobe_tables", "residual_direction",
+    "screening_points", "start_directions",
 ]  # fmt: skip
 
 # Lobes of the start dictionary: vertices of a 3-times subdivided icosahedron (~8 degrees apart).
@@ -40,24 +42,6 @@ def ka_tensor(ka: float | torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     if ka.numel() != 1 or not torch.isfinite(ka).all() or (ka < 0).any():
         raise LightfitError(f"expected ka to be one finite number >= 0, got {ka.tolist()}")
     return ka
-
-
-def _nonnegative_least_squares(design: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-    """Approximate NNLS: ridge-stabilised least squares, then clipped at zero.
-
-    Args:
-        design: (B, P, K); targets: (B, P, C).
-
-    Returns:
-        (B, K, C) coefficients >= 0.
-    """
-    gram = design.transpose(-1, -2) @ design
-    ridge = 1e-6 * torch.diagonal(gram, dim1=-2, dim2=-1).mean(-1).clamp_min(1e-30)
-    gram = gram + ridge.view(-1, 1, 1) * torch.eye(
-        gram.shape[-1], dtype=gram.dtype, device=gram.device
-    )
-    coefficients = torch.linalg.solve(gram, design.transpose(-1, -2) @ targets)
-    return coefficients.clamp_min(0.0)
 
 
 def initial_lights(
@@ -95,7 +79,7 @@ def initial_lights(
     with_ambient = bool(ka.item() > 0)
     ones = ka * torch.ones_like(rgb[..., :1])
     design = torch.cat((ones, cos), dim=-1) if with_ambient else cos
-    coeff = _nonnegative_least_squares(design, rgb)
+    coeff = ridge_least_squares(design, rgb)
     if with_ambient:
         ambient, radiance = coeff[:, 0], coeff[:, 1:]
     else:
@@ -111,8 +95,8 @@ def initial_lights(
     )
 
 
-class _Dictionary(NamedTuple):
-    """The start dictionary on a set of normals (see :func:`_lobe_tables`)."""
+class LobeTables(NamedTuple):
+    """The start dictionary on a set of normals (see :func:`lobe_tables`)."""
 
     candidates: torch.Tensor  # (Q, 3) unit directions
     basis: torch.Tensor  # (P, Q) lobes, centred (with an ambient) and normalised: the scores
@@ -139,13 +123,13 @@ def _by_value(normals: torch.Tensor, *rest) -> tuple:
     return (normals.cpu().numpy().tobytes(), normals.dtype, normals.device, *rest)
 
 
-_LOBES: dict[tuple, _Dictionary] = {}
+_LOBES: dict[tuple, LobeTables] = {}
 
 
-def _lobe_tables(normals: torch.Tensor, ka: torch.Tensor) -> _Dictionary:
+def lobe_tables(normals: torch.Tensor, ka: torch.Tensor) -> LobeTables:
     """The start dictionary on these normals (cached by their values)."""
 
-    def build() -> _Dictionary:
+    def build() -> LobeTables:
         candidates, _ = icosphere(START_DICTIONARY_SUBDIVISIONS, dtype=normals.dtype)
         candidates = candidates.to(normals.device)
         lobes = torch.relu(normals @ candidates.T)  # (P, Q)
@@ -153,7 +137,7 @@ def _lobe_tables(normals: torch.Tensor, ka: torch.Tensor) -> _Dictionary:
         basis = basis / basis.norm(dim=0).clamp_min(1e-12)
         lobe_scores, ambient_scores = lobes.T @ basis, ka * basis.sum(dim=0)
         lobe_gram, lobe_sums = lobes.T @ lobes, lobes.sum(dim=0)
-        return _Dictionary(
+        return LobeTables(
             candidates, basis, lobes, lobe_scores, ambient_scores, lobe_gram, lobe_sums,
             (candidates @ candidates.T) > START_SEPARATION_COS,
             (lobe_gram.double(), lobe_sums.double(), lobe_scores.float(), ambient_scores.float()),
@@ -183,7 +167,7 @@ def start_directions(
     """
     dtype, device = targets.dtype, targets.device
     batch, n_points, _ = targets.shape
-    tables = _lobe_tables(normals, ka)
+    tables = lobe_tables(normals, ka)
     candidates, basis, near = tables.candidates, tables.basis, tables.near
     lum = luminance(targets).unsqueeze(-1)  # (B, P, 1)
     # The residual of the ambient alone is orthogonal to the centred basis: the first scores
@@ -224,7 +208,7 @@ def residual_direction(
     Returns:
         (B, 3) unit directions, world frame.
     """
-    tables = _lobe_tables(normals, ka)
+    tables = lobe_tables(normals, ka)
     scores = luminance(residual) @ tables.basis  # (B, Q)
     return tables.candidates[scores.argmax(dim=-1)]
 
@@ -280,7 +264,7 @@ def _greedy_lobes_torch(chosen, lum, first_scores, tables, n_lights, ka, n_start
     for _ in range(1, n_lights):
         columns = lobes.T[chosen].transpose(-1, -2)  # (B*S, P, k)
         design = torch.cat((ones, columns), dim=-1) if with_ambient else columns
-        coeff = _nonnegative_least_squares(design, lum_rep)[..., 0]  # (B*S, [1 +] k)
+        coeff = ridge_least_squares(design, lum_rep)[..., 0]  # (B*S, [1 +] k)
         scores = base_scores
         if with_ambient:
             scores = scores - coeff[:, :1] * ambient_scores

@@ -20,14 +20,15 @@ from typing import NamedTuple
 
 import torch
 
-from lightfit_torch import driver, native
+from lightfit_torch import native
 from lightfit_torch.errors import LightfitError
+from lightfit_torch.limits import BACKENDS
 from lightfit_torch.model import DIRECTIONAL, LightModel
-from lightfit_torch.projection import Projected
+from lightfit_torch.solver import driver
+from lightfit_torch.solver.varpro import Projected
 
 __all__ = ["BACKENDS", "Solved", "choose", "run_lm"]
 
-BACKENDS = ("auto", "torch", "native")
 
 
 class Solved(NamedTuple):

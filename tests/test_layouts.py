@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from lightfit_torch import projections
+from lightfit_torch.io import layouts as projections
 
 SHAPES = {
     "latlong": (32, 64),

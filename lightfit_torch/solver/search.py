@@ -26,12 +26,15 @@ from typing import NamedTuple
 
 import torch
 
-from lightfit_torch import driver
-from lightfit_torch.backends import Solved, run_lm
+from lightfit_torch.dense import dense_squared_error
 from lightfit_torch.model import LightModel
-from lightfit_torch.starts import screening_points, start_directions
+from lightfit_torch.solver import driver
+from lightfit_torch.solver.backends import Solved, run_lm
+from lightfit_torch.solver.starts import screening_points, start_directions
 
-__all__ = ["GROW_AFTER", "Effort", "Found", "Judge", "search", "search_effort"]
+__all__ = [
+    "GROW_AFTER", "Effort", "Found", "Judge", "SearchStage", "search", "search_effort", "stages",
+]  # fmt: skip
 
 # Panoramas per block of the compiled kernel: bounds the starts' (B, Q) score tables.
 NATIVE_LARGEST_BLOCK = 256
@@ -84,7 +87,7 @@ def search_effort(n_lights: int) -> Effort:
     # quality (after 1 iteration, a start that only wins late is lost in one sample case).
     if n_lights <= 2:
         return Effort()
-    # Measured on the 1280-point probe (fit.FITTING_FACES), choosing by the dense error
+    # Measured on the 1280-point probe (limits.FITTING_FACES), choosing by the dense error
     # (Judge), against scipy's best of 8 on 1280 points, scored densely (bench/fit_quality.py):
     # the samples and seeded rotations of them, 24 + 32 + 24 views (--seed 0, 1, 2).
     if n_lights <= 4:
@@ -119,7 +122,7 @@ def search_effort(n_lights: int) -> Effort:
     )  # fmt: skip
 
 
-class Stage(NamedTuple):
+class SearchStage(NamedTuple):
     """One stage of the search: its starts per panorama run ``steps`` driver steps (each start
     at most until its count reaches ``until``) on ``points`` (``screen``: the screening
     points; ``narrow``: the narrowing stage's; ``all``), and the ``survivors`` best of each
@@ -132,7 +135,7 @@ class Stage(NamedTuple):
     survivors: int
 
 
-def stages(effort: Effort, n_starts: int) -> list[Stage]:
+def stages(effort: Effort, n_starts: int) -> list[SearchStage]:
     """The stages of :func:`_search_block` (and of fit.onnx) for this effort, as fixed budgets.
 
     A stage runs the most steps any start can take in it: ``until`` in the first, ``until - 1``
@@ -145,14 +148,14 @@ def stages(effort: Effort, n_starts: int) -> list[Stage]:
     for until, survivors in screening:
         if until == 0 and survivors >= alive:
             break  # nothing to screen
-        plan.append(Stage("screen", alive, until, max(0, until - taken), survivors))
+        plan.append(SearchStage("screen", alive, until, max(0, until - taken), survivors))
         alive, taken = survivors, max(taken, min(until, 1))
     if effort.narrow_points and 0 < effort.narrow_keep < alive:
         until = min(effort.narrow_until, effort.max_iterations)
-        plan.append(Stage("narrow", alive, until, max(0, until - taken), effort.narrow_keep))
+        plan.append(SearchStage("narrow", alive, until, max(0, until - taken), effort.narrow_keep))
         alive, taken = effort.narrow_keep, max(taken, min(until, 1))
     until = effort.max_iterations
-    return plan + [Stage("all", alive, until, max(0, until - taken), 1)]
+    return plan + [SearchStage("all", alive, until, max(0, until - taken), 1)]
 
 
 class Judge(NamedTuple):
@@ -235,19 +238,18 @@ JUDGE_CHUNK = 64
 
 def _judged(refined: Solved, judge: Judge, ka: torch.Tensor, model: LightModel, alive: int):
     """(count,) squared error of each refined start's lights (the linear part optimal on the
-    probe points) on the judge's normals against its targets, in float64."""
-    normals = judge.normals.to(torch.float64)
+    probe points) on the judge's normals against its targets (``dense.dense_squared_error``)."""
     which = torch.arange(refined.cost.shape[0], device=refined.cost.device) // alive
     scores = []
     for first in range(0, which.shape[0], JUDGE_CHUNK):
         part = slice(first, first + JUDGE_CHUNK)
-        linear = refined.linear[part].to(torch.float64)
-        shading = model.shade(
-            normals, linear[:, 0], refined.directions[part].to(torch.float64), linear[:, 1:],
-            refined.shape[part].to(torch.float64), ka.to(torch.float64),
-        )  # fmt: skip
-        truth = judge.targets[which[part]].to(torch.float64)
-        scores.append((shading - truth).square().sum(dim=(-1, -2)))
+        linear = refined.linear[part]
+        scores.append(
+            dense_squared_error(
+                judge.targets[which[part]], linear[:, 0], refined.directions[part],
+                linear[:, 1:], ka, judge.normals, refined.shape[part], model,
+            )  # fmt: skip
+        )
     return torch.cat(scores)
 
 

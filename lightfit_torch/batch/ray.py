@@ -39,9 +39,9 @@ import numpy as np
 import torch
 
 from lightfit_torch import native
+from lightfit_torch.batch.pipeline import FitOptions, Prepared, fit_or_explain, prepare, reader_for
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.frames import probe_normals
-from lightfit_torch.pipeline import FitOptions, Prepared, _fit_or_explain, prepare, reader_for
 from lightfit_torch.records import dumps, error_record
 
 __all__ = ["RayCluster", "connect", "fit_entries_on_ray"]
@@ -90,7 +90,7 @@ class _Fitter:
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         items = [_read(str(path), self.options.probe_faces, self.work) for path in batch["path"]]
         fitted = iter(
-            _fit_or_explain(
+            fit_or_explain(
                 [item for item in items if isinstance(item, Prepared)],
                 self.options, self.normals, any_fault=True,
             )

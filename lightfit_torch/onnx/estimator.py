@@ -2,8 +2,8 @@ r"""lightfit's whole estimator as a traceable module: what ``fit.onnx`` computes
 
 The torch backend's algorithm (METHOD.md, section 5.5; ``search``, ``starts``, ``driver``,
 ``projection``) for the default model, a light count, an ambient coefficient and probe normals
-fixed at export, with the search effort of :func:`lightfit_torch.search.search_effort` (or any
-:class:`~lightfit_torch.search.Effort`) turned into fixed budgets:
+fixed at export, with the search effort of :func:`lightfit_torch.solver.search.search_effort`
+(or any :class:`~lightfit_torch.solver.search.Effort`) turned into fixed budgets:
 
 1. Starts (``starts.start_directions``): greedy matching pursuit over the 642-lobe dictionary
    on the screening points, and the seeded scattered directions of ``lightfit fit`` (drawn as
@@ -40,21 +40,22 @@ from dataclasses import asdict, replace
 import torch
 from torch import Tensor
 
-from lightfit_torch import driver
 from lightfit_torch.dense import dense_normals as default_dense_normals
+from lightfit_torch.dense import dense_squared_error
 from lightfit_torch.frames import luminance, tangent_basis
-from lightfit_torch.linalg import (
+from lightfit_torch.solver import driver
+from lightfit_torch.solver.linalg import (
+    UNROLLED,
     cholesky_solve_unrolled,
-    cholesky_unrolled,
-    factor_solve_unrolled,
     lower_solve_unrolled,
+    nonnegative_linear,
+    ridge_least_squares,
 )
-from lightfit_torch.model import shade
-from lightfit_torch.projection import Projected
-from lightfit_torch.search import Effort, Stage, search_effort, stages
-from lightfit_torch.starts import _lobe_tables, ka_tensor, screening_points
+from lightfit_torch.solver.search import Effort, SearchStage, search_effort, stages
+from lightfit_torch.solver.starts import ka_tensor, lobe_tables, screening_points
+from lightfit_torch.solver.varpro import Projected
 
-__all__ = ["Estimator", "Stage", "TracedProjected", "scattered_directions", "stages"]
+__all__ = ["Estimator", "TracedProjected", "scattered_directions", "stages"]
 
 
 def scattered_directions(n_random: int, n_lights: int, seed: int = 0) -> torch.Tensor:
@@ -63,36 +64,6 @@ def scattered_directions(n_random: int, n_lights: int, seed: int = 0) -> torch.T
     generator = torch.Generator().manual_seed(seed)
     scattered = torch.randn(1, n_random, n_lights, 3, generator=generator, dtype=torch.float32)
     return scattered / scattered.norm(dim=-1, keepdim=True)
-
-
-def _nonnegative_linear(
-    gram: torch.Tensor, rhs: torch.Tensor, hold_ambient: bool
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``projection.nonnegative_linear`` with unrolled Cholesky factors and solves.
-
-    Args:
-        gram: (B, m, m); rhs: (B, m, 3); hold_ambient: the ambient (unknown 0) held at zero.
-
-    Returns:
-        linear (B, m, 3) >= 0 (NaN where a factorisation fails), the factor (B, m, m).
-    """
-    m = gram.shape[-1]
-    free0 = torch.ones(m, dtype=torch.bool)
-    if hold_ambient:
-        free0[0] = False
-    eye = torch.eye(m, dtype=gram.dtype)
-    factor = cholesky_unrolled(torch.where(free0[:, None] & free0, gram, eye))
-    first = factor_solve_unrolled(factor, rhs * free0[:, None])  # (B, m, 3) unconstrained
-    free = ((first >= 0) & free0[:, None]).transpose(-1, -2)  # (B, 3, m)
-    held = free.unsqueeze(-1) & free.unsqueeze(-2)  # (B, 3, m, m)
-    per_channel = cholesky_unrolled(torch.where(held, gram.unsqueeze(1), eye))
-    linear = factor_solve_unrolled(per_channel, (rhs.transpose(-1, -2) * free).unsqueeze(-1))
-    linear = (linear[..., 0] * free).clamp_min(0.0).transpose(-1, -2)  # (B, m, 3)
-    # A failed pivot gives non-finite factor entries (cholesky_ex's info != 0).
-    singular = ~torch.isfinite(factor).all(dim=-1).all(dim=-1) | ~torch.isfinite(per_channel).all(
-        dim=-1
-    ).all(dim=-1).all(dim=-1)
-    return torch.where(singular[:, None, None], torch.nan, linear), factor
 
 
 class TracedProjected(Projected):
@@ -129,7 +100,10 @@ class TracedProjected(Projected):
         rhs = torch.cat(
             ((ka * self.target_sums).unsqueeze(1), lobes @ targets_t.transpose(-1, -2)), dim=1
         )
-        linear, factor = _nonnegative_linear(phi_phi, rhs, self.hold_ambient)
+        fixed = torch.zeros(phi_phi.shape[-1], dtype=torch.bool)
+        if self.hold_ambient:
+            fixed[0] = True
+        linear, factor = nonnegative_linear(phi_phi, rhs, fixed, UNROLLED)
         radiance = linear[:, 1:]
         residual = torch.baddbmm(
             (ka * linear[:, 0]).unsqueeze(-1) - targets_t, radiance.transpose(-1, -2), lobes
@@ -194,7 +168,7 @@ class Estimator(torch.nn.Module):
         normals = normals.to(dtype)
         subset = screening_points(normals, self.effort.screen_points)
         coarse = normals[subset]
-        tables = _lobe_tables(coarse, ka_tensor(self.ka, coarse))
+        tables = lobe_tables(coarse, ka_tensor(self.ka, coarse))
         self.register_buffer("subset", subset)
         self.register_buffer("normals", normals)
         self.register_buffer("coarse_normals", coarse)
@@ -239,7 +213,7 @@ class Estimator(torch.nn.Module):
             for _ in range(1, n_lights):
                 columns = self.lobes.T[chosen].transpose(-1, -2)  # (B*S, Pc, k)
                 design = torch.cat((ones, columns), dim=-1) if ka > 0 else columns
-                coeff = _ridge_least_squares(design, lum_rep[..., 0])
+                coeff = ridge_least_squares(design, lum_rep, UNROLLED)[..., 0]
                 scores = base_scores
                 if ka > 0:
                     scores = scores - coeff[:, :1] * self.ambient_scores
@@ -266,7 +240,7 @@ class Estimator(torch.nn.Module):
         iterations = torch.zeros_like(directions[:, 0, 0], dtype=torch.int64)
         return full, coarse, directions, damping, iterations
 
-    def stage_points(self, stage: Stage) -> str | int:
+    def stage_points(self, stage: SearchStage) -> str | int:
         """The points a stage fits, for the description: ``all`` or how many."""
         subsets = {"screen": self.subset, "narrow": self.narrow}
         return "all" if stage.points == "all" else int(subsets[stage.points].numel())
@@ -278,7 +252,7 @@ class Estimator(torch.nn.Module):
             return full[:, self.narrow]
         return coarse if points == "screen" else full
 
-    def _problem(self, stage: Stage, targets_t, goal, target_sums) -> TracedProjected:
+    def _problem(self, stage: SearchStage, targets_t, goal, target_sums) -> TracedProjected:
         normals = {"screen": self.coarse_normals, "narrow": self.narrow_normals}.get(
             stage.points, self.normals
         )
@@ -312,15 +286,17 @@ class Estimator(torch.nn.Module):
         return _flat(state)
 
     def judged(self, dense: torch.Tensor, directions, linear) -> torch.Tensor:
-        """``search._judged``: (B, S) squared error, in float64, of each refined start's lights
-        on the dense normals against the dense targets ``dense`` (B, D, 3) of its panorama;
+        """``search._judged``: (B, S) squared error (``dense.dense_squared_error``), in float64,
+        of each refined start's lights on the dense normals against the dense targets
+        ``dense`` (B, D, 3) of its panorama;
         ``directions`` (B S, N, 3), ``linear`` (B S, 1 + N, 3), panorama-major."""
-        linear = linear.to(torch.float64)
-        shading = shade(
-            self.dense_normals, linear[:, 0], directions.to(torch.float64), linear[:, 1:], self.ka
+        batch = dense.shape[0]
+        linear = linear.view(batch, -1, *linear.shape[1:])  # (B, S, 1 + N, 3)
+        directions = directions.view(batch, -1, *directions.shape[1:])  # (B, S, N, 3)
+        return dense_squared_error(
+            dense.unsqueeze(1), linear[:, :, 0], directions, linear[:, :, 1:], self.ka,
+            self.dense_normals,
         )  # fmt: skip
-        shading = shading.view(dense.shape[0], -1, *shading.shape[1:])  # (B, S, D, 3)
-        return (shading - dense.to(torch.float64).unsqueeze(1)).square().sum(dim=(-1, -2))
 
     def stage_end(self, index: int, dense: torch.Tensor, *flat) -> tuple[torch.Tensor, ...]:
         """The survivors of stage ``index`` (after the refinement, the best start of each
@@ -377,16 +353,6 @@ def _state(flat) -> driver.State:
         (directions, directions[..., :0], linear), cost, gradient, hessian, damping, converged,
         iterations,
     )  # fmt: skip
-
-
-def _ridge_least_squares(design: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-    """``starts._nonnegative_least_squares`` for one right-hand side, solved by an unrolled
-    Cholesky factorisation: design (B, P, K), targets (B, P) -> (B, K) >= 0."""
-    gram = design.transpose(-1, -2) @ design
-    ridge = 1e-6 * torch.diagonal(gram, dim1=-2, dim2=-1).mean(-1).clamp_min(1e-30)
-    gram = gram + ridge.view(-1, 1, 1) * torch.eye(gram.shape[-1], dtype=gram.dtype)
-    rhs = (design.transpose(-1, -2) @ targets.unsqueeze(-1))[..., 0]
-    return cholesky_solve_unrolled(gram, rhs).clamp_min(0.0)
 
 
 class _Piece(torch.nn.Module):

@@ -4,20 +4,28 @@ ONNX has no linear solver. The fitter's damped normal equations ``A x = rhs`` ar
 3 + 5N unknowns, N lights) and symmetric positive definite, so a Cholesky factorisation
 unrolled over the n columns, a number known when the graph is traced, needs nothing but
 slices, products, differences and one reciprocal square root per column.
-:func:`cholesky_solve_unrolled` is the ``solve=`` that ``onnx_export.export_refine`` hands to
+:func:`cholesky_solve_unrolled` is the ``solve=`` that ``onnx.polish.export_refine`` hands to
 the fitter; ``tests/test_linalg.py`` checks it against ``torch.linalg``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import NamedTuple
+
 import torch
 
 __all__ = [
+    "TORCH",
+    "UNROLLED",
+    "Solves",
     "cholesky_solve",
     "cholesky_solve_unrolled",
     "cholesky_unrolled",
     "factor_solve_unrolled",
     "lower_solve_unrolled",
+    "nonnegative_linear",
+    "ridge_least_squares",
 ]
 
 
@@ -168,3 +176,99 @@ def cholesky_solve(matrices: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
     factor, info = torch.linalg.cholesky_ex(matrices)
     x = torch.cholesky_solve(rhs.unsqueeze(-1), factor).squeeze(-1)
     return torch.where((info == 0).unsqueeze(-1), x, torch.nan)
+
+
+class Solves(NamedTuple):
+    """One implementation of the small batched solves the fit's linear parts are made of.
+
+    Attributes:
+        factor: symmetric positive definite (..., m, m) -> (Cholesky factor (..., m, m),
+            failed (...) bool: where the matrix was not positive definite).
+        factor_solve: (factor (..., m, m), rhs (..., m, k)) -> (..., m, k) solution.
+        solve: (matrices (..., m, m), rhs (..., m, k)) -> (..., m, k), a general solve.
+    """
+
+    factor: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+    factor_solve: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    solve: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def _torch_factor(matrices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    factor, info = torch.linalg.cholesky_ex(matrices)
+    return factor, info != 0
+
+
+def _torch_factor_solve(factor: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+    return torch.cholesky_solve(rhs, factor)
+
+
+def _unrolled_factor(matrices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    # A failed pivot gives non-finite factor entries (where cholesky_ex reports info != 0).
+    factor = cholesky_unrolled(matrices)
+    return factor, ~torch.isfinite(factor).all(dim=-1).all(dim=-1)
+
+
+def _unrolled_solve(matrices: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+    columns = [cholesky_solve_unrolled(matrices, rhs[..., j]) for j in range(rhs.shape[-1])]
+    return torch.stack(columns, dim=-1)
+
+
+# torch.linalg's solvers: the fit's definition, on any device.
+TORCH = Solves(_torch_factor, _torch_factor_solve, torch.linalg.solve)
+# Elementwise-only solves (this module's docstring): the traced estimator of fit.onnx.
+UNROLLED = Solves(_unrolled_factor, factor_solve_unrolled, _unrolled_solve)
+
+
+def nonnegative_linear(
+    gram: torch.Tensor, rhs: torch.Tensor, fixed: torch.Tensor, solves: Solves = TORCH
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Non-negative least squares for the ambient and radiances of every channel.
+
+    One active-set step: the unknowns negative in the unconstrained solution are held at zero,
+    channel by channel, and the others solved again.
+
+    Args:
+        gram: (B, m, m) = Phi^T Phi, shared by the channels; rhs: (B, m, 3) = Phi^T L.
+        fixed: (m,) bool, unknowns held at zero for every problem (the ambient when ka = 0).
+        solves: the implementation (:data:`TORCH`, or :data:`UNROLLED` where traced).
+
+    Returns:
+        linear (B, m, 3) >= 0 (NaN where the Gram matrix is singular), and the Cholesky factor
+        (B, m, m) of the Gram matrix with only the ``fixed`` unknowns held (identity rows),
+        from which the Gauss-Newton matrix is made.
+    """
+    eye = torch.eye(gram.shape[-1], dtype=gram.dtype, device=gram.device)
+    free0 = ~fixed
+    factor, failed = solves.factor(torch.where(free0[:, None] & free0, gram, eye))
+    first = solves.factor_solve(factor, rhs * free0[:, None])  # (B, m, 3) unconstrained
+    free = ((first >= 0) & free0[:, None]).transpose(-1, -2)  # (B, 3, m)
+    held = free.unsqueeze(-1) & free.unsqueeze(-2)  # (B, 3, m, m)
+    per_channel, failed_channel = solves.factor(torch.where(held, gram.unsqueeze(1), eye))
+    linear = solves.factor_solve(per_channel, (rhs.transpose(-1, -2) * free).unsqueeze(-1))
+    linear = (linear[..., 0] * free).clamp_min(0.0).transpose(-1, -2)  # (B, m, 3)
+    singular = failed | failed_channel.any(dim=-1)
+    return torch.where(singular[:, None, None], torch.nan, linear), factor
+
+
+def ridge_least_squares(
+    design: torch.Tensor, targets: torch.Tensor, solves: Solves = TORCH
+) -> torch.Tensor:
+    """Approximate non-negative least squares: ridge-stabilised least squares, clipped at zero.
+
+    The ridge is 1e-6 times the Gram matrix's mean diagonal (the compiled kernel's greedy
+    starts use the same).
+
+    Args:
+        design: (B, P, K); targets: (B, P, C).
+        solves: the implementation (:data:`TORCH`, or :data:`UNROLLED` where traced).
+
+    Returns:
+        (B, K, C) coefficients >= 0.
+    """
+    gram = design.transpose(-1, -2) @ design
+    ridge = 1e-6 * torch.diagonal(gram, dim1=-2, dim2=-1).mean(-1).clamp_min(1e-30)
+    gram = gram + ridge.view(-1, 1, 1) * torch.eye(
+        gram.shape[-1], dtype=gram.dtype, device=gram.device
+    )
+    coefficients = solves.solve(gram, design.transpose(-1, -2) @ targets)
+    return coefficients.clamp_min(0.0)

@@ -1,0 +1,482 @@
+"""The bindings of the compiled kernels: the Python functions that check their arguments and
+call the entry points of ``projected.c`` and ``probe.c`` (the library comes from
+:mod:`lightfit_torch.native.build`).
+
+Entry points: :func:`run_lm` (Levenberg-Marquardt to convergence or an iteration budget),
+:func:`linearize` (cost, linear part, gradient and Gauss-Newton matrix at given directions),
+:func:`first_lobes` and :func:`greedy_lobes` (the greedy starts of ``starts.start_directions``),
+:func:`probe` (``probe.c``, on a :func:`probe_plan`).
+Every argument is checked here (dtype, shape, index ranges, finiteness; at most
+:data:`lightfit_torch.limits.MAX_LIGHTS` lights, the bound the library is compiled for) before a
+pointer goes to C, which checks its sizes again and returns a status rather than abort.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from lightfit_torch.limits import MAX_LIGHTS
+from lightfit_torch.native.build import required
+from lightfit_torch.solver.driver import LM
+
+__all__ = [
+    "ProbePlan",
+    "first_lobes",
+    "greedy_lobes",
+    "linearize",
+    "probe",
+    "probe_plan",
+    "run_lm",
+]
+
+# Statuses of projected.c's entry points.
+_NO_MEMORY, _BAD_ARGUMENT, _WORKSPACE = -1, -2, -3
+_INT32_MAX = 2**31 - 1
+
+
+def _check(status: int, name: str) -> None:
+    if status == 0:
+        return
+    if status == _NO_MEMORY:
+        raise MemoryError(f"native.{name}: the compiled solver ran out of memory")
+    if status == _BAD_ARGUMENT:
+        raise ValueError(f"native.{name}: the compiled solver refused its arguments")
+    if status == _WORKSPACE:
+        raise RuntimeError(f"native.{name}: workspace layout overflow (a bug in projected.c)")
+    raise RuntimeError(f"native.{name}: the compiled solver returned status {status}")
+
+
+# --- the boundary: everything checked before a pointer crosses --------------------------------
+
+
+def _tensor(name: str, x: object, kind: str, dims: int) -> torch.Tensor:
+    """``x`` as a tensor of ``kind`` ("float", "int" or "mask") and ``dims`` dimensions."""
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"native: {name} must be a torch.Tensor, got {type(x).__name__}")
+    if x.dim() != dims:
+        raise ValueError(f"native: {name} must have {dims} dimensions, got {tuple(x.shape)}")
+    if x.is_complex() or (kind == "float" and not x.is_floating_point()):
+        raise ValueError(f"native: {name} must be floating point, got {x.dtype}")
+    if kind == "int" and (x.is_floating_point() or x.dtype == torch.bool):
+        raise ValueError(f"native: {name} must be an integer tensor, got {x.dtype}")
+    if kind == "mask" and x.is_floating_point():
+        raise ValueError(f"native: {name} must be bool or integer, got {x.dtype}")
+    return x
+
+
+def _shape(name: str, x: torch.Tensor, shape: tuple[int, ...], meaning: str) -> None:
+    if tuple(x.shape) != shape:
+        raise ValueError(f"native: {name} must be {meaning} = {shape}, got {tuple(x.shape)}")
+
+
+def _integer(name: str, value: object) -> int:
+    """``value`` as an int: an int or anything with ``__index__`` (not a bool, nor a float)."""
+    if isinstance(value, bool):
+        raise ValueError(f"native: {name} must be an int, got {value!r}")
+    try:
+        return operator.index(value)  # type: ignore[arg-type]
+    except TypeError:
+        raise ValueError(f"native: {name} must be an int, got {value!r}") from None
+
+
+def _size(name: str, value: int, least: int) -> None:
+    if not least <= value <= _INT32_MAX:
+        raise ValueError(f"native: {name} must be in [{least}, {_INT32_MAX}], got {value}")
+
+
+def _indices(name: str, x: torch.Tensor, bound: int, what: str) -> None:
+    if x.numel() and not (int(x.min()) >= 0 and int(x.max()) < bound):
+        raise ValueError(
+            f"native: {name} must index the {bound} {what}, got values in "
+            f"[{int(x.min())}, {int(x.max())}]"
+        )
+
+
+def _finite(name: str, value: object, least: float | None = None) -> float:
+    try:
+        number = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ValueError(f"native: {name} must be a number, got {value!r}") from None
+    if not math.isfinite(number) or (least is not None and number < least):
+        at_least = "" if least is None else f" and >= {least}"
+        raise ValueError(f"native: {name} must be finite{at_least}, got {value!r}")
+    return number
+
+
+def _copy(x: torch.Tensor, dtype: torch.dtype, own: bool = False) -> torch.Tensor:
+    """A contiguous CPU copy (``own``: always a fresh one, for arrays C writes into)."""
+    x = x.to(torch.device("cpu"), dtype)
+    return x.clone(memory_format=torch.contiguous_format) if own else x.contiguous()
+
+
+def _pointers(*arrays: tuple[torch.Tensor, torch.dtype, tuple[int, ...]]) -> list[int]:
+    """The data pointers, each array checked last for the layout C assumes."""
+    for x, dtype, shape in arrays:
+        if x.dtype != dtype or tuple(x.shape) != shape or not x.is_contiguous() or x.is_cuda:
+            raise AssertionError(f"native: internal layout error {x.dtype} {tuple(x.shape)}")
+    return [x.data_ptr() for x, _, _ in arrays]
+
+
+def _problems(normals, targets, which, directions, ka):
+    """The arguments shared by :func:`run_lm` and :func:`linearize`, checked and copied."""
+    normals = _tensor("normals", normals, "float", 2)
+    targets = _tensor("targets", targets, "float", 3)
+    which = _tensor("which", which, "int", 1)
+    directions = _tensor("directions", directions, "float", 3)
+    n_points = normals.shape[0]
+    _size("P (normals.shape[0])", n_points, 1)
+    _shape("normals", normals, (n_points, 3), "(P, 3)")
+    _shape("targets", targets, (targets.shape[0], n_points, 3), "(T, P, 3)")
+    count, n_lights = directions.shape[0], directions.shape[1]
+    if not 1 <= n_lights <= MAX_LIGHTS:
+        raise ValueError(f"native: N (directions.shape[1]) must be in [1, {MAX_LIGHTS}], "
+                         f"got {n_lights}")  # fmt: skip
+    _shape("directions", directions, (count, n_lights, 3), "(count, N, 3)")
+    _shape("which", which, (count,), "(count,) for directions (count, N, 3)")
+    _indices("which", which, targets.shape[0], "target rows")
+    ka = _finite("ka", ka)
+    normals, targets = _copy(normals, torch.float64), _copy(targets, torch.float64)
+    if not bool(torch.isfinite(normals).all()):
+        raise ValueError("native: normals must be finite")
+    which = _copy(which, torch.int64)
+    return normals, targets, which, directions, ka, count, n_lights, n_points
+
+
+def _constants(constants: Sequence[float]) -> torch.Tensor:
+    """The driver's constants as the contiguous float64 array C reads (Constants' order)."""
+    values = tuple(constants)
+    if len(values) != len(LM):
+        raise ValueError(f"native: constants must be the {len(LM)} of driver.Constants")
+    down, up, low, high, converged = (
+        _finite(f"constants.{field}", value)
+        for field, value in zip(LM._fields[1:], values[1:], strict=True)
+    )
+    if not (0 < down < 1 < up and 0 < low < high and converged >= 0):
+        raise ValueError(
+            "native: constants must have 0 < damping_down < 1 < damping_up, "
+            f"0 < damping_min < damping_max and damping_converged >= 0, got {values}"
+        )
+    return torch.tensor(values, dtype=torch.float64)
+
+
+def linearize(
+    normals: torch.Tensor,
+    targets: torch.Tensor,
+    which: torch.Tensor,
+    directions: torch.Tensor,
+    ka: float,
+    hold_ambient: bool,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The variable-projection linearisation at ``directions``, problem by problem
+    (``projected.evaluate`` by the compiled kernel; arguments as :func:`run_lm`).
+
+    Returns:
+        float64 CPU tensors: linear (count, 1 + N, 3), cost (count,), gradient (count, 2N) and
+        Kaufman's Gauss-Newton matrix (count, 2N, 2N).
+
+    Raises:
+        ValueError: an argument of the wrong dtype, shape, range or finiteness.
+    """
+    checked = _problems(normals, targets, which, directions, ka)
+    normals, targets, which, directions, ka, count, n_lights, n_points = checked
+    directions = _copy(directions, torch.float64)
+    library = required()
+    m, n = 1 + n_lights, 2 * n_lights
+    linear = torch.empty(count, m, 3, dtype=torch.float64)
+    cost = torch.empty(count, dtype=torch.float64)
+    gradient = torch.empty(count, n, dtype=torch.float64)
+    hessian = torch.empty(count, n, n, dtype=torch.float64)
+    f64 = torch.float64
+    pointers = _pointers(
+        (normals, f64, (n_points, 3)), (targets, f64, (targets.shape[0], n_points, 3)),
+        (which, torch.int64, (count,)), (directions, f64, (count, n_lights, 3)),
+        (linear, f64, (count, m, 3)), (cost, f64, (count,)), (gradient, f64, (count, n)),
+        (hessian, f64, (count, n, n)),
+    )  # fmt: skip
+    _check(library.lf_linearize(
+        count, n_lights, n_points, targets.shape[0], *pointers[:3], ka,
+        int(bool(hold_ambient)), *pointers[3:],
+    ), "linearize")  # fmt: skip
+    return linear, cost, gradient, hessian
+
+
+def run_lm(
+    normals: torch.Tensor,
+    targets: torch.Tensor,
+    which: torch.Tensor,
+    directions: torch.Tensor,
+    damping: torch.Tensor,
+    iterations: torch.Tensor,
+    ka: float,
+    hold_ambient: bool,
+    until: int,
+    tolerance: float,
+    constants: Sequence[float] = LM,
+) -> tuple[torch.Tensor, ...]:
+    """Variable-projection Levenberg-Marquardt on ``count`` problems, each to convergence or
+    ``until`` iterations (the driver's step and stopping rule, ``projected.decide``).
+
+    Args:
+        normals: (P, 3) unit probe normals, P >= 1; targets: (T, P, 3) probe radiances.
+        which: (count,) int, the target row of each problem, in [0, T).
+        directions: (count, N, 3) unit start directions, 1 <= N <= ``limits.MAX_LIGHTS``.
+        damping: (count,) start damping, finite and >= 0; iterations: (count,) int >= 0,
+            iterations already run (they count towards ``until``).
+        ka: ambient coefficient (finite); hold_ambient: ambient held at zero (ka = 0).
+        until: iteration budget >= 0; tolerance: stopping tolerance, finite and >= 0.
+        constants: the driver's constants (:class:`lightfit_torch.solver.driver.Constants`).
+
+    Returns:
+        float64 / int64 / bool CPU tensors: directions (count, N, 3), linear (count, 1 + N, 3)
+        (ambient row, then radiances), cost (count,), damping (count,), iterations (count,)
+        and converged (count,).
+
+    Raises:
+        ValueError: an argument of the wrong dtype, shape, range or finiteness.
+    """
+    checked = _problems(normals, targets, which, directions, ka)
+    normals, targets, which, directions, ka, count, n_lights, n_points = checked
+    damping = _tensor("damping", damping, "float", 1)
+    iterations = _tensor("iterations", iterations, "int", 1)
+    _shape("damping", damping, (count,), "(count,)")
+    _shape("iterations", iterations, (count,), "(count,)")
+    damping, iterations = _copy(damping, torch.float64, True), _copy(iterations, torch.int64, True)
+    if count and not (bool(torch.isfinite(damping).all()) and float(damping.min()) >= 0):
+        raise ValueError("native: damping must be finite and >= 0")
+    if count and int(iterations.min()) < 0:
+        raise ValueError("native: iterations must be >= 0")
+    until = _integer("until", until)
+    _size("until", until, 0)
+    tolerance = _finite("tolerance", tolerance, 0.0)
+    lm = _constants(constants)
+    directions = _copy(directions, torch.float64, True)
+    library = required()
+    m = 1 + n_lights
+    linear = torch.empty(count, m, 3, dtype=torch.float64)
+    cost = torch.empty(count, dtype=torch.float64)
+    converged = torch.empty(count, dtype=torch.uint8)
+    f64 = torch.float64
+    pointers = _pointers(
+        (normals, f64, (n_points, 3)), (targets, f64, (targets.shape[0], n_points, 3)),
+        (which, torch.int64, (count,)), (lm, f64, (len(LM),)),
+        (directions, f64, (count, n_lights, 3)), (linear, f64, (count, m, 3)),
+        (cost, f64, (count,)), (damping, f64, (count,)), (iterations, torch.int64, (count,)),
+        (converged, torch.uint8, (count,)),
+    )  # fmt: skip
+    _check(library.lf_run_lm(
+        count, n_lights, n_points, targets.shape[0], *pointers[:3], ka,
+        int(bool(hold_ambient)), until, tolerance, *pointers[3:],
+    ), "run_lm")  # fmt: skip
+    return directions, linear, cost, damping, iterations, converged.bool()
+
+
+def first_lobes(first_scores: torch.Tensor, near: torch.Tensor, n_starts: int) -> torch.Tensor:
+    """The first lobes of ``starts.start_directions`` by the compiled kernel.
+
+    Args:
+        first_scores: (B, Q) score of every lobe for every panorama (used in float32), Q >= 1.
+        near: (Q, Q) bool, the lobes a chosen lobe rules out.
+        n_starts: how many lobes to pick per panorama, >= 0.
+
+    Returns:
+        (B, n_starts) int64 lobe indices: the best lobe, then the best not ruled out, ...
+
+    Raises:
+        ValueError: an argument of the wrong dtype, shape or range.
+    """
+    scores = _tensor("first_scores", first_scores, "float", 2)
+    near = _tensor("near", near, "mask", 2)
+    count, n_lobes = scores.shape
+    _size("Q (first_scores.shape[1])", n_lobes, 1)
+    _shape("near", near, (n_lobes, n_lobes), "(Q, Q) for first_scores (B, Q)")
+    n_starts = _integer("n_starts", n_starts)
+    _size("n_starts", n_starts, 0)
+    scores = _copy(scores, torch.float32)
+    near = _copy(near != 0, torch.uint8)
+    library = required()
+    chosen = torch.empty(count, n_starts, dtype=torch.int64)
+    pointers = _pointers(
+        (scores, torch.float32, (count, n_lobes)), (near, torch.uint8, (n_lobes, n_lobes)),
+        (chosen, torch.int64, (count, n_starts)),
+    )  # fmt: skip
+    _check(library.lf_first_lobes(count, n_starts, n_lobes, *pointers), "first_lobes")
+    return chosen
+
+
+def greedy_lobes(
+    chosen: torch.Tensor,
+    panorama: torch.Tensor,
+    tables: tuple[torch.Tensor, ...],
+    targets: tuple[torch.Tensor, ...],
+    ka: float,
+    with_ambient: bool,
+    n_points: int,
+) -> torch.Tensor:
+    """The greedy steps of ``starts.start_directions`` by the compiled kernel.
+
+    Args:
+        chosen: (count, N) int, each start's first lobe in column 0 (in [0, Q)), N >= 1.
+        panorama: (count,) int, the panorama of each start (in [0, B)).
+        tables: lobe_gram (Q, Q), lobe_sums (Q,), lobe_scores (Q, Q), ambient_scores (Q,).
+        targets: target_lobes (B, Q), target_sums (B,), target_scores (B, Q).
+        (The score arrays are used in float32, the others in float64.)
+        ka: ambient coefficient (finite); with_ambient: fit an ambient term.
+        n_points: P >= 1, the screening normals the tables were made on.
+
+    Returns:
+        (count, N) int64 lobe indices of every light.
+
+    Raises:
+        ValueError: an argument of the wrong dtype, shape or range.
+    """
+    chosen = _tensor("chosen", chosen, "int", 2)
+    panorama = _tensor("panorama", panorama, "int", 1)
+    if len(tables) != 4 or len(targets) != 3:
+        raise ValueError("native: tables must be 4 tensors and targets 3")
+    names = (
+        "lobe_gram", "lobe_sums", "lobe_scores", "ambient_scores",
+        "target_lobes", "target_sums", "target_scores",
+    )  # fmt: skip
+    dims = (2, 1, 2, 1, 2, 1, 2)
+    arrays = [
+        _tensor(name, x, "float", d)
+        for name, x, d in zip(names, (*tables, *targets), dims, strict=True)
+    ]
+    count, n_lights = chosen.shape
+    n_lobes, n_panoramas = arrays[0].shape[0], arrays[4].shape[0]
+    if not 1 <= n_lights <= MAX_LIGHTS:
+        raise ValueError(f"native: N (chosen.shape[1]) must be in [1, {MAX_LIGHTS}], "
+                         f"got {n_lights}")  # fmt: skip
+    _size("Q (lobe_gram.shape[0])", n_lobes, 1)
+    n_points = _integer("n_points", n_points)
+    _size("n_points", n_points, 1)
+    shapes = (
+        (n_lobes, n_lobes), (n_lobes,), (n_lobes, n_lobes), (n_lobes,),
+        (n_panoramas, n_lobes), (n_panoramas,), (n_panoramas, n_lobes),
+    )  # fmt: skip
+    meanings = ("(Q, Q)", "(Q,)", "(Q, Q)", "(Q,)", "(B, Q)", "(B,)", "(B, Q)")
+    for name, x, shape, meaning in zip(names, arrays, shapes, meanings, strict=True):
+        _shape(name, x, shape, meaning)
+    _shape("panorama", panorama, (count,), "(count,) for chosen (count, N)")
+    _indices("panorama", panorama, n_panoramas, "panoramas")
+    _indices("chosen[:, 0]", chosen[:, 0], n_lobes, "lobes")
+    ka = _finite("ka", ka)
+    f64, f32 = torch.float64, torch.float32
+    kinds = (f64, f64, f32, f32, f64, f64, f32)
+    arrays = [_copy(x, kind) for x, kind in zip(arrays, kinds, strict=True)]
+    chosen = _copy(chosen, torch.int64, True)
+    panorama = _copy(panorama, torch.int64)
+    library = required()
+    pointers = _pointers(
+        (panorama, torch.int64, (count,)),
+        *zip(arrays, kinds, shapes, strict=True),
+        (chosen, torch.int64, (count, n_lights)),
+    )  # fmt: skip
+    _check(library.lf_greedy_lobes(
+        count, n_lights, n_lobes, n_points, n_panoramas, ka, int(bool(with_ambient)), *pointers,
+    ), "greedy_lobes")  # fmt: skip
+    return chosen
+
+
+@dataclass(frozen=True)
+class ProbePlan:
+    """Which sums :func:`probe` makes, checked once (:func:`probe_plan`) and kept as private
+    contiguous int32 / float64 copies."""
+
+    n_cells: int
+    normals: torch.Tensor  # (P, 3) float64
+    edge_start: torch.Tensor  # (C + 2,) int32
+    edges: torch.Tensor  # (E,) int32 in [-P, P)
+    crossed_start: torch.Tensor  # (C + 1,) int32
+    crossed: torch.Tensor  # (K,) int32 in [0, P)
+
+
+def probe_plan(
+    n_cells: int,
+    normals: torch.Tensor,
+    edge_start: torch.Tensor,
+    edges: torch.Tensor,
+    crossed_start: torch.Tensor,
+    crossed: torch.Tensor,
+) -> ProbePlan:
+    """The sums of ``ibl._ProbeOperator`` for :func:`probe`, checked.
+
+    Args:
+        n_cells: C >= 1, the cells of the moments.
+        normals: (P, 3) probe normals (used in float64, finite).
+        edge_start: (C + 2,) int, where each cell boundary's entries begin in ``edges`` (0
+            first, the length last, ascending); edges: int entries in [-P, P): p where a run
+            of normal p's wholly lit cells ends, -1 - p where one starts.
+        crossed_start: (C + 1,) int, likewise for each cell into ``crossed``; crossed: int
+            normals in [0, P) whose terminator crosses the cell.
+
+    Raises:
+        ValueError: an argument of the wrong dtype, shape or range.
+    """
+    n_cells = _integer("n_cells", n_cells)
+    _size("n_cells", n_cells, 1)
+    normals = _tensor("normals", normals, "float", 2)
+    n_normals = normals.shape[0]
+    _size("P (normals.shape[0])", n_normals, 0)
+    _shape("normals", normals, (n_normals, 3), "(P, 3)")
+    normals = _copy(normals, torch.float64, own=True)
+    if not bool(torch.isfinite(normals).all()):
+        raise ValueError("native: normals must be finite")
+    lists = []
+    for name, x, start, boundaries, low in (
+        ("edges", edges, edge_start, n_cells + 1, -n_normals),
+        ("crossed", crossed, crossed_start, n_cells, 0),
+    ):
+        start_name = "edge_start" if name == "edges" else "crossed_start"
+        x, start = _tensor(name, x, "int", 1), _tensor(start_name, start, "int", 1)
+        _size(f"{name}'s length", x.shape[0], 0)
+        _shape(start_name, start, (boundaries + 1,), f"({boundaries + 1},) for {n_cells} cells")
+        if x.numel() and not (int(x.min()) >= low and int(x.max()) < n_normals):
+            raise ValueError(f"native: {name} must be in [{low}, {n_normals}) for P normals")
+        if start[0] != 0 or start[-1] != x.shape[0] or bool((start.diff() < 0).any()):
+            raise ValueError(f"native: {start_name} must ascend from 0 to {x.shape[0]}")
+        lists += [_copy(start, torch.int32, own=True), _copy(x, torch.int32, own=True)]
+    return ProbePlan(n_cells, normals, *lists)
+
+
+def probe(moments: torch.Tensor, plan: ProbePlan) -> torch.Tensor:
+    """Probe radiance from cell moments by ``probe.c`` (``ibl._ProbeOperator``'s sums).
+
+    Args:
+        moments: (B, C, 3c, 3xyz) cell moments (used in float64), C = ``plan.n_cells``.
+        plan: the sums to make (:func:`probe_plan`).
+
+    Returns:
+        (B, P, 3) float64 probe radiance.
+
+    Raises:
+        ValueError: moments of the wrong dtype or shape.
+    """
+    if not isinstance(plan, ProbePlan):
+        raise ValueError(f"native: plan must be a ProbePlan, got {type(plan).__name__}")
+    moments = _tensor("moments", moments, "float", 4)
+    batch, n_cells, n_normals = moments.shape[0], plan.n_cells, plan.normals.shape[0]
+    _shape("moments", moments, (batch, n_cells, 3, 3), f"(B, {n_cells}, 3, 3) for the plan")
+    # The channels in the first three of four lanes (probe.c's layout).
+    lanes = torch.zeros(batch, n_cells, 3, 4, dtype=torch.float64)
+    lanes[..., :3] = moments.transpose(-1, -2)
+    library = required()
+    out = torch.empty(batch, n_normals, 3, dtype=torch.float64)
+    n_edges, n_crossed = plan.edges.shape[0], plan.crossed.shape[0]
+    pointers = _pointers(
+        (lanes, torch.float64, (batch, n_cells, 3, 4)),
+        (plan.normals, torch.float64, (n_normals, 3)),
+        (plan.edge_start, torch.int32, (n_cells + 2,)), (plan.edges, torch.int32, (n_edges,)),
+        (plan.crossed_start, torch.int32, (n_cells + 1,)),
+        (plan.crossed, torch.int32, (n_crossed,)), (out, torch.float64, (batch, n_normals, 3)),
+    )  # fmt: skip
+    _check(library.lf_probe(
+        batch, n_cells, n_normals, pointers[0], pointers[1], n_edges, pointers[2], pointers[3],
+        n_crossed, pointers[4], pointers[5], pointers[6],
+    ), "probe")  # fmt: skip
+    return out
