@@ -14,10 +14,10 @@ from functools import lru_cache
 
 import torch
 
-from lightfit_torch.frames import icosphere
+from lightfit_torch.frames import icosphere, sh_basis
 from lightfit_torch.model import DIRECTIONAL, LightModel
 
-__all__ = ["DENSE_POINTS", "dense_normals", "dense_rel_rmse", "dense_squared_error"]
+__all__ = ["DENSE_POINTS", "ambient_sh", "dense_normals", "dense_rel_rmse", "dense_squared_error"]
 
 # Vertices of the icosphere subdivided 4 times: 10 * 4**4 + 2.
 DENSE_SUBDIVISIONS = 4
@@ -98,3 +98,26 @@ def dense_rel_rmse(
     error = squared.sqrt()
     scale = dense_targets.to(torch.float64).square().sum(dim=(-1, -2)).sqrt()
     return torch.where(scale > 0, error / scale.clamp_min(torch.finfo(torch.float64).tiny), error)
+
+
+def ambient_sh(
+    dense_radiance: torch.Tensor, normals: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The 9 spherical-harmonic coefficients that best give a probe radiance, per channel.
+
+    The least-squares fit, on the dense normals, of ``sum_i c_i Y_i(n)`` (``frames.sh_basis``)
+    to ``dense_radiance``: what the lights leave of the true IBL (the paper's mode), or the
+    IBL of the residual environment (residual mode). The normals are even on the sphere, so
+    this is the projection onto the 9 functions up to the sampling's rounding.
+
+    Args:
+        dense_radiance: (..., D, 3) probe radiance at ``normals``.
+        normals: (D, 3); default :func:`dense_normals` in the radiance's dtype.
+
+    Returns:
+        (..., 9, 3) float64 coefficients c_i, linear radiance in the panorama's units.
+    """
+    if normals is None:
+        normals = _dense_normals(dense_radiance.dtype).to(dense_radiance.device)
+    basis = sh_basis(normals.to(torch.float64))  # (D, 9)
+    return torch.linalg.pinv(basis) @ dense_radiance.to(torch.float64)

@@ -19,6 +19,16 @@ Convention:
     0 at the panorama's centre column, positive towards +X (rightwards on the image);
     ``elevation_deg`` is 90 - theta in degrees, +90 straight up.
 
+    Spherical harmonics (``sh_basis``, the records' ``ambient_sh``): the 9 real functions up
+    to l = 2, in this order and with these constants, of the world frame's (x, y, z)::
+
+        Y0 = 0.282095
+        Y1 = 0.488603 y,  Y2 = 0.488603 z,  Y3 = 0.488603 x
+        Y4 = 1.092548 x y,  Y5 = 1.092548 y z,  Y6 = 0.315392 (3 z^2 - 1),
+        Y7 = 1.092548 x z,  Y8 = 0.546274 (x^2 - y^2)
+
+    (Ramamoorthi & Hanrahan's order and constants, with z the world's z, so +Y up is Y1.)
+
     Other layouts of a light probe (Debevec's angular map, the mirror ball, cube crosses and
     strips) are stated in :mod:`lightfit_torch.io.layouts`: the same world frame, their pixel
     directions and exact per-pixel solid angles. Everything above holds for ``latlong``.
@@ -41,6 +51,7 @@ __all__ = [
     "icosphere",
     "luminance",
     "probe_normals",
+    "sh_basis",
     "tangent_basis",
     "uv_to_direction",
 ]
@@ -257,3 +268,24 @@ def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     ax, ay, az = a.unbind(-1)
     bx, by, bz = b.unbind(-1)
     return torch.stack((ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx), dim=-1)
+
+
+def sh_basis(directions: torch.Tensor) -> torch.Tensor:
+    """The 9 real spherical harmonics up to l = 2 of the module docstring.
+
+    Args:
+        directions: (..., 3) unit vectors, world frame.
+
+    Returns:
+        (..., 9) Y0 ... Y8 in the order and with the constants stated above.
+    """
+    x, y, z = directions.unbind(-1)
+    return torch.stack(
+        (
+            0.282095 * torch.ones_like(x),
+            0.488603 * y, 0.488603 * z, 0.488603 * x,
+            1.092548 * x * y, 1.092548 * y * z, 0.315392 * (3 * z * z - 1),
+            1.092548 * x * z, 0.546274 * (x * x - y * y),
+        ),
+        dim=-1,
+    )  # fmt: skip

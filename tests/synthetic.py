@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from lightfit_torch.batch.pipeline import FitOptions, fit_files
-from lightfit_torch.frames import equirect_directions, equirect_row_solid_angles
+from lightfit_torch.frames import equirect_directions, equirect_row_solid_angles, sh_basis
 from lightfit_torch.io import write_exr
 from lightfit_torch.records import dumps
 
@@ -56,23 +56,6 @@ def disc_panorama(
         pixels += coverage.unsqueeze(-1) * (radiance - background.double())
         solid_angles.append(float((inside * omega).sum()))
     return pixels.float(), torch.tensor(solid_angles, dtype=torch.float64)
-
-
-def sh_basis(directions: torch.Tensor) -> torch.Tensor:
-    """Real spherical harmonics up to l = 2 in Ramamoorthi & Hanrahan's order and constants.
-
-    Order: Y00, Y1-1, Y10, Y11, Y2-2, Y2-1, Y20, Y21, Y22, in the (x, y, z) of the world frame.
-    """
-    x, y, z = directions.unbind(-1)
-    return torch.stack(
-        (
-            0.282095 * torch.ones_like(x),
-            0.488603 * y, 0.488603 * z, 0.488603 * x,
-            1.092548 * x * y, 1.092548 * y * z, 0.315392 * (3 * z * z - 1),
-            1.092548 * x * z, 0.546274 * (x * x - y * y),
-        ),
-        dim=-1,
-    )  # fmt: skip
 
 
 def ramamoorthi_hanrahan_irradiance(

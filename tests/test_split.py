@@ -1,0 +1,190 @@
+"""The split of a panorama into compact sources and a residual environment (``split``), and the
+spherical-harmonic ambient (``dense.ambient_sh``): known answers on synthetic panoramas, and the
+lights + IBL(residual) sum on the bundled samples."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from synthetic import sh_panorama
+
+from lightfit_torch.dense import ambient_sh, dense_normals
+from lightfit_torch.frames import (
+    azimuth_elevation_to_direction,
+    equirect_directions,
+    equirect_row_solid_angles,
+    luminance,
+    sh_basis,
+)
+from lightfit_torch.ibl import probe_radiance
+from lightfit_torch.io import load_panorama
+from lightfit_torch.model import shade
+from lightfit_torch.split import light_sizes, split_panorama
+
+SAMPLES = sorted((Path(__file__).parents[1] / "examples" / "hdri").glob("*.exr"))
+HEIGHT = 256
+SUPERSAMPLE = 4
+# A smooth sky (l <= 2), brighter above, under every disc.
+SKY = torch.zeros(9, 3, dtype=torch.float64)
+SKY[0] = torch.tensor([1.0, 1.1, 1.3]) / 0.282095 * 0.4
+SKY[1] = torch.tensor([0.3, 0.3, 0.4])
+
+
+def _sky(directions: torch.Tensor) -> torch.Tensor:
+    return sh_basis(directions) @ SKY
+
+
+def _separated(count: int, min_deg: float, generator: torch.Generator) -> torch.Tensor:
+    """(count, 3) directions between -60 and 60 degrees of elevation, pairwise apart."""
+    chosen: list[torch.Tensor] = []
+    while len(chosen) < count:
+        az_el = torch.tensor([360.0, 120.0]) * torch.rand(2, generator=generator)
+        az_el -= torch.tensor([180.0, 60.0])
+        direction = azimuth_elevation_to_direction(torch.deg2rad(az_el.double()))
+        if all(math.degrees(math.acos(float(direction @ c))) > min_deg for c in chosen):
+            chosen.append(direction)
+    return torch.stack(chosen)
+
+
+def _discs_on_sky(centres: torch.Tensor, radius_deg: float, radiance: torch.Tensor):
+    """The panorama (H, 2H, 3) of discs of ``radiance`` (K, 3) on the sky, anti-aliased, and
+    each disc's light over the sky, sum of dL cos(angle) omega / pi over its area (K, 3)."""
+    s, width = SUPERSAMPLE, 2 * HEIGHT
+    fine = equirect_directions(HEIGHT * s, width * s, dtype=torch.float64)
+    omega = equirect_row_solid_angles(HEIGHT * s, width * s).view(-1, 1, 1)
+    value = _sky(fine)
+    lights = []
+    cos_radius = math.cos(math.radians(radius_deg))
+    for centre, rgb in zip(centres, radiance.double(), strict=True):
+        cosine = fine @ centre
+        inside = (cosine >= cos_radius).unsqueeze(-1)
+        lights.append(((rgb - value) * cosine.unsqueeze(-1) * omega * inside).sum((0, 1)))
+        value = torch.where(inside, rgb, value)
+    pixels = value.view(HEIGHT, s, width, s, 3).mean(dim=(1, 3))
+    return pixels.float(), torch.stack(lights) / math.pi
+
+
+@pytest.mark.parametrize(
+    ("count", "radius_deg"), [(1, 0.5), (2, 2.0), (3, 5.0), (4, 1.0), (6, 3.0), (2, 10.0)]
+)
+def test_discs_on_a_smooth_sky_come_out_as_one_light_each(count: int, radius_deg: float):
+    generator = torch.Generator().manual_seed(count * 100 + int(radius_deg * 10))
+    centres = _separated(count, 4 * radius_deg + 15, generator)
+    radiance = 40 + 60 * torch.rand(count, 3, generator=generator)
+    pixels, want = _discs_on_sky(centres, radius_deg, radiance)
+    split = split_panorama(pixels)
+    assert len(split.sources) == count
+    pixel_deg = 180.0 / HEIGHT
+    for source in split.sources:
+        nearest = int(torch.argmax(centres @ source.direction))
+        error_deg = math.degrees(math.acos(min(1.0, float(centres[nearest] @ source.direction))))
+        assert error_deg < 0.5
+        assert abs(source.angle_deg - 2 * radius_deg) <= 0.1 * 2 * radius_deg + pixel_deg
+        assert torch.allclose(source.rgb, want[nearest], rtol=0.02)
+        assert not source.clipped
+
+
+@pytest.mark.parametrize("kind", ["constant", "band-limited"])
+def test_smooth_panoramas_have_no_source(kind: str) -> None:
+    if kind == "constant":
+        pixels = torch.full((HEIGHT, 2 * HEIGHT, 3), 1.5)
+    else:
+        coefficients = torch.zeros(9, 3)
+        coefficients[0], coefficients[1], coefficients[4], coefficients[8] = 2.0, 1.5, 0.8, 0.6
+        pixels = sh_panorama(HEIGHT, coefficients).clamp_min(0.0)
+    split = split_panorama(pixels)
+    assert split.sources == []
+    assert torch.equal(split.residual, pixels)
+
+
+def test_a_source_across_the_seam_and_one_at_the_pole_are_one_light_each() -> None:
+    centres = torch.tensor([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]], dtype=torch.float64)  # +Z: seam
+    pixels, want = _discs_on_sky(centres, 4.0, torch.tensor([[80.0, 70, 60], [90, 90, 80]]))
+    split = split_panorama(pixels)
+    assert len(split.sources) == 2
+    for source in split.sources:
+        nearest = int(torch.argmax(centres @ source.direction))
+        assert float(centres[nearest] @ source.direction) > math.cos(math.radians(0.5))
+        assert torch.allclose(source.rgb, want[nearest], rtol=0.02)
+
+
+def test_the_residual_never_adds_light_and_keeps_every_other_pixel() -> None:
+    generator = torch.Generator().manual_seed(7)
+    centres = _separated(3, 30, generator)
+    pixels, _ = _discs_on_sky(centres, 3.0, torch.full((3, 3), 60.0))
+    pixels = pixels.half()  # the input's type is kept
+    split = split_panorama(pixels)
+    assert split.residual.dtype == torch.float16
+    outside = split.labels == 0
+    assert torch.equal(split.residual[outside], pixels[outside])
+    assert bool((luminance(split.residual.float()) <= luminance(pixels.float()) + 1e-6).all())
+    assert int((split.labels > 0).sum()) > 0
+
+
+def test_max_sources_keeps_the_strongest_and_leaves_the_rest_in_the_residual() -> None:
+    centres = _separated(3, 40, torch.Generator().manual_seed(3))
+    radiance = torch.tensor([[30.0] * 3, [90.0] * 3, [60.0] * 3])
+    pixels, want = _discs_on_sky(centres, 3.0, radiance)
+    split = split_panorama(pixels, max_sources=2)
+    assert len(split.sources) == 2
+    strongest = [int(torch.argmax(centres @ s.direction)) for s in split.sources]
+    assert strongest == [1, 2]
+    weakest = torch.where(
+        (equirect_directions(HEIGHT, 2 * HEIGHT, dtype=torch.float64) @ centres[0]) > 0.9999
+    )
+    assert torch.equal(split.residual[weakest], pixels[weakest])
+
+
+def test_a_saturated_white_plateau_is_clipped() -> None:
+    pixels, _ = _discs_on_sky(torch.tensor([[0.0, 0.3, -0.954]]).double(), 4.0,
+                              torch.tensor([[50.0, 50.0, 50.0]]))  # fmt: skip
+    pixels = pixels.clamp_max(20.0)  # an LDR merge saturates the sun at one white value
+    split = split_panorama(pixels)
+    assert len(split.sources) == 1 and split.sources[0].clipped
+
+
+@pytest.mark.parametrize("path", SAMPLES, ids=[p.stem for p in SAMPLES])
+def test_lights_and_the_residual_add_up_to_the_samples_light(path: Path) -> None:
+    pixels = load_panorama(path)
+    split = split_panorama(pixels)
+    normals = dense_normals(torch.float64)
+    truth = probe_radiance(pixels[None], normals)[0].double()
+    residual = probe_radiance(split.residual[None], normals)[0].double()
+    directions = torch.stack([s.direction for s in split.sources]) if split.sources else (
+        torch.zeros(0, 3, dtype=torch.float64))  # fmt: skip
+    rgb = torch.stack([s.rgb for s in split.sources]) if split.sources else directions
+    lights = shade(normals, torch.zeros(3, dtype=torch.float64), directions, rgb, 0.0)
+    assert float((lights + residual - truth).norm() / truth.norm()) < 0.005
+    with_sh = lights + sh_basis(normals) @ ambient_sh(residual, normals)
+    assert float((with_sh - truth).norm() / truth.norm()) < 0.035
+
+
+def test_ambient_sh_recovers_band_limited_radiance() -> None:
+    normals = dense_normals(torch.float64)
+    coefficients = torch.randn(4, 9, 3, generator=torch.Generator().manual_seed(0)).double()
+    radiance = sh_basis(normals) @ coefficients
+    assert torch.allclose(ambient_sh(radiance, normals), coefficients, atol=1e-12)
+
+
+def test_a_fitted_light_takes_the_size_of_the_source_it_points_at() -> None:
+    centres = _separated(2, 60, torch.Generator().manual_seed(11))
+    pixels, _ = _discs_on_sky(centres, 6.0, torch.tensor([[80.0] * 3, [50.0] * 3]))
+    split = split_panorama(pixels)
+    tilted = centres[0] + 0.01 * torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
+    sizes = light_sizes(pixels, torch.stack((tilted / tilted.norm(), centres[1])), split)
+    assert [size.source for size in sizes] == [0, 1]
+    assert [size.angle_deg for size in sizes] == [s.angle_deg for s in split.sources]
+
+
+def test_a_light_that_points_at_no_source_is_as_wide_as_the_light_it_stands_for() -> None:
+    pixels = torch.full((HEIGHT, 2 * HEIGHT, 3), 1.0)
+    (size,) = light_sizes(pixels, torch.tensor([[0.0, 1.0, 0.0]]))
+    # A uniform hemisphere, weighted by the cosine: E[a^2] = int a^2 cos a sin a / int cos a sin a.
+    angle = torch.linspace(0, math.pi / 2, 200001, dtype=torch.float64)
+    weight = torch.cos(angle) * torch.sin(angle)
+    mean_square = torch.trapezoid(angle.square() * weight, angle) / torch.trapezoid(weight, angle)
+    assert size.source is None
+    assert size.angle_deg == pytest.approx(math.degrees(2 * math.sqrt(2 * mean_square)), rel=1e-3)
