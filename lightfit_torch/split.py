@@ -56,8 +56,16 @@ from dataclasses import dataclass, field
 
 import torch
 
+from lightfit_torch.dense import ambient_sh, dense_normals
 from lightfit_torch.errors import LightfitError
-from lightfit_torch.frames import LUMINANCE_WEIGHTS, equirect_directions, equirect_row_solid_angles
+from lightfit_torch.frames import (
+    LUMINANCE_WEIGHTS,
+    equirect_directions,
+    equirect_row_solid_angles,
+    sh_basis,
+)
+from lightfit_torch.ibl import probe_radiance
+from lightfit_torch.model import shade
 
 __all__ = [
     "CLIPPED_PIXELS",
@@ -68,7 +76,9 @@ __all__ = [
     "SURROUNDINGS_DEG",
     "Source",
     "LightSize",
+    "ResidualLights",
     "Split",
+    "residual_lights",
     "light_sizes",
     "split_panorama",
 ]
@@ -404,6 +414,72 @@ def light_sizes(
             math.degrees(2.0 * radius), 2.0 * math.pi * (1.0 - math.cos(radius)), False, None
         )
     return sizes  # type: ignore[return-value]
+
+
+@dataclass
+class ResidualLights:
+    """A panorama's lights in residual mode: its sources as lights beside its residual.
+
+    Attributes:
+        split: the :class:`Split` (residual pixels, sources, labels).
+        directions: (N, 3) unit vectors towards the lights, N = the sources kept (float64).
+        radiance: (N, 3) their ``rgb`` (float64).
+        ambient: (3,) the residual's constant part: the mean of its probe radiance over the
+            sphere (l = 0), divided by ``ka``: what an engine without IBL adds instead.
+        ambient_sh: (9, 3) ``dense.ambient_sh`` of the residual's probe radiance.
+        rel_rmse_dense: the dense error of lights + IBL(residual) against the true IBL.
+        light_share: the lights' share of the diffuse light: the sum over the dense normals of
+            the lights' shading over that of the true IBL, both as luminance.
+    """
+
+    split: Split
+    directions: torch.Tensor
+    radiance: torch.Tensor
+    ambient: torch.Tensor
+    ambient_sh: torch.Tensor
+    rel_rmse_dense: float
+    light_share: float
+
+
+def residual_lights(
+    pixels: torch.Tensor, max_sources: int | None = None, ka: float = 1.0
+) -> ResidualLights:
+    """Split a latlong panorama (:func:`split_panorama`) and score its lights + residual.
+
+    Args:
+        pixels: (H, 2H, 3) the panorama, as :func:`split_panorama` takes it.
+        max_sources: keep at most this many sources (``--lights N``); None: all (``auto``).
+        ka: the ambient coefficient the record's ``ambient`` is for (> 0).
+
+    Returns:
+        :class:`ResidualLights`; the true and the residual IBL are the probe step's
+        (``ibl.probe_radiance``) at ``dense.dense_normals()``.
+    """
+    if not ka > 0:
+        raise LightfitError(f"residual mode needs ka > 0 for its constant ambient, got {ka}")
+    split = split_panorama(pixels, max_sources)
+    normals = dense_normals(torch.float64)
+    both = probe_radiance(torch.stack((pixels.float(), split.residual.float())), normals)
+    truth, residual = both[0].double(), both[1].double()
+    if split.sources:
+        directions = torch.stack([source.direction for source in split.sources])
+        radiance = torch.stack([source.rgb for source in split.sources])
+    else:
+        directions = radiance = torch.zeros(0, 3, dtype=torch.float64)
+    lights = shade(normals, torch.zeros(3, dtype=torch.float64), directions, radiance, 0.0)
+    scale = truth.norm()
+    error = (lights + residual - truth).norm()
+    coefficients = ambient_sh(residual, normals)
+    total = float(_luminance(truth).sum())
+    return ResidualLights(
+        split=split,
+        directions=directions,
+        radiance=radiance,
+        ambient=coefficients[0] * float(sh_basis(normals[:1])[0, 0]) / ka,
+        ambient_sh=coefficients,
+        rel_rmse_dense=float(error / scale) if float(scale) > 0 else float(error),
+        light_share=float(_luminance(lights).sum()) / total if total > 0 else 0.0,
+    )
 
 
 def _clipped(values: torch.Tensor) -> bool:

@@ -22,7 +22,7 @@ from lightfit_torch.frames import (
 from lightfit_torch.ibl import probe_radiance
 from lightfit_torch.io import load_panorama
 from lightfit_torch.model import shade
-from lightfit_torch.split import light_sizes, split_panorama
+from lightfit_torch.split import light_sizes, residual_lights, split_panorama
 
 SAMPLES = sorted((Path(__file__).parents[1] / "examples" / "hdri").glob("*.exr"))
 HEIGHT = 256
@@ -188,3 +188,22 @@ def test_a_light_that_points_at_no_source_is_as_wide_as_the_light_it_stands_for(
     mean_square = torch.trapezoid(angle.square() * weight, angle) / torch.trapezoid(weight, angle)
     assert size.source is None
     assert size.angle_deg == pytest.approx(math.degrees(2 * math.sqrt(2 * mean_square)), rel=1e-3)
+
+
+def test_residual_lights_scores_the_sum_and_keeps_the_strongest() -> None:
+    centres = _separated(3, 40, torch.Generator().manual_seed(5))
+    pixels, want = _discs_on_sky(centres, 3.0, torch.tensor([[30.0] * 3, [90.0] * 3, [60.0] * 3]))
+    both = residual_lights(pixels, max_sources=2)
+    assert both.directions.shape == (2, 3)
+    assert torch.allclose(both.radiance, want[[1, 2]], rtol=0.02)
+    assert both.rel_rmse_dense < 0.005
+    normals = dense_normals(torch.float64)
+    truth = probe_radiance(pixels[None], normals)[0].double()
+    lights = shade(normals, torch.zeros(3, dtype=torch.float64), both.directions, both.radiance, 0)
+    assert both.light_share == pytest.approx(
+        float(luminance(lights).sum() / luminance(truth).sum()), rel=1e-9
+    )
+    residual = probe_radiance(both.split.residual[None], normals)[0].double()
+    assert torch.allclose(both.ambient, residual.mean(dim=0), rtol=1e-3)  # even normals
+    nothing = residual_lights(torch.full((HEIGHT, 2 * HEIGHT, 3), 0.5))
+    assert nothing.directions.shape == (0, 3) and nothing.light_share == 0.0
