@@ -1,12 +1,12 @@
 """Per-file cost of step 1 on one thread: decoding a 1024 x 512 panorama against reducing it.
 
 ``pipeline.prepare`` streams a file through ``io.PanoramaReader.blocks`` (decode and
-validation) into ``ibl.MomentAccumulator`` (cell moments), then
-``ibl.probe_radiance_from_moments`` (the probe step's end) at the fitting normals
-(``fit.FITTING_FACES``) and the dense ones (``dense.dense_normals``). Each part is timed on its
-own (the probe step's end also by the torch operator, which the compiled loops stand in for
-where the library is built: ``from_moments_torch_ms``), as is the whole ``prepare`` and the
-whole-image API (``read_panorama`` + ``probe_radiance``), on
+validation) into ``ibl.MomentAccumulator`` (cell moments: ``moments_ms``), then takes its
+``probe_radiance`` (the probe step's end: ``probe_end_ms``) at the fitting normals
+(``fit.FITTING_FACES``) and the dense ones (``dense.dense_normals``) at once. Each part is
+timed on its own (the probe step's end also by the torch operator, which the compiled loops
+stand in for where the library is built: ``probe_end_torch_ms``), as is the whole ``prepare``
+and the whole-image API (``read_panorama`` + ``probe_radiance``), on
 the bundled samples (float DWAB) and on half-float ZIP and PIZ copies of them. Times are the
 best of ``--repeats`` runs per file, the parts taking turns (the machine may be shared),
 averaged over the files, in milliseconds, with ``torch.set_num_threads(1)`` as in the reader
@@ -38,11 +38,7 @@ from lightfit_torch import ibl, native  # noqa: E402
 from lightfit_torch.batch.pipeline import prepare  # noqa: E402
 from lightfit_torch.dense import dense_normals  # noqa: E402
 from lightfit_torch.frames import probe_normals  # noqa: E402
-from lightfit_torch.ibl import (  # noqa: E402
-    MomentAccumulator,
-    probe_radiance,
-    probe_radiance_from_moments,
-)
+from lightfit_torch.ibl import MomentAccumulator, probe_radiance  # noqa: E402
 from lightfit_torch.io import load_panorama, open_panorama, read_panorama, write_exr  # noqa: E402
 from lightfit_torch.limits import FITTING_FACES  # noqa: E402
 
@@ -82,11 +78,12 @@ def _decoded(path: Path) -> list:
         return list(reader.blocks())
 
 
-def _moments(blocks: list, height: int, width: int) -> torch.Tensor:
+def _moments(blocks: list, height: int, width: int) -> MomentAccumulator:
+    """The cell moments as ``prepare`` takes them."""
     accumulator = MomentAccumulator(height, width)
     for block in blocks:
         accumulator.add(block.planes, block.row, block.col)
-    return accumulator.moments()[None]
+    return accumulator
 
 
 def _by_torch(moments: torch.Tensor, height: int, width: int, normals: torch.Tensor) -> None:
@@ -101,15 +98,14 @@ def _measure(files: list[Path], repeats: int) -> dict[str, float]:
     normal_sets = (probe_normals(FITTING_FACES), dense_normals())
     decoded = {path: _decoded(path) for path in files}
     size = {path: read_panorama(path).pixels.shape[:2] for path in files}
-    moments = {path: _moments(decoded[path], *size[path]) for path in files}
+    accumulators = {path: _moments(decoded[path], *size[path]) for path in files}
+    moments = {path: accumulators[path].moments()[None] for path in files}
     pixels = {path: load_panorama(path)[None] for path in files}
     parts = {
         "decode_ms": _decode,
         "moments_ms": lambda p: _moments(decoded[p], *size[p]),
-        "from_moments_ms": lambda p: [
-            probe_radiance_from_moments(moments[p], *size[p], normals) for normals in normal_sets
-        ],
-        "from_moments_torch_ms": lambda p: [
+        "probe_end_ms": lambda p: accumulators[p].probe_radiance(*normal_sets),
+        "probe_end_torch_ms": lambda p: [
             _by_torch(moments[p], *size[p], normals) for normals in normal_sets
         ],
         "prepare_ms": lambda p: prepare(str(p)),
@@ -119,7 +115,7 @@ def _measure(files: list[Path], repeats: int) -> dict[str, float]:
         ],
     }
     report = _best_ms(parts, files, repeats)
-    report["probe_step_ms"] = report["moments_ms"] + report["from_moments_ms"]
+    report["probe_step_ms"] = report["moments_ms"] + report["probe_end_ms"]
     return report
 
 

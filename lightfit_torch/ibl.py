@@ -29,8 +29,11 @@ product reads every pixel once), then each cell's columns with ``sin(phi)``, 1 a
 summed from prefix sums; the crossed ones are gathered, dotted and clamped: both are sparse
 products whose pattern depends only on the grid and the normals, built once and cached.
 Where the compiled library is built (``native.built``: never compiled from here, as this runs
-in the reader processes), the same sums run as one sweep over the cells in C
-(``native/probe.c``), a few times faster on one thread.
+in the reader processes), both steps run in C (``native/probe.c``) instead: the moments of a
+float32 block in one pass over its pixels, and the probe radiance normal by normal from the
+float64 sums as kept (no copy), where a normal whose exact antipode is also asked for costs
+one dot product, ``L(-n) = L(n) - n . M / pi`` (M the sum of the moments; cell by cell
+``max(0, x) - max(0, -x) = x``), wherever their terminator splits mirror each other.
 
 Other layouts (angular maps, mirror balls, cube crosses and strips, ``projections``) have no
 row structure to exploit: :class:`LayoutMomentAccumulator` takes each pixel's direction and
@@ -55,6 +58,7 @@ import torch
 from lightfit_torch import native
 from lightfit_torch.frames import equirect_directions, equirect_row_solid_angles
 from lightfit_torch.io.layouts import check_shape, pixel_geometry
+from lightfit_torch.native import kernels
 
 __all__ = [
     "DEFAULT_CELLS",
@@ -100,6 +104,7 @@ class _Grid:
     col_weights: torch.Tensor  # (W, 3xyz): sin(phi), 0, -cos(phi)
     rows_per_cell: int | None  # H / rows when it divides, else None
     cols_per_cell: int | None
+    plan: kernels.MomentPlan  # the same, for native.kernels.add_moments
 
 
 @lru_cache(maxsize=16)
@@ -108,13 +113,24 @@ def _grid(height: int, width: int, grid: tuple[int, int]) -> _Grid:
     theta = (torch.arange(height, dtype=torch.float64) + 0.5) * (math.pi / height)
     phi = ((torch.arange(width, dtype=torch.float64) + 0.5) / width - 0.5) * (2.0 * math.pi)
     omega = equirect_row_solid_angles(height, width)
+    row_cell = np.arange(height, dtype=np.int64) * rows // height
+    col_cell = np.arange(width, dtype=np.int64) * cols // width
+    row_weights = torch.stack((omega * torch.sin(theta), omega * torch.cos(theta)))
+    col_weights = torch.stack((torch.sin(phi), torch.zeros_like(phi), -torch.cos(phi)), -1)
     return _Grid(
-        row_cell=np.arange(height, dtype=np.int64) * rows // height,
-        col_cell=np.arange(width, dtype=np.int64) * cols // width,
-        row_weights=torch.stack((omega * torch.sin(theta), omega * torch.cos(theta))),
-        col_weights=torch.stack((torch.sin(phi), torch.zeros_like(phi), -torch.cos(phi)), -1),
+        row_cell=row_cell,
+        col_cell=col_cell,
+        row_weights=row_weights,
+        col_weights=col_weights,
         rows_per_cell=height // rows if height % rows == 0 else None,
         cols_per_cell=width // cols if width % cols == 0 else None,
+        plan=kernels.moment_plan(
+            grid,
+            row_weights,
+            torch.from_numpy(row_cell),
+            col_weights[:, ::2].T,
+            torch.from_numpy(col_cell),
+        ),
     )
 
 
@@ -148,9 +164,9 @@ class MomentSums:
     """The accumulator core: cell moments of images gathered from blocks of their pixels.
 
     Every accumulator checks a block the same way, keeps its sums in float64 from the first
-    block on, and turns them into probe radiances the same way; what differs is how a block's
-    pixels reach their cells (:meth:`_accumulate`) and how the sums are laid out
-    (:meth:`moments`).
+    block on, and turns them into probe radiances the same way (from the float64 sums); what
+    differs is how a block's pixels reach their cells (:meth:`_accumulate`) and how the sums
+    are laid out (:meth:`_float64_moments`).
 
     Args:
         height, width: size of the image(s) in pixels.
@@ -193,18 +209,27 @@ class MomentSums:
     def _accumulate(self, planes: torch.Tensor, row: int, col: int) -> None:
         raise NotImplementedError
 
+    def _float64_moments(self) -> torch.Tensor:
+        """(..., C, 3c, 3xyz) float64 view of the sums, laid out as :meth:`moments`."""
+        raise NotImplementedError
+
     def moments(self) -> torch.Tensor:
         """(..., C, 3, 3) moments so far, C = rows * columns of the grid, in the dtype of the
         blocks: ``[..., cell, channel] = sum_j L_j omega_j l_j`` over the pixels added, a
-        vector in the world frame."""
-        raise NotImplementedError
+        vector in the world frame (a copy)."""
+        return self._float64_moments().to(self._dtype, copy=True)
 
     def probe_radiance(self, *normals: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, ...]:
-        """(..., P, 3) probe radiance of the pixels added, for (P, 3) unit normals; given
-        several sets of normals, a tuple, one each (from one copy of the moments)."""
-        moments = self.moments()
+        """(..., P, 3) probe radiance of the pixels added, in the dtype of the blocks, for
+        (P, 3) unit normals; given several sets of normals, a tuple, one each.
+
+        From the float64 sums, all sets at once (one operator for their union, cached).
+        """
         height, width = self._probe_size
-        out = tuple(_radiance_of(moments, height, width, n, self.grid) for n in normals)
+        radiance = _radiance_of(
+            self._float64_moments(), height, width, torch.cat(normals), self.grid
+        ).to(self._dtype)
+        out = radiance.split([len(n) for n in normals], dim=-2)
         return out[0] if len(out) == 1 else out
 
     def _checked_sums(self) -> torch.Tensor:
@@ -217,7 +242,8 @@ class MomentAccumulator(MomentSums):
     """Cell moments of equirectangular panoramas, gathered from blocks of their pixels.
 
     The moments of the whole are those of :func:`direction_moments`, up to float rounding;
-    they are summed in float64.
+    they are summed in float64. Float32 blocks on the CPU go through ``probe.c`` where the
+    library is built (one pass over the pixels), others through torch products.
 
     Args:
         height, width: size of the panorama(s) in pixels (equirectangular).
@@ -234,12 +260,18 @@ class MomentAccumulator(MomentSums):
         self._geometry = _grid(height, width, self.grid)
 
     def _zeros(self, planes: torch.Tensor, batch: list[int]) -> torch.Tensor:
-        rows, cols = self.grid
-        return planes.new_zeros(cols, *batch, 3, rows, 3, dtype=torch.float64)
+        # The layout native.probe reads in place: (cell, xyz) rows, the channels in three of
+        # four lanes.
+        return planes.new_zeros(*batch, self.grid[0] * self.grid[1], 3, 4, dtype=torch.float64)
 
     def _accumulate(self, planes: torch.Tensor, row: int, col: int) -> None:
         *batch, _, n, k = planes.shape
         dtype = planes.dtype
+        if dtype == torch.float32 and planes.device.type == "cpu" and native.built():
+            sums = self._sums.view(-1, *self._sums.shape[-3:])
+            planes = planes.reshape(-1, 3, n, k).contiguous()
+            kernels.add_moments(sums, planes, self._geometry.plan, row, col)
+            return
         geometry = self._geometry
         row_weights, sin_weights = (
             weights.to(planes.device)
@@ -261,8 +293,11 @@ class MomentAccumulator(MomentSums):
                 weights = row_weights[:, row + start : row + end]
                 reduced[..., i, :, :] = torch.matmul(weights, planes[..., start:end, :])
         sums, first_col, last_col = self._column_sums(reduced, col, sin_weights)
-        target = self._sums[first_col:last_col, ..., first_row:last_row, :]
-        target += sums.view(target.shape)
+        lead = len(batch)
+        sums = sums.view(last_col - first_col, *batch, 3, last_row - first_row, 3)
+        cells = self._sums.view(*batch, *self.grid, 3, 4)
+        target = cells[..., first_row:last_row, first_col:last_col, :, :3]
+        target += sums.permute(*range(1, lead + 1), lead + 2, 0, lead + 3, lead + 1)
 
     def _column_sums(
         self, reduced: torch.Tensor, col: int, sin_weights: torch.Tensor
@@ -299,21 +334,8 @@ class MomentAccumulator(MomentSums):
         index = torch.from_numpy(col_cells - first_col).to(terms.device)
         return sums.index_add_(0, index, terms.transpose(0, 1)), first_col, last_col
 
-    def moments(self) -> torch.Tensor:
-        """(..., C, 3, 3) moments so far, C = rows * columns, in the dtype of the blocks.
-
-        ``[..., cell, channel] = sum_j L_j omega_j l_j`` over the pixels added, a vector in
-        the world frame. (A view, not contiguous: laid out as :func:`probe_radiance_from_moments`
-        reads it.)
-        """
-        cols, *batch, _, rows, _ = self._checked_sums().shape
-        lead = len(batch)
-        # One copy, into the layout the probe operator reads: (cell, xyz) rows, (..., channel)
-        # columns; the moments are a view of it.
-        moments = self._sums.new_empty(rows, cols, 3, *batch, 3, dtype=self._dtype)
-        moments.copy_(self._sums.permute(lead + 2, 0, lead + 3, *range(1, lead + 1), lead + 1))
-        moments = moments.view(rows * cols, 3, *batch, 3)
-        return moments.permute(*range(2, 2 + lead), 0, lead + 2, 1)
+    def _float64_moments(self) -> torch.Tensor:
+        return self._checked_sums()[..., :3].transpose(-1, -2)
 
 
 class LayoutMomentAccumulator(MomentSums):
@@ -359,10 +381,10 @@ class LayoutMomentAccumulator(MomentSums):
             terms = chunk.unsqueeze(-1) * weighted[start:stop].unsqueeze(1)
             sums.index_add_(0, cell[start:stop], terms.double())
 
-    def moments(self) -> torch.Tensor:
+    def _float64_moments(self) -> torch.Tensor:
         sums = self._checked_sums()
         lead = sums.dim() - 3
-        return sums.to(self._dtype).permute(*range(1, 1 + lead), 0, lead + 1, lead + 2)
+        return sums.permute(*range(1, 1 + lead), 0, lead + 1, lead + 2)
 
 
 def moment_accumulator(
@@ -412,10 +434,13 @@ def _cell_of(directions: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
 def _radiance_of(
     moments: torch.Tensor, height: int, width: int, normals: torch.Tensor, grid: tuple[int, int]
 ) -> torch.Tensor:
-    """:func:`probe_radiance_from_moments` for moments with any leading dimensions."""
+    """:func:`probe_radiance_from_moments` for checked (..., C, 3, 3) moments with any leading
+    dimensions, on the clipped ``grid``: (..., P, 3) float64."""
     *batch, n_cells, _, _ = moments.shape
     flat = moments.reshape(-1, n_cells, 3, 3)
-    radiance = probe_radiance_from_moments(flat, height, width, normals.to(flat.dtype), grid)
+    operator = _probe_operator(height, width, grid, normals, flat.dtype, flat.device)
+    chunks = [operator(flat[i : i + _BATCH_CHUNK]) for i in range(0, len(flat), _BATCH_CHUNK)]
+    radiance = chunks[0] if len(chunks) == 1 else torch.cat(chunks)
     return radiance.reshape(*batch, *radiance.shape[1:])
 
 
@@ -472,11 +497,7 @@ def probe_radiance_from_moments(
         )
     if normals.dim() != 2 or normals.shape[1] != 3:
         raise ValueError(f"expected normals of shape (P, 3), got {tuple(normals.shape)}")
-    operator = _probe_operator(height, width, grid, normals, moments.dtype, moments.device)
-    out = torch.cat(
-        [operator(moments[i : i + _BATCH_CHUNK]) for i in range(0, len(moments), _BATCH_CHUNK)]
-    )
-    return out.to(moments.dtype)
+    return _radiance_of(moments, height, width, normals, grid).to(moments.dtype)
 
 
 def probe_radiance(
@@ -500,11 +521,11 @@ def probe_radiance(
     """
     _, h, w, _ = panoramas.shape
     if projection != "latlong":
-        accumulator = LayoutMomentAccumulator(h, w, projection, cells)
-        accumulator.add(panoramas.permute(0, 3, 1, 2), row=0)
-        return accumulator.probe_radiance(normals.to(panoramas.dtype))
-    moments = direction_moments(panoramas, cells)
-    return probe_radiance_from_moments(moments, h, w, normals.to(panoramas.dtype), cells)
+        accumulator: MomentSums = LayoutMomentAccumulator(h, w, projection, cells)
+    else:
+        accumulator = MomentAccumulator(h, w, cells)
+    accumulator.add(panoramas.permute(0, 3, 1, 2), row=0)
+    return accumulator.probe_radiance(normals)
 
 
 class _ProbeOperator:
@@ -518,9 +539,9 @@ class _ProbeOperator:
     ones sums them per normal.
 
     :meth:`torch_product` is that definition. On the CPU, where the compiled library is built,
-    :meth:`native_product` (``native.probe``: the same sums as loops, all in float64) is used
-    instead, about four times faster (``bench/prepare_time.py``); ``tests/test_ibl.py`` checks
-    the two against each other.
+    :meth:`native_product` (``native.probe``: the same sums as loops, all in float64, the
+    mirrored antipodes from their partners) is used instead, about three times faster
+    (``bench/prepare_time.py``); ``tests/test_ibl.py`` checks the two against each other.
     """
 
     def __init__(self, lit: torch.Tensor, crossed: torch.Tensor, normals: torch.Tensor) -> None:
@@ -545,7 +566,7 @@ class _ProbeOperator:
         cell, crossing = torch.nonzero(crossed.T, as_tuple=True)
         self.plan = native.probe_plan(
             n_cells, normals64, _starts(prefix, n_cells + 1), signed, _starts(cell, n_cells),
-            crossing,
+            crossing, _antipodes(normals64, lit, crossed),
         )  # fmt: skip
 
     def to(self, dtype: torch.dtype, device: torch.device) -> _ProbeOperator:
@@ -583,6 +604,31 @@ class _ProbeOperator:
         return (radiance / math.pi).view(-1, batch, 3).transpose(0, 1)
 
 
+def _antipodes(normals: torch.Tensor, lit: torch.Tensor, crossed: torch.Tensor) -> torch.Tensor:
+    """(P,) for ``native.probe_plan``: for the second normal of each pair that are exact
+    negations of each other with mirrored terminator splits (the same crossed cells, the lit
+    cells of one the others of the other), the index of the first; -1 elsewhere.
+
+    Args:
+        normals: (P, 3) float64; lit, crossed: (P, C) bool, as from :func:`terminator_split`.
+    """
+    first: dict[tuple[float, ...], int] = {}
+    pairs = []
+    for p, normal in enumerate(normals.tolist()):
+        q = first.get(tuple(-x for x in normal))
+        if q is None:
+            first.setdefault(tuple(normal), p)
+        else:
+            pairs.append((q, p))
+    antipodes = torch.full((len(normals),), -1, dtype=torch.int64)
+    if pairs:
+        source, mirror = torch.tensor(pairs).T
+        mirrored = (crossed[mirror] == crossed[source]).all(-1)
+        mirrored &= (lit[mirror] == ~(lit[source] | crossed[source])).all(-1)
+        antipodes[mirror[mirrored]] = source[mirrored]
+    return antipodes
+
+
 def _starts(rows: torch.Tensor, n_rows: int) -> torch.Tensor:
     """(n_rows + 1,) int32 offsets of each row's entries, for sorted row indices ``rows``."""
     starts = torch.zeros(n_rows + 1, dtype=torch.int32)
@@ -616,7 +662,9 @@ def _csr(
         )
 
 
-_OPERATOR_CACHE: dict[tuple, _ProbeOperator] = {}
+# By size, grid, dtype, device and number of normals: the normals (float64) and their operator
+# (compared rather than hashed: hashing 4k normals took a tenth of a file's probe step).
+_OPERATOR_CACHE: dict[tuple, list[tuple[torch.Tensor, _ProbeOperator]]] = {}
 
 
 def _probe_operator(
@@ -627,13 +675,17 @@ def _probe_operator(
     dtype: torch.dtype,
     device: torch.device,
 ) -> _ProbeOperator:
-    key = (h, w, grid, dtype, device, normals.detach().cpu().double().numpy().tobytes())
-    if key not in _OPERATOR_CACHE:
-        if len(_OPERATOR_CACHE) >= _OPERATOR_CACHE_SIZE:
-            _OPERATOR_CACHE.clear()
-        lit, crossed = terminator_split(h, w, grid, normals)
-        _OPERATOR_CACHE[key] = _ProbeOperator(lit, crossed, normals).to(dtype, device)
-    return _OPERATOR_CACHE[key]
+    normals = normals.detach().to(torch.device("cpu"), torch.float64)
+    key = (h, w, grid, dtype, device, len(normals))
+    for known, operator in _OPERATOR_CACHE.get(key, ()):
+        if torch.equal(known, normals):
+            return operator
+    if sum(map(len, _OPERATOR_CACHE.values())) >= _OPERATOR_CACHE_SIZE:
+        _OPERATOR_CACHE.clear()
+    lit, crossed = terminator_split(h, w, grid, normals)
+    operator = _ProbeOperator(lit, crossed, normals).to(dtype, device)
+    _OPERATOR_CACHE.setdefault(key, []).append((normals.clone(), operator))
+    return operator
 
 
 def terminator_split(

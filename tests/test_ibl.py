@@ -1,4 +1,5 @@
 import math
+import re
 
 import pytest
 import torch
@@ -217,6 +218,66 @@ def test_the_compiled_probe_step_equals_the_torch_operator(shape, cells, normals
     bound = 256 * torch.finfo(dtype).eps * flux[:, None, :]
     assert bool(((compiled - reference).abs() <= bound).all())
     assert compiled.abs().max() > 1e-3 * flux.max()  # not trivially zero
+
+
+@pytest.mark.skipif(not native.available(), reason="the compiled library is unavailable")
+@pytest.mark.parametrize(
+    ("shape", "cells", "block"),
+    [
+        ((512, 1024), DEFAULT_CELLS, (37, 1024)),
+        ((50, 100), DEFAULT_CELLS, (50, 13)),
+        ((48, 96), (20, 30), (7, 50)),
+    ],  # fmt: skip
+    ids=["cells-divide", "cells-are-pixels", "cells-do-not-divide"],
+)
+def test_the_compiled_moments_equal_the_torch_products(monkeypatch, shape, cells, block) -> None:
+    """Block by block, rows and columns not on cell boundaries, to float32 rounding."""
+    planes = _hdr_panorama(shape, seed=6)[0].permute(2, 0, 1).contiguous()
+
+    def moments() -> torch.Tensor:
+        accumulator = MomentAccumulator(*shape, cells)
+        for row in range(0, shape[0], block[0]):
+            for col in range(0, shape[1], block[1]):
+                tile = planes[:, row : row + block[0], col : col + block[1]]
+                accumulator.add(tile.contiguous(), row, col)
+        return accumulator.moments()
+
+    compiled = moments()
+    monkeypatch.setattr(native, "built", lambda: False)
+    _assert_same_moments(compiled, moments())
+
+
+def test_antipodes_are_mirrored_only_where_their_splits_mirror() -> None:
+    """The icospheres' normals come in exact antipodal pairs; a pair whose terminator split is
+    not mirrored (a sample exactly on the terminator) is summed on its own."""
+    normals = probe_normals(1280).double()
+    lit, crossed = ibl.terminator_split(512, 1024, DEFAULT_CELLS, normals)
+    antipodes = ibl._antipodes(normals, lit, crossed)
+    mirror = torch.nonzero(antipodes >= 0).view(-1)
+    source = antipodes[mirror]
+    assert len(mirror) > 0.45 * len(normals)
+    assert torch.equal(normals[mirror], -normals[source])
+    assert torch.equal(crossed[mirror], crossed[source])
+    assert torch.equal(lit[mirror], ~(lit[source] | crossed[source]))
+    assert bool((antipodes[source] == -1).all())
+
+
+@pytest.mark.parametrize(
+    ("antipodes", "message"),
+    [
+        ([-1, 3, -1], "antipodes must be in [-1, 3)"),
+        ([-1, 0, 1], "antipodes must name normals that are summed"),
+        ([-1, -1, 1], "antipodes must name the exact negation"),
+    ],
+)
+def test_a_probe_plan_refuses_bad_antipodes(antipodes, message) -> None:
+    normals = torch.tensor([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    empty = torch.zeros(0, dtype=torch.int64)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        native.probe_plan(
+            1, normals, torch.zeros(3, dtype=torch.int64), empty, torch.zeros(2, dtype=torch.int64),
+            empty, torch.tensor(antipodes),
+        )  # fmt: skip
 
 
 def test_the_probe_step_falls_back_to_torch_where_the_library_is_not_built(monkeypatch) -> None:

@@ -13,9 +13,10 @@ Gauss-Newton matrix are single (the head of ``projected.c`` says why). The torch
 (``torch.func`` derivatives) is the definition; ``tests/test_native.py`` checks the two
 against each other, problem by problem.
 
-``probe.c`` is the end of the probe step (``ibl._ProbeOperator``: cell moments to probe
-radiance) as loops instead of three sparse products; ``tests/test_ibl.py`` checks it against
-the torch operator.
+``probe.c`` is the probe step compiled: the cell moments of float32 pixel blocks in one pass
+(``kernels.add_moments``), and the end of the step (cell moments to probe radiance, normal by
+normal, an antipode from its pair's sums by one dot product) as loops instead of three sparse
+products; ``tests/test_ibl.py`` checks both against the torch operators.
 
 Entry points: :func:`run_lm`, :func:`linearize`, :func:`first_lobes`, :func:`greedy_lobes`,
 :func:`probe` on a :func:`probe_plan` (:mod:`~lightfit_torch.native.kernels` says what each

@@ -284,9 +284,15 @@ def _declare(library: ctypes.CDLL) -> None:
     library.lf_first_lobes.argtypes = [i64, i32, i32, pointer, pointer, pointer]
     library.lf_greedy_lobes.restype = ctypes.c_int
     library.lf_greedy_lobes.argtypes = [i64, i32, i32, i32, i64, f64, i32, *[pointer] * 9]
+    library.lf_moments.restype = ctypes.c_int
+    library.lf_moments.argtypes = [
+        i64, i32, i32, pointer, i32, i32, i32, i32, pointer, pointer, pointer, pointer, i32, i32,
+        pointer,
+    ]  # fmt: skip
     library.lf_probe.restype = ctypes.c_int
     library.lf_probe.argtypes = [
-        i64, i32, i32, pointer, pointer, i64, pointer, pointer, i64, pointer, pointer, pointer,
+        i64, i32, i32, pointer, pointer, pointer, i64, pointer, pointer, i64, pointer, pointer,
+        pointer,
     ]  # fmt: skip
 
 

@@ -5,7 +5,8 @@ call the entry points of ``projected.c`` and ``probe.c`` (the library comes from
 Entry points: :func:`run_lm` (Levenberg-Marquardt to convergence or an iteration budget),
 :func:`linearize` (cost, linear part, gradient and Gauss-Newton matrix at given directions),
 :func:`first_lobes` and :func:`greedy_lobes` (the greedy starts of ``starts.start_directions``),
-:func:`probe` (``probe.c``, on a :func:`probe_plan`).
+:func:`add_moments` (``probe.c``: a latlong block's cell moments, on a :func:`moment_plan`),
+:func:`probe` (``probe.c``: probe radiance from cell moments, on a :func:`probe_plan`).
 Every argument is checked here (dtype, shape, index ranges, finiteness; at most
 :data:`lightfit_torch.limits.MAX_LIGHTS` lights, the bound the library is compiled for) before a
 pointer goes to C, which checks its sizes again and returns a status rather than abort.
@@ -25,10 +26,13 @@ from lightfit_torch.native.build import required
 from lightfit_torch.solver.driver import LM
 
 __all__ = [
+    "MomentPlan",
     "ProbePlan",
+    "add_moments",
     "first_lobes",
     "greedy_lobes",
     "linearize",
+    "moment_plan",
     "probe",
     "probe_plan",
     "run_lm",
@@ -384,16 +388,120 @@ def greedy_lobes(
 
 
 @dataclass(frozen=True)
+class MomentPlan:
+    """Where :func:`add_moments` puts each pixel of an equirectangular image, checked once
+    (:func:`moment_plan`) and kept as private contiguous float32 / int32 copies."""
+
+    grid: tuple[int, int]  # (rows, columns) of cells
+    row_weights: torch.Tensor  # (2, H) float32: omega sin(theta), omega cos(theta)
+    row_cell: torch.Tensor  # (H,) int32, ascending in [0, rows)
+    col_weights: torch.Tensor  # (2, W) float32: sin(phi), -cos(phi)
+    col_cell: torch.Tensor  # (W,) int32, ascending in [0, columns)
+
+
+def moment_plan(
+    grid: tuple[int, int],
+    row_weights: torch.Tensor,
+    row_cell: torch.Tensor,
+    col_weights: torch.Tensor,
+    col_cell: torch.Tensor,
+) -> MomentPlan:
+    """The sums of ``ibl.MomentAccumulator`` for :func:`add_moments`, checked.
+
+    Args:
+        grid: (rows, columns) >= 1 of the cell grid.
+        row_weights: (2, H) weights of the pixel rows, omega sin(theta) and omega cos(theta)
+            (omega the row's pixel solid angle in sr, theta its polar angle); used in float32.
+        row_cell: (H,) int, ascending in [0, rows): the cell row of each pixel row.
+        col_weights: (2, W) sin(phi) and -cos(phi) of the pixel columns (azimuth phi);
+            used in float32.
+        col_cell: (W,) int, ascending in [0, columns): the cell column of each pixel column.
+
+    Raises:
+        ValueError: an argument of the wrong dtype, shape or range.
+    """
+    if len(grid) != 2:
+        raise ValueError(f"native: grid must be (rows, columns), got {grid!r}")
+    rows, cols = (_integer("grid", size) for size in grid)
+    _size("grid rows", rows, 1)
+    _size("grid columns", cols, 1)
+    arrays = []
+    for name, weights, cell, bound in (
+        ("row", row_weights, row_cell, rows), ("col", col_weights, col_cell, cols),
+    ):  # fmt: skip
+        weights = _tensor(f"{name}_weights", weights, "float", 2)
+        cell = _tensor(f"{name}_cell", cell, "int", 1)
+        _size(f"{name}_cell's length", cell.shape[0], 1)
+        _shape(f"{name}_weights", weights, (2, cell.shape[0]), f"(2, {cell.shape[0]})")
+        weights = _copy(weights, torch.float32, own=True)
+        if not bool(torch.isfinite(weights).all()):
+            raise ValueError(f"native: {name}_weights must be finite")
+        _indices(f"{name}_cell", cell, bound, "cells")
+        if bool((cell.diff() < 0).any()):
+            raise ValueError(f"native: {name}_cell must ascend")
+        arrays += [weights, _copy(cell, torch.int32, own=True)]
+    return MomentPlan((rows, cols), *arrays)
+
+
+def add_moments(
+    sums: torch.Tensor, planes: torch.Tensor, plan: MomentPlan, row: int, col: int
+) -> None:
+    """Add the cell moments of a block of pixels to ``sums`` by ``probe.c``.
+
+    Args:
+        sums: (B, C, 3xyz, 4) float64, contiguous, C = rows * columns of ``plan.grid``: the
+            moments so far, ``sums[b, cell, :, c] = sum_j L_j omega_j l_j`` of channel c < 3
+            (lane 3 is left alone); written in place.
+        planes: (B, 3, n, k) float32 contiguous channel planes (R, G, B) of linear radiance,
+            pixel rows [row, row + n) and columns [col, col + k) of the image ``plan`` is for.
+        plan: the image's grid and weights (:func:`moment_plan`).
+        row, col: where the block's first pixel sits.
+
+    Raises:
+        ValueError: an argument of the wrong dtype, shape or range.
+    """
+    if not isinstance(plan, MomentPlan):
+        raise ValueError(f"native: plan must be a MomentPlan, got {type(plan).__name__}")
+    sums, planes = _tensor("sums", sums, "float", 4), _tensor("planes", planes, "float", 4)
+    batch, n_cells = sums.shape[0], plan.grid[0] * plan.grid[1]
+    height, width = plan.row_cell.shape[0], plan.col_cell.shape[0]
+    _shape("sums", sums, (batch, n_cells, 3, 4), f"(B, {n_cells}, 3, 4) for the plan")
+    n, k = planes.shape[2:]
+    _shape("planes", planes, (batch, 3, n, k), "(B, 3, n, k) for sums (B, C, 3, 4)")
+    row, col = _integer("row", row), _integer("col", col)
+    if not (n >= 1 and k >= 1 and 0 <= row <= height - n and 0 <= col <= width - k):
+        raise ValueError(
+            f"native: a block of {k}x{n} pixels at row {row}, column {col} does not fit in "
+            f"the plan's {width}x{height} image"
+        )
+    if sums.dtype != torch.float64 or not sums.is_contiguous() or sums.is_cuda:
+        raise ValueError("native: sums must be contiguous float64 on the CPU (written in place)")
+    if planes.dtype != torch.float32 or not planes.is_contiguous() or planes.is_cuda:
+        raise ValueError("native: planes must be contiguous float32 on the CPU")
+    pointers = _pointers(
+        (planes, torch.float32, (batch, 3, n, k)),
+        (plan.row_weights, torch.float32, (2, height)), (plan.row_cell, torch.int32, (height,)),
+        (plan.col_weights, torch.float32, (2, width)), (plan.col_cell, torch.int32, (width,)),
+        (sums, torch.float64, (batch, n_cells, 3, 4)),
+    )  # fmt: skip
+    _check(required().lf_moments(
+        batch, n, k, pointers[0], height, width, row, col, *pointers[1:5], *plan.grid,
+        pointers[5],
+    ), "moments")  # fmt: skip
+
+
+@dataclass(frozen=True)
 class ProbePlan:
     """Which sums :func:`probe` makes, checked once (:func:`probe_plan`) and kept as private
-    contiguous int32 / float64 copies."""
+    contiguous int32 / float64 copies, normal by normal (``probe.c``'s layout)."""
 
     n_cells: int
     normals: torch.Tensor  # (P, 3) float64
-    edge_start: torch.Tensor  # (C + 2,) int32
-    edges: torch.Tensor  # (E,) int32 in [-P, P)
-    crossed_start: torch.Tensor  # (C + 1,) int32
-    crossed: torch.Tensor  # (K,) int32 in [0, P)
+    antipodes: torch.Tensor  # (P,) int32: -1, or the summed normal this one is the antipode of
+    edge_start: torch.Tensor  # (2 P + 1,) int32: per normal, its ends then its starts
+    edges: torch.Tensor  # (E,) int32 cell boundaries in [0, C]
+    crossed_start: torch.Tensor  # (P + 1,) int32
+    crossed: torch.Tensor  # (K,) int32 cells in [0, C)
 
 
 def probe_plan(
@@ -403,6 +511,7 @@ def probe_plan(
     edges: torch.Tensor,
     crossed_start: torch.Tensor,
     crossed: torch.Tensor,
+    antipodes: torch.Tensor | None = None,
 ) -> ProbePlan:
     """The sums of ``ibl._ProbeOperator`` for :func:`probe`, checked.
 
@@ -414,6 +523,11 @@ def probe_plan(
             of normal p's wholly lit cells ends, -1 - p where one starts.
         crossed_start: (C + 1,) int, likewise for each cell into ``crossed``; crossed: int
             normals in [0, P) whose terminator crosses the cell.
+        antipodes: (P,) int, -1 for a normal to sum, else the normal q (one to sum) whose
+            exact negation it is: it is given ``L(q) - n_q . M / pi`` (M the sum of the
+            moments), which equals its own sums where its terminator split mirrors q's (the
+            same crossed cells, its lit cells q's others), as the caller checks; its entries
+            are ignored. Default: every normal summed.
 
     Raises:
         ValueError: an argument of the wrong dtype, shape or range.
@@ -427,6 +541,7 @@ def probe_plan(
     normals = _copy(normals, torch.float64, own=True)
     if not bool(torch.isfinite(normals).all()):
         raise ValueError("native: normals must be finite")
+    antipodes = _antipodes(antipodes, normals)
     lists = []
     for name, x, start, boundaries, low in (
         ("edges", edges, edge_start, n_cells + 1, -n_normals),
@@ -440,8 +555,38 @@ def probe_plan(
             raise ValueError(f"native: {name} must be in [{low}, {n_normals}) for P normals")
         if start[0] != 0 or start[-1] != x.shape[0] or bool((start.diff() < 0).any()):
             raise ValueError(f"native: {start_name} must ascend from 0 to {x.shape[0]}")
-        lists += [_copy(start, torch.int32, own=True), _copy(x, torch.int32, own=True)]
-    return ProbePlan(n_cells, normals, *lists)
+        # Regrouped normal by normal (probe.c's order), the antipodes' entries dropped; a
+        # stable sort keeps each normal's cells ascending, so that it reads the moments in order.
+        x, start = x.long(), start.long()
+        cell = torch.repeat_interleave(torch.arange(boundaries), start.diff())
+        normal = torch.where(x < 0, -1 - x, x)
+        summed = antipodes.long()[normal] < 0
+        group = (2 * normal + (x < 0) if name == "edges" else x)[summed]
+        order = torch.sort(group, stable=True).indices
+        counts = torch.bincount(group, minlength=n_normals * (2 if name == "edges" else 1))
+        grouped_start = torch.zeros(len(counts) + 1, dtype=torch.int32)
+        torch.cumsum(counts, dim=0, out=grouped_start[1:])
+        lists += [grouped_start, _copy(cell[summed][order], torch.int32, own=True)]
+    return ProbePlan(n_cells, normals, antipodes, *lists)
+
+
+def _antipodes(antipodes: torch.Tensor | None, normals: torch.Tensor) -> torch.Tensor:
+    """:func:`probe_plan`'s ``antipodes`` checked: int32 (P,) copy, -1 where None."""
+    n_normals = normals.shape[0]
+    if antipodes is None:
+        return torch.full((n_normals,), -1, dtype=torch.int32)
+    antipodes = _tensor("antipodes", antipodes, "int", 1)
+    _shape("antipodes", antipodes, (n_normals,), "(P,)")
+    antipodes = _copy(antipodes, torch.int64)
+    mirrored = torch.nonzero(antipodes >= 0).view(-1)
+    sources = antipodes[mirrored]
+    if bool((antipodes < -1).any()) or (len(sources) and int(sources.max()) >= n_normals):
+        raise ValueError(f"native: antipodes must be in [-1, {n_normals})")
+    if bool((antipodes[sources] != -1).any()):
+        raise ValueError("native: antipodes must name normals that are summed (-1)")
+    if not torch.equal(normals[mirrored], -normals[sources]):
+        raise ValueError("native: antipodes must name the exact negation of each normal")
+    return _copy(antipodes, torch.int32, own=True)
 
 
 def probe(moments: torch.Tensor, plan: ProbePlan) -> torch.Tensor:
@@ -449,6 +594,9 @@ def probe(moments: torch.Tensor, plan: ProbePlan) -> torch.Tensor:
 
     Args:
         moments: (B, C, 3c, 3xyz) cell moments (used in float64), C = ``plan.n_cells``.
+            Float64 moments already laid out as ``probe.c`` reads them (the channels a
+            transposed view of a (B, C, 3xyz, 4) buffer, as ``ibl.MomentAccumulator`` keeps
+            them) are read in place, others copied into that layout.
         plan: the sums to make (:func:`probe_plan`).
 
     Returns:
@@ -462,21 +610,40 @@ def probe(moments: torch.Tensor, plan: ProbePlan) -> torch.Tensor:
     moments = _tensor("moments", moments, "float", 4)
     batch, n_cells, n_normals = moments.shape[0], plan.n_cells, plan.normals.shape[0]
     _shape("moments", moments, (batch, n_cells, 3, 3), f"(B, {n_cells}, 3, 3) for the plan")
-    # The channels in the first three of four lanes (probe.c's layout).
-    lanes = torch.zeros(batch, n_cells, 3, 4, dtype=torch.float64)
-    lanes[..., :3] = moments.transpose(-1, -2)
+    lanes = _lanes(moments)
     library = required()
     out = torch.empty(batch, n_normals, 3, dtype=torch.float64)
     n_edges, n_crossed = plan.edges.shape[0], plan.crossed.shape[0]
     pointers = _pointers(
         (lanes, torch.float64, (batch, n_cells, 3, 4)),
         (plan.normals, torch.float64, (n_normals, 3)),
-        (plan.edge_start, torch.int32, (n_cells + 2,)), (plan.edges, torch.int32, (n_edges,)),
-        (plan.crossed_start, torch.int32, (n_cells + 1,)),
+        (plan.antipodes, torch.int32, (n_normals,)),
+        (plan.edge_start, torch.int32, (2 * n_normals + 1,)),
+        (plan.edges, torch.int32, (n_edges,)), (plan.crossed_start, torch.int32, (n_normals + 1,)),
         (plan.crossed, torch.int32, (n_crossed,)), (out, torch.float64, (batch, n_normals, 3)),
     )  # fmt: skip
     _check(library.lf_probe(
-        batch, n_cells, n_normals, pointers[0], pointers[1], n_edges, pointers[2], pointers[3],
-        n_crossed, pointers[4], pointers[5], pointers[6],
+        batch, n_cells, n_normals, *pointers[:3], n_edges, *pointers[3:5], n_crossed,
+        *pointers[5:],
     ), "probe")  # fmt: skip
     return out
+
+
+def _lanes(moments: torch.Tensor) -> torch.Tensor:
+    """(B, C, 3xyz, 4) float64 moments with the channels in the first three lanes: the buffer
+    that ``moments`` (B, C, 3c, 3xyz) is a view of where it is one, else a copy."""
+    batch, n_cells = moments.shape[:2]
+    shape, strides = (batch, n_cells, 3, 4), (12 * n_cells, 12, 4, 1)
+    in_place = (
+        moments.dtype == torch.float64
+        and not moments.is_cuda
+        and moments.stride()[1:] == (12, 1, 4)
+        and (batch == 1 or moments.stride(0) == strides[0])
+        and moments.storage_offset() + 12 * n_cells * batch
+        <= moments.untyped_storage().nbytes() // moments.element_size()
+    )
+    if in_place:
+        return moments.as_strided(shape, strides)
+    lanes = torch.zeros(shape, dtype=torch.float64)
+    lanes[..., :3] = moments.transpose(-1, -2)
+    return lanes

@@ -1,29 +1,43 @@
-/* The probe step's end (lightfit_torch/ibl.py, _ProbeOperator): cell moments -> probe radiance.
+/* The probe step (lightfit_torch/ibl.py) in C: a latlong block's pixels -> cell moments
+ * (lf_moments, MomentAccumulator's torch products), cell moments -> probe radiance (lf_probe,
+ * _ProbeOperator's sparse products). The torch versions are the reference: tests/test_ibl.py
+ * checks these against them. Why a second copy: on a reader's one thread the torch products
+ * took five times the budget of a 1K file's probe step (their small matrix products, the
+ * layout copies between them, and sparse products of three columns).
  *
- * The same sums as the torch operator, written as one sweep over the cells: for each normal n,
- * the cells wholly lit by n form runs in row-major cell order, whose moments sum to differences
- * of prefix sums S; the cells its terminator crosses are dotted with n and clamped one by one:
+ * Moments. A cell's moment is m = sum_j L_j omega_j l_j with l = (sin t sin p, cos t,
+ * -sin t cos p): each pixel row is weighted by omega sin t and omega cos t and summed over the
+ * rows of its cell row (float, as the torch product in the pixels' float32), then each cell's
+ * columns by sin p, 1 and -cos p (float within a cell) into the float64 sums. One pass over
+ * the pixels, a plane at a time in their order; the two row sums (2 x k floats) stay in cache.
  *
- *     L(n) = (1 / pi) (sum over runs of n . (S[end] - S[first]) + sum over crossed of max(0, n . m))
+ * Radiance. For a normal n, the cells wholly lit by n form runs in row-major cell order, whose
+ * moments sum to differences of prefix sums S; the cells its terminator crosses are dotted
+ * with n and clamped one by one:
  *
- * per channel. The sweep keeps S running: at each cell boundary it adds n . S for the normals
- * whose runs end there and subtracts it for those whose runs start there; at each cell it adds
- * max(0, n . m) for the normals whose terminator crosses it. The moments are read once, in
- * order, and the per-normal sums (P x 4 doubles) stay in cache. The torch operator is the
- * reference: tests/test_ibl.py checks this file against it. Why a second copy: the torch
- * operator's three sparse matrix products with three columns took most of a file's probe step
- * on a reader's one thread (2562 dense normals and 1280 fitting ones).
+ *     L(n) = (1 / pi) (n . sum over runs of (S[end] - S[first]) + sum over crossed of max(0, n . m))
  *
- * Everything is double precision (the torch operator multiplies the crossed cells in the
- * moments' dtype): the results agree to the moments' rounding.
+ * per channel, in double precision. Normal by normal: S is made once per image (the prefix
+ * sums of every run at once), each normal's sums stay in registers, and it reads only its own
+ * entries, in order (the cells of one normal's runs and crossings are near each other, and
+ * those of consecutive normals of an icosphere too).
  *
- * Layout: moments (batch, cells, 3xyz, 4) with the three channels in the first three of the four
- * lanes (the fourth is ignored), normals (P, 3), out (batch, P, 3). edges: the normals at each
- * cell boundary c in 0..cells, edge_start (cells + 2) giving each boundary's entries; an entry
- * p >= 0 adds n_p . S (a run ends at c), -1 - p subtracts it (a run starts at c). crossed: the
- * normals whose terminator crosses each cell, crossed_start (cells + 1). All row-major and
- * contiguous. The sizes and ranges are checked here; the entries of edges and crossed, which
- * native.probe_plan checked once, are not (a pass over them took a fifth of the time).
+ * Antipodes. Cell by cell max(0, x) - max(0, -x) = x, so where the terminator split of -n
+ * mirrors that of n (the same crossed cells, the others lit for one exactly where dark for the
+ * other), L(-n) = L(n) - n . M / pi with M the moments' sum S[cells]: one dot product instead
+ * of a normal's sums. The icospheres' normals come in exact antipodal pairs, and 97 % of the
+ * pairs split so (the others have a sample exactly on the terminator).
+ *
+ * Layout: moments and sums (batch, cells, 3xyz, 4) with the three channels in the first three of
+ * the four lanes (the fourth is ignored), normals (P, 3), out (batch, P, 3). antipode (P): -1
+ * for a normal summed, else the summed normal it is the antipode of. edge_start
+ * (2 P + 1): normal p adds S[c] for the boundaries c in edges[edge_start[2p] .. edge_start[2p+1])
+ * (where its runs end) and subtracts it for those in edges[edge_start[2p+1] .. edge_start[2p+2])
+ * (where they start), c in 0..cells. crossed_start (P + 1): the cells normal p's terminator
+ * crosses, crossed[crossed_start[p] .. crossed_start[p+1]); an antipode has no entries. All
+ * row-major and contiguous. The sizes and ranges are checked here; the entries of antipode,
+ * edges and crossed, which native.probe_plan checked once, are not (a pass over them took a
+ * fifth of the time).
  */
 #define _POSIX_C_SOURCE 200112L
 #include <stdint.h>
@@ -49,53 +63,138 @@ static int ranges_ok(int64_t n, const int32_t *start, int64_t count) {
     return 1;
 }
 
-/* n_p . v for the three channel lanes of v (xyz rows). */
+/* Whether cell (n) ascends within [0, bound). */
+static int cells_ok(int32_t n, const int32_t *cell, int32_t bound) {
+    if (cell[0] < 0 || cell[n - 1] >= bound) return 0;
+    for (int32_t i = 1; i < n; i++)
+        if (cell[i] < cell[i - 1]) return 0;
+    return 1;
+}
+
+int lf_moments(int64_t n_images, int32_t n_rows, int32_t n_cols, const float *planes,
+               int32_t height, int32_t width, int32_t row, int32_t col,
+               const float *row_weights, const int32_t *row_cell, const float *col_weights,
+               const int32_t *col_cell, int32_t grid_rows, int32_t grid_cols, double *sums) {
+    if (n_images < 0 || n_rows < 1 || n_cols < 1 || grid_rows < 1 || grid_cols < 1 ||
+        row < 0 || col < 0 || (int64_t)row + n_rows > height ||
+        (int64_t)col + n_cols > width)
+        return LF_BAD_ARGUMENT;
+    row_cell += row, col_cell += col;
+    if (!cells_ok(n_rows, row_cell, grid_rows) || !cells_ok(n_cols, col_cell, grid_cols))
+        return LF_BAD_ARGUMENT;
+    const float *sin_theta = row_weights + row, *cos_theta = row_weights + height + row;
+    const float *sin_phi = col_weights + col, *cos_phi = col_weights + width + col;
+
+    /* The row sums weighted by omega sin t and omega cos t, then where each cell column of
+     * the block begins (cell_col_start, n_cell_cols + 1 entries). */
+    float *row_sums = NULL;
+    const size_t n = (size_t)n_cols;
+    if (posix_memalign((void **)&row_sums, 64, sizeof(float) * 3 * n + sizeof(int32_t) * (n + 1)))
+        return LF_NO_MEMORY;
+    float *sin_sums = row_sums, *cos_sums = row_sums + n;
+    int32_t *cell_col_start = (int32_t *)(row_sums + 2 * n), n_cell_cols = 0;
+    for (int32_t j = 0; j < n_cols; j++)
+        if (j == 0 || col_cell[j] != col_cell[j - 1]) cell_col_start[n_cell_cols++] = j;
+    cell_col_start[n_cell_cols] = n_cols;
+
+    const int64_t n_cells = (int64_t)grid_rows * grid_cols;
+    for (int64_t plane = 0; plane < 3 * n_images; plane++) {
+        const float *pixels = planes + plane * n_rows * (int64_t)n_cols;
+        double *cells = sums + plane / 3 * n_cells * 12 + plane % 3;
+        for (int32_t first = 0, last; first < n_rows; first = last) {
+            for (last = first + 1; last < n_rows && row_cell[last] == row_cell[first]; last++) {
+            }
+            for (int32_t j = 0; j < n_cols; j++) {
+                const float value = pixels[first * (int64_t)n_cols + j];
+                sin_sums[j] = sin_theta[first] * value, cos_sums[j] = cos_theta[first] * value;
+            }
+            for (int32_t i = first + 1; i < last; i++) {
+                const float *line = pixels + i * (int64_t)n_cols, s = sin_theta[i], c = cos_theta[i];
+                for (int32_t j = 0; j < n_cols; j++)
+                    sin_sums[j] += s * line[j], cos_sums[j] += c * line[j];
+            }
+            double *cell_row = cells + (int64_t)row_cell[first] * grid_cols * 12;
+            for (int32_t q = 0; q < n_cell_cols; q++) {
+                float x = 0.0f, y = 0.0f, z = 0.0f;
+                for (int32_t j = cell_col_start[q]; j < cell_col_start[q + 1]; j++)
+                    x += sin_sums[j] * sin_phi[j], y += cos_sums[j], z += sin_sums[j] * cos_phi[j];
+                double *m = cell_row + (int64_t)col_cell[cell_col_start[q]] * 12;
+                m[0] += x, m[4] += y, m[8] += z;
+            }
+        }
+    }
+    free(row_sums);
+    return LF_OK;
+}
+
+/* n . v for the three channel lanes of v (xyz rows). */
 static inline lanes dot(const double *normal, lanes x, lanes y, lanes z) {
     return normal[0] * x + normal[1] * y + normal[2] * z;
 }
 
+/* max(0, d), NaN kept (as torch.relu keeps it: NaN <= 0 is false). */
+static inline lanes clamped(lanes d) {
+    const lanes zero = {0.0, 0.0, 0.0, 0.0};
+    return (lanes)((lane_mask)d & ~(d <= zero));
+}
+
 int lf_probe(int64_t batch, int32_t n_cells, int32_t n_normals, const double *moments,
-             const double *normals, int64_t n_edges, const int32_t *edge_start,
+             const double *normals, const int32_t *antipode, int64_t n_edges, const int32_t *edge_start,
              const int32_t *edges, int64_t n_crossed, const int32_t *crossed_start,
              const int32_t *crossed, double *out) {
     if (batch < 0 || n_cells < 1 || n_normals < 0 || n_edges < 0 || n_crossed < 0)
         return LF_BAD_ARGUMENT;
-    if (!ranges_ok((int64_t)n_cells + 1, edge_start, n_edges) ||
-        !ranges_ok(n_cells, crossed_start, n_crossed))
+    if (!ranges_ok(2 * (int64_t)n_normals, edge_start, n_edges) ||
+        !ranges_ok(n_normals, crossed_start, n_crossed))
         return LF_BAD_ARGUMENT;
 
-    lanes *sums = NULL; /* (P) per-normal sums over the cells so far */
-    if (posix_memalign((void **)&sums, 64, sizeof(lanes) * ((size_t)n_normals + 1)))
+    lanes *prefix = NULL; /* S: (cells + 1, 3xyz) */
+    if (posix_memalign((void **)&prefix, 64, sizeof(lanes) * 3 * ((size_t)n_cells + 1)))
         return LF_NO_MEMORY;
     const double inv_pi = 0.318309886183790671537767526745028724;
     const lanes zero = {0.0, 0.0, 0.0, 0.0};
     for (int64_t b = 0; b < batch; b++) {
         const lanes_unaligned *m = (const lanes_unaligned *)(moments + b * (int64_t)n_cells * 12);
-        memset(sums, 0, sizeof(lanes) * (size_t)n_normals);
-        lanes sx = zero, sy = zero, sz = zero; /* S: moments of the cells before c */
-        for (int32_t c = 0;; c++) {
-            for (int32_t e = edge_start[c]; e < edge_start[c + 1]; e++) {
-                const int32_t q = edges[e];
-                if (q >= 0)
-                    sums[q] += dot(normals + 3 * q, sx, sy, sz);
-                else
-                    sums[-1 - q] -= dot(normals + 3 * (-1 - q), sx, sy, sz);
-            }
-            if (c == n_cells) break;
-            const lanes mx = m[3 * c], my = m[3 * c + 1], mz = m[3 * c + 2];
-            for (int32_t k = crossed_start[c]; k < crossed_start[c + 1]; k++) {
-                const int32_t p = crossed[k];
-                const lanes d = dot(normals + 3 * p, mx, my, mz);
-                /* max(0, n . m), NaN kept (as torch.relu keeps it) */
-                sums[p] += (lanes)((lane_mask)d & ((d > zero) | (d != d)));
-            }
-            sx += mx, sy += my, sz += mz;
-        }
+        prefix[0] = prefix[1] = prefix[2] = zero;
+        for (int64_t i = 0; i < 3 * (int64_t)n_cells; i++) prefix[i + 3] = prefix[i] + m[i];
         double *o = out + b * (int64_t)n_normals * 3;
-        for (int32_t p = 0; p < n_normals; p++)
-            o[3 * p] = sums[p][0] * inv_pi, o[3 * p + 1] = sums[p][1] * inv_pi,
-            o[3 * p + 2] = sums[p][2] * inv_pi;
+        for (int32_t p = 0; p < n_normals; p++) {
+            if (antipode[p] >= 0) continue;
+            const double *normal = normals + 3 * p;
+            lanes sx = zero, sy = zero, sz = zero; /* the runs' moments */
+            for (int32_t e = edge_start[2 * p]; e < edge_start[2 * p + 1]; e++) {
+                const lanes *s = prefix + 3 * (int64_t)edges[e];
+                sx += s[0], sy += s[1], sz += s[2];
+            }
+            for (int32_t e = edge_start[2 * p + 1]; e < edge_start[2 * p + 2]; e++) {
+                const lanes *s = prefix + 3 * (int64_t)edges[e];
+                sx -= s[0], sy -= s[1], sz -= s[2];
+            }
+            /* Two sums of the crossed cells: one would wait on its own additions. */
+            lanes lit = dot(normal, sx, sy, sz), crossing = zero;
+            int32_t k = crossed_start[p];
+            for (; k + 1 < crossed_start[p + 1]; k += 2) {
+                const lanes_unaligned *a = m + 3 * (int64_t)crossed[k];
+                const lanes_unaligned *c = m + 3 * (int64_t)crossed[k + 1];
+                lit += clamped(dot(normal, a[0], a[1], a[2]));
+                crossing += clamped(dot(normal, c[0], c[1], c[2]));
+            }
+            if (k < crossed_start[p + 1]) {
+                const lanes_unaligned *a = m + 3 * (int64_t)crossed[k];
+                crossing += clamped(dot(normal, a[0], a[1], a[2]));
+            }
+            const lanes total = (lit + crossing) * inv_pi;
+            o[3 * p] = total[0], o[3 * p + 1] = total[1], o[3 * p + 2] = total[2];
+        }
+        const lanes *sum = prefix + 3 * (int64_t)n_cells;
+        for (int32_t p = 0; p < n_normals; p++) {
+            const int32_t q = antipode[p];
+            if (q < 0) continue;
+            const lanes total = dot(normals + 3 * q, sum[0], sum[1], sum[2]) * inv_pi;
+            o[3 * p] = o[3 * q] - total[0], o[3 * p + 1] = o[3 * q + 1] - total[1],
+                  o[3 * p + 2] = o[3 * q + 2] - total[2];
+        }
     }
-    free(sums);
+    free(prefix);
     return LF_OK;
 }

@@ -17,8 +17,8 @@ dynamic in the graph.
 3. Crossed cells: each normal's crossed cells gathered (padded with an all-zero cell), dotted
    with the normal and clamped at zero. The total is divided by :math:`\pi`.
 
-This is the reference's algorithm term for term; it differs only in rounding, since the
-reference rounds its moments to the pixels' float32 and this module keeps them in float64.
+This is the reference's algorithm term for term; it differs only in rounding (the order of
+the float64 sums; the reference also uses the antipode identity of ``ibl``).
 
 probe.onnx is :class:`ProbeAndDense` traced: pixels (1, H, W, 3) -> probe radiances (1, P, 3)
 and the dense targets (1, D, 3) at ``dense.dense_normals()``, H and W dynamic multiples of the
