@@ -32,7 +32,7 @@ setup-blender: .venv-blender/.installed
 
 demo: $(VENV)/.installed
 	mkdir -p out
-	$(BIN)/lightfit fit examples/hdri --lights 4 --out out/lights.jsonl
+	$(BIN)/lightfit fit examples/hdri --lights 4 --out out/lights.jsonl --force
 	@echo "wrote out/lights.jsonl"
 
 test: $(VENV)/.installed

@@ -59,6 +59,8 @@ __all__ = sorted(_EXPORTS)
 
 
 def __getattr__(name: str) -> Any:
+    if name == "__version__":
+        return _version()
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
@@ -68,16 +70,14 @@ def __getattr__(name: str) -> Any:
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+    return sorted(set(globals()) | set(_EXPORTS) | {"__version__"})
 
 
 def _version() -> str:
+    """The installed distribution's version (``__version__``, looked up when asked for)."""
     from importlib import metadata
 
     try:
         return metadata.version("lightfit-torch")
     except metadata.PackageNotFoundError:  # a source tree that was never installed
         return "unknown (not installed)"
-
-
-__version__ = _version()

@@ -16,6 +16,11 @@ the same lights' error on ``dense.DENSE_POINTS`` even normals against the panora
 every N tried, from N = 0, the ambient alone; see ``count``).
 
 A file that could not be fitted gives ``{"file": ..., "error": "<one line>"}`` instead.
+The records of ``lightfit fit`` (``pipeline.fit_entries``) add, to either kind, ``path``
+after ``file``: the file's absolute path, links resolved, by which ``--resume`` knows a file
+however its path was typed (``file`` stays as typed); and ``options`` at the end: what was
+asked, ``{"lights": N or "auto", ["max_error": E, "max_lights": K,] "ka": ...,
+"probe_faces": F, "projection": ...}``, so that a resumed run cannot mix two fits.
 Degrees appear here and only here (and on the command line); directions follow ``frames``.
 ``projection`` is the file's layout (``projections``); a light's ``uv`` is where it appears in
 the image as stored (u = x / W, v = y / H from the top-left corner), whatever the layout.
@@ -25,24 +30,33 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import stat
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from lightfit_torch.errors import LightfitError
+from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.frames import direction_to_azimuth_elevation, luminance
 from lightfit_torch.io.layouts import direction_to_image_uv
 
 __all__ = [
+    "RECORD_START",
     "LightSet",
+    "Output",
     "dumps",
     "error_record",
+    "file_identity",
     "fit_record",
+    "identified",
     "light_set_from_record",
     "luminance",
+    "read_output",
     "read_records",
+    "record_identity",
     "resume_output",
 ]
 
@@ -230,42 +244,188 @@ def read_records(path: str | Path) -> list[dict[str, Any]]:
     return records
 
 
-def resume_output(path: str | Path, retry_errors: bool = False) -> set[str]:
-    """Prepare an existing output file for ``--resume``; return the files it already covers.
+def file_identity(path: str) -> str:
+    """The file ``path`` names, however it was typed: its absolute path, symbolic links
+    resolved (a record's ``path``, by which ``--resume`` knows a file it has done)."""
+    return os.path.realpath(path)
 
-    A run killed mid-write may leave a torn last line: the file is cut back to its last
-    complete record. With ``retry_errors`` the error records are dropped from the file (by an
-    atomic rewrite), so those files are fitted again and keep exactly one record.
+
+def identified(record: dict[str, Any], options: dict[str, Any]) -> dict[str, Any]:
+    """``record`` with the file it is of, ``path`` (:func:`file_identity` of its ``file``,
+    which stays as typed), after ``file``, and what was asked, ``options``
+    (``pipeline.FitOptions.asked``), at the end."""
+    rest = {key: value for key, value in record.items() if key not in ("file", "path")}
+    file = record["file"]
+    return {"file": file, "path": file_identity(file), **rest, "options": dict(options)}
+
+
+def record_identity(record: dict[str, Any]) -> str:
+    """The file a record is of: its ``path``, or for a record of a version before ``path``,
+    its ``file`` resolved from the current directory."""
+    path = record.get("path")
+    return path if isinstance(path, str) else file_identity(record["file"])
+
+
+# How every line ``lightfit fit`` writes begins (``dumps`` of a record, ``file`` first): a
+# file that does not is no output of it.
+RECORD_START = b'{"file": '
+
+
+@dataclass(frozen=True)
+class Output:
+    """An existing JSON-lines output of ``lightfit fit``, every line checked (:func:`read_output`).
+
+    Attributes:
+        path: the file; name: how messages name it (e.g. ``--out lights.jsonl``).
+        records: its complete records, in order; lines: each one's line as stored, without
+            its newline.
+        torn: whether bytes follow the last complete line: a record cut short by a kill.
+    """
+
+    path: Path
+    name: str
+    records: list[dict[str, Any]]
+    lines: list[bytes]
+    torn: bool
+
+    def check_options(self, asked: dict[str, Any], retry_errors: bool = False) -> None:
+        """Refuse to resume records fitted with other options than ``asked``.
+
+        Compared are the options both sides name (a record of an older version, without
+        ``options``, is accepted); with ``retry_errors`` the error records, fitted again,
+        are not compared.
+
+        Raises:
+            UsageError: naming the first option that differs, its two values and the ways on.
+        """
+        for record in self.records:
+            if retry_errors and "error" in record:
+                continue
+            fitted = record.get("options")
+            if not isinstance(fitted, dict):
+                continue
+            for key, value in asked.items():
+                if key in fitted and fitted[key] != value:
+                    flag = "--" + key.replace("_", "-")
+                    raise UsageError(
+                        f"{self.name}: its records were fitted with {flag} {fitted[key]}, "
+                        f"this run asks {flag} {value}: resume with {flag} {fitted[key]}, or "
+                        "refit every file with --force (without --resume)"
+                    )
+
+    def done(self, retry_errors: bool = False) -> set[str]:
+        """The files its records are of (:func:`record_identity`), less those of error
+        records with ``retry_errors``: the files a resumed run leaves out."""
+        return {
+            record_identity(record)
+            for record in self.records
+            if not (retry_errors and "error" in record)
+        }
+
+    def resume(self, retry_errors: bool = False) -> None:
+        """Make the file ready to append to, keeping the records of :meth:`done`.
+
+        A torn last line is cut off; with ``retry_errors`` the error records are dropped, so
+        those files are fitted again and keep one record each. Either is an atomic rewrite
+        (a new file beside it, renamed over it): a kill meanwhile leaves the old one whole.
+
+        Raises:
+            LightfitError: the file cannot be rewritten.
+        """
+        kept = [
+            line
+            for record, line in zip(self.records, self.lines, strict=True)
+            if not (retry_errors and "error" in record)
+        ]
+        if not self.torn and len(kept) == len(self.records):
+            return
+        try:
+            descriptor, temporary = tempfile.mkstemp(
+                prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent
+            )
+        except OSError as error:
+            raise LightfitError(f"{self.name}: cannot rewrite ({error.strerror})") from None
+        try:
+            with os.fdopen(descriptor, "wb") as stream:
+                stream.writelines(line + b"\n" for line in kept)
+            os.chmod(temporary, stat.S_IMODE(self.path.stat().st_mode))
+            os.replace(temporary, self.path)
+        except OSError as error:
+            Path(temporary).unlink(missing_ok=True)
+            raise LightfitError(f"{self.name}: cannot rewrite ({error.strerror})") from None
+
+
+def read_output(path: str | Path, name: str | None = None) -> Output | None:
+    """Read and check an existing output of ``lightfit fit`` before anything is written.
+
+    Every complete line must be a record (a JSON object with a ``file``, and ``lights`` or
+    ``error``); blank lines are passed over. Bytes after the last newline are a record cut
+    short by a kill when they begin as one (:data:`RECORD_START`): kept out of ``records``,
+    not refused.
 
     Args:
-        path: the JSON-lines output of an earlier run; a missing file covers nothing.
+        path: the file; name: how to name it in messages (default: ``path``).
 
     Returns:
-        the ``file`` of every record kept.
+        the checked file, or None where there is none.
+
+    Raises:
+        UsageError: ``path`` is a directory or anything but such a file (a panorama, a
+            picture, notes), naming the line and why; nothing is read beyond it.
+        LightfitError: it cannot be read.
     """
     path = Path(path)
+    name = str(path) if name is None else name
+    if path.is_dir():
+        raise UsageError(f"{name}: is a directory")
+
+    def refuse(why: str) -> UsageError:
+        return UsageError(
+            f"{name}: is not a JSON-lines output of lightfit fit ({why}); choose another file"
+        )
+
     try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        return set()
+        with path.open("rb") as stream:
+            head = stream.read(len(RECORD_START))
+            if not (head.startswith(RECORD_START) or RECORD_START.startswith(head)):
+                raise refuse("line 1 is not a record")
+            data = head + stream.read()
+    except (FileNotFoundError, NotADirectoryError):
+        return None
     except OSError as error:
-        raise LightfitError(f"{path}: cannot read for --resume ({error.strerror})") from None
-    kept_lines, done, dropped = [], set(), False
-    end = data.rfind(b"\n") + 1  # bytes after the last newline are a torn write
-    for raw in data[:end].splitlines():
+        raise LightfitError(f"{name}: cannot read ({error.strerror})") from None
+    end = data.rfind(b"\n") + 1
+    records, lines = [], []
+    for number, line in enumerate(data[:end].split(b"\n")[:-1], start=1):
+        if not line.strip():
+            continue
         try:
-            record = json.loads(raw)
-            name = record["file"]
-        except (ValueError, TypeError, KeyError):
-            dropped = True  # a damaged line: its file is fitted again
-            continue
-        if retry_errors and "error" in record:
-            dropped = True
-            continue
-        kept_lines.append(raw)
-        done.add(name)
-    if dropped or end < len(data):
-        temporary = path.with_name(path.name + ".resume-tmp")
-        temporary.write_bytes(b"".join(line + b"\n" for line in kept_lines))
-        temporary.replace(path)
-    return done
+            record = json.loads(line.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            raise refuse(f"line {number} is not JSON") from None
+        if not (
+            isinstance(record, dict)
+            and isinstance(record.get("file"), str)
+            and ("lights" in record or "error" in record)
+        ):
+            raise refuse(f"line {number} is not a record")
+        records.append(record)
+        lines.append(line)
+    tail = data[end:]
+    if tail and not (tail.startswith(RECORD_START) or RECORD_START.startswith(tail)):
+        raise refuse("its last line is not a record")
+    return Output(path, name, records, lines, bool(tail))
+
+
+def resume_output(path: str | Path, retry_errors: bool = False) -> set[str]:
+    """Prepare an existing output file for ``--resume`` (:meth:`Output.resume`); return the
+    files it already covers, as :func:`record_identity` gives them (none for a missing file).
+
+    Raises:
+        UsageError: it is not an output of ``lightfit fit`` (:func:`read_output`).
+    """
+    output = read_output(path)
+    if output is None:
+        return set()
+    output.resume(retry_errors)
+    return output.done(retry_errors)

@@ -21,8 +21,8 @@ from lightfit_torch.io import write_exr, write_hdr
 from lightfit_torch.records import luminance
 
 RECORD_FIELDS = {
-    "file", "width", "height", "projection", "lights_requested", "ka", "ambient", "lights",
-    "rel_rmse", "rel_rmse_dense", "iterations", "converged",
+    "file", "path", "width", "height", "projection", "lights_requested", "ka", "ambient",
+    "lights", "rel_rmse", "rel_rmse_dense", "iterations", "converged", "options",
 }  # fmt: skip
 LIGHT_FIELDS = {"direction", "uv", "azimuth_deg", "elevation_deg", "rgb"}
 
@@ -48,6 +48,10 @@ def test_fits_the_bundled_samples_with_the_record_contract(tmp_path: Path) -> No
     assert [r["file"] for r in records] == files
     for record in records:
         assert set(record) - {"warnings"} == RECORD_FIELDS
+        assert record["path"] == os.path.realpath(record["file"])
+        assert record["options"] == {
+            "lights": 3, "ka": 1.0, "probe_faces": 1280, "projection": "auto"
+        }  # fmt: skip
         assert (record["width"], record["height"], record["lights_requested"]) == (1024, 512, 3)
         assert record["projection"] == "latlong"
         assert len(record["lights"]) == 3 and min(record["ambient"]) >= 0
@@ -151,6 +155,11 @@ def test_bad_files_get_one_line_errors_and_the_batch_goes_on(tmp_path: Path) -> 
     assert any("negative" in w for w in by_name["negative.exr"]["warnings"])
     black_record = by_name["black.exr"]
     assert black_record["ambient"] == [0.0, 0.0, 0.0] and black_record["rel_rmse"] == 0.0
+    # The zero lights are the exact fit of nothing: converged, and the warning says so.
+    assert black_record["warnings"] == [
+        "the panorama is black (every pixel is zero): no light to fit"
+    ] and black_record["converged"]
+    assert "warnings" not in by_name["good.exr"]
     assert all(light["rgb"] == [0.0, 0.0, 0.0] for light in black_record["lights"])
 
     def reject(constant: str) -> None:
@@ -182,7 +191,9 @@ def test_says_when_it_builds_the_compiled_solver(tmp_path: Path) -> None:
     assert first.returncode == 0, first.stderr
     assert "building the compiled solver (once per machine)" in first.stderr
     assert len(list((tmp_path / "cache").glob("projected-*.so"))) == 1
-    again = subprocess.run(command, capture_output=True, text=True, env=env, timeout=300)
+    again = subprocess.run(
+        [*command, "--force"], capture_output=True, text=True, env=env, timeout=300
+    )
     assert again.returncode == 0 and "building" not in again.stderr
     assert "1 fitted, 0 failed" in again.stderr
 
@@ -277,6 +288,10 @@ def test_lights_auto_writes_the_count_and_its_curve(tmp_path: Path, capsys) -> N
     for name, n_lights in (("uniform.exr", 0), ("spot.exr", 1)):
         record = by_name[name]
         assert set(record) == RECORD_FIELDS | {"max_error", "met", "error_by_lights"}
+        assert record["options"] == {
+            "lights": "auto", "max_error": 0.01, "max_lights": 16, "ka": 1.0,
+            "probe_faces": 1280, "projection": "auto",
+        }  # fmt: skip
         assert len(record["lights"]) == record["lights_requested"] == n_lights
         assert record["met"] and record["max_error"] == 0.01
         assert len(record["error_by_lights"]) == n_lights + 1

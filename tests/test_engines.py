@@ -532,3 +532,55 @@ def test_a_hostile_panorama_name_stays_data(tmp_path):
             compile(data, str(path), "exec")  # parses: the name is inside a string literal
         elif fmt in ("gltf", "threejs"):
             json.loads(data)
+
+
+def test_export_names_keep_every_script_s_letters_and_stay_distinct(tmp_path):
+    """日本.exr and 中国.exr keep their names (they both became panorama*.gltf): distinct, and
+    the names of the same stem numbered, as before."""
+    files = ["日本.exr", "中国.exr", "sub/日本.hdr", "Ça va.exr", "naïve.exr"]
+    lines = tmp_path / "lights.jsonl"
+    lines.write_text("".join(json.dumps(_record(str(tmp_path / f))) + "\n" for f in files))
+    written = export_records(lines, "gltf", tmp_path / "scene").written
+    assert [p.name for p in written] == [
+        "日本.gltf", "中国.gltf", "日本-2.gltf", "Ça_va.gltf", "naïve.gltf",
+    ]  # fmt: skip
+    assert sorted(p.name for p in (tmp_path / "scene").iterdir()) == sorted(
+        p.name for p in written
+    )
+
+
+@pytest.mark.parametrize(
+    ("stem", "expected"),
+    [
+        ("日本", "日本"),
+        ("a/b\\c", "a_b_c"),  # no separator survives: the file stays in --out
+        ("x\x00y\nz\x7f", "x_y_z"),  # nor a control character
+        ("..hidden", "hidden"),  # nor a leading dot
+        ("CON", "CON_"),  # names Windows keeps for devices
+        ("nul.tar", "nul_.tar"),
+        ("lpt1", "lpt1_"),
+        ("console", "console"),
+        ("e\u0301t\u00e9", "\u00e9t\u00e9"),  # NFC: one name for both spellings
+        ("   ", "panorama"),
+    ],
+)
+def test_export_stems_refuse_separators_controls_and_reserved_names(stem, expected):
+    from lightfit_torch.engines import file_stem
+
+    assert file_stem(stem) == expected
+    assert len(file_stem("日" * 300).encode()) <= 200  # a file name has 255 bytes at most
+
+
+def test_a_black_panorama_s_record_is_left_out_with_a_note(tmp_path):
+    """Ambient and every light zero (an all-black panorama): nothing to export, a note, as for
+    a record of no light; the other records are written."""
+    black = _record(str(tmp_path / "black.exr"))
+    black["ambient"] = [0.0, 0.0, 0.0]
+    for light in black["lights"]:
+        light["rgb"] = [0.0, 0.0, 0.0]
+    lines = tmp_path / "lights.jsonl"
+    lines.write_text(json.dumps(black) + "\n" + json.dumps(_record(str(tmp_path / "p.exr"))) + "\n")
+    code, err = _cli("export", str(lines), "--format", "glb", "--out", str(tmp_path / "out"))
+    assert code == 0 and len(err.splitlines()) == 1, err
+    assert "not exported" in err and "record 0" in err and "zero" in err
+    assert [p.name for p in (tmp_path / "out").iterdir()] == ["p.glb"]

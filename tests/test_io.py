@@ -550,7 +550,8 @@ def test_format_is_told_by_content_not_name(tmp_path: Path) -> None:
     np.testing.assert_allclose(lio.load_panorama(tmp_path / "really_hdr.exr"), image, rtol=1e-2)
 
 
-@pytest.mark.parametrize(("height", "width"), [(16, 48), (16, 16), (17, 32)])
+# 32 x 17 is a row off 2:1, read as latlong (below); 32 x 18 two rows off, refused.
+@pytest.mark.parametrize(("height", "width"), [(16, 48), (16, 16), (18, 32)])
 @pytest.mark.parametrize("suffix", [".exr", ".hdr"])
 def test_not_two_to_one(tmp_path: Path, height: int, width: int, suffix: str) -> None:
     path = tmp_path / f"wrong{suffix}"
@@ -847,3 +848,50 @@ def test_open_panorama_checks_before_any_pixel(tmp_path: Path) -> None:
     with lio.open_panorama(tmp_path / "pano.exr") as reader:
         assert (reader.height, reader.width) == (16, 32)
         assert "Radiance" in reader.warnings[0]
+
+
+@pytest.mark.parametrize("shape", [(257, 512), (255, 512), (256, 513), (256, 511), (256, 514)])
+@pytest.mark.parametrize("projection", ["auto", "latlong"])
+def test_a_latlong_a_row_or_a_column_off_two_to_one_is_read_with_a_warning(
+    tmp_path: Path, shape: tuple[int, int], projection: str
+) -> None:
+    """512 x 257 and the like: read as latlong (rows over 180 degrees, columns over 360), the
+    warning saying so; the picture resampled to 2:1; the pixels' solid angles still 4 pi."""
+    from lightfit_torch.io.layouts import pixel_geometry, to_latlong
+
+    height, width = shape
+    path = tmp_path / "near.exr"
+    lio.write_exr(path, np.full((height, width, 3), 0.5, np.float32))
+    panorama = lio.read_panorama(path, projection)
+    assert panorama.projection == "latlong" and tuple(panorama.pixels.shape) == (*shape, 3)
+    (warning,) = panorama.warnings
+    assert f"{width}x{height}" in warning and "not 2:1" in warning and "latlong" in warning
+    assert tuple(to_latlong(panorama.pixels, "latlong").shape) == (height, 2 * height, 3)
+    _, omega = pixel_geometry("latlong", height, width)
+    assert math.isclose(float(omega.sum()), 4 * math.pi, rel_tol=1e-12)
+
+
+def test_the_warning_of_a_near_two_to_one_reaches_the_record(tmp_path: Path) -> None:
+    from lightfit_torch.cli import main
+
+    path, out = tmp_path / "near.exr", tmp_path / "lights.jsonl"
+    lio.write_exr(path, np.full((33, 64, 3), 0.5, np.float32))
+    argv = ["fit", str(path), "--lights", "1", "--probe-faces", "80", "--readers", "1"]
+    assert main([*argv, "--no-progress", "--out", str(out)]) == 0
+    import json
+
+    (record,) = [json.loads(line) for line in out.read_text().splitlines()]
+    assert record["projection"] == "latlong" and (record["width"], record["height"]) == (64, 33)
+    assert any("not 2:1" in warning for warning in record["warnings"])
+    assert math.isclose(record["ambient"][0], 0.5, rel_tol=1e-3)  # uniform: ambient c
+
+
+@pytest.mark.parametrize("shape", [(300, 512), (253, 512), (64, 64)])
+def test_a_shape_far_from_two_to_one_is_still_refused_as_latlong(
+    tmp_path: Path, shape: tuple[int, int]
+) -> None:
+    height, width = shape
+    path = tmp_path / "odd.exr"
+    lio.write_exr(path, np.full((height, width, 3), 0.5, np.float32))
+    with pytest.raises(LightfitError, match=f"{width}x{height}.*W = 2 H"):
+        lio.read_panorama(path, "latlong")

@@ -1,4 +1,6 @@
 import math
+import os
+import signal
 import time
 from pathlib import Path
 
@@ -154,3 +156,88 @@ def test_the_dense_error_of_a_record_is_that_of_its_lights_against_the_exact_ibl
         exact = float(dense_rel_rmse(truth, *lights))
         assert record["rel_rmse_dense"] == pytest.approx(exact, rel=2e-3)
         assert record["rel_rmse_dense"] != pytest.approx(record["rel_rmse"], rel=1e-3)
+
+
+def test_a_black_panorama_is_fitted_with_a_warning_that_says_so() -> None:
+    """All zero, or all negative (clamped to zero): no light to fit, and the record says so."""
+    black = Panorama("black.exr", torch.zeros(16, 32, 3))
+    grey = Panorama("grey.exr", torch.full((16, 32, 3), 0.5))
+    records = pipeline.fit_panoramas([black, grey], FitOptions(n_lights=1, probe_faces=320))
+    assert records[0]["warnings"] == [
+        "the panorama is black (every pixel is zero): no light to fit"
+    ]
+    assert records[0]["ambient"] == [0.0, 0.0, 0.0] and records[0]["converged"]
+    assert "warnings" not in records[1]
+
+
+def test_records_come_as_their_files_are_read_not_with_the_batch(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """Read in this process, the first record is yielded once the first file is read, though
+    the batch could hold all eight."""
+    paths = _files(tmp_path, [f"p{i}.exr" for i in range(8)])
+    reads = []
+    real = pipeline.prepare
+
+    def counted(path, probe_faces, projection):
+        reads.append(path)
+        return real(path, probe_faces, projection)
+
+    monkeypatch.setattr(pipeline, "prepare", counted)
+    options = FitOptions(n_lights=1, probe_faces=320, readers=1, batch_size=64)
+    records = pipeline.fit_files(paths, options)
+    first = next(records)
+    assert first["file"] == paths[0] and len(reads) < len(paths)
+    assert [first["file"], *(r["file"] for r in records)] == paths
+
+
+def test_records_say_which_file_and_what_was_asked(tmp_path: Path) -> None:
+    """``path``: the file however it was typed; ``options``: what was asked."""
+    (path,) = _files(tmp_path, ["a.exr"])
+    spelled = str(tmp_path / "sub" / ".." / "a.exr")
+    (tmp_path / "sub").mkdir()
+    options = FitOptions(n_lights=2, probe_faces=320, readers=1, ka=0.5)
+    record, missing = pipeline.fit_files([spelled, str(tmp_path / "missing.exr")], options)
+    assert record["file"] == spelled and record["path"] == os.path.realpath(path)
+    assert record["options"] == {"lights": 2, "ka": 0.5, "probe_faces": 320, "projection": "auto"}
+    assert missing["options"] == record["options"] and "error" in missing
+    assert pipeline.find_work([spelled, path], skip=[path]) == []
+
+
+def test_reader_processes_ignore_ctrl_c(tmp_path: Path) -> None:
+    """A reader that took SIGINT would die with a traceback: Ctrl-C is its owner's alone."""
+    paths = _files(tmp_path, [f"p{i}.exr" for i in range(4)])
+    reads = prepared_in_order(paths, 20, workers=2, window=4)
+    assert next(reads).path == paths[0]
+    processes = _descendants(os.getpid())  # the forkserver and the readers
+    for pid in processes:
+        os.kill(pid, signal.SIGINT)
+    time.sleep(1.0)
+    assert all(_running(pid) for pid in processes)
+    assert [item.path for item in reads] == paths[1:]
+
+
+def _running(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _descendants(pid: int) -> list[int]:
+    parents = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                parents[int(entry.name)] = int(
+                    (entry / "stat").read_text().rsplit(")", 1)[1].split()[1]
+                )
+            except OSError:
+                continue
+    found, frontier = [], [pid]
+    while frontier:
+        parent = frontier.pop()
+        children = [child for child, its in parents.items() if its == parent]
+        found += children
+        frontier += children
+    return found

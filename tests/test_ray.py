@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -185,3 +186,16 @@ def test_a_worker_without_the_compiled_solver_says_so(monkeypatch) -> None:
         "compiled solver unavailable on a Ray worker (no C compiler ('cc' not found)); "
         "it fits with the torch backend"
     )
+
+
+def test_ray_prints_no_log_line_on_the_console(ray_address: str, tmp_path: Path, capfd) -> None:
+    """Ray's C++ logger echoes an error-level line (``core_worker.cc ... max_restarts``) to the
+    driver's standard error as the fitting actors start: lightfit's own lines alone remain."""
+    write_exr(tmp_path / "tiny.exr", np.full((16, 32, 3), 0.5, np.float32))
+    argv = ["fit", str(tmp_path / "tiny.exr"), "--lights", "1", "--probe-faces", "80"]
+    capfd.readouterr()
+    assert main([*argv, "--engine", "ray", "--no-progress", "--out", str(tmp_path / "o")]) == 0
+    err = capfd.readouterr().err
+    ray_line = re.compile(r"^\[\d{4}-\d\d-\d\d [\d:,]+ [DIWEF] \d+ \d+\]", re.MULTILINE)
+    assert ray_line.search(err) is None, err
+    assert [line.split(":")[0] for line in err.strip().splitlines()] == ["lightfit fit"], err

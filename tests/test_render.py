@@ -443,16 +443,14 @@ def test_compare_bad_light_counts_are_one_line_usage_errors(
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["preview", "{pano}", "--size", "12x", "--out", "{tmp}/a.png"], "--size"),
-        (["preview", "{pano}", "--size", "0x10", "--out", "{tmp}/a.png"], "--size"),
         (["preview", "{tmp}/missing.exr", "--out", "{tmp}/a.png"], "missing.exr"),
         (
-            ["preview", "{pano}", "--from", "{tmp}/bad.jsonl", "--out", "{tmp}/a.png"],
+            ["preview", "{pano}", "--from", "{tmp}/bad.jsonl", "--index", "0", "--out",
+             "{tmp}/a.png"],
             "missing field 'ambient'",
         ),
         (["render-probe", "{tmp}/bad.jsonl", "--out", "{tmp}/p.exr"], "missing field 'ambient'"),
         (["render-probe", "{tmp}/missing.jsonl", "--out", "{tmp}/p.exr"], "no such file"),
-        (["compare", "{pano}", "--lights", "1,x", "--out", "{tmp}/s.png"], "--lights"),
         (["compare", "{tmp}/not-a-panorama.exr", "--out", "{tmp}/s.png"], "not-a-panorama.exr"),
     ],
 )

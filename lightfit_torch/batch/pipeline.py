@@ -13,18 +13,22 @@ from __future__ import annotations
 
 import dataclasses
 import multiprocessing
+import multiprocessing.forkserver
 import os
+import signal
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from functools import lru_cache, partial
+from typing import Any
 
 import torch
 
+from lightfit_torch.batch.interrupts import interrupt_after
 from lightfit_torch.count import fit_light_count
 from lightfit_torch.dense import dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError, UsageError
@@ -40,7 +44,7 @@ from lightfit_torch.limits import (
     FITTING_FACES,
     MAX_LIGHTS,
 )
-from lightfit_torch.records import error_record, fit_record
+from lightfit_torch.records import error_record, file_identity, fit_record, identified
 
 __all__ = [
     "FitOptions",
@@ -51,9 +55,16 @@ __all__ = [
     "fit_panoramas",
     "fit_prepared",
     "prepare",
+    "prepared_groups",
     "prepared_in_order",
     "reader_for",
+    "unfinished",
 ]
+
+# The warning on the record of a panorama without light to fit: its ambient and lights are
+# zero, an exact fit of nothing (converged, with a rel_rmse of 0 by convention), so the
+# warning is what says so; ``lightfit export`` leaves such records out.
+BLACK_PANORAMA = "the panorama is black (every pixel is zero): no light to fit"
 
 
 @dataclass(frozen=True)
@@ -125,7 +136,19 @@ class FitOptions:
                 f"--projection must be one of {', '.join(CHOICES)}, got {self.projection!r}"
             )
 
-
+    @property
+    def asked(self) -> dict[str, Any]:
+        """What these options ask of a fit, as every record of ``fit_entries`` carries it
+        (``"options"``), named as the command line's flags: ``lights`` (N or ``auto``, with
+        its ``max_error`` and ``max_lights``), ``ka``, ``probe_faces``, ``projection``. Two
+        runs that ask the same give the same records; the solver, batch size and readers
+        change how, not what, and are left out."""
+        asked: dict[str, Any] = {"lights": self.n_lights}
+        if self.n_lights == AUTO_LIGHTS:
+            asked["max_error"] = float(self.max_error)
+            asked["max_lights"] = self.max_lights or DEFAULT_MAX_LIGHTS
+        asked.update(ka=float(self.ka), probe_faces=self.probe_faces, projection=self.projection)
+        return asked
 
 
 def _whole_in(value: object, low: int, high: int) -> bool:
@@ -250,7 +273,7 @@ def fit_prepared(
                 c.rel_rmse_dense,
                 c.iterations,
                 c.converged,
-                p.warnings,
+                _warnings(p),
                 p.projection,
                 c.fields(),
             )  # fmt: skip
@@ -274,11 +297,18 @@ def fit_prepared(
             float(dense[i]),
             int(fit.iterations[i]),
             bool(fit.converged[i]),
-            p.warnings,
+            _warnings(p),
             p.projection,
         )  # fmt: skip
         for i, p in enumerate(prepared)
     ]
+
+
+def _warnings(prepared: Prepared) -> list[str]:
+    """A panorama's notes from reading it, and :data:`BLACK_PANORAMA` where it holds no light
+    (its probe radiances all zero, after negative pixels were clamped)."""
+    dark = not (bool(prepared.targets.gt(0).any()) or bool(prepared.dense_targets.gt(0).any()))
+    return [*prepared.warnings, BLACK_PANORAMA] if dark else list(prepared.warnings)
 
 
 _FIT_FAULTS = (LightfitError, RuntimeError, MemoryError)  # what a fit may raise on bad input
@@ -315,6 +345,10 @@ _OWNER_POLL_SECONDS = 0.5  # how often a reader checks that its owner still runs
 
 
 def _start_reader(owner: int) -> None:
+    # Ctrl-C is the owner's to handle (it shuts the pool down): a reader that raised
+    # KeyboardInterrupt would print a traceback and break the pool. The forkserver already
+    # passes SIGINT on ignored (``_reader_pool``); this covers one started elsewhere.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     # One thread per reader process: the processes already fill the cores.
     torch.set_num_threads(1)
     threading.Thread(target=_exit_without, args=(owner,), daemon=True).start()
@@ -340,9 +374,101 @@ def _exit_without(owner: int) -> None:
 def _reader_pool(workers: int) -> ProcessPoolExecutor:
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(["lightfit_torch.batch.pipeline"])
+    # The forkserver imports torch for seconds, then forks every reader: started while SIGINT
+    # is ignored, it and they ignore it from the first instruction, so that a Ctrl-C is this
+    # process's alone to handle (a disposition survives exec; a mask does not, and a handler
+    # becomes the default). A Ctrl-C in the millisecond the start takes is lost.
+    main = threading.current_thread() is threading.main_thread()
+    if main and signal.getsignal(signal.SIGINT) is not None:  # None: set outside Python
+        handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            multiprocessing.forkserver.ensure_running()
+        finally:
+            signal.signal(signal.SIGINT, handler)
     return ProcessPoolExecutor(
         workers, mp_context=context, initializer=_start_reader, initargs=(os.getpid(),)
     )
+
+
+def prepared_groups(
+    paths: Sequence[str],
+    probe_faces: int,
+    workers: int,
+    window: int,
+    batch_size: int,
+    work: Callable[[str, int], Prepared | dict] = prepare,
+) -> Iterator[list[Prepared | dict]]:
+    """:func:`prepare` every path, on ``workers`` processes, in input order, in groups to fit.
+
+    A group is the next file as soon as it is read, with the files after it that are read
+    by then, never waiting for one more (at most ``batch_size``): files are fitted as they
+    come, and together where reading outpaces fitting. Read in this process (one worker, or
+    fewer than two files per worker), a group is read for as long as the caller took over the
+    last one (its fit), so that fitting one file at a time never costs more than the reading.
+
+    At most ``window`` files are in flight, so memory stays bounded whatever the number of
+    files. A reader process that dies (a decoder crash on a hostile file) breaks the pool: the
+    files then in flight are prepared again one by one, each in a process of its own, so only
+    the culprit gets an error record, and a new pool takes the rest.
+
+    Yields:
+        lists of consecutive results (``Prepared``, or an error record), one per path.
+    """
+    if workers <= 1 or len(paths) < 2 * workers:
+        queue, held = deque(paths), 0.0
+        while queue:
+            started, group = time.perf_counter(), [work(queue.popleft(), probe_faces)]
+            while queue and len(group) < batch_size and time.perf_counter() - started < held:
+                group.append(work(queue.popleft(), probe_faces))
+            handed = time.perf_counter()
+            yield group
+            held = time.perf_counter() - handed
+        return
+    queue = deque(paths)
+    while queue:
+        pending: deque[tuple[str, Future]] = deque()
+        group: list[Prepared | dict] = []
+        pool = _reader_pool(workers)
+        try:
+            _submit(pool, queue, pending, window, work, probe_faces)
+            while pending:
+                group.append(_from_portable(pending[0][1].result()))
+                pending.popleft()
+                _submit(pool, queue, pending, window, work, probe_faces)
+                if len(group) == batch_size or not (pending and pending[0][1].done()):
+                    yield group
+                    group = []
+        except BrokenProcessPool:
+            pass  # what is still pending was in flight when the pool broke
+        except BaseException:  # interrupted, or closed early: nothing more is wanted
+            _stop_readers(pool)
+            raise
+        finally:
+            pool.shutdown(cancel_futures=True)
+        if group:
+            yield group
+        for path, _ in pending:
+            yield [_isolated(path, probe_faces, work)]
+
+
+def _submit(
+    pool: ProcessPoolExecutor,
+    queue: deque[str],
+    pending: deque[tuple[str, Future]],
+    window: int,
+    work: Callable[[str, int], Prepared | dict],
+    probe_faces: int,
+) -> None:
+    """Move paths from ``queue`` to ``pending`` (with their futures) until ``window`` are.
+
+    Not to be cut by a Ctrl-C: a submission holds the pool's lock (which shutting the pool
+    down then waits for forever), and the first ones start the readers.
+    """
+    with interrupt_after():
+        while queue and len(pending) < window:
+            # A pool already broken refuses the submission: the path stays queued.
+            future = pool.submit(_portable, work, queue[0], probe_faces)
+            pending.append((queue.popleft(), future))
 
 
 def prepared_in_order(
@@ -352,34 +478,10 @@ def prepared_in_order(
     window: int,
     work: Callable[[str, int], Prepared | dict] = prepare,
 ) -> Iterator[Prepared | dict]:
-    """:func:`prepare` every path, on ``workers`` processes, yielding in input order.
-
-    At most ``window`` files are in flight, so memory stays bounded whatever the number of
-    files. A reader process that dies (a decoder crash on a hostile file) breaks the pool: the
-    files then in flight are prepared again one by one, each in a process of its own, so only
-    the culprit gets an error record, and a new pool takes the rest.
-    """
-    if workers <= 1 or len(paths) < 2 * workers:
-        for path in paths:
-            yield work(path, probe_faces)
-        return
-    queue = deque(paths)
-    while queue:
-        pending: deque[tuple[str, object]] = deque()
-        with _reader_pool(workers) as pool:
-            try:
-                while queue or pending:
-                    while queue and len(pending) < window:
-                        # A pool already broken refuses the submission: the path stays queued.
-                        future = pool.submit(_portable, work, queue[0], probe_faces)
-                        pending.append((queue.popleft(), future))
-                    result = pending[0][1].result()
-                    pending.popleft()
-                    yield _from_portable(result)
-            except BrokenProcessPool:
-                pass  # what is still pending was in flight when the pool broke
-        for path, _ in pending:
-            yield _isolated(path, probe_faces, work)
+    """:func:`prepare` every path, on ``workers`` processes, yielding each in input order as
+    it is read (:func:`prepared_groups` one at a time)."""
+    for group in prepared_groups(paths, probe_faces, workers, window, 1, work):
+        yield from group
 
 
 def _portable(work: Callable, path: str, probe_faces: int) -> Prepared | dict:
@@ -408,22 +510,49 @@ def _from_portable(result: Prepared | dict) -> Prepared | dict:
 
 def _isolated(path: str, probe_faces: int, work: Callable) -> Prepared | dict:
     """Prepare one file in a process of its own: a crash there costs only this file."""
-    with _reader_pool(1) as pool:
-        try:
-            return _from_portable(pool.submit(_portable, work, path, probe_faces).result())
-        except BrokenProcessPool:
-            return error_record(path, f"{path}: the reader process died on this file")
+    pool = _reader_pool(1)
+    try:
+        with interrupt_after():  # the submission starts the reader
+            future = pool.submit(_portable, work, path, probe_faces)
+        return _from_portable(future.result())
+    except BrokenProcessPool:
+        return error_record(path, f"{path}: the reader process died on this file")
+    except BaseException:
+        _stop_readers(pool)
+        raise
+    finally:
+        pool.shutdown(cancel_futures=True)
+
+
+def _stop_readers(pool: ProcessPoolExecutor) -> None:
+    """End the readers of a pool whose results are no longer wanted, mid-file: shutting it
+    down would wait for every file being read (seconds each: a Ctrl-C must end the run now).
+
+    ``ProcessPoolExecutor`` has no public way to this before Python 3.14
+    (``terminate_workers``), hence its ``_processes``.
+    """
+    for process in list(pool._processes.values()):
+        process.terminate()
+
+
+def unfinished(
+    entries: Sequence[tuple[str, str | None]], done: Iterable[str]
+) -> list[tuple[str, str | None]]:
+    """The entries of :func:`find_work` whose file is not in ``done``: paths in any spelling,
+    compared as the files they name (``records.file_identity``: absolute, links resolved)."""
+    finished = {file_identity(path) for path in done}
+    return [entry for entry in entries if file_identity(entry[0]) not in finished]
 
 
 def find_work(paths: Sequence[str], skip: Iterable[str] = ()) -> list[tuple[str, str | None]]:
-    """The files a run will fit, in input order: ``io.find_panoramas`` less those in ``skip``.
+    """The files a run will fit, in input order: ``io.find_panoramas`` less the files in
+    ``skip`` (however their paths are spelled, see :func:`unfinished`).
 
     Returns:
         ``(path, None)`` for a file to fit, ``(path, message)`` for a path that gets an error
         record (missing, or a directory without panoramas).
     """
-    done = set(skip)
-    return [entry for entry in find_panoramas(paths) if entry[0] not in done]
+    return unfinished(find_panoramas(paths), skip)
 
 
 def fit_files(paths: Sequence[str], options: FitOptions) -> Iterator[dict]:
@@ -441,42 +570,37 @@ def fit_files(paths: Sequence[str], options: FitOptions) -> Iterator[dict]:
 
 
 def fit_entries(entries: Sequence[tuple[str, str | None]], options: FitOptions) -> Iterator[dict]:
-    """Records for the entries of :func:`find_work`, one each, in their order."""
+    """Records for the entries of :func:`find_work`, one each, in their order.
+
+    Each is yielded as soon as it is fitted (files are fitted in the groups of
+    :func:`prepared_groups`, at most ``options.batch_size`` together), with the file it is
+    of and what was asked (``records.identified``).
+    """
     normals = probe_normals(options.probe_faces)
     readers = options.readers or os.cpu_count() or 1
-    errors = {path: message for path, message in entries if message is not None}
+    asked = options.asked
     readable = [path for path, message in entries if message is None]
-    reads = prepared_in_order(
-        readable, options.probe_faces, readers, window=max(4 * readers, options.batch_size),
-        work=reader_for(options),
-    )  # fmt: skip
-
-    batch: list[tuple[int, Prepared]] = []
-    slots: list[dict | None] = []
-
-    def flush() -> Iterator[dict]:
-        fitted = fit_or_explain([p for _, p in batch], options, normals)
-        for (slot, _), record in zip(batch, fitted, strict=True):
-            slots[slot] = record
-        batch.clear()
-        yield from (record for record in slots if record is not None)
-        slots.clear()
-
+    # due[k]: the error records of the paths before the k-th readable file (and after the last).
+    due: list[list[dict]] = [[]]
     for path, message in entries:
-        if message is not None:
-            slots.append(error_record(path, errors[path]))
-            if not batch:
-                yield from flush()
-            continue
-        item = next(reads)
-        if isinstance(item, dict):
-            slots.append(item)
-            if not batch:
-                yield from flush()
-            continue
-        slots.append(None)
-        batch.append((len(slots) - 1, item))
-        if len(batch) >= options.batch_size:
-            yield from flush()
-    if slots:
-        yield from flush()
+        if message is None:
+            due.append([])
+        else:
+            due[-1].append(error_record(path, message))
+    groups = prepared_groups(
+        readable, options.probe_faces, readers, window=max(4 * readers, options.batch_size),
+        batch_size=options.batch_size, work=reader_for(options),
+    )  # fmt: skip
+    try:
+        yield from (identified(record, asked) for record in due[0])
+        done = 0
+        for group in groups:
+            fitted = iter(
+                fit_or_explain([i for i in group if isinstance(i, Prepared)], options, normals)
+            )
+            for item in group:
+                done += 1
+                yield identified(next(fitted) if isinstance(item, Prepared) else item, asked)
+                yield from (identified(record, asked) for record in due[done])
+    finally:
+        groups.close()  # an interrupted run shuts its readers down now, not when collected

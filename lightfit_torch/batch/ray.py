@@ -29,6 +29,10 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
+import re
+import sys
+import threading
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -42,9 +46,17 @@ from lightfit_torch import native
 from lightfit_torch.batch.pipeline import FitOptions, Prepared, fit_or_explain, prepare, reader_for
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.frames import probe_normals
-from lightfit_torch.records import dumps, error_record
+from lightfit_torch.records import dumps, error_record, identified
 
 __all__ = ["RayCluster", "connect", "fit_entries_on_ray"]
+
+# A line of Ray's C++ logger ("[2026-01-02 03:04:05,678 E 123 456] core_worker.cc:2478: ..."),
+# which echoes errors to the console of the process it runs in (here the driver's) besides
+# its log file in the Ray session, where they stay.
+_RAY_LOG_HEAD = rb"\[\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} [DIWEF] \d+ \d+\] "
+_RAY_LOG_LINE = re.compile(_RAY_LOG_HEAD + rb"[^\n]*\n")
+# A "[" this close to the end of what has arrived may still open such a head: held back.
+_RAY_LOG_HEAD_BYTES = 48
 
 # Retries of a one-file batch whose actor died (a lost node, say) before the file gets an
 # error record. Ray Data's default is to retry forever, which a file that kills its reader
@@ -102,13 +114,60 @@ class _Fitter:
         }
 
 
+def _forward_without_ray_lines(source: int, target: int) -> None:
+    """Copy what is written to ``source`` (a pipe) to ``target`` as it comes, less the lines
+    of Ray's C++ logger; a start of line that may become one is held until it is decided."""
+    head = re.compile(_RAY_LOG_HEAD)
+    pending = b""
+    while chunk := os.read(source, 1 << 16):
+        pending = _RAY_LOG_LINE.sub(b"", pending + chunk)
+        start = pending.rfind(b"[")
+        tail = pending[start:]
+        hold = (
+            start >= 0
+            and b"\n" not in tail
+            and (len(tail) < _RAY_LOG_HEAD_BYTES or head.match(tail) is not None)
+        )
+        shown, pending = (pending[:start], tail) if hold else (pending, b"")
+        if shown:
+            os.write(target, shown)
+    if pending:
+        os.write(target, pending)
+    os.close(source)
+
+
+@contextmanager
+def _without_ray_console_lines() -> Iterator[None]:
+    """Standard error (the file descriptor, where Ray's C++ logger writes) without Ray's log
+    lines while the block runs: lightfit's own messages and progress pass as they are written.
+    Nothing is lost: Ray writes each line to its session's log files too."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    source, sink = os.pipe()
+    os.dup2(sink, 2)
+    os.close(sink)
+    forwarder = threading.Thread(
+        target=_forward_without_ray_lines, args=(source, saved), daemon=True
+    )
+    forwarder.start()
+    try:
+        yield
+    finally:
+        sys.stderr.flush()
+        os.dup2(saved, 2)  # closes the pipe's last writer: the forwarder drains it and stops
+        forwarder.join(timeout=10)
+        os.close(saved)
+
+
 @contextmanager
 def _quiet_ray_data(ray: Any) -> Iterator[None]:
     """Ray Data's settings for one run of this engine, restored afterwards.
 
     Blocks whose actor kept dying are dropped rather than failing the run (their files are
-    retried one by one), and Ray Data prints nothing on the console: the CLI draws its own
-    progress, and Ray Data's log stays in the session's ``ray-data.log``.
+    retried one by one), and Ray prints nothing on the console: the CLI draws its own
+    progress, Ray Data's log stays in the session's ``ray-data.log`` and the lines of Ray's
+    C++ logger (an actor with restarts and arguments in the object store) in its
+    ``python-core-driver-*.log``.
     """
     context = ray.data.DataContext.get_current()
     saved = context.max_errored_blocks, context.enable_progress_bars
@@ -123,7 +182,7 @@ def _quiet_ray_data(ray: Any) -> Iterator[None]:
     for handler in consoles:
         handler.setLevel(logging.CRITICAL + 1)
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), _without_ray_console_lines():
             # Ray >= 2.51 warns about remote arguments; actor retries have no other way in.
             warnings.filterwarnings("ignore", message=".*ray_remote_args.*deprecated")
             yield
@@ -246,15 +305,17 @@ def fit_entries_on_ray(
 
     Yields:
         one record per entry (see ``records``) in the order they are done: the error records
-        of ``entries`` first, then the fitted files batch by batch.
+        of ``entries`` first, then the fitted files batch by batch; each with the file it is
+        of and what was asked (``records.identified``), as locally.
     """
     cluster = cluster or connect()
     ray = _import_ray()
+    asked = options.asked
     if work is prepare:
         work = reader_for(options)  # the files' projection
     for path, message in entries:
         if message is not None:
-            yield error_record(path, message)
+            yield identified(error_record(path, message), asked)
     paths = [path for path, message in entries if message is None]
     if not paths:
         return
@@ -264,7 +325,7 @@ def fit_entries_on_ray(
     # No retries here: the batch of a dead actor is fitted again below, one file to a batch.
     for record in _run(ray, paths, options, cluster, batch_size, 0, work, notify):
         missing.discard(record["file"])
-        yield record
+        yield identified(record, asked)
     lost = [path for path in paths if path in missing]
     if not lost:
         return
@@ -272,10 +333,8 @@ def fit_entries_on_ray(
     # culprit's alone.
     for record in _run(ray, lost, options, cluster, 1, _WORKER_RETRIES, work, notify):
         missing.discard(record["file"])
-        yield record
+        yield identified(record, asked)
     for path in lost:
         if path in missing:
-            yield error_record(
-                path,
-                f"{path}: the Ray worker died or failed on this file (see the Ray session logs)",
-            )
+            reason = "the Ray worker died or failed on this file (see the Ray session logs)"
+            yield identified(error_record(path, f"{path}: {reason}"), asked)

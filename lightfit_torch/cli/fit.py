@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 import warnings
-from contextlib import nullcontext
 from pathlib import Path
+from typing import TextIO
 
+from lightfit_torch.batch.interrupts import interrupt_after
 from lightfit_torch.cli.options import (
     add_command,
     add_light_count_arguments,
@@ -77,6 +79,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="keep the records already in --out, fit only the files without one, append",
     )  # fmt: skip
     parser.add_argument(
+        "--force", action="store_true",
+        help="replace the records already in --out (they stay until this run is done)",
+    )  # fmt: skip
+    parser.add_argument(
         "--retry-errors",
         action="store_true",
         help="with --resume, fit files with an error record again",
@@ -109,39 +115,226 @@ def _light_count(text: str) -> int | str:
 
 
 class _Progress:
-    """A one-line progress bar with rate and time left, redrawn on standard error."""
+    """A one-line progress bar on standard error, drawn from the start ("starting").
 
-    def __init__(self, total: int, enabled: bool) -> None:
-        self.total, self.enabled, self.done = total, enabled, 0
-        self.start = time.perf_counter()
+    It advances per file. The rate is measured from the first file done, so that the
+    start-up (imports, the readers' first files) is not averaged into it, and shown once
+    that has lasted long enough to mean something; the time left is at that rate.
+    """
+
+    WIDTH = 30
+    SETTLE_SECONDS = 0.5  # files done within this of the first give no rate yet
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled, self.total, self.done = enabled, 0, 0
+        self.first: float | None = None
+        self.note, self.drawn = "starting", False
+        self._draw()
+
+    def start(self, total: int) -> None:
+        self.total = total
+        self._draw()
 
     def step(self) -> None:
         self.done += 1
+        now = time.perf_counter()
+        if self.first is None:
+            self.first = now
+        elapsed = now - self.first
+        self.note = ""
+        if elapsed >= self.SETTLE_SECONDS:
+            rate = (self.done - 1) / elapsed
+            self.note = f"{rate:.1f} files/s, {(self.total - self.done) / rate:.0f} s left"
+        self._draw()
+
+    def say(self, message: str) -> None:
+        """One line ``lightfit fit: <message>`` on standard error, above the bar."""
+        if self.drawn:
+            sys.stderr.write("\r\033[K")
+        print(f"lightfit fit: {message}", file=sys.stderr)
+        self._draw()
+
+    def _draw(self) -> None:
         if not self.enabled:
             return
-        elapsed = time.perf_counter() - self.start
-        rate = self.done / elapsed if elapsed > 0 else 0.0
-        left = (self.total - self.done) / rate if rate > 0 else 0.0
-        width = 30
-        filled = width * self.done // max(self.total, 1)
-        bar = "#" * filled + "-" * (width - filled)
-        sys.stderr.write(
-            f"\r[{bar}] {self.done}/{self.total} {rate:.1f} files/s, {left:.0f} s left "
-        )
+        filled = self.WIDTH * self.done // max(self.total, 1)
+        count = f" {self.done}/{self.total}" if self.total else ""
+        bar = f"[{'#' * filled}{'-' * (self.WIDTH - filled)}]{count} {self.note}"
+        sys.stderr.write(f"\r{bar}\033[K")
         sys.stderr.flush()
+        self.drawn = True
 
     def close(self) -> None:
-        if self.enabled:
+        if self.drawn:
             sys.stderr.write("\n")
+            sys.stderr.flush()
+            self.drawn = False
+
+
+class _Inputs:
+    """The files a run reads, to tell whether a path it would write names one of them: by
+    the same resolved path, or by the same file (a hard link, another mount of it)."""
+
+    def __init__(self, paths: list[str]) -> None:
+        self.by_path = {os.path.realpath(path): path for path in paths}
+        self.by_file: dict[tuple[int, int], str] = {}
+        for path in paths:
+            try:
+                status = os.stat(path)
+            except OSError:
+                continue  # unreadable: its record will say so; nothing to protect by inode
+            self.by_file[(status.st_dev, status.st_ino)] = path
+
+    def named_by(self, path: str | os.PathLike[str]) -> str | None:
+        """The input ``path`` names (through any link or spelling), or None."""
+        found = self.by_path.get(os.path.realpath(path))
+        if found is not None:
+            return found
+        try:
+            status = os.stat(path)
+        except OSError:
+            return None
+        return self.by_file.get((status.st_dev, status.st_ino))
+
+
+# Beside --out, where a --force run over earlier records writes until it is done.
+PARTIAL_SUFFIX = ".partial"
+
+
+class _Output:
+    """``--out FILE``: where the records go, chosen and checked before anything is written.
+
+    The records go to FILE itself when it holds none yet (new, empty, or only a record cut
+    short by a kill) and with ``--resume``. With ``--force`` over earlier records they go to
+    ``FILE.partial`` beside it, renamed over FILE once the run is done: until then FILE keeps
+    the earlier records whole, and a run cut short leaves its own in FILE.partial, which
+    ``--resume`` continues (and then renames over FILE). A link named by ``--out`` stays: its
+    target is written.
+    """
+
+    def __init__(self, args: argparse.Namespace, inputs: _Inputs, asked: dict) -> None:
+        from lightfit_torch.records import read_output
+
+        self.flag = f"--out {args.out}"
+        self.target = Path(os.path.realpath(args.out))
+        self.partial = self.target.with_name(self.target.name + PARTIAL_SUFFIX)
+        for path in (self.target, self.partial):
+            victim = inputs.named_by(path)
+            if victim is not None:
+                where = "" if path == self.target else f" (through {path.name}, its partial file)"
+                raise UsageError(f"{self.flag}: is the input file {victim}{where}: not written")
+        self.retry_errors = args.retry_errors
+        self.resumed = self.stale = self.stream = None
+        self.replaces = False
+        self.path = self.target
+        if self.target.exists() and not (self.target.is_file() or self.target.is_dir()):
+            # A device or a pipe (/dev/stdout, a FIFO): written to as it is, holding nothing.
+            if args.resume:
+                raise UsageError(f"{self.flag}: --resume needs a regular file")
+            return
+        existing = read_output(self.target, self.flag)
+        partial = read_output(self.partial, f"{self.flag}: {self.partial}")
+        if args.resume:
+            self.resumed = partial or existing
+            self.replaces = partial is not None
+            if self.resumed is not None:
+                self.resumed.check_options(asked, args.retry_errors)
+        else:
+            held = len(existing.records) if existing is not None else 0
+            if held and not args.force:
+                raise UsageError(
+                    f"{self.flag}: holds {held} records of an earlier run: --resume continues "
+                    "it, --force replaces it (once this run is done)"
+                )
+            self.replaces = bool(held)
+            if partial is not None and not self.replaces:
+                self.stale = self.partial  # of a --force run over records no longer there
+        if self.replaces:
+            self.path = self.partial
+
+    def done(self) -> set[str]:
+        """The files the records kept are of (those a resumed run skips)."""
+        return set() if self.resumed is None else self.resumed.done(self.retry_errors)
+
+    def open(self) -> TextIO:
+        """The stream to write records to (appending where resumed).
+
+        Raises:
+            LightfitError: the file or its folder cannot be written, one line.
+        """
+        try:
+            self.target.parent.mkdir(parents=True, exist_ok=True)
+            if self.resumed is not None:
+                self.resumed.resume(self.retry_errors)
+            if self.stale is not None:
+                self.stale.unlink()
+            self.stream = self.path.open("a" if self.resumed else "w", encoding="utf-8")
+        except OSError as error:
+            reason = error.strerror or type(error).__name__
+            raise LightfitError(f"{self.flag}: cannot write {self.path} ({reason})") from None
+        return self.stream
+
+    def close(self) -> None:
+        if self.stream is not None:
+            stream, self.stream = self.stream, None
+            try:
+                stream.close()
+            except OSError as error:  # what a failed write left in the buffer
+                raise LightfitError(f"{self.flag}: cannot write ({error.strerror})") from None
+
+    def finish(self) -> None:
+        """The run is done: its records become --out's."""
+        self.close()
+        if self.replaces:
+            try:
+                os.replace(self.partial, self.target)
+            except OSError as error:
+                raise LightfitError(
+                    f"{self.flag}: cannot replace it by {self.partial} ({error.strerror})"
+                ) from None
+
+
+def _refuse_export_over(
+    args: argparse.Namespace, inputs: _Inputs, output: _Output | None
+) -> None:
+    """``--export-dir`` gets ``STEM[-N]SUFFIX`` files, each renamed into place: refuse where a
+    file of this run (an input, ``--out``) is such a name in that folder."""
+    from lightfit_torch.engines import FORMATS, check_format
+
+    suffix = FORMATS[check_format(args.export)][0]
+    folder = Path(args.export_dir)
+    if not folder.is_dir():
+        return  # a new folder holds nothing to write over
+    names = list(inputs.by_path.values())
+    if output is not None:
+        names.append(str(output.target))
+    for name in names:
+        for spelled in {os.path.abspath(name), os.path.realpath(name)}:
+            path = Path(spelled)
+            if path.name.casefold().endswith(suffix) and os.path.samefile(path.parent, folder):
+                raise UsageError(
+                    f"--export-dir {folder}: holds {name}, a file of this run that an export "
+                    f"(STEM{suffix}) could replace: choose another folder"
+                )
 
 
 def run(args: argparse.Namespace) -> int:
+    show = sys.stderr.isatty() if args.progress is None else args.progress
+    progress = _Progress(show)  # before the imports: they take seconds
+    try:
+        return _fit(args, progress)
+    finally:
+        progress.close()
+
+
+def _fit(args: argparse.Namespace, progress: _Progress) -> int:
     # Loaded here, not at the top: parsing the command line (and --help) needs none of it.
-    from lightfit_torch import native
-    from lightfit_torch.batch.pipeline import FitOptions, find_work, fit_entries
-    from lightfit_torch.batch.ray import connect, fit_entries_on_ray
-    from lightfit_torch.engines import Exporter, NoLightsError
-    from lightfit_torch.records import dumps, resume_output
+    with interrupt_after():  # a Ctrl-C meanwhile is raised once they are done
+        from lightfit_torch import native
+        from lightfit_torch.batch.pipeline import FitOptions, find_work, fit_entries, unfinished
+        from lightfit_torch.batch.ray import connect, fit_entries_on_ray
+        from lightfit_torch.engines import Exporter, NoLightsError
+        from lightfit_torch.records import dumps
 
     options = FitOptions(
         n_lights=args.lights,
@@ -158,38 +351,28 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--resume and --retry-errors need --out FILE")
     if args.retry_errors and not args.resume:
         raise UsageError("--retry-errors goes with --resume")
-    cluster = None
+    if args.resume and args.force:
+        raise UsageError(
+            "--resume keeps the records in --out, --force replaces them: give one of them"
+        )
     if args.engine == "ray":
         if args.readers is not None:
             raise UsageError("--readers goes with --engine local (on Ray the fitting actors read)")
-        cluster = connect(args.ray_address, args.workers)  # before --out is touched
     elif args.ray_address is not None or args.workers is not None:
         raise UsageError("--ray-address and --workers go with --engine ray")
     if (args.export is None) != (args.export_dir is None):
         raise UsageError("--export and --export-dir go together")
-    exporter = Exporter(args.export, args.export_dir) if args.export is not None else None
-    start = time.perf_counter()
-    fitted = failed = 0
-    skip: set[str] = set()
-    if args.out == "-":
-        sink = nullcontext(sys.stdout)
-    else:
-        out = Path(args.out)
-        if out.is_dir():
-            raise UsageError(f"--out {out}: is a directory")
-        if args.resume:
-            skip = resume_output(out, args.retry_errors)
-        try:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            sink = out.open("a" if args.resume else "w", encoding="utf-8")
-        except OSError as error:
-            raise LightfitError(f"--out {out}: cannot write ({error.strerror})") from None
-    entries = find_work(args.paths, skip)
-    show = sys.stderr.isatty() if args.progress is None else args.progress
-    progress = _Progress(len(entries), show)
+    found = find_work(args.paths)
+    inputs = _Inputs([path for path, message in found if message is None])
+    # Every refusal before anything is written: --out, then --export-dir.
+    output = None if args.out == "-" else _Output(args, inputs, options.asked)
+    if args.export is not None:
+        _refuse_export_over(args, inputs, output)
+    entries = found if output is None else unfinished(found, output.done())
+    cluster = connect(args.ray_address, args.workers) if args.engine == "ray" else None
     if cluster is None and entries and args.solver != "torch":
         if native.needs_build():
-            print("lightfit fit: building the compiled solver (once per machine)", file=sys.stderr)
+            progress.say("building the compiled solver (once per machine)")
         with warnings.catch_warnings():  # said below, in one line
             warnings.simplefilter("ignore", RuntimeWarning)
             usable = native.available()
@@ -199,41 +382,57 @@ def run(args: argparse.Namespace) -> int:
                     f"--solver native: the compiled solver is unavailable "
                     f"({native.unavailable_reason()})"
                 )
-            print(
-                f"lightfit fit: compiled solver unavailable ({native.unavailable_reason()}); "
-                "fitting with the torch backend",
-                file=sys.stderr,
+            progress.say(
+                f"compiled solver unavailable ({native.unavailable_reason()}); "
+                "fitting with the torch backend"
             )
-    with sink as stream:
-        if cluster is None:
-            records = fit_entries(entries, options)
-        else:
-            said: set[str] = set()
+    exporter = Exporter(args.export, args.export_dir) if args.export is not None else None
+    stream = sys.stdout if output is None else output.open()
+    start = time.perf_counter()
+    fitted = failed = 0
+    progress.start(len(entries))
+    if cluster is None:
+        records = fit_entries(entries, options)
+    else:
+        said: set[str] = set()
 
-            def notify(notice: str) -> None:
-                if notice not in said:
-                    said.add(notice)
-                    print(f"lightfit fit: {notice}", file=sys.stderr)
+        def notify(notice: str) -> None:
+            if notice not in said:
+                said.add(notice)
+                progress.say(notice)
 
-            records = fit_entries_on_ray(entries, options, cluster, notify=notify)
+        records = fit_entries_on_ray(entries, options, cluster, notify=notify)
+    try:
         for record in records:
-            stream.write(dumps(record) + "\n")
-            stream.flush()  # every record is on disk before the next is fitted
+            line = dumps(record)
+            try:
+                stream.write(line + "\n")
+                stream.flush()  # every record is on disk before the next is fitted
+            except BrokenPipeError:
+                raise  # the reader went away (`| head`): ``cli.main`` stops quietly
+            except OSError as error:
+                raise LightfitError(f"--out {args.out}: cannot write ({error.strerror})") from None
             if exporter is not None:  # as written: a non-finite fit is an error record
                 try:
-                    exporter.export(json.loads(dumps(record)), str(record.get("file")))
-                except NoLightsError as error:  # an ambient-only record of --lights auto
-                    print(f"lightfit fit: not exported: {error}", file=sys.stderr)
+                    exporter.export(json.loads(line), str(record.get("file")))
+                except NoLightsError as error:  # a record of no light
+                    progress.say(f"not exported: {error}")
             progress.step()
             if "error" in record:
                 failed += 1
-                if not show:
-                    print(f"lightfit fit: {record['error']}", file=sys.stderr)
+                if not progress.enabled:
+                    progress.say(record["error"])
             else:
                 fitted += 1
+    finally:
+        records.close()  # an interrupt ends the readers now
+        if output is not None:
+            output.close()
+    if output is not None:
+        output.finish()
     progress.close()
     seconds = time.perf_counter() - start
-    resumed = f", {len(skip)} already done" if args.resume else ""
+    resumed = f", {len(found) - len(entries)} already done" if args.resume else ""
     print(
         f"lightfit fit: {fitted} fitted, {failed} failed{resumed}, in {seconds:.2f} s",
         file=sys.stderr,

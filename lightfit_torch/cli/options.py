@@ -34,7 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "render-probe": (
         "render",
-        "render the probe sphere under a record's lights with the GLSL shader, to EXR",
+        "render the probe sphere under a record's lights with the GLSL shader, to EXR or PNG",
     ),
     "view": ("render", "interactive window of the preview scene (drag to look around)"),
 }

@@ -3,14 +3,22 @@
 Parsing and printing only: the pictures come from :mod:`lightfit_torch.render`, the lights
 from ``lightfit fit`` records (``--from``) or from
 :func:`lightfit_torch.batch.pipeline.fit_panoramas` run on the spot (``--lights``).
+
+Every option is checked before any work (reading, fitting, rendering): a bad value is a
+:class:`~lightfit_torch.errors.UsageError` (exit 2), as is a ``--from`` file that holds no
+record of the panorama. A record is matched to the panorama by the file it names, resolved
+(its ``path``, or its ``file`` from the records file's folder or the current directory),
+never by base name alone; the closing line names the record used, by file and line.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import re
 from pathlib import Path
+from typing import Any
 
 from lightfit_torch.batch.pipeline import AUTO_LIGHTS, FitOptions, fit_panoramas
 from lightfit_torch.cli.options import (
@@ -18,16 +26,21 @@ from lightfit_torch.cli.options import (
     add_light_count_arguments,
     add_projection_argument,
 )
-from lightfit_torch.errors import LightfitError
-from lightfit_torch.io import Panorama, read_panorama, write_exr
+from lightfit_torch.errors import LightfitError, UsageError
+from lightfit_torch.io import Panorama, read_panorama, writable_folder, write_exr
 from lightfit_torch.io.layouts import to_latlong
 from lightfit_torch.records import LightSet, light_set_from_record, read_records
+from lightfit_torch.render.probe import MAX_PROBE_SIZE as MAX_PROBE_IMAGE
 from lightfit_torch.render.scene import Camera
 
 # The largest image or window side accepted, within every OpenGL's texture limit.
 MAX_SIDE = 8192
 # Probe panels of the compare sheet: below 128 pixels its headings no longer fit.
 MIN_PROBE_SIZE, MAX_PROBE_SIZE = 128, 1024
+# What render-probe writes, by the suffix of --out.
+PROBE_FORMATS = (".png", ".exr")
+# Records of other panoramas named in the message of a --from that holds none of this one.
+_NAMED_RECORDS = 3
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -52,10 +65,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "auto` chooses them), with a plot of the dense error against N beside the probes.",
     )
     compare.add_argument("panorama", help="HDR panorama (.exr, .hdr)")
-    compare.add_argument(
-        "--lights", default="1,2,4,8", metavar="N,N,...|auto",
+    counts = compare.add_mutually_exclusive_group()
+    counts.add_argument(
+        "--lights", metavar="N,N,...|auto",
         help="light counts (default 1,2,4,8), or auto: the fewest lights whose dense error "
         "(rel_rmse_dense) is at most --max-error, and its error curve",
+    )  # fmt: skip
+    counts.add_argument(
+        "--from", dest="records", metavar="FILE",
+        help="one row: the lights of this panorama's record in a `lightfit fit` file (with "
+        "its error curve, for a record of --lights auto)",
+    )  # fmt: skip
+    compare.add_argument(
+        "--index", type=int, metavar="I",
+        help="record of --from to use, from 0 (default: this panorama's record)",
     )  # fmt: skip
     add_light_count_arguments(compare)
     compare.add_argument("--ka", type=float, default=1.0, help="ambient coefficient (default 1.0)")
@@ -69,17 +92,30 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     probe = add_command(
         subparsers, "render-probe",
         description="Render the white Lambertian probe under the lights of a `lightfit fit` "
-        "record with the renderer's GLSL shader, into a float framebuffer, and write linear "
-        "radiance and alpha to an EXR: orthographic, camera on +Z looking towards -Z, +Y up.",
+        "record with the renderer's GLSL shader, into a float framebuffer: orthographic, "
+        "camera on +Z looking towards -Z, +Y up. An .exr --out holds linear radiance and "
+        "alpha; a .png one the display encoding (sRGB after the exposure preview would use).",
     )
     probe.add_argument("records", help="JSON-lines file written by `lightfit fit`")
-    probe.add_argument(
-        "--index", type=int, default=0, metavar="I", help="record to use, from 0 (default 0)"
+    chosen = probe.add_mutually_exclusive_group()
+    chosen.add_argument(
+        "--index", type=int, metavar="I", help="record to use, from 0 (default 0)"
+    )
+    chosen.add_argument(
+        "--panorama", metavar="FILE", help="use the record of this panorama (instead of --index)"
     )
     probe.add_argument(
         "--size", type=int, default=256, metavar="S", help="image S x S pixels (default 256)"
     )
-    probe.add_argument("--out", required=True, help="EXR file to write (channels R, G, B, A)")
+    probe.add_argument(
+        "--out", required=True,
+        help="file to write: .exr (linear R, G, B, A) or .png (sRGB with alpha)",
+    )  # fmt: skip
+    probe.add_argument(
+        "--exposure", type=float, metavar="EV",
+        help="for a .png: display = sRGB(radiance * 2^EV) (default: preview's, from the "
+        "record's panorama where it is found, else the probe's brightest point at white)",
+    )  # fmt: skip
     probe.set_defaults(run=run_render_probe)
 
     view = add_command(
@@ -154,47 +190,161 @@ def _add_view_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
-    """'1280x720' -> (1280, 720); a LightfitError naming the option otherwise."""
+    """'1280x720' -> (1280, 720); a UsageError naming the option otherwise."""
     match = re.fullmatch(r"\s*(\d+)\s*[xX×]\s*(\d+)\s*", text)
     if not match:
-        raise LightfitError(f"{option}: expected WxH such as 1280x720, got {text!r}")
+        raise UsageError(f"{option}: expected WxH such as 1280x720, got {text!r}")
     width, height = int(match.group(1)), int(match.group(2))
     if not (1 <= width <= MAX_SIDE and 1 <= height <= MAX_SIDE):
-        raise LightfitError(
+        raise UsageError(
             f"{option}: width and height must be from 1 to {MAX_SIDE}, got {text!r}"
         )
     return width, height
 
 
 def parse_light_counts(text: str) -> list[int]:
-    """'1,2,4,8' -> [1, 2, 4, 8]; a LightfitError otherwise."""
+    """'1,2,4,8' -> [1, 2, 4, 8]; a UsageError otherwise (the range is ``FitOptions``')."""
     try:
-        counts = [int(part) for part in text.split(",")]
+        return [int(part) for part in text.split(",")]
     except ValueError:
-        raise LightfitError(
+        raise UsageError(
             f"--lights: expected light counts such as 1,2,4,8, or {AUTO_LIGHTS}, got {text!r}"
         ) from None
-    if not counts or min(counts) < 1:
-        raise LightfitError(f"--lights: light counts must be whole numbers >= 1, got {text!r}")
-    return counts
 
 
 def _compare_options(args: argparse.Namespace) -> list[FitOptions]:
     """One fit per row of the sheet: that of ``--lights auto``, or one per light count;
     ``FitOptions`` checks them as for ``lightfit fit`` (``--max-error`` goes with auto)."""
-    bounds = {"ka": args.ka, "max_error": args.max_error, "max_lights": args.max_lights}
-    if args.lights.strip() == AUTO_LIGHTS:
+    bounds = {
+        "ka": args.ka, "max_error": args.max_error, "max_lights": args.max_lights,
+        "projection": args.projection,
+    }  # fmt: skip
+    lights = "1,2,4,8" if args.lights is None else args.lights
+    if lights.strip() == AUTO_LIGHTS:
         return [FitOptions(n_lights=AUTO_LIGHTS, **bounds)]
-    return [FitOptions(n_lights=n, **bounds) for n in parse_light_counts(args.lights)]
+    return [FitOptions(n_lights=n, **bounds) for n in parse_light_counts(lights)]
 
 
 def _check_camera(args: argparse.Namespace) -> None:
     if not 0.0 < args.fov < 180.0:
-        raise LightfitError(f"--fov: expected degrees between 0 and 180, got {args.fov:g}")
+        raise UsageError(f"--fov: expected degrees between 0 and 180, got {args.fov:g}")
     if not -90.0 <= args.pitch <= 90.0:
-        raise LightfitError(f"--pitch: expected degrees from -90 to 90, got {args.pitch:g}")
-    if args.specular < 0:
-        raise LightfitError(f"--specular: expected a number >= 0, got {args.specular:g}")
+        raise UsageError(f"--pitch: expected degrees from -90 to 90, got {args.pitch:g}")
+    if not math.isfinite(args.yaw):
+        raise UsageError(f"--yaw: expected a finite number of degrees, got {args.yaw:g}")
+    if not args.specular >= 0 or not math.isfinite(args.specular):
+        raise UsageError(f"--specular: expected a finite number >= 0, got {args.specular:g}")
+    _check_exposure(args.exposure)
+
+
+def _check_exposure(exposure: float | None) -> None:
+    if exposure is not None and not math.isfinite(exposure):
+        raise UsageError(f"--exposure: expected a finite number of EV, got {exposure:g}")
+
+
+def _check_lights_source(args: argparse.Namespace) -> FitOptions | None:
+    """The fit of ``--lights`` (None with ``--from``), checked before any work."""
+    if args.records is not None:
+        return None
+    if args.index is not None:
+        raise UsageError("--index goes with --from")
+    n_lights = 4 if args.lights is None else args.lights
+    return FitOptions(n_lights=n_lights, ka=args.ka, projection=args.projection)
+
+
+def _numbered_records(path: str) -> list[tuple[int, Any]]:
+    """The records of ``path`` (``records.read_records``) with the line each is on, from 1."""
+    records = read_records(path)
+    with open(path, encoding="utf-8") as stream:
+        text = stream.read()
+    lines = [number for number, line in enumerate(text.splitlines(), 1) if line.strip()]
+    return list(zip(lines, records, strict=True))
+
+
+def _record_panoramas(record: Any, records_path: str) -> list[str]:
+    """Where the panorama of ``record`` may be: its ``path`` (the resolved path the fit
+    recorded) where that file exists, else its ``file`` as given when absolute, or taken
+    from the records file's folder and from the current directory."""
+    if not isinstance(record, dict):
+        return []
+    recorded = record.get("path")
+    if isinstance(recorded, str) and os.path.exists(recorded):
+        return [recorded]
+    file = record.get("file")
+    if not isinstance(file, str) or not file:
+        return []
+    if os.path.isabs(file):
+        return [file]
+    folder = os.path.dirname(os.path.abspath(records_path))
+    return [os.path.join(folder, file), os.path.abspath(file)]
+
+
+def _is_record_of(record: Any, records_path: str, panorama_path: str) -> bool:
+    for candidate in _record_panoramas(record, records_path):
+        try:
+            if os.path.samefile(candidate, panorama_path):
+                return True
+        except OSError:
+            continue
+    return False
+
+
+def _chosen_record(
+    path: str, index: int | None, panorama_path: str | None = None
+) -> tuple[Any, str]:
+    """Record ``index`` of ``path``, or with no index the record of ``panorama_path`` (the
+    last fitted one where there are several; record 0 without a panorama); and how to name
+    it: the records file, its line and the panorama it is of.
+
+    Raises:
+        UsageError: ``index`` out of range, or no record of ``panorama_path`` in ``path``.
+    """
+    numbered = _numbered_records(path)
+    if index is not None:
+        if not 0 <= index < len(numbered):
+            raise UsageError(
+                f"--index {index}: {path} holds records 0 to {len(numbered) - 1}"
+            )
+    elif panorama_path is None:
+        index = 0
+    else:
+        matches = [
+            i
+            for i, (_, record) in enumerate(numbered)
+            if _is_record_of(record, path, panorama_path)
+        ]
+        if not matches:
+            others = ", ".join(
+                f"{_file_of(record)} (line {line})" for line, record in numbered[:_NAMED_RECORDS]
+            )
+            unnamed = len(numbered) - _NAMED_RECORDS
+            more = f" and {unnamed} more" if unnamed > 0 else ""
+            raise UsageError(
+                f"--from {path}: holds no record of {panorama_path} (its records are of "
+                f"{others}{more}; a record is matched by the file it names, resolved); fit "
+                "the panorama, or choose a record with --index"
+            )
+        fitted = [i for i in matches if not _is_error(numbered[i][1])]
+        index = (fitted or matches)[-1]
+    line, record = numbered[index]
+    return record, f"{path} line {line} (record {index}, of {_file_of(record)})"
+
+
+def _file_of(record: Any) -> str:
+    file = record.get("file") if isinstance(record, dict) else None
+    return file if isinstance(file, str) else "no file named"
+
+
+def _is_error(record: Any) -> bool:
+    return not isinstance(record, dict) or "error" in record
+
+
+def _recorded(
+    path: str, index: int | None, panorama_path: str | None = None
+) -> tuple[LightSet, Any, str]:
+    """The lights of the record :func:`_chosen_record` picks, the record and its name."""
+    record, where = _chosen_record(path, index, panorama_path)
+    return light_set_from_record(record, where), record, where
 
 
 def _fitted(panorama: Panorama, options: FitOptions) -> tuple[LightSet, dict]:
@@ -204,62 +354,33 @@ def _fitted(panorama: Panorama, options: FitOptions) -> tuple[LightSet, dict]:
     return light_set_from_record(record, panorama.path), record
 
 
-def _recorded(path: str, index: int | None, panorama_path: str | None = None) -> LightSet:
-    """The lights of record ``index`` of ``path``; with no index, the only record or the
-    record of ``panorama_path``."""
-    records = read_records(path)
-    if index is None:
-        if len(records) == 1:
-            index = 0
-        else:
-            matches = [i for i, r in enumerate(records) if _same_file(r, panorama_path)]
-            if not matches:
-                raise LightfitError(
-                    f"{path}: holds {len(records)} records and none for {panorama_path}; "
-                    "choose one with --index"
-                )
-            index = matches[0]
-    if not 0 <= index < len(records):
-        raise LightfitError(f"--index {index}: {path} holds {len(records)} record(s), from 0")
-    return light_set_from_record(records[index], f"{path} record {index}")
-
-
-def _same_file(record: object, panorama_path: str) -> bool:
-    if not isinstance(record, dict) or not isinstance(record.get("file"), str):
-        return False
-    try:
-        return os.path.samefile(record["file"], panorama_path)
-    except OSError:
-        return os.path.basename(record["file"]) == os.path.basename(panorama_path)
-
-
-def _lights(args: argparse.Namespace, panorama: Panorama) -> tuple[LightSet, str]:
-    """The lights asked for, and how to describe them in the closing line."""
-    if args.records is not None:
-        return _recorded(args.records, args.index, panorama.path), f"lights of {args.records}"
-    if args.index is not None:
-        raise LightfitError("--index goes with --from")
-    n_lights = 4 if args.lights is None else args.lights
-    lights, record = _fitted(panorama, FitOptions(n_lights=n_lights, ka=args.ka))
+def _lights(
+    args: argparse.Namespace, panorama: Panorama, options: FitOptions | None
+) -> tuple[LightSet, str]:
+    """The lights asked for (``options``: those of ``--lights``, checked), and how to
+    describe them in the closing line."""
+    if options is None:
+        lights, _, where = _recorded(args.records, args.index, panorama.path)
+        return lights, f"lights of {where}"
+    lights, record = _fitted(panorama, options)
     return lights, f"{len(record['lights'])} fitted lights, rel_rmse {record['rel_rmse']:.4f}"
 
 
-def _output(path: str) -> Path:
-    """``--out`` with its folder made, or a one-line LightfitError."""
+def _image_output(path: str) -> Path:
+    """``--out`` of an image, checked before the work: a suffix PIL writes (UsageError) in a
+    folder that can be written (made if missing; LightfitError)."""
+    from PIL import Image
+
     out = Path(path)
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise LightfitError(f"--out {out}: cannot write ({error.strerror or error})") from None
+    if Image.registered_extensions().get(out.suffix.lower()) not in Image.SAVE:
+        raise UsageError(f"--out {out}: not an image name PIL can write (use a .png name)")
+    writable_folder(out.parent)
     return out
 
 
-def _save_png(image, path: str) -> None:
-    out = _output(path)
+def _save_image(image, out: Path) -> None:
     try:
         image.save(out)
-    except ValueError:
-        raise LightfitError(f"--out {out}: unknown image format (use a .png name)") from None
     except OSError as error:
         raise LightfitError(f"--out {out}: cannot write ({error.strerror or error})") from None
 
@@ -276,40 +397,45 @@ def run_preview(args: argparse.Namespace) -> int:
 
     width, height = parse_size(args.size)
     _check_camera(args)
+    options = _check_lights_source(args)
+    out = _image_output(args.out)
     ctx = create_headless_context()
     panorama = read_panorama(args.panorama, args.projection)
-    lights, described = _lights(args, panorama)
+    lights, described = _lights(args, panorama, options)
     background = to_latlong(panorama.pixels, panorama.projection)
     exposure = default_exposure(background, lights) if args.exposure is None else args.exposure
     scene = PreviewScene(ctx, background, lights, default_stage(args.yaw), args.specular)
     camera = Camera(args.yaw, args.pitch, args.fov)
     pixels = scene.render_image(width, height, camera, exposure, shadows=not args.no_shadows)
-    _save_png(Image.fromarray(pixels), args.out)
+    _save_image(Image.fromarray(pixels), out)
     size = f"{width}x{height}"
     print(f"lightfit preview: wrote {args.out} ({size}, {described}, exposure {exposure:+.2f} EV)")
     return 0
 
 
 def run_compare(args: argparse.Namespace) -> int:
-    from lightfit_torch.render import ErrorCurve, SheetRow, compare_sheet, create_headless_context
+    from lightfit_torch.render import SheetRow, compare_sheet, create_headless_context
 
-    fits = _compare_options(args)
+    if args.records is None:
+        if args.index is not None:
+            raise UsageError("--index goes with --from")
+        fits = _compare_options(args)
+    elif args.max_error is not None or args.max_lights is not None:
+        raise UsageError("--max-error and --max-lights go with --lights auto")
     if not MIN_PROBE_SIZE <= args.probe_size <= MAX_PROBE_SIZE:
         limits = f"{MIN_PROBE_SIZE} to {MAX_PROBE_SIZE}"
-        raise LightfitError(f"--probe-size: expected {limits} pixels, got {args.probe_size}")
+        raise UsageError(f"--probe-size: expected {limits} pixels, got {args.probe_size}")
+    out = _image_output(args.out)
     ctx = create_headless_context()
     panorama = read_panorama(args.panorama, args.projection)
+    if args.records is not None:
+        return _compare_recorded(args, ctx, panorama, out)
     rows, records = [], []
     for options in fits:
         lights, record = _fitted(panorama, options)
-        curve = None
-        if options.n_lights == AUTO_LIGHTS:
-            curve = ErrorCurve(record["error_by_lights"], record["max_error"])
-        rows.append(SheetRow(lights, record["rel_rmse"], curve))
+        rows.append(SheetRow(lights, record["rel_rmse"], _error_curve(record)))
         records.append(record)
-    title = f"{panorama.path}   ka = {args.ka:g}"
-    if panorama.projection != "latlong":
-        title += f"   {panorama.projection}"
+    title = _sheet_title(panorama, args.ka)
     auto = fits[0].n_lights == AUTO_LIGHTS
     if auto:
         title += f"   --lights auto, max_error = {args.max_error:g}"
@@ -318,7 +444,7 @@ def run_compare(args: argparse.Namespace) -> int:
     sheet = compare_sheet(
         ctx, panorama.pixels, rows, args.probe_size, title=title, projection=panorama.projection
     )
-    _save_png(sheet, args.out)
+    _save_image(sheet, out)
     size = f"{sheet.width}x{sheet.height}"
     if not auto:
         errors = ", ".join(f"N={len(r['lights'])}: {r['rel_rmse']:.4f}" for r in records)
@@ -334,14 +460,103 @@ def run_compare(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_render_probe(args: argparse.Namespace) -> int:
-    from lightfit_torch.render import create_headless_context, render_probe
+def _error_curve(record: dict) -> Any:
+    """The error curve of a record of ``--lights auto`` (None for another record)."""
+    from lightfit_torch.render import ErrorCurve
 
-    lights = _recorded(args.records, args.index)
+    if not isinstance(record.get("error_by_lights"), list) or "max_error" not in record:
+        return None
+    return ErrorCurve(record["error_by_lights"], record["max_error"])
+
+
+def _sheet_title(panorama: Panorama, ka: float) -> str:
+    title = f"{panorama.path}   ka = {ka:g}"
+    if panorama.projection != "latlong":
+        title += f"   {panorama.projection}"
+    return title
+
+
+def _compare_recorded(args: argparse.Namespace, ctx: Any, panorama: Panorama, out: Path) -> int:
+    """``compare --from``: one row, the lights of the panorama's record."""
+    from lightfit_torch.render import SheetRow, compare_sheet
+
+    lights, record, where = _recorded(args.records, args.index, panorama.path)
+    rel_rmse = record.get("rel_rmse")
+    if not isinstance(rel_rmse, (int, float)) or isinstance(rel_rmse, bool):
+        raise LightfitError(f"{where}: missing field 'rel_rmse'")
+    row = SheetRow(lights, float(rel_rmse), _error_curve(record))
+    title = _sheet_title(panorama, lights.ka) + f"   {os.path.basename(args.records)}"
+    sheet = compare_sheet(
+        ctx, panorama.pixels, [row], args.probe_size, title=title, projection=panorama.projection
+    )
+    _save_image(sheet, out)
+    print(
+        f"lightfit compare: wrote {out} ({sheet.width}x{sheet.height}; lights of {where}, "
+        f"N={lights.directions.shape[0]}, rel_rmse {float(rel_rmse):.4f})"
+    )
+    return 0
+
+
+def _probe_output(path: str) -> Path:
+    """render-probe's ``--out``: a .png or .exr name (UsageError) in a writable folder."""
+    out = Path(path)
+    if out.suffix.lower() not in PROBE_FORMATS:
+        raise UsageError(
+            f"--out {out}: expected a .png (display) or .exr (linear radiance) name, "
+            f"got {out.suffix or 'no suffix'}"
+        )
+    writable_folder(out.parent)
+    return out
+
+
+def _probe_exposure(
+    lights: LightSet, record: Any, records_path: str, projection: str
+) -> tuple[float, str]:
+    """Preview's automatic exposure for the record's lights and panorama, where the panorama
+    is found; else the probe's brightest point at display white. And how it was chosen."""
+    from lightfit_torch.render import default_exposure
+
+    for candidate in _record_panoramas(record, records_path):
+        if os.path.isfile(candidate):
+            panorama = read_panorama(candidate, projection)
+            background = to_latlong(panorama.pixels, panorama.projection)
+            return default_exposure(background, lights), f"preview's, from {candidate}"
+    return default_exposure(None, lights), "the brightest point at white: panorama not found"
+
+
+def run_render_probe(args: argparse.Namespace) -> int:
+    import torch
+
+    from lightfit_torch.render import create_headless_context, render_probe, to_display
+
+    if not 1 <= args.size <= MAX_PROBE_IMAGE:
+        raise UsageError(f"--size: expected 1 to {MAX_PROBE_IMAGE} pixels, got {args.size}")
+    _check_exposure(args.exposure)
+    out = _probe_output(args.out)
+    if args.panorama is not None and not os.path.exists(args.panorama):
+        raise LightfitError(f"{args.panorama}: no such file or directory")
+    lights, record, where = _recorded(args.records, args.index, args.panorama)
     ctx = create_headless_context()
     image = render_probe(ctx, lights, args.size)
-    write_exr(_output(args.out), image.numpy(), channels="RGBA")
-    print(f"lightfit render-probe: wrote {args.out} ({args.size}x{args.size}, linear RGBA)")
+    size = f"{args.size}x{args.size}"
+    if out.suffix.lower() == ".exr":
+        write_exr(out, image.numpy(), channels="RGBA")
+        print(f"lightfit render-probe: wrote {out} ({size}, linear RGBA, lights of {where})")
+        return 0
+    from PIL import Image
+
+    projection = record.get("projection", "auto") if isinstance(record, dict) else "auto"
+    if args.exposure is not None:
+        exposure, chosen = args.exposure, "given"
+    else:
+        exposure, chosen = _probe_exposure(lights, record, args.records, str(projection))
+    alpha = (image[..., 3:].clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8)
+    pixels = torch.cat([to_display(image[..., :3], exposure), alpha], dim=-1)
+    _save_image(Image.fromarray(pixels.numpy(), mode="RGBA"), out)
+    print(
+        f"lightfit render-probe: wrote {out} ({size}, sRGB with alpha, exposure "
+        f"{exposure:+.2f} EV ({chosen}), lights of {where})"
+    )
     return 0
 
 
@@ -350,9 +565,10 @@ def run_view(args: argparse.Namespace) -> int:
 
     width, height = parse_size(args.size)
     _check_camera(args)
+    options = _check_lights_source(args)
     check_display()
     panorama = read_panorama(args.panorama, args.projection)
-    lights, _ = _lights(args, panorama)
+    lights, _ = _lights(args, panorama, options)
     background = to_latlong(panorama.pixels, panorama.projection)
     exposure = default_exposure(background, lights) if args.exposure is None else args.exposure
     run_viewer(

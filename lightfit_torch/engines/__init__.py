@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import re
 import secrets
-import tempfile
+import unicodedata
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +22,7 @@ from lightfit_torch.engines import blender, gltf, threejs, usd
 from lightfit_torch.engines.conventions import UNIT_FACTORS
 from lightfit_torch.engines.scene import ExportScene, NoLightsError, scene_from_record
 from lightfit_torch.errors import LightfitError, UsageError
+from lightfit_torch.io import writable_folder
 from lightfit_torch.limits import EXPORT_FORMATS
 from lightfit_torch.records import read_records
 
@@ -33,6 +34,7 @@ __all__ = [
     "NoLightsError",
     "check_format",
     "export_records",
+    "file_stem",
 ]
 
 _WRITERS: dict[str, Callable[[ExportScene], bytes]] = {
@@ -56,9 +58,28 @@ def check_format(name: str) -> str:
     return name
 
 
-def _safe_stem(stem: str) -> str:
-    cleaned = re.sub(r"[^A-Za-z0-9._-]+", "_", stem).strip("._") or "panorama"
-    return cleaned[:120]
+# Names Windows gives to devices, in any case and with any suffix ("con.gltf" too).
+_RESERVED_STEMS = re.compile(r"(con|prn|aux|nul|com[0-9]|lpt[0-9])(\..*)?", re.IGNORECASE)
+# A file name's bytes are limited (255 on most file systems); this leaves room for "-N.usda".
+_STEM_BYTES = 200
+
+
+def file_stem(stem: str) -> str:
+    """The name an export of panorama ``stem`` gets, before its suffix: ``stem`` in NFC with
+    its letters, digits and marks of any script kept (``日本`` stays ``日本``), ``.``, ``_``
+    and ``-`` too; every run of anything else (spaces, punctuation, path separators, control
+    characters) becomes one ``_``; leading and trailing dots and underscores go (no hidden
+    file); a name Windows reserves for a device gets a ``_``; at most 200 UTF-8 bytes; an
+    empty result is ``panorama``."""
+    kept = "".join(
+        ch if ch in "._-" or unicodedata.category(ch)[0] in "LNM" else "\0"
+        for ch in unicodedata.normalize("NFC", stem)
+    )
+    cleaned = re.sub("\0+", "_", kept).strip("._")
+    cleaned = cleaned.encode()[:_STEM_BYTES].decode(errors="ignore").rstrip("._")
+    if _RESERVED_STEMS.fullmatch(cleaned):
+        cleaned = _RESERVED_STEMS.sub(r"\1_\2", cleaned)
+    return cleaned or "panorama"
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
@@ -89,8 +110,8 @@ class Exporter:
     """Writes records one by one into ``out_dir`` in one format, giving each a unique name.
 
     A record of a panorama ``studio.exr`` becomes ``studio.gltf`` (``studio-2.gltf`` for the
-    second record whose panorama has that stem, compared case-insensitively); names are
-    reduced to letters, digits, ``.``, ``_`` and ``-``.
+    second record whose panorama has that stem, compared case-insensitively); names keep
+    letters and digits of any script, ``.``, ``_`` and ``-`` (:func:`file_stem`).
 
     Args:
         format: one of :data:`FORMATS`.
@@ -110,21 +131,15 @@ class Exporter:
         self.out_dir = Path(out_dir)
         self._taken: set[str] = set()
         self.result = ExportResult()
-        try:
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            probe = tempfile.TemporaryFile(dir=self.out_dir)
-            probe.close()
-        except OSError as error:
-            reason = error.strerror or type(error).__name__
-            raise LightfitError(f"{self.out_dir}: cannot write there ({reason})") from None
+        writable_folder(self.out_dir)
 
     def _name(self, stem: str) -> Path:
-        base, number = _safe_stem(stem), 1
+        base, number = file_stem(stem), 1
         name = f"{base}{self.suffix}"
-        while name.lower() in self._taken:
+        while name.casefold() in self._taken:
             number += 1
             name = f"{base}-{number}{self.suffix}"
-        self._taken.add(name.lower())
+        self._taken.add(name.casefold())
         return self.out_dir / name
 
     def scene(self, record: Any, where: str) -> ExportScene:
@@ -166,8 +181,8 @@ def export_records(
 
     Every record is checked before anything is written: a line that is not JSON or a
     malformed record fails the whole export. Error records are skipped with a note in
-    ``skipped``; records of no light (``--lights auto``'s ambient alone) are left out with
-    one in ``without_lights``.
+    ``skipped``; records of no light (``--lights auto``'s ambient alone, or an all-black
+    panorama's: ambient and every light zero) are left out with one in ``without_lights``.
 
     Args:
         records_path: the JSON-lines file.

@@ -22,8 +22,9 @@ Vector = tuple[float, float, float]
 
 
 class NoLightsError(LightfitError):
-    """A record of the ambient alone (``--lights auto`` chooses N = 0 for a uniform
-    panorama): an engine file is made of lights, so it is left out, with a note."""
+    """A record of no light: the ambient alone (``--lights auto`` chooses N = 0 for a uniform
+    panorama), or an all-black panorama's (ambient and every light zero). An engine file is
+    made of lights, so it is left out, with a note."""
 
 
 @dataclass(frozen=True)
@@ -82,7 +83,7 @@ def scene_from_record(record: Any, where: str, units: str, out_dir: str | Path) 
             relative ``file`` in the record is taken from the current directory).
 
     Raises:
-        NoLightsError: a record of no light.
+        NoLightsError: a record of no light, or of lights and ambient all zero.
         LightfitError: a malformed record, in one line.
     """
     if units not in UNIT_FACTORS:
@@ -90,6 +91,8 @@ def scene_from_record(record: Any, where: str, units: str, out_dir: str | Path) 
     lights = light_set_from_record(record, where)
     if lights.directions.shape[0] == 0:
         raise NoLightsError(f"{where}: holds no lights")
+    if not (lights.ambient.any() or lights.radiance.any()):
+        raise NoLightsError(f"{where}: its ambient and every light are zero (a black panorama)")
     file = record.get("file")
     if not isinstance(file, str) or not file:
         raise LightfitError(f"{where}: expected 'file' to name the panorama")

@@ -9,7 +9,10 @@ the same lights.
 Layouts (``PROJECTIONS``):
 
 ``latlong``
-    Equirectangular, W = 2 H: the formulas of ``frames``.
+    Equirectangular, W = 2 H: the formulas of ``frames``. An image a row or a column off 2:1
+    (W = 2 H +- 1 or W = 2 (H +- 1), a crop or an export rounded the wrong way) is read as
+    latlong too, its H rows spanning 180 degrees and its W columns 360, with a warning
+    (:func:`shape_warning`).
 
 ``angular``
     Debevec's angular map ("light probe" pages), a square: with ``x = 2 u - 1`` (right) and
@@ -93,6 +96,7 @@ __all__ = [
     "image_uv_to_direction",
     "pixel_geometry",
     "resolve_projection",
+    "shape_warning",
     "to_latlong",
 ]
 
@@ -193,6 +197,8 @@ def resolve_projection(projection: str, height: int, width: int) -> str:
         for name, ((columns, rows), _) in _CUBES.items():
             if width * rows == height * columns:
                 return name
+        if _near_two_to_one(height, width):
+            return "latlong"
         raise ValueError(
             f"image is {width}x{height} (W x H), not a shape that tells its projection "
             "(latlong W = 2 H, vertical cross 3:4, horizontal cross 4:3, strip 6:1); name it "
@@ -202,13 +208,32 @@ def resolve_projection(projection: str, height: int, width: int) -> str:
     return projection
 
 
+def _near_two_to_one(height: int, width: int) -> bool:
+    """Whether the image is a row or a column off 2:1: W = 2 H +- 1 or W = 2 (H +- 1)."""
+    return 1 <= abs(width - 2 * height) <= 2
+
+
+def shape_warning(projection: str, height: int, width: int) -> str | None:
+    """The note for a ``height`` x ``width`` image read as ``projection``, if its shape needs
+    one: a latlong a row or a column off 2:1 (read with its own pixel geometry, rows over 180
+    degrees and columns over 360, so its pixels are not quite square); else None."""
+    if projection != "latlong" or width == 2 * height:
+        return None
+    return (
+        f"image is {width}x{height} (W x H), not 2:1: read as latlong, its {height} rows "
+        f"spanning 180 degrees and its {width} columns 360 (pixels "
+        f"{abs(width / (2 * height) - 1) * 100:.2g} % off square)"
+    )
+
+
 def check_shape(projection: str, height: int, width: int) -> None:
     """Raise ValueError (one line) unless a ``height`` x ``width`` image can be ``projection``."""
     if projection == "latlong":
-        if width != 2 * height:
+        if width != 2 * height and not _near_two_to_one(height, width):
             raise ValueError(
                 f"image is {width}x{height} (W x H); an equirectangular panorama needs "
-                "W = 2 H exactly"
+                f"W = 2 H (a row or a column off is read too: {2 * height}x{height} or "
+                f"{width}x{width // 2} would be)"
             )
     elif projection in _DISCS:
         if width != height:
@@ -352,13 +377,17 @@ def to_latlong(pixels: torch.Tensor, projection: str, height: int | None = None)
     Returns:
         (height, 2 height, 3) float32 equirectangular panorama (world frame of ``frames``).
     """
-    if projection == "latlong" and height in (None, pixels.shape[0]):
-        return pixels.float()
     h, w, _ = pixels.shape
+    if projection == "latlong" and w == 2 * h and height in (None, h):
+        return pixels.float()
     if height is None:
         # A disc's centre has a pixel per pi / W radians or finer, a cube face 90 degrees.
-        per_half_turn = w if projection in _DISCS else 2 * (w // _CUBES[projection][0][0])
-        height = per_half_turn if projection != "latlong" else h
+        if projection == "latlong":
+            height = h
+        elif projection in _DISCS:
+            height = w
+        else:
+            height = 2 * (w // _CUBES[projection][0][0])
         height = min(max(height, 64), 2048)
     v = (torch.arange(height, dtype=torch.float64) + 0.5) / height
     u = (torch.arange(2 * height, dtype=torch.float64) + 0.5) / (2 * height)

@@ -16,9 +16,10 @@ Convention:
     Pixels come back as the file means them, in the layout of ``frames``: row 0 is the top
     (up) of the panorama, column 0 its left edge, channels linear R, G, B (Rec. 709 / sRGB
     primaries, whatever units the file holds), the image as stored: an equirectangular
-    panorama (W = 2 H exactly) or another layout of ``layouts`` (angular map, mirror
-    ball, cube cross or strip), named by ``projection=`` or, with ``"auto"`` (the default),
-    told by the shape where that is unambiguous (2:1, 3:4, 4:3, 6:1).
+    panorama (W = 2 H, or a row or a column off it, with a warning) or another layout of
+    ``layouts`` (angular map, mirror ball, cube cross or strip), named by ``projection=`` or,
+    with ``"auto"`` (the default), told by the shape where that is unambiguous (2:1, 3:4,
+    4:3, 6:1; a row or a column off 2:1 is latlong).
 
 Formats:
     The format is told by the file's first bytes, never by its name alone, and decoded by
@@ -42,7 +43,7 @@ from lightfit_torch.errors import LightfitError
 from lightfit_torch.io.common import FileView, Malformed, one_line, read_at
 from lightfit_torch.io.exr import ExrSource
 from lightfit_torch.io.hdr import HdrSource
-from lightfit_torch.io.layouts import AUTO, resolve_projection
+from lightfit_torch.io.layouts import AUTO, resolve_projection, shape_warning
 
 __all__ = [
     "BLOCK_PIXELS",
@@ -268,6 +269,9 @@ def open_panorama(path: str | os.PathLike[str], projection: str = AUTO) -> Panor
             layout = resolve_projection(projection, source.height, source.width)
         except ValueError as error:
             raise Malformed(str(error)) from None
+        note = shape_warning(layout, source.height, source.width)
+        if note is not None:
+            warnings.append(note)
     except Malformed as error:
         _close_all(file, source)
         raise LightfitError(f"{name}: {one_line(str(error))}") from None

@@ -11,8 +11,10 @@ from __future__ import annotations
 import contextlib
 import os
 import re
+import tempfile
 from collections.abc import Sequence
 from io import StringIO
+from pathlib import Path
 
 import numpy as np
 import OpenEXR
@@ -22,7 +24,7 @@ from lightfit_torch.errors import LightfitError
 from lightfit_torch.io.common import STDOUT_LOCK, one_line
 from lightfit_torch.io.hdr import RLE_MAX_LEN, RLE_MIN_LEN
 
-__all__ = ["float_to_rgbe", "rle_encode", "write_exr", "write_hdr"]
+__all__ = ["float_to_rgbe", "rle_encode", "writable_folder", "write_exr", "write_hdr"]
 
 _EXR_COMPRESSIONS = {
     member.name.removesuffix("_COMPRESSION").lower(): member
@@ -34,6 +36,23 @@ _EXR_COMPRESSIONS["none"] = _EXR_COMPRESSIONS.pop("no")
 # The shortest run the encoder emits as a run (Radiance's MINRUN); shorter repeats are cheaper
 # as literals.
 _RLE_MIN_RUN = 4
+
+
+def writable_folder(folder: str | os.PathLike[str]) -> Path:
+    """``folder``, created if missing, once a file has been made and removed in it: checked
+    before the work whose results go there, so an unwritable folder costs none of it.
+
+    Raises:
+        LightfitError: ``"<folder>: cannot write there (<reason>)"``.
+    """
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=folder).close()
+    except OSError as error:
+        reason = error.strerror or type(error).__name__
+        raise LightfitError(f"{folder}: cannot write there ({reason})") from None
+    return folder
 
 
 def write_exr(

@@ -15,8 +15,9 @@ from typing import Any
 import torch
 
 from lightfit_torch.dense import dense_normals
-from lightfit_torch.errors import LightfitError
+from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.frames import probe_normals
+from lightfit_torch.io import writable_folder
 from lightfit_torch.onnx.common import (
     DEFAULT_LIGHTS,
     DEFAULT_OPSET,
@@ -73,13 +74,19 @@ def export_models(
 
     Returns:
         The eight paths written.
+
+    Raises:
+        UsageError: a bad ``ka``.
+        LightfitError: an unsupported ``opset``, or ``folder`` cannot be written (said before
+            any work).
     """
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise LightfitError(f"{folder}: exists and is not a folder")
     opset = check_opset(opset)
     if isinstance(ka, bool) or not math.isfinite(float(ka)) or float(ka) < 0:
-        raise LightfitError(f"expected ka to be a finite number >= 0, got {ka}")
+        raise UsageError(f"--ka: expected a finite number >= 0, got {ka}")
+    writable_folder(folder)
     samples = []
     if quality_rotations:
         bundled = bundled_panoramas()

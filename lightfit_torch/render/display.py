@@ -51,13 +51,15 @@ def auto_exposure(panorama: torch.Tensor) -> float:
     return math.log2(EXPOSURE_KEY) - log_average / math.log(2.0)
 
 
-def default_exposure(panorama: torch.Tensor, lights: LightSet) -> float:
+def default_exposure(panorama: torch.Tensor | None, lights: LightSet) -> float:
     """The preview's automatic exposure (EV): :func:`auto_exposure` of the panorama, lowered
     where needed so that the white objects' brightest point (the largest luminance of
     ``model.shade`` over all normals) stays at or below display white.
 
     Args:
-        panorama: (H, W, 3) linear radiance, equirectangular.
+        panorama: (H, W, 3) linear radiance, equirectangular; None where it is not at hand
+            (render-probe of a record whose panorama is missing): the brightest point is then
+            put at display white (0 EV for lights that light nothing).
         lights: the lights shading the objects.
     """
     normals = fibonacci_sphere(_EXPOSURE_NORMALS)
@@ -66,5 +68,7 @@ def default_exposure(panorama: torch.Tensor, lights: LightSet) -> float:
             shade(normals, lights.ambient, lights.directions, lights.radiance, lights.ka)
         ).max()
     )
+    if panorama is None:
+        return -math.log2(brightest) if brightest > 0 else 0.0
     scene_ev = auto_exposure(panorama)
     return min(scene_ev, -math.log2(brightest)) if brightest > 0 else scene_ev
