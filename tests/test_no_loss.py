@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import descendants
 from synthetic import SAMPLE_FILES
 
 from lightfit_torch.cli import main
@@ -270,25 +271,6 @@ def _lines(path: Path) -> int:
     return path.read_bytes().count(b"\n") if path.exists() else 0
 
 
-def _descendants(pid: int) -> list[int]:
-    parents = {}
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                parents[int(entry.name)] = int(
-                    (entry / "stat").read_text().rsplit(")", 1)[1].split()[1]
-                )
-            except OSError:
-                continue
-    found, frontier = [], [pid]
-    while frontier:
-        parent = frontier.pop()
-        children = [child for child, its in parents.items() if its == parent]
-        found += children
-        frontier += children
-    return found
-
-
 def _interrupt(command: list[str], when) -> subprocess.CompletedProcess:
     """Run ``command`` in a session of its own, send its process group SIGINT once
     ``when(process)`` holds (as Ctrl-C does: the readers get it too); its result."""
@@ -317,7 +299,7 @@ def library(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _forkserver_of(pid: int) -> bool:
-    for child in _descendants(pid):
+    for child in descendants(pid):
         try:
             if b"forkserver" in Path(f"/proc/{child}/cmdline").read_bytes():
                 return True

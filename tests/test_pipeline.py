@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 from crashing_reader import prepare_or_die
+from processes import descendants, running
 from synthetic import STORED_LAYOUTS, latlong_of, reproject, two_lamp_scene
 
 from lightfit_torch.batch import pipeline
@@ -209,35 +210,11 @@ def test_reader_processes_ignore_ctrl_c(tmp_path: Path) -> None:
     paths = _files(tmp_path, [f"p{i}.exr" for i in range(4)])
     reads = prepared_in_order(paths, 20, workers=2, window=4)
     assert next(reads).path == paths[0]
-    processes = _descendants(os.getpid())  # the forkserver and the readers
+    processes = descendants(os.getpid())  # the forkserver and the readers
     for pid in processes:
         os.kill(pid, signal.SIGINT)
     time.sleep(1.0)
-    assert all(_running(pid) for pid in processes)
+    assert all(running(pid) for pid in processes)
     assert [item.path for item in reads] == paths[1:]
 
 
-def _running(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
-def _descendants(pid: int) -> list[int]:
-    parents = {}
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                parents[int(entry.name)] = int(
-                    (entry / "stat").read_text().rsplit(")", 1)[1].split()[1]
-                )
-            except OSError:
-                continue
-    found, frontier = [], [pid]
-    while frontier:
-        parent = frontier.pop()
-        children = [child for child, its in parents.items() if its == parent]
-        found += children
-        frontier += children
-    return found
