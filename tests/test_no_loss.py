@@ -263,8 +263,10 @@ def test_records_of_older_versions_are_resumed_by_their_file(tmp_path: Path, cap
 
 
 def _command(folder: Path, out: Path, *extra: str) -> list[str]:
+    # Groups of at most 4: however fast the readers are, the 60 files are fitted in 15 or more
+    # groups and their records come one group at a time, so a signal lands mid-run.
     return [sys.executable, "-m", "lightfit_torch", "fit", str(folder), "--lights", "1",
-            "--probe-faces", "320", "--out", str(out), *extra]  # fmt: skip
+            "--probe-faces", "320", "--batch-size", "4", "--out", str(out), *extra]  # fmt: skip
 
 
 def _lines(path: Path) -> int:
@@ -298,11 +300,13 @@ def library(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return folder
 
 
-def _forkserver_of(pid: int) -> bool:
+def _readers_of(pid: int) -> bool:
+    """Whether ``pid``'s forkserver has forked a reader yet (by then the start of the
+    forkserver, the few milliseconds in which SIGINT is ignored, is over)."""
     for child in descendants(pid):
         try:
             if b"forkserver" in Path(f"/proc/{child}/cmdline").read_bytes():
-                return True
+                return bool(descendants(child))
         except OSError:
             continue
     return False
@@ -327,7 +331,7 @@ def test_an_interrupt_at_any_moment_exits_130_in_one_line(
 ) -> None:
     out = tmp_path / "lights.jsonl"
     when = {
-        "readers": lambda process: _forkserver_of(process.pid),
+        "readers": lambda process: _readers_of(process.pid),
         "first record": lambda process: _lines(out) >= 1,
     }[moment]
     result = _interrupt(_command(library, out), when)
