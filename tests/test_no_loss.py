@@ -263,10 +263,11 @@ def test_records_of_older_versions_are_resumed_by_their_file(tmp_path: Path, cap
 
 
 def _command(folder: Path, out: Path, *extra: str) -> list[str]:
-    # Groups of at most 4: however fast the readers are, the 60 files are fitted in 15 or more
-    # groups and their records come one group at a time, so a signal lands mid-run.
-    return [sys.executable, "-m", "lightfit_torch", "fit", str(folder), "--lights", "1",
-            "--probe-faces", "320", "--batch-size", "4", "--out", str(out), *extra]  # fmt: skip
+    # Groups of at most 2, of fits of 4 lights on 1280 points (tens of milliseconds each): on an
+    # idle machine the readers outrun the fit, and fits of 1 light on 320 points were done, all
+    # 60 records written, before a signal sent at the first of them arrived.
+    return [sys.executable, "-m", "lightfit_torch", "fit", str(folder), "--lights", "4",
+            "--batch-size", "2", "--out", str(out), *extra]  # fmt: skip
 
 
 def _lines(path: Path) -> int:
