@@ -274,12 +274,19 @@ def _lines(path: Path) -> int:
     return path.read_bytes().count(b"\n") if path.exists() else 0
 
 
+def _default_sigint() -> None:
+    """In the child before exec: SIGINT back to its default, as at a terminal. A test suite run
+    in the background of a shell without job control inherits SIGINT ignored (POSIX), and a
+    process that starts with it ignored rightly never sees a Ctrl-C."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _interrupt(command: list[str], when) -> subprocess.CompletedProcess:
     """Run ``command`` in a session of its own, send its process group SIGINT once
     ``when(process)`` holds (as Ctrl-C does: the readers get it too); its result."""
     process = subprocess.Popen(
         command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-        start_new_session=True,
+        start_new_session=True, preexec_fn=_default_sigint,
     )  # fmt: skip
     deadline = time.monotonic() + 120
     while not when(process) and process.poll() is None and time.monotonic() < deadline:
