@@ -59,9 +59,9 @@ import torch
 from lightfit_torch.dense import ambient_sh, dense_normals
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.frames import (
-    LUMINANCE_WEIGHTS,
     equirect_directions,
     equirect_row_solid_angles,
+    luminance,
     sh_basis,
 )
 from lightfit_torch.ibl import probe_radiance
@@ -135,10 +135,6 @@ class Split:
     residual: torch.Tensor
     sources: list[Source] = field(default_factory=list)
     labels: torch.Tensor | None = None
-
-
-def _luminance(rgb: torch.Tensor) -> torch.Tensor:
-    return rgb @ torch.tensor(LUMINANCE_WEIGHTS, dtype=rgb.dtype, device=rgb.device)
 
 
 def _groups(size: int, count: int) -> torch.Tensor:
@@ -266,7 +262,7 @@ def split_panorama(pixels: torch.Tensor, max_sources: int | None = None) -> Spli
         raise LightfitError(f"expected a latlong panorama (H, 2H, 3), got {tuple(pixels.shape)}")
     height, width, _ = pixels.shape
     wide = pixels.double()
-    lum = _luminance(wide)  # (H, W)
+    lum = luminance(wide)  # (H, W)
     omega = equirect_row_solid_angles(height, width).view(-1, 1).expand(height, width)
     total = float((lum * omega).sum())
     if total <= 0:
@@ -288,7 +284,7 @@ def split_panorama(pixels: torch.Tensor, max_sources: int | None = None) -> Spli
 
     directions = equirect_directions(height, width, dtype=torch.float64)
     replacement = around[..., 1:].clamp_min(0.0)
-    replacement_lum = _luminance(replacement)
+    replacement_lum = luminance(replacement)
     scale = torch.where(replacement_lum > lum, lum / replacement_lum.clamp_min(1e-300), 1.0)
     replacement = replacement * scale.unsqueeze(-1)
 
@@ -303,13 +299,13 @@ def split_panorama(pixels: torch.Tensor, max_sources: int | None = None) -> Spli
         dirs = directions.view(-1, 3)[inside]
         moments = torch.zeros(count, 3, 3, dtype=torch.float64)  # (source, channel, xyz)
         moments.index_add_(0, which, (removed * weight.unsqueeze(-1)).unsqueeze(-1) * dirs[:, None])
-        removed_lum = _luminance(removed).clamp_min(0.0) * weight
+        removed_lum = luminance(removed).clamp_min(0.0) * weight
         flux = torch.zeros(count, dtype=torch.float64).index_add_(0, which, removed_lum)
         values = wide.view(-1, 3)[inside]
         for k in range(count):
             if flux[k] < MIN_SOURCE_SHARE * total:
                 continue
-            axis = (_luminance(moments[k].T.contiguous()))  # (3,) xyz
+            axis = luminance(moments[k].T)  # (3,) xyz
             if float(axis.norm()) == 0.0:
                 continue
             direction = axis / axis.norm()
@@ -324,7 +320,7 @@ def split_panorama(pixels: torch.Tensor, max_sources: int | None = None) -> Spli
                 continue
             found.append(
                 (
-                    float(_luminance(rgb)),
+                    float(luminance(rgb)),
                     k,
                     Source(
                         direction=direction,
@@ -398,7 +394,7 @@ def light_sizes(
     height, width, _ = pixels.shape
     pixel_directions = equirect_directions(height, width, dtype=torch.float64).view(-1, 3)
     omega = equirect_row_solid_angles(height, width).view(-1, 1).expand(height, width)
-    weight = (_luminance(pixels.double()) * omega).reshape(-1)
+    weight = (luminance(pixels.double()) * omega).reshape(-1)
     cosines = pixel_directions @ directions.T  # (H W, N)
     nearest = cosines.argmax(dim=1)
     for index, size in enumerate(sizes):
@@ -470,7 +466,7 @@ def residual_lights(
     scale = truth.norm()
     error = (lights + residual - truth).norm()
     coefficients = ambient_sh(residual, normals)
-    total = float(_luminance(truth).sum())
+    total = float(luminance(truth).sum())
     return ResidualLights(
         split=split,
         directions=directions,
@@ -478,7 +474,7 @@ def residual_lights(
         ambient=coefficients[0] * float(sh_basis(normals[:1])[0, 0]) / ka,
         ambient_sh=coefficients,
         rel_rmse_dense=float(error / scale) if float(scale) > 0 else float(error),
-        light_share=float(_luminance(lights).sum()) / total if total > 0 else 0.0,
+        light_share=float(luminance(lights).sum()) / total if total > 0 else 0.0,
     )
 
 

@@ -48,8 +48,8 @@ def _imports(tree: ast.AST):
         stack.extend(ast.iter_child_nodes(node))
 
 
-def _edges(name: str, tree: ast.AST) -> tuple[set[str], list[str], dict[str, str]]:
-    """The package modules ``name`` imports, the private names it takes from other modules,
+def _edges(tree: ast.AST) -> tuple[set[str], list[str], dict[str, str]]:
+    """The package modules ``tree`` imports, the private names it takes from other modules,
     and the local names bound to package modules (for attribute checks)."""
     targets: set[str] = set()
     private: list[str] = []
@@ -94,7 +94,7 @@ def _graph() -> tuple[dict[str, set[str]], dict[str, list[str]]]:
     graph, private = {}, {}
     for name, path in MODULES.items():
         tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
-        targets, names, aliases = _edges(name, tree)
+        targets, names, aliases = _edges(tree)
         graph[name] = {t for t in targets if t != name and t in MODULES}
         names += _private_attributes(tree, aliases)
         private[name] = [n for n in names if not n.startswith(f"{name}.")]
@@ -146,7 +146,7 @@ def test_the_private_name_check_sees_both_forms() -> None:
     tree = ast.parse(
         "from lightfit_torch.ibl import _grid\nfrom lightfit_torch import native\nnative._lib\n"
     )
-    _, names, aliases = _edges("lightfit_torch.example", tree)
+    _, names, aliases = _edges(tree)
     assert names == ["lightfit_torch.ibl._grid"]
     assert _private_attributes(tree, aliases) == ["lightfit_torch.native._lib"]
 

@@ -36,13 +36,14 @@ from lightfit_torch.fit import fit_lights
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import LayoutMomentAccumulator, MomentAccumulator, probe_radiance
 from lightfit_torch.io import Panorama, find_panoramas, open_panorama
-from lightfit_torch.io.layouts import AUTO, CHOICES
 from lightfit_torch.limits import (
     AUTO_LIGHTS,
+    AUTO_PROJECTION,
     BACKENDS,
     DEFAULT_MAX_LIGHTS,
     FITTING_FACES,
     MAX_LIGHTS,
+    PROJECTION_CHOICES,
 )
 from lightfit_torch.records import error_record, file_identity, fit_record, identified
 
@@ -85,7 +86,7 @@ class FitOptions:
         readers: processes reading files and computing their probe radiances ahead of the
             fit (default: the CPU count; 1 reads in this process).
         solver: the fit's backend, ``auto``, ``torch`` or ``native`` (``fit.fit_lights``).
-        projection: the files' layout (``projections.CHOICES``); ``auto`` tells each file's
+        projection: the files' layout (``limits.PROJECTION_CHOICES``); ``auto`` tells each file's
             by its shape (2:1 latlong, 3:4 and 4:3 crosses, 6:1 strip).
     """
 
@@ -95,7 +96,7 @@ class FitOptions:
     batch_size: int = 64
     readers: int | None = None
     solver: str = "auto"
-    projection: str = AUTO
+    projection: str = AUTO_PROJECTION
     max_error: float | None = None
     max_lights: int | None = None
 
@@ -131,9 +132,10 @@ class FitOptions:
             raise UsageError(f"--batch-size must be >= 1, got {self.batch_size}")
         if self.readers is not None and self.readers < 1:
             raise UsageError(f"--readers must be >= 1, got {self.readers}")
-        if self.projection not in CHOICES:
+        if self.projection not in PROJECTION_CHOICES:
             raise UsageError(
-                f"--projection must be one of {', '.join(CHOICES)}, got {self.projection!r}"
+                f"--projection must be one of {', '.join(PROJECTION_CHOICES)}, "
+                f"got {self.projection!r}"
             )
 
     @property
@@ -187,7 +189,9 @@ def _dense_normals() -> torch.Tensor:
     return dense_normals()
 
 
-def prepare(path: str, probe_faces: int = FITTING_FACES, projection: str = AUTO) -> Prepared | dict:
+def prepare(
+    path: str, probe_faces: int = FITTING_FACES, projection: str = AUTO_PROJECTION
+) -> Prepared | dict:
     """Read one file and compute its probe radiances, or its error record.
 
     Runs in the reader processes: only the (P, 3) targets travel back, never the pixels. The
@@ -260,48 +264,32 @@ def fit_prepared(
             targets, normals, dense_targets, options.max_error,
             options.max_lights or DEFAULT_MAX_LIGHTS, options.ka, backend=options.solver,
         )  # fmt: skip
-        return [
-            fit_record(
-                p.path,
-                p.width,
-                p.height,
-                options.ka,
-                c.ambient,
-                c.directions,
-                c.radiance,
-                c.rel_rmse,
-                c.rel_rmse_dense,
-                c.iterations,
-                c.converged,
-                _warnings(p),
-                p.projection,
-                c.fields(),
-            )  # fmt: skip
-            for c, p in zip(counted, prepared, strict=True)
-        ]
-    fit = fit_lights(
-        targets, normals, options.n_lights, options.ka, backend=options.solver,
-        dense_targets=dense_targets,
-    )  # fmt: skip
-    dense = dense_rel_rmse(dense_targets, fit.ambient, fit.directions, fit.radiance, options.ka)
+        # Per panorama: ambient, directions, radiance, rel_rmse, rel_rmse_dense, iterations,
+        # converged, and the fields of the light count.
+        results = [
+            (c.ambient, c.directions, c.radiance, c.rel_rmse, c.rel_rmse_dense, c.iterations,
+             c.converged, c.fields())
+            for c in counted
+        ]  # fmt: skip
+    else:
+        fit = fit_lights(
+            targets, normals, options.n_lights, options.ka, backend=options.solver,
+            dense_targets=dense_targets,
+        )  # fmt: skip
+        dense = dense_rel_rmse(dense_targets, fit.ambient, fit.directions, fit.radiance, options.ka)
+        results = [
+            (fit.ambient[i], fit.directions[i], fit.radiance[i], float(fit.rel_rmse[i]),
+             float(dense[i]), int(fit.iterations[i]), bool(fit.converged[i]), None)
+            for i in range(len(prepared))
+        ]  # fmt: skip
     return [
         fit_record(
-            p.path,
-            p.width,
-            p.height,
-            options.ka,
-            fit.ambient[i],
-            fit.directions[i],
-            fit.radiance[i],
-            float(fit.rel_rmse[i]),
-            float(dense[i]),
-            int(fit.iterations[i]),
-            bool(fit.converged[i]),
-            _warnings(p),
-            p.projection,
+            p.path, p.width, p.height, options.ka, ambient, directions, radiance, rel_rmse,
+            rel_rmse_dense, iterations, converged, _warnings(p), p.projection, light_count,
         )  # fmt: skip
-        for i, p in enumerate(prepared)
-    ]
+        for p, (ambient, directions, radiance, rel_rmse, rel_rmse_dense, iterations, converged,
+                light_count) in zip(prepared, results, strict=True)
+    ]  # fmt: skip
 
 
 def _warnings(prepared: Prepared) -> list[str]:

@@ -88,8 +88,6 @@ from lightfit_torch.frames import direction_to_uv, equirect_row_solid_angles, uv
 from lightfit_torch.limits import AUTO_PROJECTION, PROJECTION_CHOICES, PROJECTIONS
 
 __all__ = [
-    "AUTO",
-    "CHOICES",
     "PROJECTIONS",
     "check_shape",
     "direction_to_image_uv",
@@ -100,8 +98,6 @@ __all__ = [
     "to_latlong",
 ]
 
-AUTO = AUTO_PROJECTION
-CHOICES = PROJECTION_CHOICES
 _DISCS = ("angular", "mirrorball", "mirrorball-photo")
 
 
@@ -181,11 +177,13 @@ def resolve_projection(projection: str, height: int, width: int) -> str:
         ValueError: one line saying why (to be prefixed with the file's name): an unknown
             name, a square or other shape under ``auto``, or a shape the layout cannot have.
     """
-    if projection not in CHOICES:
-        raise ValueError(f"unknown projection {projection!r}; expected one of {', '.join(CHOICES)}")
+    if projection not in PROJECTION_CHOICES:
+        raise ValueError(
+            f"unknown projection {projection!r}; expected one of {', '.join(PROJECTION_CHOICES)}"
+        )
     if height <= 0 or width <= 0:
         raise ValueError(f"image has zero size ({width}x{height})")
-    if projection == AUTO:
+    if projection == AUTO_PROJECTION:
         if width == 2 * height:
             return "latlong"
         if width == height:
@@ -249,7 +247,9 @@ def check_shape(projection: str, height: int, width: int) -> None:
                 f"H = {rows} F)"
             )
     else:
-        raise ValueError(f"unknown projection {projection!r}; expected one of {', '.join(CHOICES)}")
+        raise ValueError(
+            f"unknown projection {projection!r}; expected one of {', '.join(PROJECTION_CHOICES)}"
+        )
 
 
 def pixel_geometry(

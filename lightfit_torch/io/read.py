@@ -43,7 +43,8 @@ from lightfit_torch.errors import LightfitError
 from lightfit_torch.io.common import FileView, Malformed, one_line, read_at
 from lightfit_torch.io.exr import ExrSource
 from lightfit_torch.io.hdr import HdrSource
-from lightfit_torch.io.layouts import AUTO, resolve_projection, shape_warning
+from lightfit_torch.io.layouts import resolve_projection, shape_warning
+from lightfit_torch.limits import AUTO_PROJECTION
 
 __all__ = [
     "BLOCK_PIXELS",
@@ -226,7 +227,9 @@ class PanoramaReader:
         self.close()
 
 
-def open_panorama(path: str | os.PathLike[str], projection: str = AUTO) -> PanoramaReader:
+def open_panorama(
+    path: str | os.PathLike[str], projection: str = AUTO_PROJECTION
+) -> PanoramaReader:
     """Open an HDR panorama or light probe (.exr or .hdr) for streaming.
 
     Reads the header and whatever else tells whether the file is whole (an EXR's chunk offset
@@ -235,7 +238,7 @@ def open_panorama(path: str | os.PathLike[str], projection: str = AUTO) -> Panor
 
     Args:
         path: the file; its format is told by its first bytes.
-        projection: its layout, one of ``layouts.CHOICES``; ``auto`` tells it by the
+        projection: its layout, one of ``limits.PROJECTION_CHOICES``; ``auto`` tells it by the
             shape (2:1 latlong, 3:4 vertical cross, 4:3 horizontal cross, 6:1 strip).
 
     Returns:
@@ -281,7 +284,7 @@ def open_panorama(path: str | os.PathLike[str], projection: str = AUTO) -> Panor
     return PanoramaReader(name, source, warnings, layout)
 
 
-def read_panorama(path: str | os.PathLike[str], projection: str = AUTO) -> Panorama:
+def read_panorama(path: str | os.PathLike[str], projection: str = AUTO_PROJECTION) -> Panorama:
     """Read and validate a whole HDR panorama or light probe (.exr or .hdr).
 
     Negative pixel values are clamped to zero, with a note in ``warnings``. The image is held
@@ -289,7 +292,7 @@ def read_panorama(path: str | os.PathLike[str], projection: str = AUTO) -> Panor
 
     Args:
         path: the file; its format is told by its first bytes.
-        projection: its layout (``layouts.CHOICES``, see :func:`open_panorama`).
+        projection: its layout (``limits.PROJECTION_CHOICES``, see :func:`open_panorama`).
 
     Returns:
         The :class:`Panorama`, pixels (H, W, 3) float32 as stored, and its projection.
@@ -308,7 +311,7 @@ def read_panorama(path: str | os.PathLike[str], projection: str = AUTO) -> Panor
     return Panorama(reader.path, torch.from_numpy(pixels), reader.warnings, reader.projection)
 
 
-def load_panorama(path: str | os.PathLike[str], projection: str = AUTO) -> torch.Tensor:
+def load_panorama(path: str | os.PathLike[str], projection: str = AUTO_PROJECTION) -> torch.Tensor:
     """Pixels of :func:`read_panorama`: (H, W, 3) float32 linear RGB as stored, row 0 the top.
 
     ``projection`` as for :func:`open_panorama` (``auto``: 2:1 is latlong, W = 2 H).

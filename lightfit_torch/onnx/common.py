@@ -63,6 +63,7 @@ __all__ = [
     "as_float32",
     "bundled_panoramas",
     "check_opset",
+    "check_io",
     "check_values",
     "dims",
     "export_model",
@@ -416,11 +417,17 @@ def check_values(path: Path, what: str, values: Any, expected: list[dict[str, An
             )
 
 
-def load_checked_model(path: Path) -> tuple[onnx.ModelProto, dict[str, Any]]:
+def load_checked_model(
+    path: Path, kind: str | None = None
+) -> tuple[onnx.ModelProto, dict[str, Any]]:
     """An ONNX file loaded (its weights not needed) and its lightfit metadata ({} if none).
 
+    Args:
+        kind: the model it must be, by its metadata's ``kind`` (``probe``, ``fit``); None:
+            any.
+
     Raises:
-        LightfitError: missing file, not ONNX, metadata that is not JSON.
+        LightfitError: missing file, not ONNX, metadata that is not JSON, another kind.
     """
     import onnx
 
@@ -439,7 +446,17 @@ def load_checked_model(path: Path) -> tuple[onnx.ModelProto, dict[str, Any]]:
                 description = json.loads(entry.value)
             except json.JSONDecodeError:
                 raise LightfitError(f"{path}: its lightfit metadata is not JSON") from None
+    if kind is not None and description.get("kind") != kind:
+        raise LightfitError(f"{path}: not a lightfit {kind} model (its metadata says otherwise)")
     return model, description
+
+
+def check_io(
+    path: Path, model: onnx.ModelProto, inputs: list[dict[str, Any]], outputs: list[dict[str, Any]]
+) -> None:
+    """The model's graph inputs and outputs checked against their specs (:func:`check_values`)."""
+    check_values(path, "input", model.graph.input, inputs)
+    check_values(path, "output", model.graph.output, outputs)
 
 
 def as_float32(value: Any) -> np.ndarray:

@@ -21,7 +21,6 @@ import numpy as np
 import torch
 
 from lightfit_torch.dense import DENSE_POINTS, dense_normals, dense_rel_rmse
-from lightfit_torch.errors import LightfitError
 from lightfit_torch.fit import LightFit, fit_lights
 from lightfit_torch.frames import luminance, probe_normals
 from lightfit_torch.ibl import probe_radiance
@@ -33,7 +32,7 @@ from lightfit_torch.onnx.common import (
     PROBE_POINTS,
     angle_deg,
     as_float32,
-    check_values,
+    check_io,
     export_model,
     header,
     load_checked_model,
@@ -194,12 +193,9 @@ def load_estimator(
             outputs.
     """
     path = Path(path)
-    model, description = load_checked_model(path)
-    if description.get("kind") != "fit":
-        raise LightfitError(f"{path}: not a lightfit fit model (its metadata says otherwise)")
+    model, description = load_checked_model(path, "fit")
     expected_in, expected_out = _fit_io(description.get("lights", "N"))
-    check_values(path, "input", model.graph.input, expected_in)
-    check_values(path, "output", model.graph.output, expected_out)
+    check_io(path, model, expected_in, expected_out)
     return EstimatorModel(open_session(path, threads, spinning), description, path)
 
 

@@ -40,8 +40,8 @@ from lightfit_torch.onnx.common import (
     TOLERANCES,
     angle_deg,
     as_float32,
+    check_io,
     check_opset,
-    check_values,
     dims,
     export_model,
     header,
@@ -247,8 +247,7 @@ def load_refine_model(
     directions = [v for v in model.graph.input if v.name == "directions"]
     fixed = directions and len(dims(directions[0])) == 3 and isinstance(dims(directions[0])[1], int)
     expected_in, expected_out = _refine_io(dims(directions[0])[1] if fixed else "N")
-    check_values(path, "input", model.graph.input, expected_in)
-    check_values(path, "output", model.graph.output, expected_out)
+    check_io(path, model, expected_in, expected_out)
     if not fixed:
         raise LightfitError(f"{path}: expected input directions with a fixed light count")
     lights, iterations = description.get("lights"), description.get("iterations")

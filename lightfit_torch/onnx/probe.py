@@ -43,7 +43,7 @@ from lightfit_torch.onnx.common import (
     DENSE_NORMALS,
     PROBE_FILE,
     PROBE_POINTS,
-    check_values,
+    check_io,
     export_model,
     header,
     load_checked_model,
@@ -246,12 +246,9 @@ def load_probe(path: str | Path, threads: int | None = None) -> onnxruntime.Infe
             outputs.
     """
     path = Path(path)
-    model, description = load_checked_model(path)
-    if description.get("kind") != "probe":
-        raise LightfitError(f"{path}: not a lightfit probe model (its metadata says otherwise)")
+    model, description = load_checked_model(path, "probe")
     expected_in, expected_out = _probe_io()
-    check_values(path, "input", model.graph.input, expected_in)
-    check_values(path, "output", model.graph.output, expected_out)
+    check_io(path, model, expected_in, expected_out)
     return open_session(path, threads)
 
 

@@ -24,8 +24,8 @@ from lightfit_torch.onnx.common import (
     SHADING_FILE,
     TOLERANCES,
     as_float32,
+    check_io,
     check_opset,
-    check_values,
     export_model,
     header,
     load_checked_model,
@@ -108,8 +108,7 @@ def load_shading_model(
     path = Path(path)
     model, _ = load_checked_model(path)
     expected_in, expected_out = _shading_io()
-    check_values(path, "input", model.graph.input, expected_in)
-    check_values(path, "output", model.graph.output, expected_out)
+    check_io(path, model, expected_in, expected_out)
     return open_session(path, threads)
 
 
