@@ -516,11 +516,21 @@ def _stop_readers(pool: ProcessPoolExecutor) -> None:
     """End the readers of a pool whose results are no longer wanted, mid-file: shutting it
     down would wait for every file being read (seconds each: a Ctrl-C must end the run now).
 
+    A reader ended while it sends a result leaves half a message in the result pipe, and
+    the pool's manager thread then waits in ``recv`` for the rest forever (and so does the
+    shutdown, and the interpreter's exit, which join it). This process holds the pipe's last
+    other write end: closed, once the readers are gone, it makes that wait end in EOF (a
+    broken pool) instead.
+
     ``ProcessPoolExecutor`` has no public way to this before Python 3.14
-    (``terminate_workers``), hence its ``_processes``.
+    (``terminate_workers``), hence its ``_processes`` and ``_result_queue``.
     """
-    for process in list(pool._processes.values()):
+    processes = list(pool._processes.values())
+    for process in processes:
         process.terminate()
+    for process in processes:
+        process.join()
+    pool._result_queue._writer.close()
 
 
 def unfinished(
