@@ -6,7 +6,9 @@ PATHs default to examples/hdri. For every panorama, and for K random rotations o
 panorama resampled, views no rule was tuned on), prints as one JSON object:
 
 - residual mode: the sources found, their share of the diffuse light, the dense error of
-  lights + IBL(residual) against the true IBL, and of lights + the residual's ``ambient_sh``;
+  lights + IBL(residual) against the true IBL (the lights computed from the removed pixels,
+  as the split makes them, and fitted by the batched solver to the IBL of what was removed,
+  the other way), and of lights + the residual's ``ambient_sh``;
 - the paper's mode at ``--lights`` N: the dense error of the fitted ambient + lights, and of
   the lights + the ``ambient_sh`` of what they leave;
 - seconds per split (one thread), against the probe step of the same file.
@@ -88,6 +90,19 @@ def measure(pixels: torch.Tensor, n_lights: int) -> dict:
     basis = sh_basis(normals)
 
     targets = probe_radiance(pixels[None], probe_normals(FITTING_FACES))
+    # The other way to the lights: the batched solver fitted (ambient off) to the IBL of what
+    # the split removed, as many lights as sources; the split computes them from the pixels.
+    fitted_dense = None
+    if split.sources:
+        removed = targets - probe_radiance(split.residual[None], probe_normals(FITTING_FACES))
+        refit = fit_lights(
+            removed, probe_normals(FITTING_FACES), len(split.sources), ka=0.0,
+            dense_targets=(truth - residual)[None].float(),
+        )  # fmt: skip
+        refit_lights = shade(
+            normals, zero, refit.directions[0].double(), refit.radiance[0].double(), 0.0
+        )
+        fitted_dense = _relative(refit_lights + residual, truth)
     fit = fit_lights(targets, probe_normals(FITTING_FACES), n_lights, dense_targets=truth[None])
     paper_lights = shade(normals, zero, fit.directions[0].double(), fit.radiance[0].double(), 0.0)
     paper = paper_lights + fit.ambient[0].double()
@@ -98,6 +113,7 @@ def measure(pixels: torch.Tensor, n_lights: int) -> dict:
         "clipped": sum(s.clipped for s in split.sources),
         "light_share": float(luminance(lights).sum() / luminance(truth).sum()),
         "residual_dense": _relative(lights + residual, truth),
+        "residual_fitted_dense": fitted_dense,
         "residual_sh_dense": _relative(lights + basis @ ambient_sh(residual, normals), truth),
         "paper_dense": _relative(paper, truth),
         "paper_sh_dense": _relative(paper_sh, truth),
@@ -130,6 +146,14 @@ def main() -> None:
     summary = {
         "views": len(rows),
         "worst_residual_dense": worst("residual_dense"),
+        "worst_residual_fitted_dense": max(
+            (r["residual_fitted_dense"] for r in rows if r["residual_fitted_dense"] is not None),
+            default=None,
+        ),
+        "views_computed_at_least_as_good": sum(
+            r["residual_fitted_dense"] is None or r["residual_dense"] <= r["residual_fitted_dense"]
+            for r in rows
+        ),
         "worst_residual_sh_dense": worst("residual_sh_dense"),
         "worst_paper_sh_dense": worst("paper_sh_dense"),
         "views_residual_within_0.5%": sum(r["residual_dense"] <= 0.005 for r in rows),

@@ -13,14 +13,24 @@ The field names are a contract with tools outside the project (see the README)::
 the same lights' error on ``dense.DENSE_POINTS`` even normals against the panorama's true IBL
 (``dense``), the figure a renderer sees and the one to choose N by. A record of
 ``--lights auto`` adds ``max_error``, ``met`` and ``error_by_lights`` (the dense error for
-every N tried, from N = 0, the ambient alone; see ``count``).
+every N tried, from N = 0, the ambient alone; see ``count``). Every record of ``lightfit fit``
+has ``ambient_sh``, nine rows ``[r, g, b]``: the spherical-harmonic coefficients of the
+ambient's shading of the probe (``frames.sh_basis``; ``dense.ambient_sh``).
+
+A record of residual mode (``--residual DIR``, ``batch.residual``) adds to each light its size,
+``"angle_deg"`` (the angular diameter of the source it stands for) and ``"solid_angle_sr"``,
+and ``"clipped": true`` on a light whose source is saturated; and after ``ambient_sh``,
+``"environment": {"residual": "<the residual's path as written>", "light_share": s}``. Its
+``lights`` may be fewer than ``lights_requested`` (the sources found), its ``rel_rmse`` and
+``rel_rmse_dense`` are those of lights + IBL(residual), its ``iterations`` 0.
 
 A file that could not be fitted gives ``{"file": ..., "error": "<one line>"}`` instead.
 The records of ``lightfit fit`` (``pipeline.fit_entries``) add, to either kind, ``path``
 after ``file``: the file's absolute path, links resolved, by which ``--resume`` knows a file
 however its path was typed (``file`` stays as typed); and ``options`` at the end: what was
 asked, ``{"lights": N or "auto", ["max_error": E, "max_lights": K,] "ka": ...,
-"probe_faces": F, "projection": ...}``, so that a resumed run cannot mix two fits.
+"probe_faces": F, "projection": ..., "residual": false or true}``, so that a resumed run
+cannot mix two fits.
 Degrees appear here and only here (and on the command line); directions follow ``frames``.
 ``projection`` is the file's layout (``projections``); a light's ``uv`` is where it appears in
 the image as stored (u = x / W, v = y / H from the top-left corner), whatever the layout.
@@ -33,6 +43,7 @@ import math
 import os
 import stat
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,6 +55,7 @@ from lightfit_torch.frames import direction_to_azimuth_elevation, luminance
 from lightfit_torch.io.layouts import direction_to_image_uv
 
 __all__ = [
+    "BLACK_PANORAMA",
     "RECORD_START",
     "LightSet",
     "Output",
@@ -59,6 +71,12 @@ __all__ = [
     "record_identity",
     "resume_output",
 ]
+
+
+# The warning on the record of a panorama without light to fit: its ambient and lights are
+# zero, an exact fit of nothing (converged, with a rel_rmse of 0 by convention), so the
+# warning is what says so; ``lightfit export`` leaves such records out.
+BLACK_PANORAMA = "the panorama is black (every pixel is zero): no light to fit"
 
 
 @dataclass(frozen=True)
@@ -97,6 +115,10 @@ def fit_record(
     warnings: list[str] | None = None,
     projection: str = "latlong",
     light_count: dict[str, Any] | None = None,
+    sizes: Sequence[dict[str, Any]] | None = None,
+    ambient_sh: torch.Tensor | None = None,
+    environment: dict[str, Any] | None = None,
+    lights_requested: int | None = None,
 ) -> dict[str, Any]:
     """The record of one fitted panorama, lights sorted brightest first.
 
@@ -108,11 +130,18 @@ def fit_record(
         projection: the image's layout; the lights' ``uv`` are positions in it.
         light_count: for ``--lights auto``, the fields ``max_error``, ``met`` and
             ``error_by_lights`` (``count.LightCount.fields``).
+        sizes: per light (in the order of ``directions``), the fields of its size:
+            ``angle_deg``, ``solid_angle_sr``, and ``clipped`` where true.
+        ambient_sh: (9, 3) the SH coefficients of the ambient (``dense.ambient_sh``).
+        environment: residual mode's ``{"residual": path, "light_share": s}``.
+        lights_requested: the N asked, where the lights may be fewer (residual mode);
+            default the number of lights.
     """
     directions = directions.detach().double().cpu()
     radiance = radiance.detach().double().cpu().clamp_min(0.0)
     order = torch.argsort(luminance(radiance), descending=True, stable=True)
     directions, radiance = directions[order], radiance[order]
+    sized = [{}] * len(order) if sizes is None else [dict(sizes[k]) for k in order.tolist()]
     uv = direction_to_image_uv(projection, directions)
     az_el = torch.rad2deg(direction_to_azimuth_elevation(directions))
     lights = [
@@ -122,6 +151,7 @@ def fit_record(
             "azimuth_deg": float(az_el[k, 0]),
             "elevation_deg": float(az_el[k, 1]),
             "rgb": _floats(radiance[k]),
+            **sized[k],
         }
         for k in range(directions.shape[0])
     ]
@@ -130,7 +160,9 @@ def fit_record(
         "width": int(width),
         "height": int(height),
         "projection": projection,
-        "lights_requested": int(directions.shape[0]),
+        "lights_requested": int(
+            directions.shape[0] if lights_requested is None else lights_requested
+        ),
         "ka": float(ka),
         "ambient": _floats(ambient.detach().cpu().clamp_min(0.0)),
         "lights": lights,
@@ -141,6 +173,10 @@ def fit_record(
     }
     if light_count is not None:
         record.update(light_count)
+    if ambient_sh is not None:
+        record["ambient_sh"] = [_floats(row) for row in ambient_sh.detach().cpu()]
+    if environment is not None:
+        record["environment"] = dict(environment)
     if warnings:
         record["warnings"] = list(warnings)
     return record
@@ -307,10 +343,11 @@ class Output:
             for key, value in asked.items():
                 if key in fitted and fitted[key] != value:
                     flag = "--" + key.replace("_", "-")
+                    then, now = _as_flag(flag, fitted[key]), _as_flag(flag, value)
                     raise UsageError(
-                        f"{self.name}: its records were fitted with {flag} {fitted[key]}, "
-                        f"this run asks {flag} {value}: resume with {flag} {fitted[key]}, or "
-                        "refit every file with --force (without --resume)"
+                        f"{self.name}: its records were fitted {then}, this run asks "
+                        f"{now}: resume {then}, or refit every file with --force "
+                        "(without --resume)"
                     )
 
     def done(self, retry_errors: bool = False) -> set[str]:
@@ -353,6 +390,14 @@ class Output:
         except OSError as error:
             Path(temporary).unlink(missing_ok=True)
             raise LightfitError(f"{self.name}: cannot rewrite ({error.strerror})") from None
+
+
+def _as_flag(flag: str, value: Any) -> str:
+    """How a message says an option was given: ``with --ka 0.5``, ``with --residual`` (a
+    switch on), ``without --residual`` (off)."""
+    if isinstance(value, bool):
+        return f"with {flag}" if value else f"without {flag}"
+    return f"with {flag} {value}"
 
 
 def read_output(path: str | Path, name: str | None = None) -> Output | None:

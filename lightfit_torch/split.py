@@ -25,9 +25,12 @@ What a source is (measured on the sphere, across the seam and over the poles):
    An overcast sky, a smooth panorama or a wall lit evenly has no pixel far above its
    surroundings, so it has no source.
 
-A source's pixels become the surroundings' colour (bilinear between the cells' per-channel
-medians), scaled down where that would be brighter than the pixel: the residual never adds
-light, and every pixel outside the sources is the input's, bit for bit.
+A source's pixels become the surroundings' colour (bilinear between the cells' colours: each
+cell's is that of the pixel holding its surroundings' median, a colour the panorama has),
+scaled down where that would be brighter than the pixel and rounded towards zero in the
+input's pixel type: the residual never adds light, and every pixel outside the sources is the
+input's, bit for bit. Only a few float32 passes touch the whole image; the candidates' pixels
+(a small part of it) are worked on alone, in float64.
 
 The light of a source is what was taken out, ``dL = L - residual`` per pixel: with
 ``m_c = sum dL_c omega l`` (per channel, l the pixel's direction, omega its solid angle), the
@@ -62,9 +65,13 @@ from lightfit_torch.frames import (
     equirect_directions,
     equirect_row_solid_angles,
     luminance,
+    probe_normals,
     sh_basis,
+    uv_to_direction,
 )
-from lightfit_torch.ibl import probe_radiance
+from lightfit_torch.ibl import MomentAccumulator
+from lightfit_torch.io.read import BLOCK_PIXELS
+from lightfit_torch.limits import FITTING_FACES
 from lightfit_torch.model import shade
 
 __all__ = [
@@ -149,87 +156,105 @@ def _groups(size: int, count: int) -> torch.Tensor:
     return index
 
 
-def _cell_medians(values: torch.Tensor, rows: int, cols: int) -> torch.Tensor:
-    """(rows, cols, C) medians of (H, W, C) values over a rows x cols grid of cells."""
-    height, width, channels = values.shape
+def _cell_medians(lum: torch.Tensor, rows: int, cols: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The median luminance of each cell of a rows x cols grid over (H, W) ``lum``, and the
+    flat index (into H W) of the pixel that holds it: (rows, cols) each."""
+    height, width = lum.shape
+    if height % rows == 0 and width % cols == 0:  # the common case: no padding, one view
+        tall, wide = height // rows, width // cols
+        block = lum.view(rows, tall, cols, wide).permute(0, 2, 1, 3).reshape(rows, cols, -1)
+        values, which = block.median(dim=-1)
+        y = torch.arange(rows).view(-1, 1) * tall + which // wide
+        x = torch.arange(cols).view(1, -1) * wide + which % wide
+        return values, y * width + x
     row_index, col_index = _groups(height, rows), _groups(width, cols)
-    padded = torch.cat((values, values.new_full((1, width, channels), math.nan)), dim=0)
-    padded = torch.cat((padded, padded.new_full((height + 1, 1, channels), math.nan)), dim=1)
-    block = padded[row_index.where(row_index >= 0, height)]  # (R, mr, W + 1, C)
-    block = block[:, :, col_index.where(col_index >= 0, width)]  # (R, mr, Cc, mc, C)
-    block = block.permute(0, 2, 4, 1, 3).reshape(rows, cols, channels, -1)
-    return block.nanmedian(dim=-1).values
+    flat = torch.cat((lum.reshape(-1), lum.new_full((1,), math.nan)))
+    rows_at = row_index.view(rows, 1, -1, 1)
+    cols_at = col_index.view(1, cols, 1, -1)
+    index = torch.where((rows_at >= 0) & (cols_at >= 0), rows_at * width + cols_at, height * width)
+    index = index.reshape(rows, cols, -1)
+    values, which = flat[index].nanmedian(dim=-1)
+    return values, index.gather(-1, which.unsqueeze(-1)).squeeze(-1)
 
 
 def _surroundings(cells: torch.Tensor) -> torch.Tensor:
-    """(R, Cc, C) median of the cells within SURROUNDINGS_DEG of each cell, on the sphere."""
-    rows, cols, _ = cells.shape
+    """(R, Cc) flat index (into R Cc) of the cell holding the median of the cells within
+    SURROUNDINGS_DEG of each cell, on the sphere."""
+    rows, cols = cells.shape
     row_deg, col_deg = 180.0 / rows, 360.0 / cols
     reach_rows = max(1, math.ceil(SURROUNDINGS_DEG / row_deg))
-    out = torch.empty_like(cells)
+    out = torch.empty(rows, cols, dtype=torch.int64)
     for row in range(rows):
         sin_theta = math.sin((row + 0.5) * math.pi / rows)
         reach_cols = min(cols // 2, math.ceil(SURROUNDINGS_DEG / (col_deg * max(sin_theta, 1e-3))))
         near_rows = torch.arange(max(0, row - reach_rows), min(rows, row + reach_rows + 1))
         offsets = torch.arange(-reach_cols, reach_cols + 1)
         near_cols = (torch.arange(cols).unsqueeze(1) + offsets) % cols  # (Cc, k)
-        window = cells[near_rows][:, near_cols]  # (r, Cc, k, C)
-        out[row] = window.permute(1, 3, 0, 2).reshape(cols, cells.shape[2], -1).median(-1).values
+        index = (near_rows.view(-1, 1, 1) * cols + near_cols).permute(1, 0, 2).reshape(cols, -1)
+        _, which = cells.reshape(-1)[index].median(dim=-1)
+        out[row] = index.gather(1, which.unsqueeze(1)).squeeze(1)
     return out
 
 
-def _upsample(cells: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """(H, W, C) bilinear interpolation of (R, Cc, C) cell values at the pixel centres,
-    wrapping round in azimuth and held at the first and last cell rows."""
+def _bilinear(cells: torch.Tensor, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """(n, C) bilinear interpolation of (R, Cc, C) cell values at pixel rows ``y`` and columns
+    ``x`` (pixel centres of an H x W image, given as ``(y + 0.5) R / H - 0.5`` and the same in
+    x, in cells), wrapping round in azimuth and held at the first and last cell rows."""
     rows, cols, _ = cells.shape
-    y = ((torch.arange(height, dtype=cells.dtype) + 0.5) * rows / height - 0.5).clamp(0, rows - 1)
-    x = (torch.arange(width, dtype=cells.dtype) + 0.5) * cols / width - 0.5
+    y = y.clamp(0, rows - 1)
     y0 = y.floor().long().clamp_max(rows - 1)
     y1 = (y0 + 1).clamp_max(rows - 1)
     x0 = x.floor().long()
-    wy, wx = (y - y0).view(-1, 1, 1), (x - x0).view(1, -1, 1)
+    wy, wx = (y - y0).unsqueeze(-1), (x - x0).unsqueeze(-1)
     x0, x1 = x0 % cols, (x0 + 1) % cols
-    top = cells[y0][:, x0] * (1 - wx) + cells[y0][:, x1] * wx
-    bottom = cells[y1][:, x0] * (1 - wx) + cells[y1][:, x1] * wx
+    top = cells[y0, x0] * (1 - wx) + cells[y0, x1] * wx
+    bottom = cells[y1, x0] * (1 - wx) + cells[y1, x1] * wx
     return top * (1 - wy) + bottom * wy
 
 
-def _neighbour_minimum(labels: torch.Tensor) -> torch.Tensor:
-    """For each pixel, the least label among itself and its 8 neighbours on the sphere
-    (columns wrap; the first and last rows also touch the pixel half a turn round)."""
-    height, width = labels.shape
-    padded = torch.cat((labels[:1].roll(width // 2, 1), labels, labels[-1:].roll(width // 2, 1)))
-    best = labels
+def _level(cells: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """(H, W) the bilinear interpolation of (R, Cc) cell values at every pixel centre (as
+    :func:`_bilinear`), separably: along the rows of cells first, then across."""
+    rows, cols = cells.shape
+    y = ((torch.arange(height, dtype=cells.dtype) + 0.5) * rows / height - 0.5).clamp(0, rows - 1)
+    y0 = y.floor().long().clamp_max(rows - 1)
+    y1 = (y0 + 1).clamp_max(rows - 1)
+    wy = (y - y0).unsqueeze(1)
+    by_row = cells[y0] * (1 - wy) + cells[y1] * wy  # (H, Cc)
+    x = (torch.arange(width, dtype=cells.dtype) + 0.5) * cols / width - 0.5
+    x0 = x.floor().long()
+    wx = x - x0
+    return by_row[:, x0 % cols] * (1 - wx) + by_row[:, (x0 + 1) % cols] * wx
+
+
+def _neighbours(pixel: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """(8, n) flat indices of the 8 neighbours on the sphere of the flat pixels ``pixel``:
+    columns wrap round, and the row above the first (below the last) is the first (last)
+    row itself, half a turn round (the pixels that meet across the pole)."""
+    ys, xs = pixel // width, pixel % width
+    out = []
     for dy in (-1, 0, 1):
-        rows = padded[1 + dy : 1 + dy + height]
+        y = ys + dy
+        over = (y < 0) | (y >= height)
+        turn = torch.where(over, width // 2, 0)
+        y = y.clamp(0, height - 1)
         for dx in (-1, 0, 1):
             if dy or dx:
-                best = torch.minimum(best, rows.roll(-dx, 1))
-    return best
+                out.append(y * width + (xs + dx + turn) % width)
+    return torch.stack(out)
 
 
-def _components(mask: torch.Tensor) -> torch.Tensor:
-    """(H, W) labels of the touching groups of ``mask`` (0 outside; 1, 2, ... inside), with
-    the touching rule of :func:`_neighbour_minimum`, by label propagation along the pairs of
+def _components(pixel: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Labels 0, 1, ... of the touching groups of the flat pixels ``pixel`` (sorted), with
+    the touching rule of :func:`_neighbours`, by label propagation along the pairs of
     touching pixels with pointer jumping (a few passes, whatever a group's length)."""
-    height, width = mask.shape
-    flat_mask = mask.reshape(-1)
-    pixel = flat_mask.nonzero().squeeze(1)
-    out = torch.zeros(height * width, dtype=torch.int64)
     if not len(pixel):
-        return out.view(height, width)
-    position = torch.full((height * width,), -1, dtype=torch.int64)
-    position[pixel] = torch.arange(len(pixel))
-    ys, xs = pixel // width, pixel % width
-    ends: list[tuple[torch.Tensor, torch.Tensor]] = []
-    steps = [(0, 1, ys >= 0), (1, -1, ys < height - 1), (1, 0, ys < height - 1),
-             (1, 1, ys < height - 1), (0, width // 2, (ys == 0) | (ys == height - 1))]  # fmt: skip
-    for dy, dx, valid in steps:
-        other = (ys + dy).clamp_max(height - 1) * width + (xs + dx) % width
-        touching = valid & flat_mask[other]
-        ends.append((touching.nonzero().squeeze(1), position[other[touching]]))
-    first = torch.cat([a for a, _ in ends])
-    second = torch.cat([b for _, b in ends])
+        return pixel.new_zeros(0)
+    around = _neighbours(pixel, height, width)  # (8, n)
+    other = torch.searchsorted(pixel, around).clamp_max(len(pixel) - 1)  # no image-sized table
+    touching = pixel[other] == around
+    first = torch.arange(len(pixel)).expand(8, -1)[touching]
+    second = other[touching]
     label = torch.arange(len(pixel))
     while True:
         least = torch.minimum(label[first], label[second])
@@ -240,9 +265,14 @@ def _components(mask: torch.Tensor) -> torch.Tensor:
         if torch.equal(spread, label):
             break
         label = spread
-    _, group = torch.unique(label, return_inverse=True)
-    out[pixel] = group + 1
-    return out.view(height, width)
+    return torch.unique(label, return_inverse=True)[1]
+
+
+def _round_down(values: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``values`` (float64, >= 0) in ``dtype``, each rounded towards zero where rounding to
+    the nearest would raise it: a replaced pixel never gains light by its pixel type."""
+    near = values.to(dtype)
+    return torch.where(near.double() > values, torch.nextafter(near, torch.zeros_like(near)), near)
 
 
 def split_panorama(pixels: torch.Tensor, max_sources: int | None = None) -> Split:
@@ -261,47 +291,70 @@ def split_panorama(pixels: torch.Tensor, max_sources: int | None = None) -> Spli
     if pixels.dim() != 3 or pixels.shape[-1] != 3 or pixels.shape[1] != 2 * pixels.shape[0]:
         raise LightfitError(f"expected a latlong panorama (H, 2H, 3), got {tuple(pixels.shape)}")
     height, width, _ = pixels.shape
-    wide = pixels.double()
-    lum = luminance(wide)  # (H, W)
-    omega = equirect_row_solid_angles(height, width).view(-1, 1).expand(height, width)
-    total = float((lum * omega).sum())
+    # The whole image is touched only by a few float32 passes; the pixels of the candidate
+    # sources (a small part of it) are then worked on alone, in float64.
+    lum = luminance(pixels.float())  # (H, W)
+    row_omega = equirect_row_solid_angles(height, width)  # (H,) float64
+    total = float((lum.double().sum(dim=1) * row_omega).sum())
+    labels = torch.zeros(height, width, dtype=torch.int64)
     if total <= 0:
-        return Split(pixels.clone(), [], torch.zeros(height, width, dtype=torch.int64))
+        return Split(pixels.clone(), [], labels)
     mean = total / (4 * math.pi)
 
     rows = min(_CELL_ROWS, height)
     cols = min(2 * rows, width)
-    cells = _cell_medians(torch.cat((lum.unsqueeze(-1), wide), dim=-1), rows, cols)
-    around = _upsample(_surroundings(cells), height, width)  # (H, W, 4): luminance, RGB
-    level = around[..., 0]
+    cell_lum, cell_pixel = _cell_medians(lum, rows, cols)
+    around = _surroundings(cell_lum).view(-1)  # (R Cc) the cell holding each's surroundings
+    level_cells = cell_lum.reshape(-1)[around].view(rows, cols)
+    # The surroundings' colour: that of the pixel holding the median of the median cell.
+    colour_cells = (
+        pixels.reshape(-1, 3)[cell_pixel.reshape(-1)[around]].double().view(rows, cols, 3)
+    )
+    level = _level(level_cells, height, width)
 
-    bright = (lum >= SOURCE_CONTRAST * level) & (lum >= SOURCE_FLOOR * mean)
-    labels = _components(bright)
-    above = (lum > level) & ~bright
-    far = labels.max() + 1  # above every label: the rim takes a touching source's label
-    rim = _neighbour_minimum(torch.where(bright, labels, far))
-    labels = torch.where(bright, labels, torch.where(above & (rim < far), rim, 0))
-
-    directions = equirect_directions(height, width, dtype=torch.float64)
-    replacement = around[..., 1:].clamp_min(0.0)
-    replacement_lum = luminance(replacement)
-    scale = torch.where(replacement_lum > lum, lum / replacement_lum.clamp_min(1e-300), 1.0)
-    replacement = replacement * scale.unsqueeze(-1)
+    flat_lum, flat_level = lum.view(-1), level.view(-1)
+    bright = (flat_lum >= SOURCE_CONTRAST * flat_level) & (flat_lum >= SOURCE_FLOOR * mean)
+    core = bright.nonzero().squeeze(1)
+    group = _components(core, height, width)
+    # The rim: pixels touching a candidate, not bright, but above their surroundings at all
+    # (the anti-aliased edge); each takes the least label among the candidates it touches.
+    around_core = _neighbours(core, height, width)  # (8, n)
+    near = around_core.reshape(-1)
+    near_group = group.expand(8, -1).reshape(-1)
+    rim = ~bright[near] & (flat_lum[near] > flat_level[near])
+    rim_pixel, rim_slot = torch.unique(near[rim], return_inverse=True)
+    rim_group = torch.full((len(rim_pixel),), len(core), dtype=torch.int64).scatter_reduce(
+        0, rim_slot, near_group[rim], "amin"
+    )
+    pixel = torch.cat((core, rim_pixel))  # every pixel of a candidate, and its candidate
+    which = torch.cat((group, rim_group))
+    count = int(group.max()) + 1 if len(core) else 0
 
     found: list[tuple[float, int, Source]] = []
-    count = int(labels.max())
+    replacement = torch.zeros(0, 3, dtype=torch.float64)
     if count:
-        flat = labels.view(-1)
-        inside = flat > 0
-        which = flat[inside] - 1
-        removed = (wide - replacement).view(-1, 3)[inside]  # (n, 3) dL
-        weight = omega.reshape(-1)[inside]
-        dirs = directions.view(-1, 3)[inside]
+        ys, xs = pixel // width, pixel % width
+        values = pixels.reshape(-1, 3)[pixel].double()  # (n, 3)
+        replacement = _bilinear(
+            colour_cells,
+            (ys.double() + 0.5) * rows / height - 0.5,
+            (xs.double() + 0.5) * cols / width - 0.5,
+        ).clamp_min(0.0)
+        replacement_lum, value_lum = luminance(replacement), luminance(values)
+        scale = torch.where(
+            replacement_lum > value_lum, value_lum / replacement_lum.clamp_min(1e-300), 1.0
+        )
+        replacement = replacement * scale.unsqueeze(-1)
+        removed = values - replacement  # (n, 3) dL
+        weight = row_omega[ys]
+        uv = torch.stack(((xs.double() + 0.5) / width, (ys.double() + 0.5) / height), dim=-1)
+        dirs = uv_to_direction(uv)
         moments = torch.zeros(count, 3, 3, dtype=torch.float64)  # (source, channel, xyz)
         moments.index_add_(0, which, (removed * weight.unsqueeze(-1)).unsqueeze(-1) * dirs[:, None])
         removed_lum = luminance(removed).clamp_min(0.0) * weight
         flux = torch.zeros(count, dtype=torch.float64).index_add_(0, which, removed_lum)
-        values = wide.view(-1, 3)[inside]
+        order = torch.argsort(which, stable=True)
+        bounds = torch.cumsum(torch.bincount(which, minlength=count), 0).tolist()
         for k in range(count):
             if flux[k] < MIN_SOURCE_SHARE * total:
                 continue
@@ -310,7 +363,7 @@ def split_panorama(pixels: torch.Tensor, max_sources: int | None = None) -> Spli
                 continue
             direction = axis / axis.norm()
             rgb = (moments[k] @ direction).clamp_min(0.0) / math.pi
-            mine = which == k
+            mine = order[(bounds[k - 1] if k else 0) : bounds[k]]
             angles = torch.acos((dirs[mine] @ direction).clamp(-1.0, 1.0))
             spread = angles.square() + weight[mine] / (2 * math.pi)
             share = removed_lum[mine]
@@ -318,29 +371,27 @@ def split_panorama(pixels: torch.Tensor, max_sources: int | None = None) -> Spli
             radius = min(math.sqrt(2.0 * mean_square), math.pi)
             if 2.0 * radius > math.radians(MAX_SOURCE_DEG):
                 continue
-            found.append(
-                (
-                    float(luminance(rgb)),
-                    k,
-                    Source(
-                        direction=direction,
-                        rgb=rgb,
-                        angle_deg=math.degrees(2.0 * radius),
-                        solid_angle_sr=2.0 * math.pi * (1.0 - math.cos(radius)),
-                        clipped=_clipped(values[mine]),
-                        pixels=int(mine.sum()),
-                    ),
-                )
+            source = Source(
+                direction=direction,
+                rgb=rgb,
+                angle_deg=math.degrees(2.0 * radius),
+                solid_angle_sr=2.0 * math.pi * (1.0 - math.cos(radius)),
+                clipped=_clipped(values[mine]),
+                pixels=len(mine),
             )
+            found.append((float(luminance(rgb)), k, source))
     found.sort(key=lambda item: -item[0])
     if max_sources is not None:
         found = found[:max_sources]
     keep = torch.zeros(count + 1, dtype=torch.int64)
     for rank, (_, k, _) in enumerate(found):
         keep[k + 1] = rank + 1
-    labels = keep[labels]
-    taken = (labels > 0).unsqueeze(-1)
-    residual = torch.where(taken, replacement.to(pixels.dtype), pixels)
+    residual = pixels.clone()
+    if found:
+        rank = keep[which + 1]
+        taken = rank > 0
+        labels.view(-1)[pixel[taken]] = rank[taken]
+        residual.view(-1, 3)[pixel[taken]] = _round_down(replacement[taken], pixels.dtype)
     return Split(residual, [source for _, _, source in found], labels)
 
 
@@ -423,7 +474,8 @@ class ResidualLights:
         ambient: (3,) the residual's constant part: the mean of its probe radiance over the
             sphere (l = 0), divided by ``ka``: what an engine without IBL adds instead.
         ambient_sh: (9, 3) ``dense.ambient_sh`` of the residual's probe radiance.
-        rel_rmse_dense: the dense error of lights + IBL(residual) against the true IBL.
+        rel_rmse: the error of lights + IBL(residual) against the true IBL at the probe
+            normals; rel_rmse_dense: the same at ``dense.dense_normals()``.
         light_share: the lights' share of the diffuse light: the sum over the dense normals of
             the lights' shading over that of the true IBL, both as luminance.
     """
@@ -433,48 +485,70 @@ class ResidualLights:
     radiance: torch.Tensor
     ambient: torch.Tensor
     ambient_sh: torch.Tensor
+    rel_rmse: float
     rel_rmse_dense: float
     light_share: float
 
 
+def _relative(error: torch.Tensor, truth: torch.Tensor) -> float:
+    scale = float(truth.norm())
+    return float(error.norm()) / scale if scale > 0 else float(error.norm())
+
+
 def residual_lights(
-    pixels: torch.Tensor, max_sources: int | None = None, ka: float = 1.0
+    pixels: torch.Tensor,
+    max_sources: int | None = None,
+    ka: float = 1.0,
+    normals: torch.Tensor | None = None,
 ) -> ResidualLights:
     """Split a latlong panorama (:func:`split_panorama`) and score its lights + residual.
+
+    The true and the residual IBL are the probe step's, from the cell moments of both
+    images (``ibl.MomentAccumulator``), at ``normals`` and at ``dense.dense_normals()``.
 
     Args:
         pixels: (H, 2H, 3) the panorama, as :func:`split_panorama` takes it.
         max_sources: keep at most this many sources (``--lights N``); None: all (``auto``).
         ka: the ambient coefficient the record's ``ambient`` is for (> 0).
+        normals: (P, 3) the probe normals ``rel_rmse`` is measured at; default
+            ``frames.probe_normals(limits.FITTING_FACES)``.
 
     Returns:
-        :class:`ResidualLights`; the true and the residual IBL are the probe step's
-        (``ibl.probe_radiance``) at ``dense.dense_normals()``.
+        :class:`ResidualLights`.
     """
     if not ka > 0:
         raise LightfitError(f"residual mode needs ka > 0 for its constant ambient, got {ka}")
     split = split_panorama(pixels, max_sources)
-    normals = dense_normals(torch.float64)
-    both = probe_radiance(torch.stack((pixels.float(), split.residual.float())), normals)
-    truth, residual = both[0].double(), both[1].double()
+    normals = probe_normals(FITTING_FACES) if normals is None else normals
+    dense = dense_normals(torch.float64)
+    height, width, _ = pixels.shape
+    moments = MomentAccumulator(height, width)
+    rows = max(1, BLOCK_PIXELS // width)  # both images a block of rows at a time
+    for row in range(0, height, rows):
+        both = torch.stack((pixels[row : row + rows], split.residual[row : row + rows]))
+        moments.add(both.float().permute(0, 3, 1, 2).contiguous(), row)
+    at_probe, at_dense = moments.probe_radiance(normals.float(), dense.float())
     if split.sources:
         directions = torch.stack([source.direction for source in split.sources])
         radiance = torch.stack([source.rgb for source in split.sources])
     else:
         directions = radiance = torch.zeros(0, 3, dtype=torch.float64)
-    lights = shade(normals, torch.zeros(3, dtype=torch.float64), directions, radiance, 0.0)
-    scale = truth.norm()
-    error = (lights + residual - truth).norm()
-    coefficients = ambient_sh(residual, normals)
-    total = float(luminance(truth).sum())
+    none = torch.zeros(3, dtype=torch.float64)
+    lights = shade(normals.double(), none, directions, radiance, 0.0)
+    lights_dense = shade(dense, none, directions, radiance, 0.0)
+    truth, residual = at_probe.double().unbind(0)
+    truth_dense, residual_dense = at_dense.double().unbind(0)
+    coefficients = ambient_sh(residual_dense, dense)
+    total = float(luminance(truth_dense).sum())
     return ResidualLights(
         split=split,
         directions=directions,
         radiance=radiance,
-        ambient=coefficients[0] * float(sh_basis(normals[:1])[0, 0]) / ka,
+        ambient=coefficients[0] * float(sh_basis(dense[:1])[0, 0]) / ka,
         ambient_sh=coefficients,
-        rel_rmse_dense=float(error / scale) if float(scale) > 0 else float(error),
-        light_share=float(luminance(lights).sum()) / total if total > 0 else 0.0,
+        rel_rmse=_relative(lights + residual - truth, truth),
+        rel_rmse_dense=_relative(lights_dense + residual_dense - truth_dense, truth_dense),
+        light_share=float(luminance(lights_dense).sum()) / total if total > 0 else 0.0,
     )
 
 

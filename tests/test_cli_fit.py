@@ -22,7 +22,7 @@ from lightfit_torch.records import luminance
 
 RECORD_FIELDS = {
     "file", "path", "width", "height", "projection", "lights_requested", "ka", "ambient",
-    "lights", "rel_rmse", "rel_rmse_dense", "iterations", "converged", "options",
+    "lights", "rel_rmse", "rel_rmse_dense", "iterations", "converged", "ambient_sh", "options",
 }  # fmt: skip
 LIGHT_FIELDS = {"direction", "uv", "azimuth_deg", "elevation_deg", "rgb"}
 
@@ -50,7 +50,8 @@ def test_fits_the_bundled_samples_with_the_record_contract(tmp_path: Path) -> No
         assert set(record) - {"warnings"} == RECORD_FIELDS
         assert record["path"] == os.path.realpath(record["file"])
         assert record["options"] == {
-            "lights": 3, "ka": 1.0, "probe_faces": 1280, "projection": "auto"
+            "lights": 3, "ka": 1.0, "probe_faces": 1280, "projection": "auto",
+            "residual": False,
         }  # fmt: skip
         assert (record["width"], record["height"], record["lights_requested"]) == (1024, 512, 3)
         assert record["projection"] == "latlong"
@@ -290,7 +291,7 @@ def test_lights_auto_writes_the_count_and_its_curve(tmp_path: Path, capsys) -> N
         assert set(record) == RECORD_FIELDS | {"max_error", "met", "error_by_lights"}
         assert record["options"] == {
             "lights": "auto", "max_error": 0.01, "max_lights": 16, "ka": 1.0,
-            "probe_faces": 1280, "projection": "auto",
+            "probe_faces": 1280, "projection": "auto", "residual": False,
         }  # fmt: skip
         assert len(record["lights"]) == record["lights_requested"] == n_lights
         assert record["met"] and record["max_error"] == 0.01

@@ -200,7 +200,9 @@ def test_records_say_which_file_and_what_was_asked(tmp_path: Path) -> None:
     options = FitOptions(n_lights=2, probe_faces=320, readers=1, ka=0.5)
     record, missing = pipeline.fit_files([spelled, str(tmp_path / "missing.exr")], options)
     assert record["file"] == spelled and record["path"] == os.path.realpath(path)
-    assert record["options"] == {"lights": 2, "ka": 0.5, "probe_faces": 320, "projection": "auto"}
+    assert record["options"] == {
+        "lights": 2, "ka": 0.5, "probe_faces": 320, "projection": "auto", "residual": False
+    }
     assert missing["options"] == record["options"] and "error" in missing
     assert pipeline.find_work([spelled, path], skip=[path]) == []
 

@@ -201,7 +201,8 @@ def test_residual_lights_scores_the_sum_and_keeps_the_strongest() -> None:
     truth = probe_radiance(pixels[None], normals)[0].double()
     lights = shade(normals, torch.zeros(3, dtype=torch.float64), both.directions, both.radiance, 0)
     assert both.light_share == pytest.approx(
-        float(luminance(lights).sum() / luminance(truth).sum()), rel=1e-9
+        float(luminance(lights).sum() / luminance(truth).sum()),
+        rel=1e-6,  # float32 probe sums
     )
     residual = probe_radiance(both.split.residual[None], normals)[0].double()
     assert torch.allclose(both.ambient, residual.mean(dim=0), rtol=1e-3)  # even normals

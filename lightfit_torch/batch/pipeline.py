@@ -29,13 +29,14 @@ from typing import Any
 import torch
 
 from lightfit_torch.batch.interrupts import interrupt_after
+from lightfit_torch.batch.residual import ResidualNames, prepare_residual
 from lightfit_torch.count import fit_light_count
-from lightfit_torch.dense import dense_normals, dense_rel_rmse
+from lightfit_torch.dense import ambient_sh, dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.fit import fit_lights
 from lightfit_torch.frames import probe_normals
 from lightfit_torch.ibl import LayoutMomentAccumulator, MomentAccumulator, probe_radiance
-from lightfit_torch.io import Panorama, find_panoramas, open_panorama
+from lightfit_torch.io import Panorama, find_panoramas, open_panorama, writable_folder
 from lightfit_torch.limits import (
     AUTO_LIGHTS,
     AUTO_PROJECTION,
@@ -45,7 +46,14 @@ from lightfit_torch.limits import (
     MAX_LIGHTS,
     PROJECTION_CHOICES,
 )
-from lightfit_torch.records import error_record, file_identity, fit_record, identified
+from lightfit_torch.model import shade
+from lightfit_torch.records import (
+    BLACK_PANORAMA,
+    error_record,
+    file_identity,
+    fit_record,
+    identified,
+)
 
 __all__ = [
     "FitOptions",
@@ -61,11 +69,6 @@ __all__ = [
     "reader_for",
     "unfinished",
 ]
-
-# The warning on the record of a panorama without light to fit: its ambient and lights are
-# zero, an exact fit of nothing (converged, with a rel_rmse of 0 by convention), so the
-# warning is what says so; ``lightfit export`` leaves such records out.
-BLACK_PANORAMA = "the panorama is black (every pixel is zero): no light to fit"
 
 
 @dataclass(frozen=True)
@@ -88,6 +91,10 @@ class FitOptions:
         solver: the fit's backend, ``auto``, ``torch`` or ``native`` (``fit.fit_lights``).
         projection: the files' layout (``limits.PROJECTION_CHOICES``); ``auto`` tells each file's
             by its shape (2:1 latlong, 3:4 and 4:3 crosses, 6:1 strip).
+        residual: residual mode (``batch.residual``): the folder the residual environments
+            go to. Each panorama's lights are then its compact sources, at most ``n_lights``
+            (``auto``: all that qualify, at most ``max_lights``; no ``max_error``), beside its
+            residual; ``ka`` must be > 0. None: the paper's mode.
     """
 
     n_lights: int | str = 4
@@ -99,14 +106,27 @@ class FitOptions:
     projection: str = AUTO_PROJECTION
     max_error: float | None = None
     max_lights: int | None = None
+    residual: str | None = None
 
     def __post_init__(self) -> None:
         if self.solver not in BACKENDS:
             raise UsageError(f"--solver must be one of {', '.join(BACKENDS)}, got {self.solver!r}")
+        if self.residual is not None:
+            if self.max_error is not None:
+                raise UsageError(
+                    "--max-error has no use with --residual: the residual holds whatever the "
+                    "lights leave (--lights auto takes every source, up to --max-lights)"
+                )
+            if not (isinstance(self.ka, (int, float)) and self.ka > 0):
+                raise UsageError(
+                    f"--residual needs --ka > 0 (for its constant ambient), got {self.ka}"
+                )
         if self.n_lights == AUTO_LIGHTS:
-            if self.max_error is None:
+            if self.max_error is None and self.residual is None:
                 raise UsageError("--lights auto needs --max-error E")
-            if not (isinstance(self.max_error, (int, float)) and 0.0 < self.max_error < 1.0):
+            if self.residual is None and not (
+                isinstance(self.max_error, (int, float)) and 0.0 < self.max_error < 1.0
+            ):
                 raise UsageError(f"--max-error must be in (0, 1), got {self.max_error}")
             if self.max_lights is not None and not _whole_in(self.max_lights, 1, MAX_LIGHTS):
                 raise UsageError(
@@ -142,14 +162,17 @@ class FitOptions:
     def asked(self) -> dict[str, Any]:
         """What these options ask of a fit, as every record of ``fit_entries`` carries it
         (``"options"``), named as the command line's flags: ``lights`` (N or ``auto``, with
-        its ``max_error`` and ``max_lights``), ``ka``, ``probe_faces``, ``projection``. Two
-        runs that ask the same give the same records; the solver, batch size and readers
+        its ``max_error`` and ``max_lights``), ``ka``, ``probe_faces``, ``projection``, and
+        ``residual`` (whether in residual mode; where its folder is is not a choice of fit).
+        Two runs that ask the same give the same records; the solver, batch size and readers
         change how, not what, and are left out."""
         asked: dict[str, Any] = {"lights": self.n_lights}
         if self.n_lights == AUTO_LIGHTS:
-            asked["max_error"] = float(self.max_error)
+            if self.max_error is not None:
+                asked["max_error"] = float(self.max_error)
             asked["max_lights"] = self.max_lights or DEFAULT_MAX_LIGHTS
         asked.update(ka=float(self.ka), probe_faces=self.probe_faces, projection=self.projection)
+        asked["residual"] = self.residual is not None
         return asked
 
 
@@ -218,9 +241,18 @@ def prepare(
     )
 
 
-def reader_for(options: FitOptions) -> Callable[[str, int], Prepared | dict]:
-    """:func:`prepare` for the files of ``options`` (its projection), as readers call it."""
-    return partial(prepare, projection=options.projection)
+def reader_for(options: FitOptions) -> Callable[[Any, int], Prepared | dict]:
+    """What a reader does with a file of ``options``: :func:`prepare` it (its projection), or
+    in residual mode split it and make its record (``residual.prepare_residual``, which takes
+    a ``residual.ResidualJob``)."""
+    if options.residual is None:
+        return partial(prepare, projection=options.projection)
+    auto = options.n_lights == AUTO_LIGHTS
+    return partial(
+        prepare_residual, projection=options.projection, ka=options.ka,
+        max_sources=(options.max_lights or DEFAULT_MAX_LIGHTS) if auto else options.n_lights,
+        lights_requested=None if auto else options.n_lights,
+    )  # fmt: skip
 
 
 def fit_panoramas(
@@ -286,10 +318,22 @@ def fit_prepared(
         fit_record(
             p.path, p.width, p.height, options.ka, ambient, directions, radiance, rel_rmse,
             rel_rmse_dense, iterations, converged, _warnings(p), p.projection, light_count,
+            ambient_sh=_left_by(p.dense_targets, directions, radiance),
         )  # fmt: skip
         for p, (ambient, directions, radiance, rel_rmse, rel_rmse_dense, iterations, converged,
                 light_count) in zip(prepared, results, strict=True)
     ]  # fmt: skip
+
+
+def _left_by(dense_targets: torch.Tensor, directions: torch.Tensor, radiance: torch.Tensor):
+    """(9, 3) ``ambient_sh`` of the paper's mode: the SH of what the fitted lights leave of
+    the true IBL, on the dense normals (the lights unchanged)."""
+    normals = _dense_normals().double()
+    lights = shade(
+        normals, normals.new_zeros(3), directions.detach().double(),
+        radiance.detach().double().clamp_min(0.0), 0.0,
+    )  # fmt: skip
+    return ambient_sh(dense_targets.double() - lights, normals)
 
 
 def _warnings(prepared: Prepared) -> list[str]:
@@ -379,14 +423,17 @@ def _reader_pool(workers: int) -> ProcessPoolExecutor:
 
 
 def prepared_groups(
-    paths: Sequence[str],
+    paths: Sequence[Any],
     probe_faces: int,
     workers: int,
     window: int,
     batch_size: int,
-    work: Callable[[str, int], Prepared | dict] = prepare,
+    work: Callable[[Any, int], Prepared | dict] = prepare,
 ) -> Iterator[list[Prepared | dict]]:
     """:func:`prepare` every path, on ``workers`` processes, in input order, in groups to fit.
+
+    ``paths`` are what ``work`` takes for a file: its path, or (residual mode) a
+    ``residual.ResidualJob``, whose ``str`` is its path.
 
     A group is the next file as soon as it is read, with the files after it that are read
     by then, never waiting for one more (at most ``batch_size``): files are fitted as they
@@ -504,7 +551,7 @@ def _isolated(path: str, probe_faces: int, work: Callable) -> Prepared | dict:
             future = pool.submit(_portable, work, path, probe_faces)
         return _from_portable(future.result())
     except BrokenProcessPool:
-        return error_record(path, f"{path}: the reader process died on this file")
+        return error_record(str(path), f"{path}: the reader process died on this file")
     except BaseException:
         _stop_readers(pool)
         raise
@@ -567,17 +614,26 @@ def fit_files(paths: Sequence[str], options: FitOptions) -> Iterator[dict]:
     return fit_entries(find_work(paths), options)
 
 
-def fit_entries(entries: Sequence[tuple[str, str | None]], options: FitOptions) -> Iterator[dict]:
+def fit_entries(
+    entries: Sequence[tuple[str, str | None]],
+    options: FitOptions,
+    earlier: Iterable[dict] = (),
+) -> Iterator[dict]:
     """Records for the entries of :func:`find_work`, one each, in their order.
 
     Each is yielded as soon as it is fitted (files are fitted in the groups of
     :func:`prepared_groups`, at most ``options.batch_size`` together), with the file it is
-    of and what was asked (``records.identified``).
+    of and what was asked (``records.identified``). In residual mode every residual is named
+    first (``residual.ResidualNames``; ``earlier``: the records of an earlier run of the same
+    output, whose residuals may be replaced by their panoramas' new ones).
     """
     normals = probe_normals(options.probe_faces)
     readers = options.readers or os.cpu_count() or 1
     asked = options.asked
-    readable = [path for path, message in entries if message is None]
+    readable: Sequence[Any] = [path for path, message in entries if message is None]
+    if options.residual is not None:
+        writable_folder(options.residual)  # created, and checked before any file is read
+        readable = ResidualNames(options.residual, earlier, readable).jobs(readable)
     # due[k]: the error records of the paths before the k-th readable file (and after the last).
     due: list[list[dict]] = [[]]
     for path, message in entries:

@@ -92,6 +92,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="progress bar on standard error (default: when it is a terminal)",
     )  # fmt: skip
     parser.add_argument(
+        "--residual", default=None, metavar="DIR",
+        help="residual mode: split each panorama into its compact light sources (the lights: "
+        "at most --lights N, fewer where fewer qualify; auto: every one, up to --max-lights) "
+        "and a residual environment, the panorama less those sources, written to "
+        "DIR/NAME.exr (OpenEXR at the input's size and pixel type; never over a file it did "
+        "not make): lights + the residual's IBL give the panorama's light; latlong only",
+    )  # fmt: skip
+    parser.add_argument(
         "--export", default=None, metavar="FORMAT",
         help=f"also write each fitted record to --export-dir as {', '.join(EXPORT_FORMATS)} "
         "(see `lightfit export`)",
@@ -225,6 +233,7 @@ class _Output:
                 raise UsageError(f"{self.flag}: is the input file {victim}{where}: not written")
         self.retry_errors = args.retry_errors
         self.resumed = self.stale = self.stream = None
+        self.earlier: list[dict] = []  # the records already there (their residuals are ours)
         self.replaces = False
         self.path = self.target
         if self.target.exists() and not (self.target.is_file() or self.target.is_dir()):
@@ -234,6 +243,8 @@ class _Output:
             return
         existing = read_output(self.target, self.flag)
         partial = read_output(self.partial, f"{self.flag}: {self.partial}")
+        for held in (existing, partial):
+            self.earlier += [] if held is None else held.records
         if args.resume:
             self.resumed = partial or existing
             self.replaces = partial is not None
@@ -334,6 +345,7 @@ def _fit(args: argparse.Namespace, progress: _Progress) -> int:
         from lightfit_torch.batch.pipeline import FitOptions, find_work, fit_entries, unfinished
         from lightfit_torch.batch.ray import connect, fit_entries_on_ray
         from lightfit_torch.engines import Exporter, NoLightsError
+        from lightfit_torch.io import writable_folder
         from lightfit_torch.records import dumps
 
     options = FitOptions(
@@ -346,6 +358,7 @@ def _fit(args: argparse.Namespace, progress: _Progress) -> int:
         projection=args.projection,
         max_error=args.max_error,
         max_lights=args.max_lights,
+        residual=args.residual,
     )
     if (args.resume or args.retry_errors) and args.out == "-":
         raise UsageError("--resume and --retry-errors need --out FILE")
@@ -356,6 +369,8 @@ def _fit(args: argparse.Namespace, progress: _Progress) -> int:
             "--resume keeps the records in --out, --force replaces them: give one of them"
         )
     if args.engine == "ray":
+        if args.residual is not None:
+            raise UsageError("--residual goes with --engine local (the readers write it)")
         if args.readers is not None:
             raise UsageError("--readers goes with --engine local (on Ray the fitting actors read)")
     elif args.ray_address is not None or args.workers is not None:
@@ -368,6 +383,8 @@ def _fit(args: argparse.Namespace, progress: _Progress) -> int:
     output = None if args.out == "-" else _Output(args, inputs, options.asked)
     if args.export is not None:
         _refuse_export_over(args, inputs, output)
+    if args.residual is not None:
+        writable_folder(args.residual)  # before any fit: an unwritable folder costs none
     entries = found if output is None else unfinished(found, output.done())
     cluster = connect(args.ray_address, args.workers) if args.engine == "ray" else None
     if cluster is None and entries and args.solver != "torch":
@@ -392,7 +409,7 @@ def _fit(args: argparse.Namespace, progress: _Progress) -> int:
     fitted = failed = 0
     progress.start(len(entries))
     if cluster is None:
-        records = fit_entries(entries, options)
+        records = fit_entries(entries, options, [] if output is None else output.earlier)
     else:
         said: set[str] = set()
 

@@ -78,7 +78,8 @@ def _exr_library_call() -> Iterator[None]:
 class ExrSource:
     """The first part of an OpenEXR file, decoded by the bindings a block of chunks at a time.
 
-    A ``read.PixelSource``: ``height``, ``width``, ``blocks(max_pixels)``, ``close()``.
+    A ``read.PixelSource``: ``height``, ``width``, ``pixel_type`` (``half`` where every RGB
+    channel is, else ``float``), ``blocks(max_pixels)``, ``close()``.
 
     Args:
         name: the file's path; the bindings open it themselves.
@@ -114,6 +115,7 @@ class ExrSource:
         half = all(channels[channel][0] == _EXR_HALF for channel in self._names)
         self._pixel_type = Imath.PixelType(Imath.PixelType.HALF if half else Imath.PixelType.FLOAT)
         self._dtype = np.float16 if half else np.float32
+        self.pixel_type = "half" if half else "float"
         if tiled:
             tiles = attributes.get("tiles", b"")
             if len(tiles) != 9:

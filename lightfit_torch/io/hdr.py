@@ -86,7 +86,8 @@ class _ByteStream:
 class HdrSource:
     """A Radiance RGBE / XYZE file, decoded here a block of scanlines at a time.
 
-    A ``read.PixelSource``: ``height``, ``width``, ``blocks(max_pixels)``, ``close()``.
+    A ``read.PixelSource``: ``height``, ``width``, ``pixel_type`` (``rgbe``),
+    ``blocks(max_pixels)``, ``close()``.
 
     Args:
         file: the open file, unbuffered, which this source now owns.
@@ -97,6 +98,8 @@ class HdrSource:
         Malformed: for a bad header, FORMAT, EXPOSURE / COLORCORR, or resolution line, or a
             size too large to read.
     """
+
+    pixel_type = "rgbe"
 
     def __init__(self, file: BinaryIO, size: int, head: bytes) -> None:
         self._file = file

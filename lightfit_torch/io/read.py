@@ -99,12 +99,16 @@ class Panorama:
             the top.
         warnings: one-line notes about what was repaired or ignored while reading.
         projection: its layout (``layouts.PROJECTIONS``; W = 2 H for ``latlong``).
+        pixel_type: how the file stores its pixels: ``half`` or ``float`` (OpenEXR; ``float``
+            also for 32-bit unsigned channels), ``rgbe`` (Radiance). A half or float file's
+            ``pixels`` hold its stored values exactly (negative ones clamped).
     """
 
     path: str
     pixels: torch.Tensor
     warnings: list[str] = field(default_factory=list)
     projection: str = "latlong"
+    pixel_type: str = "float"
 
 
 @dataclass(frozen=True)
@@ -127,10 +131,12 @@ class PixelSource(Protocol):
 
     Attributes:
         height, width: the image's size in pixels, as stored.
+        pixel_type: ``half``, ``float`` or ``rgbe`` (:class:`Panorama`'s).
     """
 
     height: int
     width: int
+    pixel_type: str
 
     def blocks(self, max_pixels: int) -> Iterator[tuple[int, int, np.ndarray]]:
         """Every pixel once: (row, col, (3, n, k) float32 planes R, G, B), not yet validated.
@@ -156,6 +162,7 @@ class PanoramaReader:
         path: the path, as given.
         height, width: the size in pixels.
         projection: the image's layout (``layouts.PROJECTIONS``), resolved from ``auto``.
+        pixel_type: how the file stores its pixels (:class:`Panorama`'s).
         warnings: one-line notes about what was repaired or ignored; the note about clamped
             negative values is added once :meth:`blocks` has handed out the last block.
     """
@@ -170,6 +177,7 @@ class PanoramaReader:
         self.path = path
         self.height, self.width = source.height, source.width
         self.projection = projection
+        self.pixel_type = source.pixel_type
         self.warnings = warnings
         self._source = source
 
@@ -308,7 +316,10 @@ def read_panorama(path: str | os.PathLike[str], projection: str = AUTO_PROJECTIO
             rows, cols = block.planes.shape[1:]
             window = pixels[block.row : block.row + rows, block.col : block.col + cols]
             window[...] = block.planes.transpose(1, 2, 0)
-    return Panorama(reader.path, torch.from_numpy(pixels), reader.warnings, reader.projection)
+    return Panorama(
+        reader.path, torch.from_numpy(pixels), reader.warnings, reader.projection,
+        reader.pixel_type,
+    )  # fmt: skip
 
 
 def load_panorama(path: str | os.PathLike[str], projection: str = AUTO_PROJECTION) -> torch.Tensor:
