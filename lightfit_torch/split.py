@@ -61,6 +61,7 @@ import torch
 
 from lightfit_torch.dense import ambient_sh, dense_normals
 from lightfit_torch.errors import LightfitError
+from lightfit_torch.fit import fit_lights
 from lightfit_torch.frames import (
     equirect_directions,
     equirect_row_solid_angles,
@@ -246,8 +247,10 @@ def _neighbours(pixel: torch.Tensor, height: int, width: int) -> torch.Tensor:
 
 def _components(pixel: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """Labels 0, 1, ... of the touching groups of the flat pixels ``pixel`` (sorted), with
-    the touching rule of :func:`_neighbours`, by label propagation along the pairs of
-    touching pixels with pointer jumping (a few passes, whatever a group's length)."""
+    the touching rule of :func:`_neighbours`: every pixel points at a root, each pass hooks
+    the larger root of every touching pair under the smaller and then points every pixel at
+    its root again (pointer jumping), until no pair joins two roots (a few passes, whatever
+    a group's shape)."""
     if not len(pixel):
         return pixel.new_zeros(0)
     around = _neighbours(pixel, height, width)  # (8, n)
@@ -255,17 +258,20 @@ def _components(pixel: torch.Tensor, height: int, width: int) -> torch.Tensor:
     touching = pixel[other] == around
     first = torch.arange(len(pixel)).expand(8, -1)[touching]
     second = other[touching]
-    label = torch.arange(len(pixel))
+    parent = torch.arange(len(pixel))
     while True:
-        least = torch.minimum(label[first], label[second])
-        spread = label.scatter_reduce(0, first, least, "amin").scatter_reduce(
-            0, second, least, "amin"
-        )
-        spread = spread[spread]  # a label is a pixel of its own group: take that one's label
-        if torch.equal(spread, label):
+        a, b = parent[first], parent[second]
+        joins = a != b
+        if not bool(joins.any()):
             break
-        label = spread
-    return torch.unique(label, return_inverse=True)[1]
+        low, high = torch.minimum(a, b)[joins], torch.maximum(a, b)[joins]
+        parent = parent.scatter_reduce(0, high, low, "amin")  # roots only: no cycle
+        while True:
+            jumped = parent[parent]
+            if torch.equal(jumped, parent):
+                break
+            parent = jumped
+    return torch.unique(parent, return_inverse=True)[1]
 
 
 def _round_down(values: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -500,18 +506,24 @@ def residual_lights(
     max_sources: int | None = None,
     ka: float = 1.0,
     normals: torch.Tensor | None = None,
+    refined: bool = True,
 ) -> ResidualLights:
     """Split a latlong panorama (:func:`split_panorama`) and score its lights + residual.
 
     The true and the residual IBL are the probe step's, from the cell moments of both
     images (``ibl.MomentAccumulator``), at ``normals`` and at ``dense.dense_normals()``.
+    The lights are the sources' (computed from the removed pixels), or, with ``refined``,
+    those lights refined by the solver (``fit.fit_lights``, ambient off) to the IBL of what
+    was removed where that measures better on the dense normals and every light stays on its
+    source (:func:`_refined`).
 
     Args:
         pixels: (H, 2H, 3) the panorama, as :func:`split_panorama` takes it.
         max_sources: keep at most this many sources (``--lights N``); None: all (``auto``).
         ka: the ambient coefficient the record's ``ambient`` is for (> 0).
-        normals: (P, 3) the probe normals ``rel_rmse`` is measured at; default
-            ``frames.probe_normals(limits.FITTING_FACES)``.
+        normals: (P, 3) the probe normals ``rel_rmse`` is measured at (and the refinement
+            fitted on); default ``frames.probe_normals(limits.FITTING_FACES)``.
+        refined: whether to try the refinement.
 
     Returns:
         :class:`ResidualLights`.
@@ -534,10 +546,15 @@ def residual_lights(
     else:
         directions = radiance = torch.zeros(0, 3, dtype=torch.float64)
     none = torch.zeros(3, dtype=torch.float64)
-    lights = shade(normals.double(), none, directions, radiance, 0.0)
-    lights_dense = shade(dense, none, directions, radiance, 0.0)
     truth, residual = at_probe.double().unbind(0)
     truth_dense, residual_dense = at_dense.double().unbind(0)
+    fitted = refined and _refined(
+        split.sources, truth - residual, normals.double(), truth_dense - residual_dense, dense
+    )
+    if fitted:
+        directions, radiance = fitted
+    lights = shade(normals.double(), none, directions, radiance, 0.0)
+    lights_dense = shade(dense, none, directions, radiance, 0.0)
     coefficients = ambient_sh(residual_dense, dense)
     total = float(luminance(truth_dense).sum())
     return ResidualLights(
@@ -550,6 +567,58 @@ def residual_lights(
         rel_rmse_dense=_relative(lights_dense + residual_dense - truth_dense, truth_dense),
         light_share=float(luminance(lights_dense).sum()) / total if total > 0 else 0.0,
     )
+
+
+def _refined(
+    sources: list[Source],
+    removed: torch.Tensor,
+    normals: torch.Tensor,
+    removed_dense: torch.Tensor,
+    dense: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The sources' lights refined to ``removed`` (P, 3), the probe radiance of what the
+    split took out, at ``normals`` (float64), by the batched solver (``fit.fit_lights``) with
+    the computed lights' directions as its one start, the ambient off: (directions,
+    radiance), or None where they do no better on the dense normals (against
+    ``removed_dense`` at ``dense``) or a light leaves its source (by more than its angular
+    radius, or a degree where that is more).
+
+    A computed light is the removed light itself, up to how a directional light shades where
+    a disc is cut by a normal's terminator (the error grows with the disc's size, about r^2):
+    the solver spreads that error over the sphere instead. On the samples the refined lights
+    were better on 23 of 24 views (courtyard 0.21 % to 0.10 % dense; bench/split_quality.py).
+    """
+    if not sources:
+        return None
+    directions = torch.stack([source.direction for source in sources])
+    radiance = torch.stack([source.rgb for source in sources])
+    none = torch.zeros(1, 3, dtype=torch.float64)
+    refined = fit_lights(
+        removed[None].float(), normals.float(), len(sources), 0.0,
+        starts=directions[None, None].float(), dense_targets=removed_dense[None].float(),
+        dense_normals=dense.float(),
+    )  # fmt: skip
+    new_directions = refined.directions[0].double()
+    new_radiance = refined.radiance[0].double().clamp_min(0.0)
+    # The solver keeps a start's lights in their order; matched to the sources all the same.
+    order = (new_directions @ directions.T).argmax(dim=0)
+    if len(set(order.tolist())) != len(sources):
+        return None
+    new_directions, new_radiance = new_directions[order], new_radiance[order]
+    if not (
+        bool(torch.isfinite(new_directions).all()) and bool(torch.isfinite(new_radiance).all())
+    ):
+        return None
+    reach = torch.tensor([math.radians(max(s.angle_deg / 2.0, 1.0)) for s in sources])
+    if bool(((new_directions * directions).sum(-1) < torch.cos(reach)).any()):
+        return None
+
+    def error(d: torch.Tensor, r: torch.Tensor) -> float:
+        return float((shade(dense, none[0], d, r, 0.0) - removed_dense).norm())
+
+    if error(new_directions, new_radiance) >= error(directions, radiance):
+        return None
+    return new_directions, new_radiance
 
 
 def _clipped(values: torch.Tensor) -> bool:

@@ -208,3 +208,16 @@ def test_residual_lights_scores_the_sum_and_keeps_the_strongest() -> None:
     assert torch.allclose(both.ambient, residual.mean(dim=0), rtol=1e-3)  # even normals
     nothing = residual_lights(torch.full((HEIGHT, 2 * HEIGHT, 3), 0.5))
     assert nothing.directions.shape == (0, 3) and nothing.light_share == 0.0
+
+
+def test_the_refined_lights_measure_no_worse_and_stay_on_their_sources() -> None:
+    centres = _separated(2, 60, torch.Generator().manual_seed(11))
+    pixels, _ = _discs_on_sky(centres, 10.0, torch.tensor([[20.0] * 3, [12.0] * 3]))
+    computed = residual_lights(pixels, refined=False)
+    refined = residual_lights(pixels)
+    assert len(computed.split.sources) == 2
+    # Two 20-degree discs: the computed lights err at the discs' terminators, the refined less.
+    assert refined.rel_rmse_dense < computed.rel_rmse_dense
+    for direction, source in zip(refined.directions, refined.split.sources, strict=True):
+        assert float(direction @ source.direction) >= math.cos(math.radians(source.angle_deg / 2))
+    assert torch.equal(refined.split.residual, computed.split.residual)
