@@ -55,8 +55,11 @@ Convention:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 
+import numpy as np
 import torch
 
 from lightfit_torch.dense import ambient_sh, dense_normals
@@ -85,9 +88,13 @@ __all__ = [
     "Source",
     "LightSize",
     "ResidualLights",
+    "SKETCH_ROWS",
+    "PanoramaSketch",
     "Split",
-    "residual_lights",
     "light_sizes",
+    "residual_lights",
+    "sizes_of",
+    "source_table",
     "split_panorama",
 ]
 
@@ -102,6 +109,8 @@ SURROUNDINGS_DEG = 20.0
 MAX_SOURCE_DEG = 25.0
 # The least share of the panorama's light (luminance times solid angle) a source carries.
 MIN_SOURCE_SHARE = 0.002
+# Rows of the sketch the paper's mode measures sizes on (``PanoramaSketch``): 1.4 degrees.
+SKETCH_ROWS = 128
 # A plateau of at least this many pixels at one white value makes a source clipped.
 CLIPPED_PIXELS = 5
 # Cells the surroundings are measured on: about 5.6 degrees (rows) at most.
@@ -178,21 +187,32 @@ def _cell_medians(lum: torch.Tensor, rows: int, cols: int) -> tuple[torch.Tensor
     return values, index.gather(-1, which.unsqueeze(-1)).squeeze(-1)
 
 
-def _surroundings(cells: torch.Tensor) -> torch.Tensor:
-    """(R, Cc) flat index (into R Cc) of the cell holding the median of the cells within
-    SURROUNDINGS_DEG of each cell, on the sphere."""
-    rows, cols = cells.shape
+@lru_cache(maxsize=8)
+def _surroundings_table(rows: int, cols: int) -> tuple[torch.Tensor, ...]:
+    """Per cell row, the (Cc, k) flat indices of the cells within SURROUNDINGS_DEG of each of
+    its cells on the sphere (the reach in azimuth widening towards the poles)."""
     row_deg, col_deg = 180.0 / rows, 360.0 / cols
     reach_rows = max(1, math.ceil(SURROUNDINGS_DEG / row_deg))
-    out = torch.empty(rows, cols, dtype=torch.int64)
+    tables = []
     for row in range(rows):
         sin_theta = math.sin((row + 0.5) * math.pi / rows)
         reach_cols = min(cols // 2, math.ceil(SURROUNDINGS_DEG / (col_deg * max(sin_theta, 1e-3))))
         near_rows = torch.arange(max(0, row - reach_rows), min(rows, row + reach_rows + 1))
         offsets = torch.arange(-reach_cols, reach_cols + 1)
         near_cols = (torch.arange(cols).unsqueeze(1) + offsets) % cols  # (Cc, k)
-        index = (near_rows.view(-1, 1, 1) * cols + near_cols).permute(1, 0, 2).reshape(cols, -1)
-        _, which = cells.reshape(-1)[index].median(dim=-1)
+        index = (near_rows.view(-1, 1, 1) * cols + near_cols).permute(1, 0, 2)
+        tables.append(index.reshape(cols, -1))
+    return tuple(tables)
+
+
+def _surroundings(cells: torch.Tensor) -> torch.Tensor:
+    """(R, Cc) flat index (into R Cc) of the cell holding the median of the cells within
+    SURROUNDINGS_DEG of each cell, on the sphere (:func:`_surroundings_table`)."""
+    rows, cols = cells.shape
+    flat = cells.reshape(-1)
+    out = torch.empty(rows, cols, dtype=torch.int64)
+    for row, index in enumerate(_surroundings_table(rows, cols)):
+        _, which = flat[index].median(dim=-1)
         out[row] = index.gather(1, which.unsqueeze(1)).squeeze(1)
     return out
 
@@ -417,6 +437,15 @@ class LightSize:
     source: int | None
 
 
+def source_table(sources: Sequence[Source]) -> torch.Tensor:
+    """(K, 6) float64 rows ``x, y, z, angle_deg, solid_angle_sr, clipped`` of ``sources``: what
+    :func:`sizes_of` takes, cheap to send between processes."""
+    return torch.tensor(
+        [[*s.direction.tolist(), s.angle_deg, s.solid_angle_sr, float(s.clipped)] for s in sources],
+        dtype=torch.float64,
+    ).reshape(-1, 6)
+
+
 def light_sizes(
     pixels: torch.Tensor, directions: torch.Tensor, split: Split | None = None
 ) -> list[LightSize]:
@@ -438,20 +467,26 @@ def light_sizes(
         One :class:`LightSize` per light, in the order of ``directions``.
     """
     split = split_panorama(pixels) if split is None else split
-    directions = directions.double()
+    return sizes_of(directions, source_table(split.sources), luminance(pixels.float()))
+
+
+def sizes_of(directions: torch.Tensor, sources: torch.Tensor, lum: torch.Tensor) -> list[LightSize]:
+    """:func:`light_sizes` from its parts: the sources' :func:`source_table` and the
+    panorama's (H, W) luminance (a :class:`PanoramaSketch` of it, in the paper's mode)."""
+    directions = directions.detach().double().cpu()
     sizes: list[LightSize | None] = [None] * len(directions)
     for index, direction in enumerate(directions):
-        for k, source in enumerate(split.sources):
-            radius = math.radians(max(source.angle_deg / 2.0, 1.0))
-            if float(direction @ source.direction) >= math.cos(radius):
-                sizes[index] = LightSize(source.angle_deg, source.solid_angle_sr, source.clipped, k)
+        for k, row in enumerate(sources.tolist()):
+            radius = math.radians(max(row[3] / 2.0, 1.0))
+            if float(direction @ torch.tensor(row[:3], dtype=torch.float64)) >= math.cos(radius):
+                sizes[index] = LightSize(row[3], row[4], bool(row[5]), k)
                 break
     if all(size is not None for size in sizes):
         return sizes  # type: ignore[return-value]
-    height, width, _ = pixels.shape
+    height, width = lum.shape
     pixel_directions = equirect_directions(height, width, dtype=torch.float64).view(-1, 3)
     omega = equirect_row_solid_angles(height, width).view(-1, 1).expand(height, width)
-    weight = (luminance(pixels.double()) * omega).reshape(-1)
+    weight = (lum.double() * omega).reshape(-1)
     cosines = pixel_directions @ directions.T  # (H W, N)
     nearest = cosines.argmax(dim=1)
     for index, size in enumerate(sizes):
@@ -467,6 +502,46 @@ def light_sizes(
             math.degrees(2.0 * radius), 2.0 * math.pi * (1.0 - math.cos(radius)), False, None
         )
     return sizes  # type: ignore[return-value]
+
+
+class PanoramaSketch:
+    """A box-filtered copy of a latlong panorama, at most :data:`SKETCH_ROWS` x
+    2 :data:`SKETCH_ROWS` pixels, gathered block by block in the pass that reads the file:
+    what the paper's mode measures its lights' sizes on (a source smaller than one of its
+    pixels, 1.4 degrees at 128 rows, reads as about that pixel).
+
+    Args:
+        height, width: the panorama's size (W = 2 H).
+    """
+
+    def __init__(self, height: int, width: int) -> None:
+        self.rows = min(SKETCH_ROWS, height)
+        self.cols = min(2 * self.rows, width)
+        self._row_bin = np.arange(height) * self.rows // height
+        self._col_bin = np.arange(width) * self.cols // width
+        self._sums = np.zeros((3, self.rows, self.cols))
+        rows = np.bincount(self._row_bin, minlength=self.rows)
+        cols = np.bincount(self._col_bin, minlength=self.cols)
+        self._counts = np.outer(rows, cols).astype(np.float64)
+
+    def add(self, planes: np.ndarray, row: int, col: int = 0) -> None:
+        """Add a block: (3, n, k) float32 planes of rows [row, row + n), columns [col, col + k)."""
+        n, k = planes.shape[1:]
+        row_bins, col_bins = self._row_bin[row : row + n], self._col_bin[col : col + k]
+        col_starts = np.flatnonzero(np.r_[True, col_bins[1:] != col_bins[:-1]])
+        if col == 0 and k == len(self._col_bin) and k % self.cols == 0:  # whole rows: a view
+            grouped = torch.from_numpy(planes).view(3, n, self.cols, k // self.cols)
+            part = grouped.sum(dim=-1).double().numpy()  # torch: vectorised over the groups
+        else:
+            part = np.add.reduceat(planes, col_starts, axis=2, dtype=np.float64)
+        row_starts = np.flatnonzero(np.r_[True, row_bins[1:] != row_bins[:-1]])
+        part = np.add.reduceat(part, row_starts, axis=1)
+        rows, cols = row_bins[row_starts], col_bins[col_starts]
+        self._sums[:, rows[:, None], cols[None, :]] += part
+
+    def image(self) -> torch.Tensor:
+        """(rows, cols, 3) float32: the mean radiance of each sketch pixel's pixels."""
+        return torch.from_numpy((self._sums / self._counts).transpose(1, 2, 0).astype(np.float32))
 
 
 @dataclass

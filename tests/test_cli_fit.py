@@ -24,7 +24,15 @@ RECORD_FIELDS = {
     "file", "path", "width", "height", "projection", "lights_requested", "ka", "ambient",
     "lights", "rel_rmse", "rel_rmse_dense", "iterations", "converged", "ambient_sh", "options",
 }  # fmt: skip
-LIGHT_FIELDS = {"direction", "uv", "azimuth_deg", "elevation_deg", "rgb"}
+LIGHT_FIELDS = {
+    "direction",
+    "uv",
+    "azimuth_deg",
+    "elevation_deg",
+    "rgb",
+    "angle_deg",
+    "solid_angle_sr",
+}
 
 
 def run_fit(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
@@ -157,9 +165,10 @@ def test_bad_files_get_one_line_errors_and_the_batch_goes_on(tmp_path: Path) -> 
     black_record = by_name["black.exr"]
     assert black_record["ambient"] == [0.0, 0.0, 0.0] and black_record["rel_rmse"] == 0.0
     # The zero lights are the exact fit of nothing: converged, and the warning says so.
-    assert black_record["warnings"] == [
-        "the panorama is black (every pixel is zero): no light to fit"
-    ] and black_record["converged"]
+    assert (
+        black_record["warnings"] == ["the panorama is black (every pixel is zero): no light to fit"]
+        and black_record["converged"]
+    )
     assert "warnings" not in by_name["good.exr"]
     assert all(light["rgb"] == [0.0, 0.0, 0.0] for light in black_record["lights"])
 

@@ -227,3 +227,26 @@ def test_the_paper_s_lights_and_their_ambient_sh_give_the_samples_light(path: Pa
     assert float((lights + sh - truth).norm()) <= (1 + 1e-4) * math.sqrt(
         float(((lights + record["ka"] * torch.tensor(record["ambient"]) - truth) ** 2).sum())
     )
+
+
+@pytest.mark.parametrize("radius_deg", [0.3, 5.0])
+def test_the_paper_s_lights_take_the_size_of_the_source_they_point_at(
+    tmp_path: Path, radius_deg: float
+) -> None:
+    centre = azimuth_elevation_to_direction(torch.deg2rad(torch.tensor([[40.0, 30.0]]))).double()
+    pixels, _ = disc_panorama(256, centre, radius_deg, torch.tensor([[3000.0] * 3]),
+                              torch.tensor([0.5, 0.6, 0.7]))  # fmt: skip
+    write_exr(tmp_path / "disc.exr", pixels)
+    (record,) = list(fit_files([str(tmp_path / "disc.exr")], FitOptions(n_lights=2, readers=1)))
+    brightest = record["lights"][0]  # on the disc (the paper's fit of 2 lights, not its centre)
+    reach = math.cos(math.radians(max(radius_deg, 1.0)))
+    assert float(torch.tensor(brightest["direction"], dtype=torch.float64) @ centre[0]) > reach
+    # Measured on the 128-row sketch: a source within one of its pixels (1.4 degrees) reads
+    # as about a pixel; a larger one within 10 % and a pixel. A light on no source stands for
+    # the sky: as wide as the light it stands for.
+    pixel_deg = 180.0 / 128
+    for light in record["lights"]:
+        if float(torch.tensor(light["direction"], dtype=torch.float64) @ centre[0]) > reach:
+            assert light["angle_deg"] == pytest.approx(2 * radius_deg, rel=0.1, abs=1.5 * pixel_deg)
+        else:
+            assert light["angle_deg"] > 30.0

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache, partial
 from typing import Any
 
+import numpy as np
 import torch
 
 from lightfit_torch.batch.interrupts import interrupt_after
@@ -34,7 +35,7 @@ from lightfit_torch.count import fit_light_count
 from lightfit_torch.dense import ambient_sh, dense_normals, dense_rel_rmse
 from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.fit import fit_lights
-from lightfit_torch.frames import probe_normals
+from lightfit_torch.frames import luminance, probe_normals
 from lightfit_torch.ibl import LayoutMomentAccumulator, MomentAccumulator, probe_radiance
 from lightfit_torch.io import Panorama, find_panoramas, open_panorama, writable_folder
 from lightfit_torch.limits import (
@@ -54,6 +55,7 @@ from lightfit_torch.records import (
     fit_record,
     identified,
 )
+from lightfit_torch.split import PanoramaSketch, sizes_of, source_table, split_panorama
 
 __all__ = [
     "FitOptions",
@@ -190,6 +192,10 @@ class Prepared:
         dense_targets: (D, 3) true probe radiances at ``dense.dense_normals()``, from the same
             moments: what the dense error is scored against.
         projection: its layout (``projections.PROJECTIONS``).
+        sources: (K, 6) the compact sources of its sketch (``split.source_table``), and
+        sketch: (h, 2h) the sketch's luminance (``split.PanoramaSketch``), float64 and
+            float32 arrays: what the lights' sizes are measured on (latlong only; None
+            for the other layouts, whose lights get no size).
     """
 
     path: str
@@ -199,6 +205,8 @@ class Prepared:
     dense_targets: torch.Tensor
     warnings: list[str] = field(default_factory=list)
     projection: str = "latlong"
+    sources: np.ndarray | None = None
+    sketch: np.ndarray | None = None
 
 
 @lru_cache(maxsize=4)
@@ -222,14 +230,18 @@ def prepare(
     whatever its size (``io.BLOCK_PIXELS``). ``projection``: its layout, as for
     ``io.open_panorama``.
     """
+    sketch = None
     try:
         with open_panorama(path, projection) as reader:
             if reader.projection == "latlong":
                 moments = MomentAccumulator(reader.height, reader.width)
+                sketch = PanoramaSketch(reader.height, reader.width)
             else:
                 moments = LayoutMomentAccumulator(reader.height, reader.width, reader.projection)
             for block in reader.blocks():
                 moments.add(block.planes, block.row, block.col)
+                if sketch is not None:
+                    sketch.add(block.planes, block.row, block.col)
                 del block  # not alive while the next one is read: one block in memory
     except LightfitError as error:
         return error_record(path, str(error))
@@ -237,8 +249,27 @@ def prepare(
         return error_record(path, f"{path}: not enough memory to read this panorama")
     targets, dense = moments.probe_radiance(_probe_normals(probe_faces), _dense_normals())
     return Prepared(
-        path, reader.width, reader.height, targets, dense, reader.warnings, reader.projection
-    )
+        path, reader.width, reader.height, targets, dense, reader.warnings, reader.projection,
+        *_size_data(sketch),
+    )  # fmt: skip
+
+
+def _size_data(sketch: PanoramaSketch | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``Prepared.sources`` and ``Prepared.sketch`` from a panorama's sketch (None: none)."""
+    if sketch is None:
+        return None, None
+    small = sketch.image()
+    sources = source_table(split_panorama(small).sources)
+    return sources.numpy(), luminance(small).numpy()
+
+
+def _sketch_of(panorama: Panorama) -> PanoramaSketch | None:
+    if panorama.projection != "latlong":
+        return None
+    height, width, _ = panorama.pixels.shape
+    sketch = PanoramaSketch(height, width)
+    sketch.add(panorama.pixels.permute(2, 0, 1).numpy(), 0)
+    return sketch
 
 
 def reader_for(options: FitOptions) -> Callable[[Any, int], Prepared | dict]:
@@ -276,6 +307,7 @@ def fit_panoramas(
             probe_radiance(p.pixels[None], _dense_normals(), projection=p.projection)[0],
             p.warnings,
             p.projection,
+            *_size_data(_sketch_of(p)),
         )  # fmt: skip
         for p in panoramas
     ]
@@ -318,11 +350,26 @@ def fit_prepared(
         fit_record(
             p.path, p.width, p.height, options.ka, ambient, directions, radiance, rel_rmse,
             rel_rmse_dense, iterations, converged, _warnings(p), p.projection, light_count,
-            ambient_sh=_left_by(p.dense_targets, directions, radiance),
+            sizes=_sizes(p, directions), ambient_sh=_left_by(p.dense_targets, directions, radiance),
         )  # fmt: skip
         for p, (ambient, directions, radiance, rel_rmse, rel_rmse_dense, iterations, converged,
                 light_count) in zip(prepared, results, strict=True)
     ]  # fmt: skip
+
+
+def _sizes(prepared: Prepared, directions: torch.Tensor) -> list[dict[str, Any]] | None:
+    """Each fitted light's size (``split.sizes_of``, on the panorama's sketch), as record
+    fields; None for a layout without a sketch."""
+    if prepared.sources is None or prepared.sketch is None:
+        return None
+    sizes = sizes_of(
+        directions, torch.from_numpy(prepared.sources), torch.from_numpy(prepared.sketch)
+    )
+    return [
+        {"angle_deg": size.angle_deg, "solid_angle_sr": size.solid_angle_sr}
+        | ({"clipped": True} if size.clipped else {})
+        for size in sizes
+    ]
 
 
 def _left_by(dense_targets: torch.Tensor, directions: torch.Tensor, radiance: torch.Tensor):
