@@ -13,7 +13,10 @@ sample scaled up bilinearly with 2 % per-pixel noise, so the codecs see realisti
 The folder is deleted afterwards (about 0.4 GB a file while it exists).
 
     python bench/large_panoramas.py [--height 8192] [--exr zip piz dwab] [--no-hdr]
-                                    [--copies N] [--readers K] [--dir SCRATCH]
+                                    [--copies N] [--readers K] [--dir SCRATCH] [--residual]
+
+``--residual`` fits in residual mode: each file split in four streamed passes, its residual
+written a block of rows at a time into the scratch folder.
 
 ``--copies N`` fits every file N times (hard links, no more disk), so that a folder large
 enough for all the readers (the pool is used from 2 files per reader) costs no more to make.
@@ -118,6 +121,10 @@ def main() -> int:
     parser.add_argument("--copies", type=int, default=1)
     parser.add_argument("--readers", type=int, default=None)
     parser.add_argument("--dir", default=None, help="scratch folder (default: system temp)")
+    parser.add_argument(
+        "--residual", action="store_true",
+        help="fit in residual mode (--residual into the scratch folder): streamed splits",
+    )  # fmt: skip
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(dir=args.dir) as scratch:
         folder = Path(scratch) / "library"
@@ -150,6 +157,8 @@ def main() -> int:
         command += ["--out", str(Path(scratch) / "lights.jsonl"), "--no-progress"]
         if args.readers is not None:
             command += ["--readers", str(args.readers)]
+        if args.residual:
+            command += ["--residual", str(Path(scratch) / "residual")]
         fit_seconds, memory, _ = run_measured(command)
         records = [json.loads(line) for line in open(Path(scratch) / "lights.jsonl")]
         sizes = {path.name: path.stat().st_size / 2**20 for path in files}
@@ -158,6 +167,7 @@ def main() -> int:
         "size": [2 * args.height, args.height],
         "cores": os.cpu_count(),
         "readers": args.readers or os.cpu_count(),
+        "residual": args.residual,
         "file_mib": sizes,
         "generate_seconds": generate_seconds,
         "files_fitted": fitted,

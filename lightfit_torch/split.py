@@ -55,7 +55,7 @@ Convention:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -90,12 +90,17 @@ __all__ = [
     "ResidualLights",
     "SKETCH_ROWS",
     "PanoramaSketch",
+    "Patch",
     "Split",
+    "Strips",
     "light_sizes",
+    "memory_strips",
     "residual_lights",
+    "residual_strips",
     "sizes_of",
     "source_table",
     "split_panorama",
+    "split_strips",
 ]
 
 # A source pixel is at least this many times brighter than its surroundings ...
@@ -233,15 +238,18 @@ def _bilinear(cells: torch.Tensor, y: torch.Tensor, x: torch.Tensor) -> torch.Te
     return top * (1 - wy) + bottom * wy
 
 
-def _level(cells: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """(H, W) the bilinear interpolation of (R, Cc) cell values at every pixel centre (as
-    :func:`_bilinear`), separably: along the rows of cells first, then across."""
+def _level(cells: torch.Tensor, height: int, width: int, row: int = 0, count: int | None = None):
+    """(n, W) the bilinear interpolation of (R, Cc) cell values at the pixel centres of rows
+    [row, row + n) of an H x W image (default all; as :func:`_bilinear`), separably: along
+    the rows of cells first, then across."""
     rows, cols = cells.shape
-    y = ((torch.arange(height, dtype=cells.dtype) + 0.5) * rows / height - 0.5).clamp(0, rows - 1)
+    count = height - row if count is None else count
+    y = (torch.arange(row, row + count, dtype=cells.dtype) + 0.5) * rows / height - 0.5
+    y = y.clamp(0, rows - 1)
     y0 = y.floor().long().clamp_max(rows - 1)
     y1 = (y0 + 1).clamp_max(rows - 1)
     wy = (y - y0).unsqueeze(1)
-    by_row = cells[y0] * (1 - wy) + cells[y1] * wy  # (H, Cc)
+    by_row = cells[y0] * (1 - wy) + cells[y1] * wy  # (n, Cc)
     x = (torch.arange(width, dtype=cells.dtype) + 0.5) * cols / width - 0.5
     x0 = x.floor().long()
     wx = x - x0
@@ -301,6 +309,42 @@ def _round_down(values: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return torch.where(near.double() > values, torch.nextafter(near, torch.zeros_like(near)), near)
 
 
+# Passes over a panorama, each a new iterator over its rows in order: (first row, (n, W, 3)
+# pixels in the input's dtype), every row once.
+Strips = Callable[[], Iterator[tuple[int, torch.Tensor]]]
+
+
+@dataclass(frozen=True)
+class Patch:
+    """What a split changes: the kept sources' pixels and what they become.
+
+    Attributes:
+        pixel: (n,) flat indices (row * W + column), ascending.
+        values: (n, 3) their residual values, in the input's dtype.
+        rank: (n,) 1 + the index of the source (in :attr:`Split.sources`) each belongs to.
+    """
+
+    pixel: torch.Tensor
+    values: torch.Tensor
+    rank: torch.Tensor
+
+    def apply(self, row: int, strip: torch.Tensor) -> torch.Tensor:
+        """The residual of the rows ``strip`` (n, W, 3) that start at ``row``: a copy."""
+        out = strip.clone()
+        width = strip.shape[1]
+        low, high = torch.searchsorted(
+            self.pixel, torch.tensor([row * width, (row + len(strip)) * width])
+        ).tolist()
+        out.view(-1, 3)[self.pixel[low:high] - row * width] = self.values[low:high]
+        return out
+
+
+def memory_strips(pixels: torch.Tensor) -> Strips:
+    """:data:`Strips` of a panorama in memory: views of blocks of rows (``io.BLOCK_PIXELS``)."""
+    step = max(1, BLOCK_PIXELS // pixels.shape[1])
+    return lambda: ((row, pixels[row : row + step]) for row in range(0, len(pixels), step))
+
+
 def split_panorama(pixels: torch.Tensor, max_sources: int | None = None) -> Split:
     """Split an equirectangular panorama into its compact sources and a residual environment.
 
@@ -317,108 +361,155 @@ def split_panorama(pixels: torch.Tensor, max_sources: int | None = None) -> Spli
     if pixels.dim() != 3 or pixels.shape[-1] != 3 or pixels.shape[1] != 2 * pixels.shape[0]:
         raise LightfitError(f"expected a latlong panorama (H, 2H, 3), got {tuple(pixels.shape)}")
     height, width, _ = pixels.shape
-    # The whole image is touched only by a few float32 passes; the pixels of the candidate
-    # sources (a small part of it) are then worked on alone, in float64.
-    lum = luminance(pixels.float())  # (H, W)
-    row_omega = equirect_row_solid_angles(height, width)  # (H,) float64
-    total = float((lum.double().sum(dim=1) * row_omega).sum())
+    sources, patch = split_strips(memory_strips(pixels), height, width, pixels.dtype, max_sources)
+    residual = pixels.clone()
+    residual.view(-1, 3)[patch.pixel] = patch.values
     labels = torch.zeros(height, width, dtype=torch.int64)
-    if total <= 0:
-        return Split(pixels.clone(), [], labels)
-    mean = total / (4 * math.pi)
+    labels.view(-1)[patch.pixel] = patch.rank
+    return Split(residual, sources, labels)
 
+
+def split_strips(
+    strips: Strips,
+    height: int,
+    width: int,
+    dtype: torch.dtype,
+    max_sources: int | None = None,
+) -> tuple[list[Source], Patch]:
+    """:func:`split_panorama` of a panorama read a block of rows at a time, in three passes
+    (``strips`` called three times), holding a cell row's pixels, a bit per pixel and the
+    candidates' pixels at most: the cells' medians, then the candidates, then their values.
+
+    Returns:
+        the sources, brightest first, and the :class:`Patch` that makes the residual.
+    """
+    row_omega = equirect_row_solid_angles(height, width)  # (H,) float64
     rows = min(_CELL_ROWS, height)
     cols = min(2 * rows, width)
-    cell_lum, cell_pixel = _cell_medians(lum, rows, cols)
+    nothing = Patch(torch.zeros(0, dtype=torch.int64), torch.zeros(0, 3, dtype=dtype),
+                    torch.zeros(0, dtype=torch.int64))  # fmt: skip
+
+    # Pass 1: each cell's median luminance and the colour of the pixel holding it, and the
+    # panorama's light; a cell row's pixels are held until it is complete.
+    cell_row = torch.arange(height) * rows // height
+    cell_lum = torch.empty(rows, cols)
+    cell_rgb = torch.empty(rows, cols, 3, dtype=torch.float64)
+    held: list[torch.Tensor] = []
+    total = 0.0
+    for row, strip in strips():
+        total += float(
+            (luminance(strip.float()).double().sum(dim=1) * row_omega[row : row + len(strip)]).sum()
+        )
+        for r in torch.unique(cell_row[row : row + len(strip)]).tolist():
+            inside = (cell_row[row : row + len(strip)] == r).nonzero().squeeze(1)
+            held.append(strip[int(inside[0]) : int(inside[-1]) + 1])
+            if row + int(inside[-1]) + 1 == height or int(cell_row[row + int(inside[-1]) + 1]) != r:
+                block = torch.cat(held)
+                values, which = _cell_medians(luminance(block.float()), 1, cols)
+                cell_lum[r] = values[0]
+                cell_rgb[r] = block.reshape(-1, 3)[which[0]].double()
+                held = []
+    if total <= 0:
+        return [], nothing
+    mean = total / (4 * math.pi)
     around = _surroundings(cell_lum).view(-1)  # (R Cc) the cell holding each's surroundings
     level_cells = cell_lum.reshape(-1)[around].view(rows, cols)
-    # The surroundings' colour: that of the pixel holding the median of the median cell.
-    colour_cells = (
-        pixels.reshape(-1, 3)[cell_pixel.reshape(-1)[around]].double().view(rows, cols, 3)
-    )
-    level = _level(level_cells, height, width)
+    colour_cells = cell_rgb.reshape(-1, 3)[around].view(rows, cols, 3)
 
-    flat_lum, flat_level = lum.view(-1), level.view(-1)
-    bright = (flat_lum >= SOURCE_CONTRAST * flat_level) & (flat_lum >= SOURCE_FLOOR * mean)
-    core = bright.nonzero().squeeze(1)
+    # Pass 2: the candidates' cores (bright pixels), and a bit per pixel: above its level.
+    cores: list[torch.Tensor] = []
+    above = np.zeros((height, (width + 7) // 8), dtype=np.uint8)
+    for row, strip in strips():
+        lum = luminance(strip.float())
+        level = _level(level_cells, height, width, row, len(strip))
+        bright = (lum >= SOURCE_CONTRAST * level) & (lum >= SOURCE_FLOOR * mean)
+        cores.append(bright.reshape(-1).nonzero().squeeze(1) + row * width)
+        above[row : row + len(strip)] = np.packbits((lum > level).numpy(), axis=1)
+    core = torch.cat(cores)
+    if not len(core):
+        return [], nothing
     group = _components(core, height, width)
     # The rim: pixels touching a candidate, not bright, but above their surroundings at all
     # (the anti-aliased edge); each takes the least label among the candidates it touches.
-    around_core = _neighbours(core, height, width)  # (8, n)
-    near = around_core.reshape(-1)
+    near = _neighbours(core, height, width).reshape(-1)
     near_group = group.expand(8, -1).reshape(-1)
-    rim = ~bright[near] & (flat_lum[near] > flat_level[near])
+    in_core = core[torch.searchsorted(core, near).clamp_max(len(core) - 1)] == near
+    ys, xs = (near // width).numpy(), (near % width).numpy()
+    is_above = torch.from_numpy((above[ys, xs >> 3] >> (7 - (xs & 7))) & 1).bool()
+    rim = ~in_core & is_above
     rim_pixel, rim_slot = torch.unique(near[rim], return_inverse=True)
     rim_group = torch.full((len(rim_pixel),), len(core), dtype=torch.int64).scatter_reduce(
         0, rim_slot, near_group[rim], "amin"
     )
-    pixel = torch.cat((core, rim_pixel))  # every pixel of a candidate, and its candidate
-    which = torch.cat((group, rim_group))
-    count = int(group.max()) + 1 if len(core) else 0
+    pixel, order = torch.sort(torch.cat((core, rim_pixel)))  # every candidate's pixel
+    which = torch.cat((group, rim_group))[order]  # and its candidate
+    count = int(group.max()) + 1
 
+    # Pass 3: the candidates' pixel values.
+    values = torch.empty(len(pixel), 3, dtype=torch.float64)
+    for row, strip in strips():
+        low, high = torch.searchsorted(
+            pixel, torch.tensor([row * width, (row + len(strip)) * width])
+        ).tolist()
+        values[low:high] = strip.reshape(-1, 3)[pixel[low:high] - row * width].double()
+
+    ys, xs = pixel // width, pixel % width
+    replacement = _bilinear(
+        colour_cells,
+        (ys.double() + 0.5) * rows / height - 0.5,
+        (xs.double() + 0.5) * cols / width - 0.5,
+    ).clamp_min(0.0)
+    replacement_lum, value_lum = luminance(replacement), luminance(values)
+    scale = torch.where(
+        replacement_lum > value_lum, value_lum / replacement_lum.clamp_min(1e-300), 1.0
+    )
+    replacement = replacement * scale.unsqueeze(-1)
+    removed = values - replacement  # (n, 3) dL
+    weight = row_omega[ys]
+    uv = torch.stack(((xs.double() + 0.5) / width, (ys.double() + 0.5) / height), dim=-1)
+    dirs = uv_to_direction(uv)
+    moments = torch.zeros(count, 3, 3, dtype=torch.float64)  # (source, channel, xyz)
+    moments.index_add_(0, which, (removed * weight.unsqueeze(-1)).unsqueeze(-1) * dirs[:, None])
+    removed_lum = luminance(removed).clamp_min(0.0) * weight
+    flux = torch.zeros(count, dtype=torch.float64).index_add_(0, which, removed_lum)
+    by_candidate = torch.argsort(which, stable=True)
+    bounds = torch.cumsum(torch.bincount(which, minlength=count), 0).tolist()
     found: list[tuple[float, int, Source]] = []
-    replacement = torch.zeros(0, 3, dtype=torch.float64)
-    if count:
-        ys, xs = pixel // width, pixel % width
-        values = pixels.reshape(-1, 3)[pixel].double()  # (n, 3)
-        replacement = _bilinear(
-            colour_cells,
-            (ys.double() + 0.5) * rows / height - 0.5,
-            (xs.double() + 0.5) * cols / width - 0.5,
-        ).clamp_min(0.0)
-        replacement_lum, value_lum = luminance(replacement), luminance(values)
-        scale = torch.where(
-            replacement_lum > value_lum, value_lum / replacement_lum.clamp_min(1e-300), 1.0
+    for k in range(count):
+        if flux[k] < MIN_SOURCE_SHARE * total:
+            continue
+        axis = luminance(moments[k].T)  # (3,) xyz
+        if float(axis.norm()) == 0.0:
+            continue
+        direction = axis / axis.norm()
+        rgb = (moments[k] @ direction).clamp_min(0.0) / math.pi
+        mine = by_candidate[(bounds[k - 1] if k else 0) : bounds[k]]
+        angles = torch.acos((dirs[mine] @ direction).clamp(-1.0, 1.0))
+        spread = angles.square() + weight[mine] / (2 * math.pi)
+        share = removed_lum[mine]
+        mean_square = float((share * spread).sum() / share.sum().clamp_min(1e-300))
+        radius = min(math.sqrt(2.0 * mean_square), math.pi)
+        if 2.0 * radius > math.radians(MAX_SOURCE_DEG):
+            continue
+        source = Source(
+            direction=direction,
+            rgb=rgb,
+            angle_deg=math.degrees(2.0 * radius),
+            solid_angle_sr=2.0 * math.pi * (1.0 - math.cos(radius)),
+            clipped=_clipped(values[mine]),
+            pixels=len(mine),
         )
-        replacement = replacement * scale.unsqueeze(-1)
-        removed = values - replacement  # (n, 3) dL
-        weight = row_omega[ys]
-        uv = torch.stack(((xs.double() + 0.5) / width, (ys.double() + 0.5) / height), dim=-1)
-        dirs = uv_to_direction(uv)
-        moments = torch.zeros(count, 3, 3, dtype=torch.float64)  # (source, channel, xyz)
-        moments.index_add_(0, which, (removed * weight.unsqueeze(-1)).unsqueeze(-1) * dirs[:, None])
-        removed_lum = luminance(removed).clamp_min(0.0) * weight
-        flux = torch.zeros(count, dtype=torch.float64).index_add_(0, which, removed_lum)
-        order = torch.argsort(which, stable=True)
-        bounds = torch.cumsum(torch.bincount(which, minlength=count), 0).tolist()
-        for k in range(count):
-            if flux[k] < MIN_SOURCE_SHARE * total:
-                continue
-            axis = luminance(moments[k].T)  # (3,) xyz
-            if float(axis.norm()) == 0.0:
-                continue
-            direction = axis / axis.norm()
-            rgb = (moments[k] @ direction).clamp_min(0.0) / math.pi
-            mine = order[(bounds[k - 1] if k else 0) : bounds[k]]
-            angles = torch.acos((dirs[mine] @ direction).clamp(-1.0, 1.0))
-            spread = angles.square() + weight[mine] / (2 * math.pi)
-            share = removed_lum[mine]
-            mean_square = float((share * spread).sum() / share.sum().clamp_min(1e-300))
-            radius = min(math.sqrt(2.0 * mean_square), math.pi)
-            if 2.0 * radius > math.radians(MAX_SOURCE_DEG):
-                continue
-            source = Source(
-                direction=direction,
-                rgb=rgb,
-                angle_deg=math.degrees(2.0 * radius),
-                solid_angle_sr=2.0 * math.pi * (1.0 - math.cos(radius)),
-                clipped=_clipped(values[mine]),
-                pixels=len(mine),
-            )
-            found.append((float(luminance(rgb)), k, source))
+        found.append((float(luminance(rgb)), k, source))
     found.sort(key=lambda item: -item[0])
     if max_sources is not None:
         found = found[:max_sources]
     keep = torch.zeros(count + 1, dtype=torch.int64)
     for rank, (_, k, _) in enumerate(found):
         keep[k + 1] = rank + 1
-    residual = pixels.clone()
-    if found:
-        rank = keep[which + 1]
-        taken = rank > 0
-        labels.view(-1)[pixel[taken]] = rank[taken]
-        residual.view(-1, 3)[pixel[taken]] = _round_down(replacement[taken], pixels.dtype)
-    return Split(residual, [source for _, _, source in found], labels)
+    rank = keep[which + 1]
+    taken = rank > 0
+    patch = Patch(pixel[taken], _round_down(replacement[taken], dtype), rank[taken])
+    return [source for _, _, source in found], patch
 
 
 @dataclass(frozen=True)
@@ -559,6 +650,7 @@ class ResidualLights:
             normals; rel_rmse_dense: the same at ``dense.dense_normals()``.
         light_share: the lights' share of the diffuse light: the sum over the dense normals of
             the lights' shading over that of the true IBL, both as luminance.
+        patch: the :class:`Patch` that made the residual.
     """
 
     split: Split
@@ -569,6 +661,7 @@ class ResidualLights:
     rel_rmse: float
     rel_rmse_dense: float
     light_share: float
+    patch: Patch | None = None
 
 
 def _relative(error: torch.Tensor, truth: torch.Tensor) -> float:
@@ -585,6 +678,44 @@ def residual_lights(
 ) -> ResidualLights:
     """Split a latlong panorama (:func:`split_panorama`) and score its lights + residual.
 
+    :func:`residual_strips` of the panorama in memory, its residual kept in ``split``.
+
+    Args:
+        pixels: (H, 2H, 3) the panorama, as :func:`split_panorama` takes it.
+        max_sources, ka, normals, refined: as for :func:`residual_strips`.
+    """
+    if pixels.dim() != 3 or pixels.shape[-1] != 3 or pixels.shape[1] != 2 * pixels.shape[0]:
+        raise LightfitError(f"expected a latlong panorama (H, 2H, 3), got {tuple(pixels.shape)}")
+    height, width, _ = pixels.shape
+    residual = torch.empty_like(pixels)
+
+    def keep(row: int, strip: torch.Tensor) -> None:
+        residual[row : row + len(strip)] = strip
+
+    lights = residual_strips(
+        memory_strips(pixels), height, width, pixels.dtype, max_sources, ka, normals, refined,
+        keep,
+    )  # fmt: skip
+    labels = torch.zeros(height, width, dtype=torch.int64)
+    labels.view(-1)[lights.patch.pixel] = lights.patch.rank
+    lights.split = Split(residual, lights.split.sources, labels)
+    return lights
+
+
+def residual_strips(
+    strips: Strips,
+    height: int,
+    width: int,
+    dtype: torch.dtype,
+    max_sources: int | None = None,
+    ka: float = 1.0,
+    normals: torch.Tensor | None = None,
+    refined: bool = True,
+    sink: Callable[[int, torch.Tensor], None] | None = None,
+) -> ResidualLights:
+    """Split a latlong panorama read a block of rows at a time (:func:`split_strips`), hand
+    each block of its residual to ``sink`` in a fourth pass, and score lights + residual.
+
     The true and the residual IBL are the probe step's, from the cell moments of both
     images (``ibl.MomentAccumulator``), at ``normals`` and at ``dense.dense_normals()``.
     The lights are the sources' (computed from the removed pixels), or, with ``refined``,
@@ -593,38 +724,39 @@ def residual_lights(
     source (:func:`_refined`).
 
     Args:
-        pixels: (H, 2H, 3) the panorama, as :func:`split_panorama` takes it.
+        strips, height, width, dtype: the panorama (:data:`Strips`).
         max_sources: keep at most this many sources (``--lights N``); None: all (``auto``).
         ka: the ambient coefficient the record's ``ambient`` is for (> 0).
         normals: (P, 3) the probe normals ``rel_rmse`` is measured at (and the refinement
             fitted on); default ``frames.probe_normals(limits.FITTING_FACES)``.
         refined: whether to try the refinement.
+        sink: called with (first row, (n, W, 3) residual rows in ``dtype``), in order.
 
     Returns:
-        :class:`ResidualLights`.
+        :class:`ResidualLights`, its ``split`` without residual pixels (an empty tensor).
     """
     if not ka > 0:
         raise LightfitError(f"residual mode needs ka > 0 for its constant ambient, got {ka}")
-    split = split_panorama(pixels, max_sources)
+    sources, patch = split_strips(strips, height, width, dtype, max_sources)
     normals = probe_normals(FITTING_FACES) if normals is None else normals
     dense = dense_normals(torch.float64)
-    height, width, _ = pixels.shape
     moments = MomentAccumulator(height, width)
-    rows = max(1, BLOCK_PIXELS // width)  # both images a block of rows at a time
-    for row in range(0, height, rows):
-        both = torch.stack((pixels[row : row + rows], split.residual[row : row + rows]))
-        moments.add(both.float().permute(0, 3, 1, 2).contiguous(), row)
+    for row, strip in strips():
+        residual = patch.apply(row, strip)
+        if sink is not None:
+            sink(row, residual)
+        moments.add(torch.stack((strip, residual)).float().permute(0, 3, 1, 2).contiguous(), row)
     at_probe, at_dense = moments.probe_radiance(normals.float(), dense.float())
-    if split.sources:
-        directions = torch.stack([source.direction for source in split.sources])
-        radiance = torch.stack([source.rgb for source in split.sources])
+    if sources:
+        directions = torch.stack([source.direction for source in sources])
+        radiance = torch.stack([source.rgb for source in sources])
     else:
         directions = radiance = torch.zeros(0, 3, dtype=torch.float64)
     none = torch.zeros(3, dtype=torch.float64)
     truth, residual = at_probe.double().unbind(0)
     truth_dense, residual_dense = at_dense.double().unbind(0)
     fitted = refined and _refined(
-        split.sources, truth - residual, normals.double(), truth_dense - residual_dense, dense
+        sources, truth - residual, normals.double(), truth_dense - residual_dense, dense
     )
     if fitted:
         directions, radiance = fitted
@@ -633,7 +765,7 @@ def residual_lights(
     coefficients = ambient_sh(residual_dense, dense)
     total = float(luminance(truth_dense).sum())
     return ResidualLights(
-        split=split,
+        split=Split(torch.zeros(0, 3, dtype=dtype), sources),
         directions=directions,
         radiance=radiance,
         ambient=coefficients[0] * float(sh_basis(dense[:1])[0, 0]) / ka,
@@ -641,6 +773,7 @@ def residual_lights(
         rel_rmse=_relative(lights + residual - truth, truth),
         rel_rmse_dense=_relative(lights_dense + residual_dense - truth_dense, truth_dense),
         light_share=float(luminance(lights_dense).sum()) / total if total > 0 else 0.0,
+        patch=patch,
     )
 
 

@@ -15,6 +15,8 @@ import pytest
 import torch
 from synthetic import disc_panorama
 
+import lightfit_torch.batch.residual as residual_module
+import lightfit_torch.io.read as read_module
 from lightfit_torch.batch.pipeline import FitOptions, fit_files
 from lightfit_torch.batch.residual import ResidualNames
 from lightfit_torch.dense import dense_normals
@@ -250,3 +252,25 @@ def test_the_paper_s_lights_take_the_size_of_the_source_they_point_at(
             assert light["angle_deg"] == pytest.approx(2 * radius_deg, rel=0.1, abs=1.5 * pixel_deg)
         else:
             assert light["angle_deg"] > 30.0
+
+
+@pytest.mark.parametrize("name", ["half.exr", "rgbe.hdr"])
+def test_a_streamed_split_gives_the_record_and_the_residual_of_a_whole_one(
+    tmp_path: Path, inputs: Path, name: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def run(folder: str) -> dict:
+        options = FitOptions(residual=str(tmp_path / folder), readers=1)
+        (record,) = list(fit_files([str(inputs / name)], options))
+        return record
+
+    whole = run("whole")
+    # Files larger than nothing are streamed, in blocks of 5 rows (not a cell row's 2).
+    monkeypatch.setattr(residual_module, "WHOLE_PIXELS", 0)
+    monkeypatch.setattr(read_module, "BLOCK_PIXELS", 5 * 2 * HEIGHT)
+    streamed = run("streamed")
+    for record in (whole, streamed):
+        record["environment"]["residual"] = read_panorama(record["environment"]["residual"])
+    assert torch.equal(
+        whole["environment"].pop("residual").pixels, streamed["environment"].pop("residual").pixels
+    )
+    assert whole == streamed and len(whole["lights"]) == 2

@@ -5,16 +5,17 @@ is and how the residual is made).
 A run names every residual before it reads a file (:class:`ResidualNames`, the rule of the
 engine exports: ``studio.exr`` becomes ``DIR/studio.exr``, the next panorama of that stem
 ``DIR/studio-2.exr``), so that names do not depend on which reader finishes first; a reader
-process then reads the panorama whole, splits it, writes the residual (to a hidden temporary
-name, renamed into place) and returns the finished record (:func:`prepare_residual`): the
-pixels never leave the reader, and nothing is left to fit in the fitting process.
+process then splits the panorama (read whole, or streamed if large), writes the residual a
+block of rows at a time (to a hidden temporary name, renamed into place) and returns the
+finished record (:func:`prepare_residual`): the pixels never leave the reader, and nothing is
+left to fit in the fitting process.
 """
 
 from __future__ import annotations
 
 import os
 import secrets
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,22 +25,26 @@ import torch
 from lightfit_torch.engines import file_stem
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.frames import probe_normals
-from lightfit_torch.io import read_panorama, write_exr
+from lightfit_torch.io import ExrRows, open_panorama, read_panorama
 from lightfit_torch.limits import AUTO_PROJECTION, FITTING_FACES
 from lightfit_torch.records import BLACK_PANORAMA, error_record, file_identity, fit_record
-from lightfit_torch.split import residual_lights
+from lightfit_torch.split import Strips, memory_strips, residual_strips
 
 __all__ = [
     "CLIPPED_WARNING",
     "RESIDUAL_COMPRESSION",
     "ResidualJob",
     "ResidualNames",
+    "WHOLE_PIXELS",
     "prepare_residual",
 ]
 
 # Lossless, and the fastest of the lossless codecs on these panoramas for half and float
 # alike (1K: 50 ms against zip's 65 to 125 ms, for files 10 % smaller than zip's).
 RESIDUAL_COMPRESSION = "piz"
+# The largest panorama read whole (8 Mi pixels, 4096 x 2048: about 100 MB as float32); a
+# larger one is streamed in four passes.
+WHOLE_PIXELS = 4096 * 2048
 # The note on a record with a clipped light ({} is the light's number, from 1).
 CLIPPED_WARNING = (
     "light {} stands for a clipped source (a plateau of saturated pixels): its radiance is a "
@@ -117,10 +122,13 @@ def prepare_residual(
     max_sources: int | None = None,
     lights_requested: int | None = None,
 ) -> dict[str, Any]:
-    """Read one panorama whole, split it, write its residual: its record, or an error record.
+    """Split one panorama, write its residual: its record, or an error record.
 
-    Runs in a reader process. The residual is written as OpenEXR in the input's pixel type
-    (half stays half; float, and an RGBE input, as float), at the input's size, lossless
+    Runs in a reader process. A panorama of up to :data:`WHOLE_PIXELS` pixels is read once,
+    whole; a larger one is streamed a block of rows at a time, four times (``split``'s three
+    passes and the residual's), so memory stays bounded whatever its size. The residual is
+    written as OpenEXR a block of rows at a time, in the input's pixel type (half stays half;
+    float, and an RGBE input, as float), at the input's size, lossless
     (:data:`RESIDUAL_COMPRESSION`). Only latlong panoramas are split.
 
     Args:
@@ -133,52 +141,83 @@ def prepare_residual(
     """
     path = job.path
     try:
-        panorama = read_panorama(path, projection)
+        with open_panorama(path, projection) as reader:
+            layout, pixel_type = reader.projection, reader.pixel_type
+            height, width, warnings = reader.height, reader.width, reader.warnings
+        if layout != "latlong":
+            return error_record(
+                path, f"{path}: --residual splits latlong panoramas only, this one is {layout}"
+            )
+        half = pixel_type == "half"
+        dtype = torch.float16 if half else torch.float32
+        if height * width <= WHOLE_PIXELS:
+            panorama = read_panorama(path, layout)
+            warnings = panorama.warnings
+            pixels = panorama.pixels.to(dtype)  # exact: a half file's values are halves
+            strips = memory_strips(pixels)
+        else:
+            strips = _file_strips(path, layout, dtype, warnings)
+        temporary = _temporary(job.residual)
+        try:
+            with ExrRows(temporary, width, height, half, RESIDUAL_COMPRESSION) as out:
+                lights = residual_strips(
+                    strips, height, width, dtype, max_sources, ka, probe_normals(probe_faces),
+                    sink=lambda row, rows: out.write(rows),
+                )  # fmt: skip
+            os.replace(temporary, job.residual)
+        except OSError as error:
+            raise LightfitError(
+                f"{job.residual}: cannot write the residual ({error.strerror})"
+            ) from None
+        finally:
+            temporary.unlink(missing_ok=True)
     except LightfitError as error:
         return error_record(path, str(error))
     except MemoryError:
         return error_record(path, f"{path}: not enough memory to read this panorama")
-    if panorama.projection != "latlong":
-        return error_record(
-            path, f"{path}: --residual splits latlong panoramas only, this one is "
-            f"{panorama.projection}",
-        )  # fmt: skip
-    half = panorama.pixel_type == "half"
-    pixels = panorama.pixels.half() if half else panorama.pixels  # exact: read from half
-    height, width, _ = pixels.shape
-    lights = residual_lights(pixels, max_sources, ka, probe_normals(probe_faces))
-    try:
-        _write_residual(job.residual, lights.split.residual, half)
-    except LightfitError as error:
-        return error_record(path, str(error))
     sources = lights.split.sources
     sizes = [
         {"angle_deg": s.angle_deg, "solid_angle_sr": s.solid_angle_sr}
         | ({"clipped": True} if s.clipped else {})
         for s in sources
     ]
-    warnings = list(panorama.warnings)
-    if not bool(panorama.pixels.gt(0).any()):
+    warnings = list(warnings)
+    if not sources and float(lights.ambient.sum()) == 0.0 and lights.rel_rmse_dense == 0.0:
         warnings.append(BLACK_PANORAMA)
     warnings += [CLIPPED_WARNING.format(k + 1) for k, s in enumerate(sources) if s.clipped]
     return fit_record(
         path, width, height, ka, lights.ambient, lights.directions, lights.radiance,
-        lights.rel_rmse, lights.rel_rmse_dense, 0, True, warnings, panorama.projection,
+        lights.rel_rmse, lights.rel_rmse_dense, 0, True, warnings, layout,
         sizes=sizes, ambient_sh=lights.ambient_sh,
         environment={"residual": job.residual, "light_share": lights.light_share},
         lights_requested=lights_requested if lights_requested is not None else len(sources),
     )  # fmt: skip
 
 
-def _write_residual(target: str, pixels: torch.Tensor, half: bool) -> None:
-    """Write the residual to a hidden temporary beside ``target``, then rename it there: a
-    reader stopped mid-file leaves no half-written residual under the name."""
+def _file_strips(path: str, projection: str, dtype: torch.dtype, warnings: list[str]) -> Strips:
+    """:data:`split.Strips` that read the file anew for every pass, its blocks of whole rows
+    as (n, W, 3) ``dtype`` (a file stored by columns is read whole instead: it has no rows to
+    stream). The first pass's notes (clamped pixels) go to ``warnings``."""
+    passes = 0
+
+    def strips() -> Iterator[tuple[int, torch.Tensor]]:
+        nonlocal passes
+        passes += 1
+        with open_panorama(path, projection) as reader:
+            for block in reader.blocks():
+                if block.col != 0 or block.planes.shape[2] != reader.width:
+                    raise LightfitError(
+                        f"{path}: stored by columns, too large to split whole "
+                        f"({reader.width} x {reader.height})"
+                    )
+                yield block.row, torch.from_numpy(block.planes).permute(1, 2, 0).to(dtype)
+            if passes == 1:
+                warnings[:] = reader.warnings
+
+    return strips
+
+
+def _temporary(target: str) -> Path:
+    """A hidden temporary beside ``target`` (the same file system: the rename is atomic)."""
     path = Path(target)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp.exr")
-    try:
-        write_exr(temporary, pixels.float(), half=half, compression=RESIDUAL_COMPRESSION)
-        os.replace(temporary, path)
-    except OSError as error:
-        raise LightfitError(f"{target}: cannot write the residual ({error.strerror})") from None
-    finally:
-        temporary.unlink(missing_ok=True)
+    return path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp.exr")

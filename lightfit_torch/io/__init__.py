@@ -8,7 +8,8 @@ row 0 the top, or a one-line :class:`~lightfit_torch.errors.LightfitError`.
   the validation of every pixel block.
 - ``exr``: the OpenEXR path: header and chunk table checked, pixels by the bindings.
 - ``hdr``: the Radiance RGBE path: header, new-style and old-style RLE, all orientations.
-- ``write``: the writers: :func:`write_exr`, :func:`write_hdr` (RGBE encoding, RLE), and
+- ``write``: the writers: :func:`write_exr`, :class:`ExrRows` (an EXR a block of rows at a
+  time), :func:`write_hdr` (RGBE encoding, RLE), and
   :func:`writable_folder` (an output folder checked before the work).
 - ``common``: what the readers and writers share: the decoding error, file reads.
 - ``layouts``: the other layouts: angular map, mirror ball, cube crosses and strip: pixel
@@ -26,11 +27,12 @@ from lightfit_torch.io.read import (
     open_panorama,
     read_panorama,
 )
-from lightfit_torch.io.write import writable_folder, write_exr, write_hdr
+from lightfit_torch.io.write import ExrRows, writable_folder, write_exr, write_hdr
 
 __all__ = [
     "BLOCK_PIXELS",
     "PANORAMA_SUFFIXES",
+    "ExrRows",
     "Panorama",
     "PanoramaReader",
     "PixelBlock",

@@ -24,7 +24,7 @@ from lightfit_torch.errors import LightfitError
 from lightfit_torch.io.common import STDOUT_LOCK, one_line
 from lightfit_torch.io.hdr import RLE_MAX_LEN, RLE_MIN_LEN
 
-__all__ = ["float_to_rgbe", "rle_encode", "writable_folder", "write_exr", "write_hdr"]
+__all__ = ["ExrRows", "float_to_rgbe", "rle_encode", "writable_folder", "write_exr", "write_hdr"]
 
 _EXR_COMPRESSIONS = {
     member.name.removesuffix("_COMPRESSION").lower(): member
@@ -107,6 +107,102 @@ def write_exr(
             OpenEXR.File(header, planes).write(name)
     except Exception as error:  # the bindings raise assorted types
         raise LightfitError(f"{name}: cannot write EXR file: {one_line(str(error))}") from None
+
+
+class ExrRows:
+    """An RGB OpenEXR image written a block of rows at a time (scanlines, top row first), so
+    that a large image never sits in memory whole: ``with ExrRows(path, w, h) as out:
+    out.write(rows)`` for every block, in order. The legacy bindings' ``OutputFile``, which
+    writes scanlines as they come.
+
+    Args:
+        path: the file to write.
+        width, height: the image's size.
+        half: 16-bit half floats instead of 32-bit floats.
+        compression: as for :func:`write_exr`.
+
+    Raises:
+        LightfitError: ``"<path>: <reason>"`` for an unknown compression, a file that cannot
+            be written, a block of the wrong shape or rows beyond the height.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        width: int,
+        height: int,
+        half: bool = False,
+        compression: str = "zip",
+    ) -> None:
+        import Imath
+
+        self.name = os.fspath(path)
+        if compression.lower() not in _EXR_COMPRESSIONS:
+            known = ", ".join(sorted(_EXR_COMPRESSIONS))
+            raise LightfitError(
+                f"{self.name}: unknown EXR compression {compression!r} (known: {known})"
+            )
+        self.width, self.height, self.rows = width, height, 0
+        self.dtype = np.float16 if half else np.float32
+        kind = Imath.PixelType(Imath.PixelType.HALF if half else Imath.PixelType.FLOAT)
+        header = OpenEXR.Header(width, height)
+        header["compression"] = Imath.Compression(int(_EXR_COMPRESSIONS[compression.lower()]))
+        header["channels"] = {channel: Imath.Channel(kind) for channel in "RGB"}
+        try:
+            with STDOUT_LOCK, contextlib.redirect_stdout(StringIO()):
+                self._file = OpenEXR.OutputFile(self.name, header)
+        except Exception as error:  # the bindings raise assorted types
+            raise LightfitError(
+                f"{self.name}: cannot write EXR file: {one_line(str(error))}"
+            ) from None
+
+    def write(self, rows: np.ndarray | torch.Tensor) -> None:
+        """The next (n, W, 3) rows, converted to the file's pixel type."""
+        pixels = _as_numpy(rows, self.name)
+        if pixels.ndim != 3 or pixels.shape[1:] != (self.width, 3):
+            raise LightfitError(
+                f"{self.name}: expected rows of shape (n, {self.width}, 3), got {pixels.shape}"
+            )
+        if self.rows + len(pixels) > self.height:
+            raise LightfitError(f"{self.name}: more than {self.height} rows written")
+        planes = {
+            channel: np.ascontiguousarray(pixels[:, :, i], dtype=self.dtype).tobytes()
+            for i, channel in enumerate("RGB")
+        }
+        try:
+            with STDOUT_LOCK, contextlib.redirect_stdout(StringIO()):
+                self._file.writePixels(planes, len(pixels))
+        except Exception as error:
+            raise LightfitError(
+                f"{self.name}: cannot write EXR file: {one_line(str(error))}"
+            ) from None
+        self.rows += len(pixels)
+
+    def close(self) -> None:
+        """Finish the file (every row must have been written)."""
+        file, self._file = self._file, None
+        if file is None:
+            return
+        try:
+            with STDOUT_LOCK, contextlib.redirect_stdout(StringIO()):
+                file.close()
+        except Exception as error:
+            raise LightfitError(
+                f"{self.name}: cannot write EXR file: {one_line(str(error))}"
+            ) from None
+        if self.rows != self.height:
+            raise LightfitError(f"{self.name}: {self.rows} of {self.height} rows written")
+
+    def __enter__(self) -> ExrRows:
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, *exc_info: object) -> None:
+        if kind is None:
+            self.close()
+        elif self._file is not None:  # failed on the way: the file is the caller's to remove
+            file, self._file = self._file, None
+            with contextlib.suppress(Exception):
+                file.close()
 
 
 def write_hdr(
