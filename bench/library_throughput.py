@@ -9,7 +9,10 @@ memory is that of the command's whole process tree (itself, its reader processes
 forkserver), sampled from /proc (``_memory.py``).
 
     python bench/library_throughput.py [--small 64] [--large 512] [--repeats 3]
-        [--lights 4 | --lights 'auto --max-error 0.02']
+        [--lights 4 | --lights 'auto --max-error 0.02'] [--height 2048]
+
+``--height 2048`` makes the files 4K (the samples scaled, half-float PIZ). Beside the rates it
+prints the CPU seconds per file of each stage on one thread (decode, probe step, fit).
 
 Each of the four timings is the median of ``--repeats`` runs, taken in turns (fit small, fit
 large, decode small, decode large, again), so a machine shared with other work disturbs the
@@ -40,13 +43,62 @@ ROOT = Path(__file__).resolve().parent.parent
 SAMPLES = sorted((ROOT / "examples" / "hdri").glob("*.exr"))
 
 
-def _library(folder: Path, count: int) -> list[Path]:
+def _library(folder: Path, count: int, sources: list[Path] = SAMPLES) -> list[Path]:
     folder.mkdir(parents=True)
     files = []
     for i in range(count):
-        files.append(folder / f"{i:05d}_{SAMPLES[i % len(SAMPLES)].name}")
-        shutil.copyfile(SAMPLES[i % len(SAMPLES)], files[-1])
+        files.append(folder / f"{i:05d}_{sources[i % len(sources)].name}")
+        shutil.copyfile(sources[i % len(sources)], files[-1])
     return files
+
+
+def _scaled_samples(folder: Path, height: int) -> list[Path]:
+    """The samples scaled to ``height`` x 2 ``height`` (bilinear), as half-float PIZ EXRs: the
+    usual form of a real library's 4K files."""
+    import torch
+
+    from lightfit_torch.io import load_panorama, write_exr
+
+    folder.mkdir(parents=True)
+    out = []
+    for sample in SAMPLES:
+        pixels = load_panorama(sample).permute(2, 0, 1)[None]
+        scaled = torch.nn.functional.interpolate(
+            pixels, size=(height, 2 * height), mode="bilinear", align_corners=False
+        )[0].permute(1, 2, 0)
+        out.append(folder / sample.name)
+        write_exr(out[-1], scaled, half=True, compression="piz")
+    return out
+
+
+def _stage_seconds(files: list[Path], lights: list[str]) -> dict[str, float]:
+    """CPU seconds per file of each stage of a reader and of the fit, one thread, in this
+    process: decode (blocks read and validated), probe (cell moments and both sets of probe
+    radiances, beyond the decode) and the fit (``fit_prepared`` of all of them at once)."""
+    import torch
+
+    from lightfit_torch import native
+    from lightfit_torch.batch.pipeline import FitOptions, fit_prepared, prepare
+    from lightfit_torch.io import open_panorama
+
+    torch.set_num_threads(1)
+    native.available()  # built before the clock starts
+    n_lights = lights[0] if lights[0] == "auto" else int(lights[0])
+    options = FitOptions(n_lights=n_lights, max_error=0.02 if n_lights == "auto" else None)
+    prepare(str(files[0]))  # warm: the normals, the probe plan
+    start = time.process_time()
+    for path in files:
+        with open_panorama(path) as reader:
+            for _ in reader.blocks():
+                pass
+    decode = (time.process_time() - start) / len(files)
+    start = time.process_time()
+    prepared = [prepare(str(path)) for path in files]
+    prepare_seconds = (time.process_time() - start) / len(files)
+    start = time.process_time()
+    fit_prepared(prepared, options)
+    fit = (time.process_time() - start) / len(files)
+    return {"decode": decode, "probe": prepare_seconds - decode, "fit": fit}
 
 
 def _decode(path: Path) -> tuple[int, ...]:
@@ -88,6 +140,10 @@ def main() -> int:
         "--lights", default="4", help="what follows the command's --lights, e.g. 8 or "
         "'auto --max-error 0.02'",
     )  # fmt: skip
+    parser.add_argument(
+        "--height", type=int, default=512,
+        help="the files' height: 512 copies the 1K samples, more scales them (2048: 4K)",
+    )  # fmt: skip
     args = parser.parse_args()
     lights = args.lights.split()
     cores = os.cpu_count() or 1
@@ -95,8 +151,12 @@ def main() -> int:
         "fit_small": [], "fit_large": [], "decode_small": [], "decode_large": []
     }  # fmt: skip
     with tempfile.TemporaryDirectory() as scratch:
-        small = _library(Path(scratch) / "small", args.small)
-        large = _library(Path(scratch) / "large", args.large)
+        sources = SAMPLES
+        if args.height != 512:
+            sources = _scaled_samples(Path(scratch) / "scaled", args.height)
+        small = _library(Path(scratch) / "small", args.small, sources)
+        large = _library(Path(scratch) / "large", args.large, sources)
+        stages = _stage_seconds(sources, lights)
         for _ in range(args.repeats):
             small_out, large_out = Path(scratch) / "small.jsonl", Path(scratch) / "large.jsonl"
             runs["fit_small"].append(_fit(small[0].parent, small_out, lights)[0])
@@ -117,7 +177,9 @@ def main() -> int:
         "benchmark": "library_throughput",
         "cores": cores,
         "files": [args.small, args.large],
+        "size": [2 * args.height, args.height],
         "lights": args.lights,
+        "cpu_seconds_per_file_one_thread": stages,
         "fit_marginal_files_per_second": fit_rate,
         "decode_only_marginal_files_per_second": decode_rate,
         "fit_over_decode": fit_rate / decode_rate,

@@ -98,6 +98,7 @@ __all__ = [
     "residual_lights",
     "residual_strips",
     "sizes_of",
+    "sketch_sizes",
     "source_table",
     "split_panorama",
     "split_strips",
@@ -216,10 +217,21 @@ def _surroundings(cells: torch.Tensor) -> torch.Tensor:
     rows, cols = cells.shape
     flat = cells.reshape(-1)
     out = torch.empty(rows, cols, dtype=torch.int64)
-    for row, index in enumerate(_surroundings_table(rows, cols)):
-        _, which = flat[index].median(dim=-1)
-        out[row] = index.gather(1, which.unsqueeze(1)).squeeze(1)
+    for row_list, index in _surroundings_groups(rows, cols):
+        _, which = flat[index].median(dim=-1)  # rows of one neighbourhood size at once
+        out[row_list] = index.gather(1, which.unsqueeze(1)).squeeze(1).view(len(row_list), cols)
     return out
+
+
+@lru_cache(maxsize=8)
+def _surroundings_groups(rows: int, cols: int) -> tuple[tuple[list[int], torch.Tensor], ...]:
+    """:func:`_surroundings_table`'s rows grouped by the size of their neighbourhoods: (the
+    rows, their (n Cc, k) tables stacked)."""
+    by_size: dict[int, list[int]] = {}
+    tables = _surroundings_table(rows, cols)
+    for row, table in enumerate(tables):
+        by_size.setdefault(table.shape[1], []).append(row)
+    return tuple((rows_of, torch.cat([tables[r] for r in rows_of])) for rows_of in by_size.values())
 
 
 def _bilinear(cells: torch.Tensor, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -273,6 +285,27 @@ def _neighbours(pixel: torch.Tensor, height: int, width: int) -> torch.Tensor:
     return torch.stack(out)
 
 
+# Candidate pixels whose neighbours are looked at together (bounded memory on 16K files).
+_CHUNK = 1 << 20
+
+
+def _touching_pairs(
+    pixel: torch.Tensor, height: int, width: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every pair (i, j), i < j, of the flat pixels ``pixel`` (ascending) that touch (the rule
+    of :func:`_neighbours`), as positions in ``pixel``; found a chunk of pixels at a time."""
+    firsts, seconds = [], []
+    for start in range(0, len(pixel), _CHUNK):
+        part = pixel[start : start + _CHUNK]
+        around = _neighbours(part, height, width)  # (8, m)
+        other = torch.searchsorted(pixel, around).clamp_max(len(pixel) - 1)
+        mine = torch.arange(start, start + len(part)).expand(8, -1)
+        touching = (pixel[other] == around) & (other > mine)  # each pair once
+        firsts.append(mine[touching])
+        seconds.append(other[touching])
+    return torch.cat(firsts), torch.cat(seconds)
+
+
 def _components(pixel: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """Labels 0, 1, ... of the touching groups of the flat pixels ``pixel`` (sorted), with
     the touching rule of :func:`_neighbours`: every pixel points at a root, each pass hooks
@@ -281,11 +314,7 @@ def _components(pixel: torch.Tensor, height: int, width: int) -> torch.Tensor:
     a group's shape)."""
     if not len(pixel):
         return pixel.new_zeros(0)
-    around = _neighbours(pixel, height, width)  # (8, n)
-    other = torch.searchsorted(pixel, around).clamp_max(len(pixel) - 1)  # no image-sized table
-    touching = pixel[other] == around
-    first = torch.arange(len(pixel)).expand(8, -1)[touching]
-    second = other[touching]
+    first, second = _touching_pairs(pixel, height, width)
     parent = torch.arange(len(pixel))
     while True:
         a, b = parent[first], parent[second]
@@ -300,6 +329,30 @@ def _components(pixel: torch.Tensor, height: int, width: int) -> torch.Tensor:
                 break
             parent = jumped
     return torch.unique(parent, return_inverse=True)[1]
+
+
+def _rim(
+    core: torch.Tensor, group: torch.Tensor, above: np.ndarray, height: int, width: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The rim of the candidates: the pixels touching a core pixel (``core``, ascending, of
+    candidates ``group``) that are not in the core but above their surroundings at all
+    (``above``: a packed bit per pixel), each with the least candidate it touches; found a
+    chunk of core pixels at a time. Returns the rim's flat pixels (ascending) and candidates."""
+    near_pixels, near_groups = [], []
+    for start in range(0, len(core), _CHUNK):
+        near = _neighbours(core[start : start + _CHUNK], height, width).reshape(-1)
+        near_group = group[start : start + _CHUNK].expand(8, -1).reshape(-1)
+        in_core = core[torch.searchsorted(core, near).clamp_max(len(core) - 1)] == near
+        ys, xs = (near // width).numpy(), (near % width).numpy()
+        is_above = torch.from_numpy((above[ys, xs >> 3] >> (7 - (xs & 7))) & 1).bool()
+        rim = ~in_core & is_above
+        near_pixels.append(near[rim])
+        near_groups.append(near_group[rim])
+    rim_pixel, rim_slot = torch.unique(torch.cat(near_pixels), return_inverse=True)
+    rim_group = torch.full((len(rim_pixel),), len(core), dtype=torch.int64).scatter_reduce(
+        0, rim_slot, torch.cat(near_groups), "amin"
+    )
+    return rim_pixel, rim_group
 
 
 def _round_down(values: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -396,19 +449,36 @@ def split_strips(
     cell_rgb = torch.empty(rows, cols, 3, dtype=torch.float64)
     held: list[torch.Tensor] = []
     total = 0.0
+    first = 0  # the first row held
     for row, strip in strips():
-        total += float(
-            (luminance(strip.float()).double().sum(dim=1) * row_omega[row : row + len(strip)]).sum()
-        )
-        for r in torch.unique(cell_row[row : row + len(strip)]).tolist():
-            inside = (cell_row[row : row + len(strip)] == r).nonzero().squeeze(1)
-            held.append(strip[int(inside[0]) : int(inside[-1]) + 1])
-            if row + int(inside[-1]) + 1 == height or int(cell_row[row + int(inside[-1]) + 1]) != r:
-                block = torch.cat(held)
-                values, which = _cell_medians(luminance(block.float()), 1, cols)
-                cell_lum[r] = values[0]
-                cell_rgb[r] = block.reshape(-1, 3)[which[0]].double()
-                held = []
+        lum = luminance(strip.float())
+        total += float((lum.double().sum(dim=1) * row_omega[row : row + len(strip)]).sum())
+        held.append(strip)
+        end = row + len(strip)
+        # The cell rows complete by now, all at once where they are as tall as each other.
+        done = int(cell_row[end - 1]) + (1 if end == height else 0)
+        if end < height and int(cell_row[end]) != int(cell_row[end - 1]):
+            done = int(cell_row[end - 1]) + 1
+        start_cell = int(cell_row[first])
+        if done > start_cell:
+            block = torch.cat(held)
+            cut = int((cell_row < done).sum()) - first  # rows of the complete cell rows
+            heights = torch.bincount(cell_row[first : first + cut] - start_cell)
+            if bool((heights == heights[0]).all()):
+                parts = [(start_cell, done, block[:cut])]
+            else:  # one cell row at a time
+                ends = torch.cumsum(heights, 0).tolist()
+                starts = [0, *ends[:-1]]
+                parts = [
+                    (start_cell + k, start_cell + k + 1, block[starts[k] : ends[k]])
+                    for k in range(len(ends))
+                ]
+            for low, high, rows_of in parts:
+                values, which = _cell_medians(luminance(rows_of.float()), high - low, cols)
+                cell_lum[low:high] = values
+                cell_rgb[low:high] = rows_of.reshape(-1, 3)[which].double()
+            held = [block[cut:]] if cut < len(block) else []
+            first += cut
     if total <= 0:
         return [], nothing
     mean = total / (4 * math.pi)
@@ -431,16 +501,7 @@ def split_strips(
     group = _components(core, height, width)
     # The rim: pixels touching a candidate, not bright, but above their surroundings at all
     # (the anti-aliased edge); each takes the least label among the candidates it touches.
-    near = _neighbours(core, height, width).reshape(-1)
-    near_group = group.expand(8, -1).reshape(-1)
-    in_core = core[torch.searchsorted(core, near).clamp_max(len(core) - 1)] == near
-    ys, xs = (near // width).numpy(), (near % width).numpy()
-    is_above = torch.from_numpy((above[ys, xs >> 3] >> (7 - (xs & 7))) & 1).bool()
-    rim = ~in_core & is_above
-    rim_pixel, rim_slot = torch.unique(near[rim], return_inverse=True)
-    rim_group = torch.full((len(rim_pixel),), len(core), dtype=torch.int64).scatter_reduce(
-        0, rim_slot, near_group[rim], "amin"
-    )
+    rim_pixel, rim_group = _rim(core, group, above, height, width)
     pixel, order = torch.sort(torch.cat((core, rim_pixel)))  # every candidate's pixel
     which = torch.cat((group, rim_group))[order]  # and its candidate
     count = int(group.max()) + 1
@@ -574,10 +635,8 @@ def sizes_of(directions: torch.Tensor, sources: torch.Tensor, lum: torch.Tensor)
                 break
     if all(size is not None for size in sizes):
         return sizes  # type: ignore[return-value]
-    height, width = lum.shape
-    pixel_directions = equirect_directions(height, width, dtype=torch.float64).view(-1, 3)
-    omega = equirect_row_solid_angles(height, width).view(-1, 1).expand(height, width)
-    weight = (lum.double() * omega).reshape(-1)
+    pixel_directions, omega = _sketch_grid(*lum.shape)
+    weight = lum.double().reshape(-1) * omega
     cosines = pixel_directions @ directions.T  # (H W, N)
     nearest = cosines.argmax(dim=1)
     for index, size in enumerate(sizes):
@@ -593,6 +652,62 @@ def sizes_of(directions: torch.Tensor, sources: torch.Tensor, lum: torch.Tensor)
             math.degrees(2.0 * radius), 2.0 * math.pi * (1.0 - math.cos(radius)), False, None
         )
     return sizes  # type: ignore[return-value]
+
+
+@lru_cache(maxsize=4)
+def _sketch_grid(height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(H W, 3) pixel directions and (H W,) solid angles of an H x W latlong image."""
+    directions = equirect_directions(height, width, dtype=torch.float64).view(-1, 3)
+    omega = equirect_row_solid_angles(height, width).view(-1, 1).expand(height, width)
+    return directions, omega.reshape(-1)
+
+
+def sketch_sizes(directions: torch.Tensor, lum: torch.Tensor) -> list[LightSize]:
+    """The paper's mode: :func:`light_sizes` of fitted lights on a panorama's sketch (the
+    (h, 2h) luminance of a :class:`PanoramaSketch`), the split's rule applied around each
+    light alone (a few thousand pixels a light, not the whole sketch's surroundings).
+
+    Around a light: the surroundings are the median luminance within SURROUNDINGS_DEG of
+    it; bright are the pixels within MAX_SOURCE_DEG of it at least SOURCE_CONTRAST times
+    that and SOURCE_FLOOR times the mean; a touching group of them (the touching rule of the
+    split) that carries MIN_SOURCE_SHARE of the light, is at most MAX_SOURCE_DEG across, and
+    that the light points at, is its source (its size as :class:`Source`'s). Any other light
+    is as wide as the light it stands for (:func:`sizes_of`).
+    """
+    directions = directions.detach().double().cpu()
+    height, width = lum.shape
+    grid, omega = _sketch_grid(height, width)
+    flat = lum.reshape(-1).double()
+    weight = flat * omega
+    total = float(weight.sum())
+    rows: list[list[float]] = []
+    if total > 0:
+        mean = total / (4 * math.pi)
+        cosines = grid @ directions.T  # (h w, N)
+        for index in range(len(directions)):
+            near = cosines[:, index]
+            level = float(flat[near >= math.cos(math.radians(SURROUNDINGS_DEG))].median())
+            reach = near >= math.cos(math.radians(MAX_SOURCE_DEG))
+            bright = reach & (flat >= SOURCE_CONTRAST * level) & (flat >= SOURCE_FLOOR * mean)
+            pixel = bright.nonzero().squeeze(1)
+            if not len(pixel):
+                continue
+            group = _components(pixel, height, width)
+            for k in range(int(group.max()) + 1):
+                mine = pixel[group == k]
+                share = (flat[mine] - level).clamp_min(0.0) * omega[mine]
+                if float(share.sum()) < MIN_SOURCE_SHARE * total:
+                    continue
+                axis = (share.unsqueeze(1) * grid[mine]).sum(0)
+                centre = axis / axis.norm()
+                angles = torch.acos((grid[mine] @ centre).clamp(-1.0, 1.0))
+                spread = angles.square() + omega[mine] / (2 * math.pi)
+                radius = math.sqrt(2.0 * float((share * spread).sum() / share.sum()))
+                if 2.0 * radius <= math.radians(MAX_SOURCE_DEG):
+                    rows.append([*centre.tolist(), math.degrees(2.0 * radius),
+                                 2.0 * math.pi * (1.0 - math.cos(radius)), 0.0])  # fmt: skip
+    table = torch.tensor(rows, dtype=torch.float64).reshape(-1, 6)
+    return sizes_of(directions, table, lum)
 
 
 class PanoramaSketch:

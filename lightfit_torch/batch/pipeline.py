@@ -55,7 +55,7 @@ from lightfit_torch.records import (
     fit_record,
     identified,
 )
-from lightfit_torch.split import PanoramaSketch, sizes_of, source_table, split_panorama
+from lightfit_torch.split import PanoramaSketch, sketch_sizes
 
 __all__ = [
     "FitOptions",
@@ -192,10 +192,9 @@ class Prepared:
         dense_targets: (D, 3) true probe radiances at ``dense.dense_normals()``, from the same
             moments: what the dense error is scored against.
         projection: its layout (``projections.PROJECTIONS``).
-        sources: (K, 6) the compact sources of its sketch (``split.source_table``), and
-        sketch: (h, 2h) the sketch's luminance (``split.PanoramaSketch``), float64 and
-            float32 arrays: what the lights' sizes are measured on (latlong only; None
-            for the other layouts, whose lights get no size).
+        sketch: (h, 2h) float32 array, the luminance of its ``split.PanoramaSketch``: what
+            the lights' sizes are measured on (latlong only; None for the other layouts,
+            whose lights get no size).
     """
 
     path: str
@@ -205,7 +204,6 @@ class Prepared:
     dense_targets: torch.Tensor
     warnings: list[str] = field(default_factory=list)
     projection: str = "latlong"
-    sources: np.ndarray | None = None
     sketch: np.ndarray | None = None
 
 
@@ -250,17 +248,13 @@ def prepare(
     targets, dense = moments.probe_radiance(_probe_normals(probe_faces), _dense_normals())
     return Prepared(
         path, reader.width, reader.height, targets, dense, reader.warnings, reader.projection,
-        *_size_data(sketch),
+        _sketch_luminance(sketch),
     )  # fmt: skip
 
 
-def _size_data(sketch: PanoramaSketch | None) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """``Prepared.sources`` and ``Prepared.sketch`` from a panorama's sketch (None: none)."""
-    if sketch is None:
-        return None, None
-    small = sketch.image()
-    sources = source_table(split_panorama(small).sources)
-    return sources.numpy(), luminance(small).numpy()
+def _sketch_luminance(sketch: PanoramaSketch | None) -> np.ndarray | None:
+    """``Prepared.sketch`` from a panorama's sketch (None: none)."""
+    return None if sketch is None else luminance(sketch.image()).numpy()
 
 
 def _sketch_of(panorama: Panorama) -> PanoramaSketch | None:
@@ -307,7 +301,7 @@ def fit_panoramas(
             probe_radiance(p.pixels[None], _dense_normals(), projection=p.projection)[0],
             p.warnings,
             p.projection,
-            *_size_data(_sketch_of(p)),
+            _sketch_luminance(_sketch_of(p)),
         )  # fmt: skip
         for p in panoramas
     ]
@@ -358,17 +352,13 @@ def fit_prepared(
 
 
 def _sizes(prepared: Prepared, directions: torch.Tensor) -> list[dict[str, Any]] | None:
-    """Each fitted light's size (``split.sizes_of``, on the panorama's sketch), as record
+    """Each fitted light's size (``split.sketch_sizes``, on the panorama's sketch), as record
     fields; None for a layout without a sketch."""
-    if prepared.sources is None or prepared.sketch is None:
+    if prepared.sketch is None:
         return None
-    sizes = sizes_of(
-        directions, torch.from_numpy(prepared.sources), torch.from_numpy(prepared.sketch)
-    )
     return [
         {"angle_deg": size.angle_deg, "solid_angle_sr": size.solid_angle_sr}
-        | ({"clipped": True} if size.clipped else {})
-        for size in sizes
+        for size in sketch_sizes(directions, torch.from_numpy(prepared.sketch))
     ]
 
 
