@@ -13,6 +13,7 @@ __all__ = [
     "AUTO_PROJECTION",
     "BACKENDS",
     "DEFAULT_MAX_LIGHTS",
+    "EXPORT_AMBIENTS",
     "EXPORT_FORMATS",
     "FITTING_FACES",
     "MAX_LIGHTS",
@@ -69,5 +70,8 @@ EXPORT_FORMATS = {
     "threejs": ".json",
     "blender": ".py",
 }
+# ``lightfit export --ambient``: sh takes the record's ambient_sh where the target can (a
+# three.js LightProbe, Blender's SH World), constant its constant ambient.
+EXPORT_AMBIENTS = ("sh", "constant")
 # ``--units``: relative keeps the panorama's units; photometric turns W into lm (x 683).
 UNITS = ("relative", "photometric")

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from chromium import run_page
 from synthetic import write_auto_records
 
 from lightfit_torch.cli import main
@@ -48,7 +49,7 @@ DIRECTIONS = (
 )
 
 
-def _record(file: str, ka: float = 1.0) -> dict:
+def sample_record(file: str, ka: float = 1.0) -> dict:
     lights = []
     for k, direction in enumerate(DIRECTIONS):
         rgb = [0.5 + 0.37 * k, 0.2 + 0.11 * (k % 5), 0.05 * (k % 3)]
@@ -84,7 +85,10 @@ def exported(tmp_path_factory) -> dict:
     (root / "b").mkdir()
     write_exr(root / "a" / "studio.exr", panorama)
     write_exr(root / "b" / "studio.exr", panorama)
-    records = [_record(str(root / "a" / "studio.exr")), _record(str(root / "b" / "studio.exr"))]
+    records = [
+        sample_record(str(root / "a" / "studio.exr")),
+        sample_record(str(root / "b" / "studio.exr")),
+    ]
     records.append({"file": str(root / "c.exr"), "error": "cannot read"})
     lines = root / "lights.jsonl"
     lines.write_text("".join(json.dumps(r) + "\n" for r in records))
@@ -186,26 +190,7 @@ def test_threejs_panorama_lines_up_in_a_webgl_render(exported, tmp_path):
     (serve / "three").symlink_to(JS / "node_modules" / "three")
     shutil.copy(JS / "panorama_alignment.html", serve)
     shutil.copy(exported["files"]["threejs"][0], serve / "scene.json")
-    server = subprocess.Popen(
-        [sys.executable, "-m", "http.server", "0", "--bind", "127.0.0.1", "-d", str(serve)],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-    )  # fmt: skip
-    try:
-        port = server.stdout.readline().split("port ")[1].split()[0]
-        result = subprocess.run(
-            [
-                "chromium", "--headless=new", "--no-sandbox", "--use-angle=swiftshader",
-                "--enable-unsafe-swiftshader", "--virtual-time-budget=20000", "--dump-dom",
-                f"http://127.0.0.1:{port}/panorama_alignment.html",
-            ],
-            capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
-    finally:
-        server.terminate()
-        server.wait()
-    text = result.stdout.split('<pre id="result">')[1].split("</pre>")[0]
-    report = json.loads(text)
-    assert "failure" not in report, report
+    report = run_page(serve, "panorama_alignment.html", budget_ms=20000, timeout=120)
     for probe, background, environment in zip(
         report["probes"], report["background"], report["environment"], strict=True
     ):
@@ -266,7 +251,7 @@ def test_usd_dome_turns_the_openexr_latlong_onto_our_frame(exported):
     """A pixel's direction by the OpenEXR latlong convention (USD's), turned by the dome's
     transform, is the direction lightfit's frame gives that pixel."""
     stage, _, domes = _usd_lights(exported["files"]["usd"][0])  # the prims live with stage
-    dome, transform = domes["Environment"]
+    dome, transform = domes["Background"]
     assert dome.GetTextureFormatAttr().Get() == "latlong"
     resolved = dome.GetTextureFileAttr().Get().resolvedPath
     assert Path(resolved) == Path(exported["records"][0]["file"])
@@ -291,11 +276,11 @@ def test_photometric_units_scale_by_683(exported):
         assert math.isclose(
             read["intensity"], 683.0 * math.pi * max(light["rgb"]), rel_tol=INTENSITY_RTOL
         )
-    environment, _ = domes["Environment"]
-    assert environment.GetIntensityAttr().Get() == 683.0 and stage.GetPrimAtPath("/World")
+    background, _ = domes["Background"]
+    assert background.GetIntensityAttr().Get() == 683.0 and stage.GetPrimAtPath("/World")
 
 
-def _bpy_python() -> str | None:
+def bpy_python() -> str | None:
     """A Python with bpy: $LIGHTFIT_BPY_PYTHON, the `make setup-blender` venv, or this one."""
     if os.environ.get("LIGHTFIT_BPY_PYTHON"):
         return os.environ["LIGHTFIT_BPY_PYTHON"]
@@ -347,7 +332,7 @@ print("REPORT " + json.dumps(report))
 def test_blender_script_builds_the_suns_and_aligns_the_world_in_bpy(exported, tmp_path):
     """The suns' directions and strengths as bpy sees them, and a Cycles render of the World
     (the panorama colour-codes lightfit's directions) looking along each view direction."""
-    python = _bpy_python()
+    python = bpy_python()
     if python is None:
         pytest.skip("bpy is not installed: `make setup-blender` (a venv of its own, ~1 GB)")
     root = exported["root"]
@@ -358,7 +343,7 @@ def test_blender_script_builds_the_suns_and_aligns_the_world_in_bpy(exported, tm
     )  # fmt: skip
     (root / "coded").mkdir(exist_ok=True)
     write_exr(root / "coded" / "studio.exr", ((coded + 1) / 2).float().numpy())
-    record = _record(str(root / "coded" / "studio.exr"))
+    record = sample_record(str(root / "coded" / "studio.exr"))
     lines = tmp_path / "lights.jsonl"
     lines.write_text(json.dumps(record) + "\n")
     script = export_records(lines, "blender", tmp_path / "blender").written[0]
@@ -397,7 +382,7 @@ def test_the_gltf_lights_render_the_record_s_picture(exported):
     """The preview renderer's probe under the glTF's lights is the probe under the record."""
     from lightfit_torch.render import create_headless_context, render_probe
 
-    record = _record("x.exr")
+    record = sample_record("x.exr")
     record["lights"] = record["lights"][:8]  # the renderer's light count
     from lightfit_torch.engines.gltf import gltf_bytes
     from lightfit_torch.engines.scene import scene_from_record
@@ -455,7 +440,7 @@ def test_records_of_lights_auto_export_and_one_of_no_light_is_left_out(tmp_path)
 @pytest.mark.parametrize("case", ["not-json", "no-lights", "out-is-a-file", "unknown-format"])
 def test_bad_input_gives_one_line_and_writes_nothing(case, tmp_path):
     lines = tmp_path / "lights.jsonl"
-    good = json.dumps(_record("p.exr"))
+    good = json.dumps(sample_record("p.exr"))
     bad = {
         "not-json": good + "\n{not json\n",
         "no-lights": good + "\n" + json.dumps({"file": "q.exr", "ambient": [0, 0, 0], "ka": 1}),
@@ -477,7 +462,7 @@ def test_bad_input_gives_one_line_and_writes_nothing(case, tmp_path):
 
 def test_a_failed_write_leaves_nothing_behind(tmp_path, monkeypatch):
     exporter = Exporter("usd", tmp_path / "out")
-    scene = exporter.scene(_record("p.exr"), "record")
+    scene = exporter.scene(sample_record("p.exr"), "record")
 
     def refuse(source, target):
         raise OSError(28, "No space left on device")
@@ -519,7 +504,7 @@ def test_a_hostile_panorama_name_stays_data(tmp_path):
 
     name = str(tmp_path / 'we"ird @ñame\'\'\'"""\n\\x.exr')
     lines = tmp_path / "lights.jsonl"
-    lines.write_text(json.dumps(_record(name)) + "\n")
+    lines.write_text(json.dumps(sample_record(name)) + "\n")
     for fmt in FORMATS:
         (path,) = export_records(lines, fmt, tmp_path / fmt).written
         data = path.read_bytes()
@@ -539,14 +524,12 @@ def test_export_names_keep_every_script_s_letters_and_stay_distinct(tmp_path):
     the names of the same stem numbered, as before."""
     files = ["日本.exr", "中国.exr", "sub/日本.hdr", "Ça va.exr", "naïve.exr"]
     lines = tmp_path / "lights.jsonl"
-    lines.write_text("".join(json.dumps(_record(str(tmp_path / f))) + "\n" for f in files))
+    lines.write_text("".join(json.dumps(sample_record(str(tmp_path / f))) + "\n" for f in files))
     written = export_records(lines, "gltf", tmp_path / "scene").written
     assert [p.name for p in written] == [
         "日本.gltf", "中国.gltf", "日本-2.gltf", "Ça_va.gltf", "naïve.gltf",
     ]  # fmt: skip
-    assert sorted(p.name for p in (tmp_path / "scene").iterdir()) == sorted(
-        p.name for p in written
-    )
+    assert sorted(p.name for p in (tmp_path / "scene").iterdir()) == sorted(p.name for p in written)
 
 
 @pytest.mark.parametrize(
@@ -574,12 +557,14 @@ def test_export_stems_refuse_separators_controls_and_reserved_names(stem, expect
 def test_a_black_panorama_s_record_is_left_out_with_a_note(tmp_path):
     """Ambient and every light zero (an all-black panorama): nothing to export, a note, as for
     a record of no light; the other records are written."""
-    black = _record(str(tmp_path / "black.exr"))
+    black = sample_record(str(tmp_path / "black.exr"))
     black["ambient"] = [0.0, 0.0, 0.0]
     for light in black["lights"]:
         light["rgb"] = [0.0, 0.0, 0.0]
     lines = tmp_path / "lights.jsonl"
-    lines.write_text(json.dumps(black) + "\n" + json.dumps(_record(str(tmp_path / "p.exr"))) + "\n")
+    lines.write_text(
+        json.dumps(black) + "\n" + json.dumps(sample_record(str(tmp_path / "p.exr"))) + "\n"
+    )
     code, err = _cli("export", str(lines), "--format", "glb", "--out", str(tmp_path / "out"))
     assert code == 0 and len(err.splitlines()) == 1, err
     assert "not exported" in err and "record 0" in err and "zero" in err

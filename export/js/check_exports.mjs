@@ -4,7 +4,8 @@
 //
 // .gltf / .glb: the Khronos glTF-Validator's report, then three.js's GLTFLoader: every light's
 // world direction of travel, colour (linear) and intensity. .json: three.js's ObjectLoader:
-// the same for each light, and the scene's environment and background rotations.
+// the same for each light (with its shadow camera, and a LightProbe's SH coefficients), the
+// scene's environment and background rotations and intensities, and its userData.
 // One process for all files, so the tests pay node's start-up once.
 
 import { readFile } from "node:fs/promises";
@@ -29,8 +30,20 @@ function lightsOf(root) {
       object.target.updateMatrixWorld(true);
       const from = new THREE.Vector3().setFromMatrixPosition(object.matrixWorld);
       const to = new THREE.Vector3().setFromMatrixPosition(object.target.matrixWorld);
+      entry.distance = from.distanceTo(to);
       entry.travel = to.sub(from).normalize().toArray();
+      entry.castShadow = object.castShadow;
+      const camera = object.shadow.camera;
+      entry.shadow = {
+        type: camera.type,
+        left: camera.left, right: camera.right, top: camera.top, bottom: camera.bottom,
+        near: camera.near, far: camera.far,
+        mapSize: object.shadow.mapSize.toArray(),
+        normalBias: object.shadow.normalBias,
+      };
     }
+    if (object.isLightProbe) entry.sh = object.sh.toArray();
+    entry.userData = object.userData;
     lights.push(entry);
   });
   return lights;
@@ -61,6 +74,8 @@ function checkThree(bytes) {
     environmentRotation: scene.environmentRotation.toArray(),
     backgroundRotation: scene.backgroundRotation.toArray(),
     environmentIntensity: scene.environmentIntensity,
+    backgroundIntensity: scene.backgroundIntensity,
+    userData: scene.userData,
     lights: lightsOf(scene),
   };
 }

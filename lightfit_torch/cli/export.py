@@ -9,17 +9,20 @@ import argparse
 import sys
 
 from lightfit_torch.cli.options import add_command
-from lightfit_torch.limits import EXPORT_FORMATS, UNITS
+from lightfit_torch.limits import EXPORT_AMBIENTS, EXPORT_FORMATS, UNITS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = add_command(
-        subparsers, "export",
+        subparsers,
+        "export",
         description="Write one file per fitted record of a `lightfit fit` JSON-lines file, "
-        "named after its panorama, holding the ambient, every light and the panorama's path, "
-        "aligned with the panorama and in the target's units. Error records are skipped "
-        "with a note (exit status 1); records of no light (the ambient alone, which --lights "
-        "auto may choose) are left out with a note.",
+        "named after its panorama, holding every light (with its size), the panorama's path "
+        "and, for a record of residual mode (`lightfit fit --residual`), its residual "
+        "environment's path (both relative to the file), else its ambient; aligned with the "
+        "panorama and in the target's units. Error records are skipped with a note (exit "
+        "status 1); records of the paper's mode with no light (the ambient alone, which "
+        "--lights auto may choose) are left out with a note.",
     )
     parser.add_argument("records", metavar="LIGHTS.jsonl", help="output of `lightfit fit`")
     parser.add_argument(
@@ -34,13 +37,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--index", type=int, default=None, metavar="I", help="only record I (from 0)"
     )
+    parser.add_argument(
+        "--ambient", default="sh", metavar="AMBIENT",
+        help="three.js and Blender, records of the paper's mode: sh (default) lights with "
+        "the record's ambient_sh (three: a LightProbe; Blender: the World's SH), constant "
+        "with the uniform ambient (records without ambient_sh get it anyway; one of "
+        f"{', '.join(EXPORT_AMBIENTS)})",
+    )  # fmt: skip
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from lightfit_torch.engines import export_records
 
-    result = export_records(args.records, args.format, args.out, args.units, args.index)
+    result = export_records(
+        args.records, args.format, args.out, args.units, args.index, args.ambient
+    )
     for path in result.written:
         print(path)
     for note in result.skipped + result.without_lights:

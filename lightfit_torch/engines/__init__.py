@@ -1,10 +1,13 @@
 """Fitted lights into engines: glTF, USD, three.js and Blender files, one per record.
 
 Each format has its module (``gltf``, ``usd``, ``threejs``, ``blender``) turning an
-:class:`~lightfit_torch.engines.scene.ExportScene` into the file's bytes; the frames, units
-and panorama rotations they share are derived in ``conventions``. This module names the
-files and writes them: one file per fitted record, named after its panorama, written to a
-temporary name and renamed, so a failed export leaves nothing half-written.
+:class:`~lightfit_torch.engines.scene.ExportScene` into the file's bytes; the frames, units,
+panorama rotations and SH conversions they share are derived in ``conventions``. A record of
+the paper's mode becomes lights + its ambient with the panorama as background; one of
+residual mode, lights + its residual environment with the panorama shown to the camera
+(``scene``). This module names the files and writes them: one file per fitted record, named
+after its panorama, written to a temporary name and renamed, so a failed export leaves
+nothing half-written.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import secrets
 import unicodedata
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -27,11 +31,13 @@ from lightfit_torch.limits import EXPORT_FORMATS
 from lightfit_torch.records import read_records
 
 __all__ = [
+    "AMBIENTS",
     "FORMATS",
     "UNITS",
     "ExportResult",
     "Exporter",
     "NoLightsError",
+    "check_ambient",
     "check_format",
     "export_records",
     "file_stem",
@@ -49,12 +55,21 @@ FORMATS: dict[str, tuple[str, Callable[[ExportScene], bytes]]] = {
     name: (suffix, _WRITERS[name]) for name, suffix in EXPORT_FORMATS.items()
 }
 UNITS = tuple(UNIT_FACTORS)
+# The paper's mode's ambient in three.js and Blender: of ambient_sh, or the constant one.
+AMBIENTS = threejs.AMBIENTS
 
 
 def check_format(name: str) -> str:
     """``name`` if it is an export format, else a one-line :class:`UsageError`."""
     if name not in FORMATS:
         raise UsageError(f"unknown export format {name!r} (expected {', '.join(FORMATS)})")
+    return name
+
+
+def check_ambient(name: str) -> str:
+    """``name`` if it is one of :data:`AMBIENTS`, else a one-line :class:`UsageError`."""
+    if name not in AMBIENTS:
+        raise UsageError(f"unknown ambient {name!r} (expected {', '.join(AMBIENTS)})")
     return name
 
 
@@ -117,16 +132,26 @@ class Exporter:
         format: one of :data:`FORMATS`.
         out_dir: the folder to write to (created if missing).
         units: ``relative`` (the panorama's units) or ``photometric`` (683 lm/W).
+        ambient: the ambient of three.js and Blender for records of the paper's mode,
+            ``sh`` (three: a ``LightProbe`` of the record's ``ambient_sh``; Blender: its
+            radiance SH as the World of non-camera rays; default) or ``constant`` (an
+            ``AmbientLight``; a uniform World); glTF and USD write the constant one (glTF
+            carries ``ambient_sh`` as data).
 
     Raises:
-        UsageError: an unknown format or units.
+        UsageError: an unknown format, units or ambient.
         LightfitError: ``out_dir`` cannot be created or written.
     """
 
-    def __init__(self, format: str, out_dir: str | Path, units: str = "relative") -> None:
+    def __init__(
+        self, format: str, out_dir: str | Path, units: str = "relative", ambient: str = "sh"
+    ) -> None:
         self.suffix, self.writer = FORMATS[check_format(format)]
         if units not in UNIT_FACTORS:
             raise UsageError(f"unknown units {units!r} (expected {', '.join(UNIT_FACTORS)})")
+        check_ambient(ambient)
+        if format in ("threejs", "blender"):
+            self.writer = partial(self.writer, ambient=ambient)
         self.units = units
         self.out_dir = Path(out_dir)
         self._taken: set[str] = set()
@@ -176,13 +201,16 @@ def export_records(
     out_dir: str | Path,
     units: str = "relative",
     index: int | None = None,
+    ambient: str = "sh",
 ) -> ExportResult:
     """Export the records of a ``lightfit fit`` JSON-lines file, one file per fitted record.
 
     Every record is checked before anything is written: a line that is not JSON or a
     malformed record fails the whole export. Error records are skipped with a note in
-    ``skipped``; records of no light (``--lights auto``'s ambient alone, or an all-black
-    panorama's: ambient and every light zero) are left out with one in ``without_lights``.
+    ``skipped``; records of the paper's mode with no light (``--lights auto``'s ambient
+    alone, or an all-black panorama's: ambient and every light zero) are left out with one
+    in ``without_lights``. A residual-mode record of no light (an overcast sky) is written:
+    its residual environment lights it.
 
     Args:
         records_path: the JSON-lines file.
@@ -190,11 +218,13 @@ def export_records(
         out_dir: the folder to write to.
         units: ``relative`` or ``photometric``.
         index: only the record with this 0-based index.
+        ambient: the paper's mode's ambient of three.js and Blender (see :class:`Exporter`).
 
     Raises:
         LightfitError: a bad file or record, or an unwritable folder (one line).
     """
     check_format(format)
+    check_ambient(ambient)
     records = read_records(records_path)
     numbered: Iterable[tuple[int, Any]] = enumerate(records)
     if index is not None:
@@ -213,7 +243,7 @@ def export_records(
             checked.append((where, scene_from_record(record, where, units, out_dir)))
         except NoLightsError as error:
             checked.append((where, error))
-    exporter = Exporter(format, out_dir, units)
+    exporter = Exporter(format, out_dir, units, ambient)
     for where, item in checked:
         if isinstance(item, ExportScene):
             exporter.write(item)

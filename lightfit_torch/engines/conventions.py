@@ -29,6 +29,17 @@ Convention:
       (x, -z, y) (the glTF importer's change of axes); its equirect centre faces +X and
       u = 0.75 faces -Y, ours (there) +Y and +X, so the Mapping node turns the lookup by
       -90 degrees about +Z.
+
+    Ambient spherical harmonics: a record's ``ambient_sh`` holds the coefficients c_i of the
+    white probe's **shading** (irradiance / pi) in the basis of ``frames.sh_basis`` (Y_0 ..
+    Y_8: 1; y, z, x; xy, yz, 3z^2 - 1, xz, x^2 - y^2, with their constants). An environment of
+    **radiance** sum_i L_i Y_i shades that probe by sum_i (A_l / pi) L_i Y_i (Ramamoorthi and
+    Hanrahan: the clamped cosine's lobe factors A_0 = pi, A_1 = 2 pi / 3, A_2 = pi / 4), so
+    the radiance coefficients are ``L_i = c_i / (A_l / pi)``: c_0, 3/2 c_1..3, 4 c_4..8
+    (:func:`radiance_sh`). three.js's ``SphericalHarmonics3`` holds radiance coefficients in
+    this very order, with these constants, in the same frame (+Y up, right-handed, no turn),
+    and ``LightProbe`` convolves them at shading time (``shGetIrradianceAt``: 0.886227 =
+    pi Y_0, 2 * 0.511664 = (2 pi / 3) 0.488603, ...), then its Lambertian BRDF divides by pi.
 """
 
 from __future__ import annotations
@@ -42,8 +53,11 @@ __all__ = [
     "BLENDER_MAPPING_ROTATION_DEG",
     "SUN_ANGLE_DEG",
     "THREE_ENVIRONMENT_ROTATION",
+    "LAMBERT_BAND_FACTORS",
+    "SH_BAND",
     "UNIT_FACTORS",
     "USD_DOME_ROTATE_Y_DEG",
+    "radiance_sh",
     "split_color",
     "to_blender_axes",
     "travel_quaternion",
@@ -64,6 +78,11 @@ USD_DOME_ROTATE_Y_DEG = 180.0
 # three.js Scene.environmentRotation / backgroundRotation (Euler x, y, z in radians, order
 # "XYZ"): the turn of the panorama that puts three's image centre (+X) at our -Z.
 THREE_ENVIRONMENT_ROTATION = (0.0, math.pi / 2.0, 0.0, "XYZ")
+
+# A_l / pi per band l = 0, 1, 2: the white Lambertian probe's shading of a radiance SH term.
+LAMBERT_BAND_FACTORS = (1.0, 2.0 / 3.0, 1.0 / 4.0)
+# The band l of each of the 9 coefficients of ``frames.sh_basis``.
+SH_BAND = (0, 1, 1, 1, 2, 2, 2, 2, 2)
 
 # Blender's Mapping node rotation (Euler XYZ, degrees) in front of the Environment Texture.
 BLENDER_MAPPING_ROTATION_DEG = (0.0, 0.0, -90.0)
@@ -125,3 +144,21 @@ def to_blender_axes(vector: Sequence[float]) -> Vector:
     """(3,) vector in lightfit's frame (+Y up) -> Blender's (+Z up): (x, y, z) -> (x, -z, y)."""
     x, y, z = (float(c) for c in vector)
     return (x, -z, y)
+
+
+def radiance_sh(shading_sh: Sequence[Sequence[float]]) -> tuple[Vector, ...]:
+    """The environment radiance SH whose shading of the white probe is ``shading_sh``.
+
+    Args:
+        shading_sh: (9, 3) a record's ``ambient_sh``: shading coefficients c_i (irradiance /
+            pi), basis ``frames.sh_basis``, lightfit's frame.
+
+    Returns:
+        (9, 3) radiance coefficients L_i = c_i / (A_l / pi), same basis, order and frame:
+        three.js's ``SphericalHarmonics3`` as is (see the module's convention).
+    """
+    rows = []
+    for band, row in zip(SH_BAND, shading_sh, strict=True):
+        r, g, b = (float(c) / LAMBERT_BAND_FACTORS[band] for c in row)
+        rows.append((r, g, b))
+    return tuple(rows)
