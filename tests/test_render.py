@@ -261,19 +261,24 @@ def test_shadow_ratios_follow_shade_at_the_floor_normal(ctx) -> None:
     assert float((product - ratios[(True, True)]).abs().min()) > 10 * SHADOW_RATIO_ATOL
 
 
-def test_objects_are_shaded_and_specular_adds_highlights(ctx) -> None:
+def test_objects_are_shaded_and_glossy_and_metal_reflect(ctx) -> None:
+    """Matte objects are shade() (at most ambient + the light); a glossy coat only adds its
+    mirror lobe to the diffuse part's share, so it brightens the highlights; a metal has no
+    diffuse part: darker overall, but with the light's highlight."""
     lights = lights_from_angles([0.1, 0.1, 0.1], [(0.0, 40.0)], [[1.0, 1.0, 1.0]])
     panorama = torch.full((32, 64, 3), 0.25)
-    images = []
-    for specular in (0.0, 1.0):
-        scene = PreviewScene(ctx, panorama, lights, specular=specular)
-        images.append(scene.render_radiance(320, 180, Camera(), shadows=False))
+    images = {}
+    for material in ("matte", "glossy", "metal"):
+        scene = PreviewScene(ctx, panorama, lights, material=material)
+        images[material] = scene.render_radiance(320, 180, Camera(), shadows=False)
         scene.release()
-    matte, shiny = images
+    matte = images["matte"]
     objects = (matte - 0.25).abs().amax(-1) > 1e-3
     assert objects.float().mean() > 0.02
     assert float(matte[objects].max()) <= 1.1 + 1e-4  # ambient + one light of radiance 1
-    assert torch.all(shiny >= matte - 1e-5) and float((shiny - matte).max()) > 0.3
+    for material in ("glossy", "metal"):
+        assert float(images[material][objects].max()) > 3.0, material  # the light's highlight
+    assert float(images["metal"][objects].median()) < float(matte[objects].median())
 
 
 def test_preview_cli_writes_the_png(tmp_path: Path) -> None:
@@ -445,8 +450,16 @@ def test_compare_bad_light_counts_are_one_line_usage_errors(
     [
         (["preview", "{tmp}/missing.exr", "--out", "{tmp}/a.png"], "missing.exr"),
         (
-            ["preview", "{pano}", "--from", "{tmp}/bad.jsonl", "--index", "0", "--out",
-             "{tmp}/a.png"],
+            [
+                "preview",
+                "{pano}",
+                "--from",
+                "{tmp}/bad.jsonl",
+                "--index",
+                "0",
+                "--out",
+                "{tmp}/a.png",
+            ],
             "missing field 'ambient'",
         ),
         (["render-probe", "{tmp}/bad.jsonl", "--out", "{tmp}/p.exr"], "missing field 'ambient'"),

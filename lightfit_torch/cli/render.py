@@ -30,8 +30,9 @@ from lightfit_torch.errors import LightfitError, UsageError
 from lightfit_torch.io import Panorama, read_panorama, writable_folder, write_exr
 from lightfit_torch.io.layouts import to_latlong
 from lightfit_torch.records import LightSet, light_set_from_record, read_records
+from lightfit_torch.render.lighting import SceneLighting, lighting_from_record, residual_path
 from lightfit_torch.render.probe import MAX_PROBE_SIZE as MAX_PROBE_IMAGE
-from lightfit_torch.render.scene import Camera
+from lightfit_torch.render.scene import MATERIALS, Camera
 
 # The largest image or window side accepted, within every OpenGL's texture limit.
 MAX_SIDE = 8192
@@ -45,10 +46,12 @@ _NAMED_RECORDS = 3
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     preview = add_command(
-        subparsers, "preview",
+        subparsers,
+        "preview",
         description="Render white spheres and a box standing on the floor of the panorama, "
-        "shaded by ambient + N directional lights and casting one projected shadow per light, "
-        "over the panorama seen through a perspective camera, to a PNG (headless, OpenGL).",
+        "shaded by ambient + N directional lights (or a residual-mode record's lights and "
+        "environment), each light casting a soft shadow as wide as its source, over the "
+        "panorama seen through a perspective camera, to a PNG (headless, OpenGL).",
     )
     _add_lights_arguments(preview)
     preview.add_argument("--out", required=True, help="PNG file to write")
@@ -57,7 +60,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     preview.set_defaults(run=run_preview)
 
     compare = add_command(
-        subparsers, "compare",
+        subparsers,
+        "compare",
         description="Fit the panorama with each light count and write one PNG: per count, the "
         "panorama with the lights marked, the true IBL probe, the fitted probe (same exposure) "
         "and the error map with its scale and rel_rmse. With --lights auto --max-error E, the "
@@ -90,7 +94,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     compare.set_defaults(run=run_compare)
 
     probe = add_command(
-        subparsers, "render-probe",
+        subparsers,
+        "render-probe",
         description="Render the white Lambertian probe under the lights of a `lightfit fit` "
         "record with the renderer's GLSL shader, into a float framebuffer: orthographic, "
         "camera on +Z looking towards -Z, +Y up. An .exr --out holds linear radiance and "
@@ -98,9 +103,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     probe.add_argument("records", help="JSON-lines file written by `lightfit fit`")
     chosen = probe.add_mutually_exclusive_group()
-    chosen.add_argument(
-        "--index", type=int, metavar="I", help="record to use, from 0 (default 0)"
-    )
+    chosen.add_argument("--index", type=int, metavar="I", help="record to use, from 0 (default 0)")
     chosen.add_argument(
         "--panorama", metavar="FILE", help="use the record of this panorama (instead of --index)"
     )
@@ -119,8 +122,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     probe.set_defaults(run=run_render_probe)
 
     view = add_command(
-        subparsers, "view",
-        description="Open a window showing the preview scene in real time: drag with the mouse "
+        subparsers,
+        "view",
+        description="Open a window showing the preview scene in real time (the scene of "
+        "`lightfit preview`, 4x multisampled): drag with the mouse "
         "to look around, scroll to zoom, +/- (or up/down) to change exposure, S to toggle "
         "shadows, R to reset the view, Esc or Q to quit. Needs a display and glfw.",
     )
@@ -178,12 +183,14 @@ def _add_view_arguments(parser: argparse.ArgumentParser) -> None:
         help="display = sRGB(radiance * 2^EV) (default: automatic)",
     )
     parser.add_argument(
-        "--specular",
-        type=float,
-        default=0.0,
-        metavar="S",
-        help="strength of a specular highlight on the objects (default 0)",
+        "--material",
+        metavar="|".join(MATERIALS),
+        help="the objects' material: matte (white, Lambertian: the paper's model), glossy "
+        "(white with a mirror coat) or metal; glossy and metal reflect the residual of a "
+        "residual-mode record, else the ambient (default matte)",
     )
+    # Before --material: --specular S > 0 asked for a highlight, now the glossy material.
+    parser.add_argument("--specular", type=float, default=0.0, help=argparse.SUPPRESS)
     parser.add_argument(
         "--no-shadows", action="store_true", help="do not draw the projected shadows"
     )
@@ -196,9 +203,7 @@ def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
         raise UsageError(f"{option}: expected WxH such as 1280x720, got {text!r}")
     width, height = int(match.group(1)), int(match.group(2))
     if not (1 <= width <= MAX_SIDE and 1 <= height <= MAX_SIDE):
-        raise UsageError(
-            f"{option}: width and height must be from 1 to {MAX_SIDE}, got {text!r}"
-        )
+        raise UsageError(f"{option}: width and height must be from 1 to {MAX_SIDE}, got {text!r}")
     return width, height
 
 
@@ -234,6 +239,12 @@ def _check_camera(args: argparse.Namespace) -> None:
         raise UsageError(f"--yaw: expected a finite number of degrees, got {args.yaw:g}")
     if not args.specular >= 0 or not math.isfinite(args.specular):
         raise UsageError(f"--specular: expected a finite number >= 0, got {args.specular:g}")
+    if args.material is None:
+        args.material = "glossy" if args.specular > 0 else "matte"
+    if args.material not in MATERIALS:
+        raise UsageError(
+            f"--material: expected one of {', '.join(MATERIALS)}, got {args.material!r}"
+        )
     _check_exposure(args.exposure)
 
 
@@ -302,9 +313,7 @@ def _chosen_record(
     numbered = _numbered_records(path)
     if index is not None:
         if not 0 <= index < len(numbered):
-            raise UsageError(
-                f"--index {index}: {path} holds records 0 to {len(numbered) - 1}"
-            )
+            raise UsageError(f"--index {index}: {path} holds records 0 to {len(numbered) - 1}")
     elif panorama_path is None:
         index = 0
     else:
@@ -356,14 +365,20 @@ def _fitted(panorama: Panorama, options: FitOptions) -> tuple[LightSet, dict]:
 
 def _lights(
     args: argparse.Namespace, panorama: Panorama, options: FitOptions | None
-) -> tuple[LightSet, str]:
-    """The lights asked for (``options``: those of ``--lights``, checked), and how to
-    describe them in the closing line."""
+) -> tuple[SceneLighting, str]:
+    """What the objects are lit with (``options``: the fit of ``--lights``, checked; else
+    the record of ``--from``, in its mode, its residual read), and how to describe it in
+    the closing line."""
     if options is None:
-        lights, _, where = _recorded(args.records, args.index, panorama.path)
-        return lights, f"lights of {where}"
-    lights, record = _fitted(panorama, options)
-    return lights, f"{len(record['lights'])} fitted lights, rel_rmse {record['rel_rmse']:.4f}"
+        record, where = _chosen_record(args.records, args.index, panorama.path)
+        lighting = lighting_from_record(record, where, args.records)
+        mode = ", residual mode" if lighting.residual_mode else ""
+        return lighting, f"lights of {where}{mode}"
+    record = fit_panoramas([panorama], options)[0]
+    if "error" in record:
+        raise LightfitError(record["error"])
+    lighting = lighting_from_record(record, panorama.path)
+    return lighting, f"{len(record['lights'])} fitted lights, rel_rmse {record['rel_rmse']:.4f}"
 
 
 def _image_output(path: str) -> Path:
@@ -401,15 +416,20 @@ def run_preview(args: argparse.Namespace) -> int:
     out = _image_output(args.out)
     ctx = create_headless_context()
     panorama = read_panorama(args.panorama, args.projection)
-    lights, described = _lights(args, panorama, options)
+    lighting, described = _lights(args, panorama, options)
     background = to_latlong(panorama.pixels, panorama.projection)
-    exposure = default_exposure(background, lights) if args.exposure is None else args.exposure
-    scene = PreviewScene(ctx, background, lights, default_stage(args.yaw), args.specular)
+    exposure = args.exposure
+    if exposure is None:
+        exposure = default_exposure(background, lighting.lights, lighting.ambient_sh)
+    scene = PreviewScene(ctx, background, lighting, default_stage(args.yaw), args.material)
     camera = Camera(args.yaw, args.pitch, args.fov)
     pixels = scene.render_image(width, height, camera, exposure, shadows=not args.no_shadows)
     _save_image(Image.fromarray(pixels), out)
     size = f"{width}x{height}"
-    print(f"lightfit preview: wrote {args.out} ({size}, {described}, exposure {exposure:+.2f} EV)")
+    print(
+        f"lightfit preview: wrote {args.out} ({size}, {args.material}, {described}, "
+        f"exposure {exposure:+.2f} EV)"
+    )
     return 0
 
 
@@ -477,21 +497,31 @@ def _sheet_title(panorama: Panorama, ka: float) -> str:
 
 
 def _compare_recorded(args: argparse.Namespace, ctx: Any, panorama: Panorama, out: Path) -> int:
-    """``compare --from``: one row, the lights of the panorama's record."""
+    """``compare --from``: one row, the lights of the panorama's record; a residual-mode
+    record's row shows its residual too (read in the panorama's layout)."""
     from lightfit_torch.render import SheetRow, compare_sheet
 
-    lights, record, where = _recorded(args.records, args.index, panorama.path)
+    record, where = _chosen_record(args.records, args.index, panorama.path)
+    lighting = lighting_from_record(record, where, args.records)
+    lights = lighting.lights
     rel_rmse = record.get("rel_rmse")
     if not isinstance(rel_rmse, (int, float)) or isinstance(rel_rmse, bool):
         raise LightfitError(f"{where}: missing field 'rel_rmse'")
-    row = SheetRow(lights, float(rel_rmse), _error_curve(record))
+    residual = None
+    if lighting.residual_mode:
+        residual = read_panorama(residual_path(record, where, args.records), panorama.projection)
+        residual = residual.pixels
+    row = SheetRow(lights, float(rel_rmse), _error_curve(record), residual, lighting.ambient_sh)
     title = _sheet_title(panorama, lights.ka) + f"   {os.path.basename(args.records)}"
+    if residual is not None:
+        title += "   residual mode"
     sheet = compare_sheet(
         ctx, panorama.pixels, [row], args.probe_size, title=title, projection=panorama.projection
     )
     _save_image(sheet, out)
+    mode = ", residual mode" if residual is not None else ""
     print(
-        f"lightfit compare: wrote {out} ({sheet.width}x{sheet.height}; lights of {where}, "
+        f"lightfit compare: wrote {out} ({sheet.width}x{sheet.height}; lights of {where}{mode}, "
         f"N={lights.directions.shape[0]}, rel_rmse {float(rel_rmse):.4f})"
     )
     return 0
@@ -568,11 +598,13 @@ def run_view(args: argparse.Namespace) -> int:
     options = _check_lights_source(args)
     check_display()
     panorama = read_panorama(args.panorama, args.projection)
-    lights, _ = _lights(args, panorama, options)
+    lighting, _ = _lights(args, panorama, options)
     background = to_latlong(panorama.pixels, panorama.projection)
-    exposure = default_exposure(background, lights) if args.exposure is None else args.exposure
+    exposure = args.exposure
+    if exposure is None:
+        exposure = default_exposure(background, lighting.lights, lighting.ambient_sh)
     run_viewer(
-        background, lights, (width, height), Camera(args.yaw, args.pitch, args.fov),
-        exposure, args.specular, shadows=not args.no_shadows,
+        background, lighting, (width, height), Camera(args.yaw, args.pitch, args.fov),
+        exposure, args.material, shadows=not args.no_shadows,
     )  # fmt: skip
     return 0

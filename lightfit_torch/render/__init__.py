@@ -4,15 +4,19 @@
 ``lightfit preview``, ``lightfit view`` and ``bench/render_fps.py``; ``probe``: the probe
 sphere rendered by the GLSL ``shade`` (the parity hook with ``model.shade``); ``sheet``: the
 comparison sheet of ``lightfit compare``; ``context``: headless EGL contexts; ``shaders``: the
-GLSL sources; ``display``: exposure and the sRGB display transform; ``window``: ``view``.
+GLSL sources; ``display``: exposure and the sRGB display transform; ``window``: ``view``;
+``lighting``: a record's lights, their sizes and its residual environment, as rendered.
 """
 
 from lightfit_torch.render.context import create_headless_context, renderer_name
 from lightfit_torch.render.display import auto_exposure, default_exposure, to_display
+from lightfit_torch.render.lighting import SUN_ANGLE_DEG, SceneLighting, lighting_from_record
 from lightfit_torch.render.probe import probe_image_normals, render_probe
 from lightfit_torch.render.scene import (
+    MATERIALS,
     Box,
     Camera,
+    Material,
     PreviewScene,
     Sphere,
     Stage,
@@ -23,10 +27,14 @@ from lightfit_torch.render.sheet import ErrorCurve, SheetRow, compare_sheet
 from lightfit_torch.render.window import check_display, run_viewer
 
 __all__ = [
+    "MATERIALS",
+    "SUN_ANGLE_DEG",
     "Box",
     "Camera",
     "ErrorCurve",
+    "Material",
     "PreviewScene",
+    "SceneLighting",
     "SheetRow",
     "Sphere",
     "Stage",
@@ -37,6 +45,7 @@ __all__ = [
     "default_exposure",
     "default_stage",
     "floor_shadow_fractions",
+    "lighting_from_record",
     "probe_image_normals",
     "render_probe",
     "renderer_name",

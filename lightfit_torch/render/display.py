@@ -10,11 +10,18 @@ import math
 
 import torch
 
-from lightfit_torch.frames import equirect_row_solid_angles, fibonacci_sphere
+from lightfit_torch.frames import equirect_row_solid_angles, fibonacci_sphere, sh_basis
 from lightfit_torch.model import shade
 from lightfit_torch.records import LightSet, luminance
 
-__all__ = ["EXPOSURE_KEY", "auto_exposure", "default_exposure", "srgb_encode", "to_display"]
+__all__ = [
+    "EXPOSURE_KEY",
+    "auto_exposure",
+    "default_exposure",
+    "matte_radiance",
+    "srgb_encode",
+    "to_display",
+]
 
 # Auto exposure maps the log-average luminance of the scene to this display value (the
 # photographic "middle grey" of Reinhard et al. 2002).
@@ -51,23 +58,38 @@ def auto_exposure(panorama: torch.Tensor) -> float:
     return math.log2(EXPOSURE_KEY) - log_average / math.log(2.0)
 
 
-def default_exposure(panorama: torch.Tensor | None, lights: LightSet) -> float:
+def matte_radiance(
+    normals: torch.Tensor, lights: LightSet, ambient_sh: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The white matte objects' radiance: ``model.shade`` (the paper's mode), or in residual
+    mode (``ambient_sh`` (9, 3) given) the lights' Lambert terms plus ``sum_i c_i Y_i(n)``
+    (``frames.sh_basis``), as the GLSL ``shade`` with ``AMBIENT_SH`` computes it.
+
+    Args:
+        normals: (P, 3) unit normals, world frame. Returns: (P, 3) RGB radiance.
+    """
+    if ambient_sh is None:
+        return shade(normals, lights.ambient, lights.directions, lights.radiance, lights.ka)
+    lit = shade(normals, torch.zeros(3), lights.directions.float(), lights.radiance.float(), 0.0)
+    return lit + sh_basis(normals.float()) @ ambient_sh.float()
+
+
+def default_exposure(
+    panorama: torch.Tensor | None, lights: LightSet, ambient_sh: torch.Tensor | None = None
+) -> float:
     """The preview's automatic exposure (EV): :func:`auto_exposure` of the panorama, lowered
     where needed so that the white objects' brightest point (the largest luminance of
-    ``model.shade`` over all normals) stays at or below display white.
+    :func:`matte_radiance` over all normals) stays at or below display white.
 
     Args:
         panorama: (H, W, 3) linear radiance, equirectangular; None where it is not at hand
             (render-probe of a record whose panorama is missing): the brightest point is then
             put at display white (0 EV for lights that light nothing).
         lights: the lights shading the objects.
+        ambient_sh: residual mode's SH coefficients (9, 3), see :func:`matte_radiance`.
     """
     normals = fibonacci_sphere(_EXPOSURE_NORMALS)
-    brightest = float(
-        luminance(
-            shade(normals, lights.ambient, lights.directions, lights.radiance, lights.ka)
-        ).max()
-    )
+    brightest = float(luminance(matte_radiance(normals, lights, ambient_sh)).max())
     if panorama is None:
         return -math.log2(brightest) if brightest > 0 else 0.0
     scene_ev = auto_exposure(panorama)

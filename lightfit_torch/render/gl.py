@@ -12,7 +12,6 @@ from lightfit_torch.records import LightSet
 __all__ = ["check_light_count", "read_pixels", "set_light_uniforms", "set_uniform"]
 
 
-
 def set_uniform(program: moderngl.Program, name: str, value) -> None:
     """Set a uniform if the compiled program still has it (compilers drop unused ones).
 

@@ -43,13 +43,18 @@ def probe_image_normals(size: int) -> tuple[torch.Tensor, torch.Tensor]:
     return normals, inside
 
 
-def render_probe(ctx: moderngl.Context, lights: LightSet, size: int) -> torch.Tensor:
+def render_probe(
+    ctx: moderngl.Context, lights: LightSet, size: int, ambient_sh: torch.Tensor | None = None
+) -> torch.Tensor:
     """The probe under ``lights``, shaded per pixel by the GLSL mirror of ``model.shade``.
 
     Args:
         ctx: an OpenGL >= 3.3 context.
         lights: ambient + N lights, world frame.
         size: S, the image's width and height in pixels.
+        ambient_sh: (9, 3) residual mode's SH coefficients (``lighting.SceneLighting``): the
+            ambient term is then ``sum_i c_i Y_i(n)`` instead of ``ka A``, as the preview's
+            matte objects are shaded in that mode.
 
     Returns:
         (S, S, 4) float32: linear RGB radiance and alpha (1 on the disc, 0 outside), top row
@@ -58,15 +63,18 @@ def render_probe(ctx: moderngl.Context, lights: LightSet, size: int) -> torch.Te
     if not 1 <= size <= MAX_PROBE_SIZE:
         raise LightfitError(f"expected a probe size from 1 to {MAX_PROBE_SIZE} pixels, got {size}")
     n_lights = check_light_count(lights)
+    flags = () if ambient_sh is None else ("AMBIENT_SH",)
     program = ctx.program(
-        vertex_shader=shaders.program_source(shaders.FULLSCREEN_VERTEX, n_lights),
-        fragment_shader=shaders.program_source(shaders.PROBE_FRAGMENT, n_lights),
+        vertex_shader=shaders.program_source(shaders.FULLSCREEN_VERTEX, n_lights, *flags),
+        fragment_shader=shaders.program_source(shaders.PROBE_FRAGMENT, n_lights, *flags),
     )
     vertex_array = ctx.vertex_array(program, [])
     color = ctx.texture((size, size), 4, dtype="f4")
     framebuffer = ctx.framebuffer(color_attachments=[color])
     try:
         set_light_uniforms(program, lights)
+        if ambient_sh is not None:
+            set_uniform(program, "ambient_sh", ambient_sh.detach().cpu().float().numpy())
         set_uniform(program, "size", float(size))
         framebuffer.use()
         ctx.enable_only(moderngl.NOTHING)

@@ -1,11 +1,13 @@
 """GLSL 3.30 sources of the renderer, as string constants.
 
 ``SHADE`` is the shading equation of :func:`lightfit_torch.model.shade` written again in GLSL,
-line by line with the same constants (k_d = 1, white albedo, ambient scaled by ka); the parity
-test (``tests/test_render.py``) renders it through :mod:`.probe` and compares it with the torch
-function. ``DIRECTION_TO_UV`` mirrors :func:`lightfit_torch.frames.direction_to_uv` and
-``DISPLAY`` :func:`lightfit_torch.render.display.to_display`. The rest is plumbing: a
-full-screen triangle, a pinhole camera, a cube around it, projected shadows.
+line by line with the same constants (k_d = 1, white albedo, ambient scaled by ka); with
+``AMBIENT_SH`` defined (residual mode) the ambient term is instead the record's ``ambient_sh``
+evaluated with the basis of :func:`lightfit_torch.frames.sh_basis`. The parity tests
+(``tests/test_render.py``) render both through :mod:`.probe` and compare them with torch.
+``DIRECTION_TO_UV`` mirrors :func:`lightfit_torch.frames.direction_to_uv` and ``DISPLAY``
+:func:`lightfit_torch.render.display.to_display`. The rest is the preview's passes: a
+full-screen triangle, a cube around the camera, soft shadows, the objects' materials.
 
 Sources are completed by :func:`program_source`, which fixes the number of lights at compile
 time: llvmpipe runs an unrolled loop several times faster than one bounded by a uniform.
@@ -14,36 +16,31 @@ time: llvmpipe runs an unrolled loop several times faster than one bounded by a 
 from __future__ import annotations
 
 __all__ = [
-    "BACKGROUND_FRAGMENT",
     "BACKGROUND_VERTEX",
+    "BARE_FRAGMENT",
     "CUBE_FACE_FRAGMENT",
     "CUBE_FACE_VERTEX",
     "FULLSCREEN_VERTEX",
     "OBJECT_FRAGMENT",
     "OBJECT_VERTEX",
     "PROBE_FRAGMENT",
+    "SHADOW_CHANNELS",
     "SHADOW_FRAGMENT",
-    "SHADOW_SCALE",
     "SHADOW_VERTEX",
+    "background_fragment",
     "program_source",
 ]
 
-
-# The shadow target is this many times smaller than the view on each side: the overlays,
-# whose cost is their fragments (long shadows of many lights overlap), cost a quarter, and
-# the umbra's edges step by two pixels. It is RGBA8: llvmpipe's fast path, ratios to 1/255.
-SHADOW_SCALE = 2
+# Occlusion channels of one shadow target (RGBA8): light slot k is channel k % 4 of target
+# k // 4.
+SHADOW_CHANNELS = 4
 
 
 def program_source(source: str, n_lights: int = 0, *flags: str) -> str:
     """``source`` as GLSL 3.30 with ``N_LIGHTS`` defined (light uniform arrays hold
     ``LIGHT_SLOTS`` = max(N, 1) entries: GLSL has no empty arrays) and each of ``flags``
-    (``"SPECULAR"``, ``"SHADOWS"``) defined."""
-    defines = [
-        f"#define N_LIGHTS {n_lights}",
-        f"#define LIGHT_SLOTS {max(n_lights, 1)}",
-        f"#define SHADOW_SCALE {SHADOW_SCALE}",
-    ]
+    (``"AMBIENT_SH"``, ``"GLOSSY"``, ``"METAL"``, ``"BOX"``) defined."""
+    defines = [f"#define N_LIGHTS {n_lights}", f"#define LIGHT_SLOTS {max(n_lights, 1)}"]
     defines += [f"#define {flag}" for flag in flags]
     return "\n".join(["#version 330", *defines, source])
 
@@ -56,21 +53,45 @@ void main() {
 }
 """
 
-# Mirrors lightfit_torch.model.shade:  M = ka * A + sum_k S_k * max(0, n . d_k).
-SHADE = """
+# frames.sh_basis, the 9 real functions up to l = 2 in the world frame's (x, y, z), applied to
+# coefficients (9 rows of RGB): sum_i c_i Y_i(n).
+SH_RADIANCE = """
+uniform vec3 ambient_sh[9];
+
+vec3 sh_radiance(vec3 n) {
+    return 0.282095 * ambient_sh[0]
+        + 0.488603 * (n.y * ambient_sh[1] + n.z * ambient_sh[2] + n.x * ambient_sh[3])
+        + 1.092548 * (n.x * n.y * ambient_sh[4] + n.y * n.z * ambient_sh[5])
+        + 0.315392 * (3.0 * n.z * n.z - 1.0) * ambient_sh[6]
+        + 1.092548 * n.x * n.z * ambient_sh[7]
+        + 0.546274 * (n.x * n.x - n.y * n.y) * ambient_sh[8];
+}
+"""
+
+# Mirrors lightfit_torch.model.shade:  M = ka * A + sum_k S_k * max(0, n . d_k); in residual
+# mode (AMBIENT_SH) the ambient term is sum_i c_i Y_i(n) of the record's ambient_sh.
+SHADE = (
+    """
 uniform float ka;
 uniform vec3 ambient;
 uniform vec3 light_directions[LIGHT_SLOTS];
 uniform vec3 light_radiance[LIGHT_SLOTS];
-
+"""
+    + SH_RADIANCE
+    + """
 vec3 shade(vec3 normal) {
+#ifdef AMBIENT_SH
+    vec3 radiance = sh_radiance(normal);
+#else
     vec3 radiance = ka * ambient;
+#endif
     for (int k = 0; k < N_LIGHTS; ++k) {
         radiance += max(dot(normal, light_directions[k]), 0.0) * light_radiance[k];
     }
     return radiance;
 }
 """
+)
 
 # The display transform of lightfit_torch.render.display.to_display: the shaders multiply by
 # the exposure 2^EV, the target clamps and sRGB-encodes (an SRGB8_ALPHA8 attachment with
@@ -139,35 +160,83 @@ void main() {
 }
 """
 
-# With SHADOWS defined, the radiance is multiplied by the shadow ratio the overlays left at
-# this pixel of the shadow target (SHADOW_SCALE times smaller; 1 off the shadows, which only
-# fall on the floor): (ka A + unblocked lights) / (ka A + all lights) at the floor normal.
-# The view must start at the target's origin (the scene renders to its own targets).
-BACKGROUND_FRAGMENT = (
+
+def background_fragment(shadow_slots: int, shadow_scale: int = 1) -> str:
+    """The background's fragment shader; with ``shadow_slots`` > 0 casting lights, the
+    radiance is multiplied by ``1 - sum_k occlusion_k floor_fraction_k`` per channel: the
+    paper's ratio (ka A + unblocked lights) / (ka A + all lights) at the floor normal, each
+    light blocked by the fraction of its disc the objects hide from this floor point (the
+    shadow targets, see ``SHADOW_FRAGMENT``; 0 off the shadows). The targets have the
+    view's pixels (``shadow_scale`` 1: one lookup of the pixel's own) or ``shadow_scale``
+    times fewer on each side (bilinear lookups at ``gl_FragCoord * shadow_texel``). The view
+    must start at the targets' origin (the scene renders to its own targets)."""
+    targets = -(-shadow_slots // SHADOW_CHANNELS)
+    samplers = "".join(f"uniform sampler2D occlusion{j};\n" for j in range(targets))
+    terms = []
+    for j in range(targets):
+        lookup = (
+            f"texelFetch(occlusion{j}, pixel, 0)"
+            if shadow_scale == 1
+            else f"texture(occlusion{j}, gl_FragCoord.xy * shadow_texel)"
+        )
+        terms.append(f"    vec4 blocked{j} = {lookup};")
+        for c in range(min(SHADOW_CHANNELS, shadow_slots - SHADOW_CHANNELS * j)):
+            k = SHADOW_CHANNELS * j + c
+            terms.append(f"    kept -= blocked{j}[{c}] * floor_fraction[{k}];")
+    shadows = ""
+    if shadow_slots:
+        shadows = "\n".join(
+            [
+                "    ivec2 pixel = ivec2(gl_FragCoord.xy);",
+                "    vec3 kept = vec3(1.0);",
+                *terms,
+                "    radiance *= max(kept, vec3(0.0));",
+            ]
+        )
+    fractions = f"uniform vec3 floor_fraction[{shadow_slots}];\n" if shadow_slots else ""
+    if shadow_slots and shadow_scale != 1:
+        fractions += "uniform vec2 shadow_texel;\n"
+    return (
+        "uniform sampler2D panorama;  // the face being drawn\n"
+        + samplers
+        + fractions
+        + "in vec2 texcoord;\n"
+        + DISPLAY
+        + "out vec4 color;\n\nvoid main() {\n"
+        + "    vec3 radiance = texture(panorama, texcoord).rgb;\n"
+        + shadows
+        + "\n    color = to_display(radiance);\n}\n"
+    )
+
+
+# The bare pass bench/render_fps.py compares the preview with: the panorama as one texture,
+# one full-screen draw, no lighting.
+BARE_FRAGMENT = (
     """
-uniform sampler2D panorama;  // the face being drawn
-uniform sampler2D shadow_ratio;
-in vec2 texcoord;
+uniform sampler2D panorama;
+uniform vec2 size;
 """
     + DISPLAY
     + """
 out vec4 color;
 
 void main() {
-    vec3 radiance = texture(panorama, texcoord).rgb;
-#ifdef SHADOWS
-    radiance *= texelFetch(shadow_ratio, ivec2(gl_FragCoord.xy) / SHADOW_SCALE, 0).rgb;
-#endif
-    color = to_display(radiance);
+    color = to_display(texture(panorama, gl_FragCoord.xy / size).rgb);
 }
 """
 )
 
-# White Lambertian objects under ambient + N lights: ``shade`` at each vertex, interpolated
-# across the triangles (Gouraud, as the OpenGL lights of the paper did; per pixel it costs
-# llvmpipe four times as much on the spheres' small triangles, for no visible difference at
-# 1280 faces a sphere). With SPECULAR defined, a Blinn-Phong highlight of strength
-# `specular` towards each light is added per pixel; the camera is at the origin.
+# The objects. Their diffuse part is ``shade`` at each vertex, interpolated across the
+# triangles (Gouraud, as the OpenGL lights of the paper were; per pixel it costs llvmpipe four
+# times as much on the spheres' small triangles, for no visible difference at 1280 faces a
+# sphere). GLOSSY (a white dielectric: Schlick's Fresnel from F0 = f0 weights a mirror lobe over
+# the diffuse part, which keeps 1 - F) and METAL (the lobe alone) add, per pixel, the
+# environment seen in the reflected direction, prefiltered by the lobe (``environment``, a
+# latlong texture, see scene.prefilter_environment), and each light's highlight: a light of
+# angular radius r is a disc whose directions spread with variance r^2 / 4 per axis, so seen
+# through a lobe exp((cos t - 1) / s^2) (variance s^2, ``roughness`` = s in radians) its
+# highlight is the lobe of s_k^2 = s^2 + r^2 / 4, of weight pi rgb (the source's irradiance)
+# over the lobe's solid angle 2 pi s_k^2. The camera is at the origin.
 OBJECT_VERTEX = (
     SHADE
     + """
@@ -189,82 +258,238 @@ void main() {
 
 OBJECT_FRAGMENT = (
     """
-uniform float specular;
 uniform vec3 light_directions[LIGHT_SLOTS];
 uniform vec3 light_radiance[LIGHT_SLOTS];
-const float SHININESS = 40.0;
+uniform float light_radius[LIGHT_SLOTS];
+uniform sampler2D environment;
+uniform float roughness;
+uniform float f0;
 """
     + DISPLAY
+    + DIRECTION_TO_UV
     + """
 in vec3 diffuse;
 in vec3 world_position;
 in vec3 world_normal;
 out vec4 color;
 
-vec3 highlight(vec3 normal, vec3 towards_eye) {
-    vec3 radiance = vec3(0.0);
+vec3 mirror_lobe(vec3 reflected, vec3 normal) {
+    vec3 radiance = texture(environment, direction_to_uv(reflected)).rgb;
     for (int k = 0; k < N_LIGHTS; ++k) {
         vec3 d = light_directions[k];
-        vec3 halfway = (d + towards_eye) / max(length(d + towards_eye), 1e-6);
-        float lit = step(0.0, dot(normal, d));
-        radiance += lit * pow(max(dot(normal, halfway), 0.0), SHININESS) * light_radiance[k];
+        float spread = roughness * roughness + 0.25 * light_radius[k] * light_radius[k];
+        float lobe = exp((dot(reflected, d) - 1.0) / spread) / (2.0 * spread);
+        radiance += step(0.0, dot(normal, d)) * lobe * light_radiance[k];
     }
-    return specular * radiance;
+    return radiance;
 }
 
 void main() {
     vec3 radiance = diffuse;
-#ifdef SPECULAR
-    radiance += highlight(normalize(world_normal), normalize(-world_position));
+#if defined(GLOSSY) || defined(METAL)
+    vec3 normal = normalize(world_normal);
+    vec3 towards_eye = normalize(-world_position);
+    vec3 reflected = reflect(-towards_eye, normal);
+    float fresnel = f0 + (1.0 - f0) * pow(1.0 - max(dot(normal, towards_eye), 0.0), 5.0);
+    vec3 mirrored = fresnel * mirror_lobe(reflected, normal);
+#ifdef METAL
+    radiance = mirrored;
+#else
+    radiance = (1.0 - fresnel) * diffuse + mirrored;
+#endif
 #endif
     color = to_display(radiance);
 }
 """
 )
 
-# The shadow overlays, drawn into the shadow target cleared to white, with blending dst - src
-# (REVERSE_SUBTRACT): instance k projects the objects onto the floor plane y = floor_height
-# along light k and takes floor_fraction[k] (light k's share of the floor's radiance) away
-# where they land, leaving at every pixel 1 - the shares of the lights blocked there, that is
-# (ka A + unblocked lights) / (ka A + all lights). Each light draws at its own depth,
-# decreasing with k, with depth test LESS: the first fragment of light k at a pixel passes and
-# the next ones of the same light fail, so every blocking light counts once, however many
-# triangles or objects of its shadow overlap there. Lights at or below the horizon light no
-# floor and cast nothing (their triangles are culled).
+# Soft shadows, analytically: each (light, object) pair draws one quad on the floor plane
+# covering the object's shadow and penumbra along that light, and its fragments compute the
+# fraction of the light's disc (angular radius r) the object hides from that floor point:
+# for a sphere the overlap of two discs on the sphere of directions (the light's and the
+# sphere's, asin(R / distance) across); for a box the disc cut by the nearest edge of the box's
+# outline seen from the point (the planes through the point and its silhouette edges). The
+# penumbra so has its exact width, growing
+# with the distance to the occluder (0 at contact, 2 L tan r at distance L, stretched on the
+# plane by 1 / sin(elevation) along the light's azimuth). A pixel's own footprint is added to
+# the disc (as its radius half a pixel), so a crisp shadow's edge is anti-aliased. The fraction
+# goes to the light's channel of the shadow targets, blended by MAX: where objects' shadows of
+# one light overlap the darker counts, and each light counts once per pixel.
 SHADOW_VERTEX = """
 uniform mat4 view_projection;
 uniform float floor_height;
-uniform vec3 light_directions[LIGHT_SLOTS];
-uniform vec3 floor_fraction[LIGHT_SLOTS];
-in vec3 in_position;
-flat out vec3 fraction;
-flat out float light_depth;
-
-const float MIN_SHADOW_SINE = 1e-4;
+in vec2 in_corner;          // the quad's corner on the floor, (x, z)
+in float in_slot;           // which casting light: its channel of the shadow targets
+in vec4 in_light;           // direction towards it, angular radius (radians)
+#ifdef BOX
+in vec3 in_box_centre;
+in vec3 in_box_half;
+in vec2 in_box_turn;        // cos, sin of the box's yaw
+flat out vec3 box_centre;
+flat out vec3 box_half;
+flat out vec2 box_turn;
+#else
+in vec4 in_sphere;          // centre, radius
+flat out vec4 sphere;
+#endif
+out vec3 floor_point;
+flat out float slot;
+flat out vec4 light;
 
 void main() {
-    vec3 d = light_directions[gl_InstanceID];
-    fraction = floor_fraction[gl_InstanceID];
-    light_depth = 1.0 - float(gl_InstanceID + 1) / float(N_LIGHTS + 1);
-    if (d.y < MIN_SHADOW_SINE) {
-        gl_Position = vec4(2.0, 2.0, 2.0, 1.0);
-        return;
-    }
-    vec3 on_floor = in_position - d * ((in_position.y - floor_height) / d.y);
-    gl_Position = view_projection * vec4(on_floor, 1.0);
+    floor_point = vec3(in_corner.x, floor_height, in_corner.y);
+    slot = in_slot;
+    light = in_light;
+#ifdef BOX
+    box_centre = in_box_centre;
+    box_half = in_box_half;
+    box_turn = in_box_turn;
+#else
+    sphere = in_sphere;
+#endif
+    gl_Position = view_projection * vec4(floor_point, 1.0);
 }
 """
 
 SHADOW_FRAGMENT = """
-flat in vec3 fraction;
-flat in float light_depth;
-out vec4 blocked;
+in vec3 floor_point;
+flat in float slot;
+flat in vec4 light;
+#ifdef BOX
+flat in vec3 box_centre;
+flat in vec3 box_half;
+flat in vec2 box_turn;
+#else
+flat in vec4 sphere;
+#endif
+out vec4 occlusion_out;
+const float PI = 3.14159265358979;
+// Beyond this ratio of the occluder's angular radius to the light's, a disc's edge is a
+// straight line across the light (float32 loses the lens formula's small difference there).
+const float STRAIGHT_EDGE = 20.0;
+
+// The fraction of a disc of radius 1 on the inner side of a line at signed distance x from
+// its centre (x > 0: the centre is covered). Most of a shadow quad is lit or in umbra: the
+// trigonometry is left to the penumbra.
+float behind_line(float x) {
+    if (abs(x) >= 1.0) {
+        return step(0.0, x);
+    }
+    return 1.0 - (acos(x) - x * sqrt(1.0 - x * x)) / PI;
+}
+
+// The fraction of a disc of radius rho covered by a disc of radius sigma, centres s apart.
+float behind_disc(float rho, float sigma, float s) {
+    if (s >= rho + sigma) {
+        return 0.0;
+    }
+    if (s <= abs(sigma - rho)) {
+        return sigma >= rho ? 1.0 : sigma * sigma / (rho * rho);
+    }
+    float r2 = rho * rho, q2 = sigma * sigma, s2 = s * s;
+    float a = r2 * acos(clamp((s2 + r2 - q2) / (2.0 * s * rho), -1.0, 1.0));
+    float b = q2 * acos(clamp((s2 + q2 - r2) / (2.0 * s * sigma), -1.0, 1.0));
+    float lens = (-s + rho + sigma) * (s + rho - sigma) * (s - rho + sigma) * (s + rho + sigma);
+    return clamp((a + b - 0.5 * sqrt(max(lens, 0.0))) / (PI * r2), 0.0, 1.0);
+}
+
+// The light's radius widened by half a pixel: half of how much the signed angle ``inside``
+// between the light's centre and the occluder's outline changes from one pixel to the next
+// (so a crisp edge is a ramp one pixel wide across, in whichever direction it runs). Steps
+// beyond MAX_PIXEL_ANGLE are the jump at the foot of a box (under it the angle is 90 degrees).
+const float MAX_PIXEL_ANGLE = 0.5;
+
+float blur_radius(float inside) {
+    float pixel = 0.5 * min(length(vec2(dFdx(inside), dFdy(inside))), MAX_PIXEL_ANGLE);
+    return sqrt(light.w * light.w + pixel * pixel);
+}
+
+#ifdef BOX
+// The box's silhouette seen from the point: the edges between a face turned towards it and
+// one turned away. The directions that meet the box are those on the inner side of the plane
+// through the point and each silhouette edge; d's least angle to those planes, over the
+// disc's radius, is where the disc stands across the outline.
+float outline_angle(vec3 point, vec3 towards) {
+    vec3 offset = point - box_centre;
+    vec2 turn = vec2(box_turn.x, -box_turn.y);
+    vec3 p = vec3(dot(offset.xz, turn), offset.y, dot(offset.xz, box_turn.yx));
+    vec3 d = vec3(dot(towards.xz, turn), towards.y, dot(towards.xz, box_turn.yx));
+    vec3 h = box_half;
+    // 1 on the axes whose faces on the + (or -) side are turned towards the point; the floor
+    // is never below the box.
+    vec3 above = vec3(greaterThan(p, h));
+    vec3 below = vec3(lessThan(p, -h)) * vec3(1.0, 0.0, 1.0);
+    // The sine of d's signed angle to the outline (1: within the box); the penumbra is a few
+    // degrees across, where a sine is its angle to a part in a thousand.
+    float inside = 1.0;
+    for (int axis = 0; axis < 3; ++axis) {
+        // The edge runs along `along`, at the corner (su, sv) of the other two axes.
+        vec3 along = vec3(equal(ivec3(axis), ivec3(0, 1, 2)));
+        vec3 first = vec3(equal(ivec3((axis + 1) % 3), ivec3(0, 1, 2)));
+        vec3 second = vec3(equal(ivec3((axis + 2) % 3), ivec3(0, 1, 2)));
+        for (int corner = 0; corner < 4; ++corner) {
+            float su = (corner & 1) == 0 ? -1.0 : 1.0;
+            float sv = (corner & 2) == 0 ? -1.0 : 1.0;
+            float facing_u = dot(su > 0.0 ? above : below, first);
+            float facing_v = dot(sv > 0.0 ? above : below, second);
+            if (facing_u == facing_v) {
+                continue;
+            }
+            vec3 side = h * (su * first + sv * second);
+            if (side.y < 0.0) {
+                // An edge of the box's foot: its plane through a floor point is the floor,
+                // which every light above the horizon is over (and, along the edge's own
+                // line, rounding would tilt it anywhere).
+                continue;
+            }
+            vec3 a = side - h * along;
+            vec3 b = side + h * along;
+            a -= p;
+            b -= p;
+            vec3 normal = cross(a, b);
+            float size = length(normal);
+            if (size < 1e-12) {
+                continue;
+            }
+            normal *= sign(dot(normal, -p)) / size;  // the box's centre on the inner side
+            inside = min(inside, dot(normal, d));
+        }
+    }
+    return inside;
+}
+
+float occlusion(vec3 point, vec3 towards) {
+    float inside = outline_angle(point, towards);
+    return behind_line(inside / blur_radius(inside));
+}
+#else
+float occlusion(vec3 p, vec3 d) {
+    vec3 to_centre = sphere.xyz - p;
+    float distance = length(to_centre);
+    float sin_sigma = min(sphere.w / distance, 1.0);  // sigma: the sphere's angular radius
+    float cos_sigma = sqrt(1.0 - sin_sigma * sin_sigma);
+    float cos_apart = dot(to_centre, d) / distance;  // apart: from the light's centre
+    float sin_apart = length(cross(to_centre, d)) / distance;
+    // sin(sigma - apart): the signed angle from the light's centre to the sphere's outline.
+    float inside = sin_sigma * cos_apart - cos_sigma * sin_apart;
+    float rho = blur_radius(inside);
+    if (sin_sigma > STRAIGHT_EDGE * rho || inside <= -rho) {
+        return behind_line(inside / rho);  // the lit side, or an edge straight across
+    }
+    if (inside >= rho && sin_sigma >= rho) {
+        return 1.0;  // the umbra of a sphere wider than the light
+    }
+    return behind_disc(rho, asin(sin_sigma), atan(sin_apart, cos_apart));
+}
+#endif
 
 void main() {
-    blocked = vec4(fraction, 0.0);
-    gl_FragDepth = light_depth;
+    float blocked = occlusion(floor_point, light.xyz);
+    int channel = int(slot + 0.5) % 4;
+    occlusion_out = vec4(equal(ivec4(channel), ivec4(0, 1, 2, 3))) * blocked;
 }
 """
+
 
 # The probe of render-probe: orthographic, camera on +Z looking towards -Z, +Y up; pixel (x, y)
 # of an S x S image shows the normal (sx, sy, sqrt(1 - sx^2 - sy^2)). GL rows count upwards,

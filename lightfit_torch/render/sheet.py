@@ -12,6 +12,11 @@ The error map shows ``||M_i - L_i|| / sqrt(mean_i ||L_i||^2)`` per pixel (M fitt
 RGB norms, mean over the disc), so its RMS over the disc is the relative RMS error of the
 fit on the visible half of the probe. Each row has its own colour scale (a round number above
 the row's 99.5th percentile), so a good fit's error pattern shows as well as a poor one's.
+
+A row of a residual-mode record (issue 24) adds, beside the panorama, its residual as stored
+at the panorama's exposure, with the removed sources (the pixels where the residual differs
+from the panorama) outlined; its fitted probe is the lights plus the record's SH term (what
+the preview's matte objects show in that mode).
 """
 
 from __future__ import annotations
@@ -64,6 +69,8 @@ PLOT_DASH = 5
 # The plot's y axis spans at least this many decades, and at most this many below max_error.
 PLOT_MIN_DECADES = 1.0
 PLOT_DECADES_BELOW_TARGET = 3.0
+# The outline of the sources a residual lost, on its panel.
+SOURCE_OUTLINE = (80, 230, 255)
 # Normals sent to probe_radiance at once: keeps its (cells x 3 x P) intermediate near 200 MB.
 _NORMALS_PER_CHUNK = 2048
 
@@ -94,11 +101,16 @@ class ErrorCurve:
 @dataclass(frozen=True)
 class SheetRow:
     """One fit shown on the sheet: its lights, the ``rel_rmse`` its record reports and,
-    for a fit of ``--lights auto``, the curve its N was chosen by."""
+    for a fit of ``--lights auto``, the curve its N was chosen by. A residual-mode record adds
+    its ``residual`` (the image as stored, the panorama's layout and size) and ``ambient_sh``
+    (9, 3): the fitted probe is then the lights plus that SH term, and the residual is shown
+    beside the panorama with the sources it lost outlined."""
 
     lights: LightSet
     rel_rmse: float
     curve: ErrorCurve | None = None
+    residual: torch.Tensor | None = None
+    ambient_sh: torch.Tensor | None = None
 
 
 def true_probe_image(
@@ -131,24 +143,67 @@ def _font(size: int) -> ImageFont.ImageFont:
     return ImageFont.load_default(size=size)
 
 
+def _panel_placement(shape: Sequence[int], width: int) -> tuple[int, int, int, int]:
+    """Where an image of ``shape`` (H, W, ...) goes in a width x width / 2 panel: its shown
+    width and height, and the left and top of it."""
+    height = width // 2
+    image_h, image_w = shape[0], shape[1]
+    scale = min(width / image_w, height / image_h)
+    shown_w, shown_h = max(1, round(image_w * scale)), max(1, round(image_h * scale))
+    return shown_w, shown_h, (width - shown_w) // 2, (height - shown_h) // 2
+
+
+def _shrunk(image: torch.Tensor, shown_w: int, shown_h: int) -> torch.Tensor:
+    """(H, W, C) -> (shown_h, shown_w, C): area means down, bilinear up."""
+    mode = "area" if shown_w <= image.shape[1] else "bilinear"
+    small = torch.nn.functional.interpolate(
+        image.permute(2, 0, 1)[None].float(), size=(shown_h, shown_w), mode=mode
+    )
+    return small[0].permute(1, 2, 0)
+
+
+def _image_panel(image: torch.Tensor, width: int, exposure: float) -> Image.Image:
+    """The image as stored, fitted into a width x width / 2 RGBA panel at ``exposure``."""
+    shown_w, shown_h, left, top = _panel_placement(image.shape, width)
+    shown = Image.fromarray(to_display(_shrunk(image, shown_w, shown_h), exposure).numpy())
+    panel = Image.new("RGBA", (width, width // 2), (*BACKGROUND, 255))
+    panel.paste(shown, (left, top))
+    return panel
+
+
+def _residual_panel(
+    panorama: torch.Tensor, residual: torch.Tensor, width: int, projection: str = "latlong"
+) -> Image.Image:
+    """The residual as stored, at the panorama's exposure, with the sources it lost (the
+    pixels where it differs from the panorama) outlined."""
+    if residual.shape != panorama.shape:
+        raise LightfitError(
+            f"expected a residual of the panorama's shape {tuple(panorama.shape)}, "
+            f"got {tuple(residual.shape)}"
+        )
+    exposure = auto_exposure(to_latlong(panorama, projection))
+    panel = _image_panel(residual, width, exposure)
+    shown_w, shown_h, left, top = _panel_placement(residual.shape, width)
+    taken = (residual != panorama).any(-1, keepdim=True)
+    # Any source pixel makes its shown pixel a source's; the outline is the ring around them.
+    mask = _shrunk(taken.float(), shown_w, shown_h)[..., 0] > 0
+    grown = torch.nn.functional.max_pool2d(mask[None, None].float(), 5, stride=1, padding=2)[0, 0]
+    ring = (grown > 0) & ~mask
+    overlay = torch.zeros(width // 2, width, 4, dtype=torch.uint8)
+    overlay[top : top + shown_h, left : left + shown_w][ring] = torch.tensor(
+        (*SOURCE_OUTLINE, 255), dtype=torch.uint8
+    )
+    return Image.alpha_composite(panel, Image.fromarray(overlay.numpy(), "RGBA")).convert("RGB")
+
+
 def _panorama_panel(
     panorama: torch.Tensor, lights: LightSet, width: int, projection: str = "latlong"
 ) -> Image.Image:
     """The image as stored, fitted into a width x width / 2 panel and exposed by the
     panorama's log-average, with the lights marked at their uv in it."""
     height = width // 2
-    image_h, image_w, _ = panorama.shape
-    scale = min(width / image_w, height / image_h)
-    shown_w, shown_h = max(1, round(image_w * scale)), max(1, round(image_h * scale))
-    small = torch.nn.functional.interpolate(
-        panorama.permute(2, 0, 1)[None], size=(shown_h, shown_w),
-        mode="area" if scale <= 1 else "bilinear",
-    )[0].permute(1, 2, 0)  # fmt: skip
-    exposure = auto_exposure(to_latlong(panorama, projection))
-    shown = Image.fromarray(to_display(small, exposure).numpy())
-    left, top = (width - shown_w) // 2, (height - shown_h) // 2
-    panel = Image.new("RGBA", (width, height), (*BACKGROUND, 255))
-    panel.paste(shown, (left, top))
+    shown_w, shown_h, left, top = _panel_placement(panorama.shape, width)
+    panel = _image_panel(panorama, width, auto_exposure(to_latlong(panorama, projection)))
     overlay = Image.new("RGBA", panel.size, (0, 0, 0, 0))
     draw = ImageDraw.Draw(overlay)
     uv = direction_to_image_uv(projection, lights.directions.double())
@@ -367,19 +422,34 @@ def _dashed(
 class _Layout:
     """Where everything goes on a sheet of ``n_rows`` rows of probe images S x S."""
 
-    def __init__(self, probe_size: int, n_rows: int, titled: bool, curves: bool = False) -> None:
+    def __init__(
+        self,
+        probe_size: int,
+        n_rows: int,
+        titled: bool,
+        curves: bool = False,
+        residual: bool = False,
+    ) -> None:
         s = probe_size
         self.font = _font(max(11, s // 16))
         self.small_font = _font(max(10, s // 20))
         self.line = self.font.getbbox("Ag")[3] + 6
         label_width = int(self.font.getlength("N = 10")) + GAP
         columns = [2 * s, s, s, s + GAP // 2 + _color_bar_width(self.small_font)]
+        # Named columns; a residual's panel goes after the panorama's.
+        self.names = ["panorama", "true", "fitted", "error"]
+        if residual:
+            columns.insert(1, 2 * s)
+            self.names.insert(1, "residual")
+        if curves:
+            self.names.append("plot")
         if curves:
             self.plot_width = round(PLOT_WIDTH * s)
             columns.append(self.plot_width)
         self.x_columns = [
             MARGIN + label_width + sum(columns[:i]) + GAP * i for i in range(len(columns))
         ]
+        self.x = dict(zip(self.names, self.x_columns, strict=True))
         self.top = MARGIN + (self.line if titled else 0) + self.line
         width = MARGIN * 2 + label_width + sum(columns) + GAP * (len(columns) - 1)
         height = self.top + n_rows * s + max(n_rows - 1, 0) * GAP + MARGIN + self.line
@@ -421,26 +491,28 @@ def compare_sheet(
     disc_luminance = luminance(true_probe[inside])
     exposure_ev = math.log2(PROBE_WHITE / max(float(disc_luminance.max()), 1e-12))
     rms_true = float(true_probe[inside].square().sum(-1).mean().sqrt())
-    fitted = [render_probe(ctx, row.lights, probe_size)[..., :3] for row in rows]
+    fitted = [render_probe(ctx, row.lights, probe_size, row.ambient_sh)[..., :3] for row in rows]
     errors = [(probe - true_probe).norm(dim=-1) / max(rms_true, 1e-12) for probe in fitted]
     scales = [_nice_ceiling(float(torch.quantile(e[inside], 0.995))) for e in errors]
 
-    layout = _Layout(probe_size, len(rows), bool(title), curves)
+    residual = any(row.residual is not None for row in rows)
+    layout = _Layout(probe_size, len(rows), bool(title), curves, residual)
     s, font, line = probe_size, layout.font, layout.line
     sheet = Image.new("RGB", layout.size, BACKGROUND)
     draw = ImageDraw.Draw(sheet)
     if title:
         draw.text((MARGIN, MARGIN), title, fill=TEXT, font=font)
-    x_columns, top = layout.x_columns, layout.top
-    headings = (
-        "panorama and fitted lights",
-        "true IBL probe",
-        "fitted probe",
-        "error |M - L| / rms L",
-        "dense error by N",
-    )
-    for x, heading in zip(x_columns, headings[: len(x_columns)], strict=True):
-        draw.text((x, top - line), heading, fill=TEXT, font=font)
+    x, top = layout.x, layout.top
+    headings = {
+        "panorama": "panorama and fitted lights",
+        "residual": "residual, sources outlined",
+        "true": "true IBL probe",
+        "fitted": "fitted probe",
+        "error": "error |M - L| / rms L",
+        "plot": "dense error by N",
+    }
+    for name in layout.names:
+        draw.text((x[name], top - line), headings[name], fill=TEXT, font=font)
 
     true_panel = _probe_panel(true_probe, inside, exposure_ev)
     for r, (row, probe, error, scale) in enumerate(zip(rows, fitted, errors, scales, strict=True)):
@@ -448,22 +520,27 @@ def compare_sheet(
         n_lights = row.lights.directions.shape[0]
         draw.text((MARGIN, y + s // 2 - line // 2), f"N = {n_lights}", fill=TEXT, font=font)
         panel = _panorama_panel(panorama, row.lights, 2 * s, projection)
-        sheet.paste(panel, (x_columns[0], y))
-        sheet.paste(true_panel, (x_columns[1], y))
-        sheet.paste(_probe_panel(probe, inside, exposure_ev), (x_columns[2], y))
-        sheet.paste(_error_panel(error, inside, scale), (x_columns[3], y))
-        sheet.paste(_color_bar(s, scale, layout.small_font), (x_columns[3] + s + GAP // 2, y))
+        sheet.paste(panel, (x["panorama"], y))
+        if row.residual is not None:
+            sheet.paste(_residual_panel(panorama, row.residual, 2 * s, projection),
+                        (x["residual"], y))  # fmt: skip
+        sheet.paste(true_panel, (x["true"], y))
+        sheet.paste(_probe_panel(probe, inside, exposure_ev), (x["fitted"], y))
+        sheet.paste(_error_panel(error, inside, scale), (x["error"], y))
+        sheet.paste(_color_bar(s, scale, layout.small_font), (x["error"] + s + GAP // 2, y))
         draw.text(
-            (x_columns[3], y), f"rel_rmse {100 * row.rel_rmse:.2f}%", fill=TEXT, font=font,
+            (x["error"], y), f"rel_rmse {100 * row.rel_rmse:.2f}%", fill=TEXT, font=font,
             stroke_width=3, stroke_fill=BACKGROUND,
         )  # fmt: skip
         if row.curve is not None:
             plot = error_curve_panel(row.curve, layout.plot_width, s, layout.small_font)
-            sheet.paste(plot, (x_columns[4], y))
+            sheet.paste(plot, (x["plot"], y))
     footer = (
         "probes: white Lambertian sphere seen from +Z, +Y up, "
         f"exposure {exposure_ev:+.2f} EV for both; lights numbered brightest first"
     )
+    if residual:
+        footer += "; fitted probe: the lights + the residual's SH shading"
     draw.text(
         (MARGIN, layout.size[1] - MARGIN - line + 6), footer, fill=DIM_TEXT, font=layout.small_font
     )
@@ -471,8 +548,12 @@ def compare_sheet(
 
 
 def sheet_size(
-    n_rows: int, probe_size: int = 256, titled: bool = True, curves: bool = False
+    n_rows: int,
+    probe_size: int = 256,
+    titled: bool = True,
+    curves: bool = False,
+    residual: bool = False,
 ) -> tuple[int, int]:
     """(width, height) in pixels of the sheet :func:`compare_sheet` composes (``curves``:
-    some row carries an :class:`ErrorCurve`)."""
-    return _Layout(probe_size, n_rows, titled, curves).size
+    some row carries an :class:`ErrorCurve`; ``residual``: some row a residual)."""
+    return _Layout(probe_size, n_rows, titled, curves, residual).size

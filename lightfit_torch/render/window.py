@@ -2,7 +2,8 @@
 
 The window comes from glfw (the optional ``view`` extra: ``pip install glfw``), asked for an
 OpenGL 3.3 core context; moderngl then drives that context and :class:`.scene.PreviewScene`
-renders each frame into an sRGB offscreen target, copied to the window as it is.
+renders each frame into a multisampled sRGB offscreen target (the samples of ``preview``'s
+PNGs), resolved and copied to the window as it is.
 
 Controls: drag with the left mouse button to look around, scroll to zoom, ``+``/``-`` or
 up/down to change the exposure by 1/4 EV, ``S`` to toggle the shadows, ``R`` to reset the
@@ -21,8 +22,10 @@ import torch
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.records import LightSet
 from lightfit_torch.render.context import MIN_GL_VERSION, check_gl_version
+from lightfit_torch.render.lighting import SceneLighting
 from lightfit_torch.render.scene import (
     GL_FRAMEBUFFER_SRGB,
+    PREVIEW_SAMPLES,
     Camera,
     PreviewScene,
     default_stage,
@@ -58,18 +61,20 @@ def _glfw():
 
 def run_viewer(
     panorama: torch.Tensor,
-    lights: LightSet,
+    lights: SceneLighting | LightSet,
     size: tuple[int, int],
     camera: Camera,
     exposure_ev: float,
-    specular: float = 0.0,
+    material: str = "matte",
     shadows: bool = True,
 ) -> None:
     """Open the window and run until it is closed.
 
     Args:
         panorama: (H, W, 3) linear radiance, equirectangular.
-        lights: ambient + N lights shading the objects and casting the shadows.
+        lights: ambient + N lights shading the objects and casting the shadows (with their
+            sizes and residual environment, ``lighting.SceneLighting``).
+        material: the objects' material (``scene.MATERIALS``).
         size: (width, height) of the window in screen units.
         camera: the first view; the objects stand in front of its yaw.
         exposure_ev: the first exposure.
@@ -97,7 +102,7 @@ def run_viewer(
         glfw.swap_interval(0)
         ctx = moderngl.create_context(require=MIN_GL_VERSION)
         check_gl_version(ctx)
-        scene = PreviewScene(ctx, panorama, lights, default_stage(camera.yaw_deg), specular)
+        scene = PreviewScene(ctx, panorama, lights, default_stage(camera.yaw_deg), material)
         _Viewer(glfw, window, ctx, scene, camera, exposure_ev, shadows).run()
     finally:
         glfw.terminate()
@@ -111,7 +116,7 @@ class _Viewer:
         self.start = (camera, exposure_ev, shadows)
         self.camera, self.exposure_ev, self.shadows = self.start
         self.drag_from: tuple[float, float] | None = None
-        self.target = None
+        self.target = self.resolved = None
         glfw.set_mouse_button_callback(window, self.on_mouse_button)
         glfw.set_cursor_pos_callback(window, self.on_cursor)
         glfw.set_scroll_callback(window, self.on_scroll)
@@ -156,11 +161,16 @@ class _Viewer:
         if width == 0 or height == 0:  # minimised
             return
         if self.target is None or self.target.size != (width, height):
-            self.target = srgb_target(self.ctx, width, height)
+            samples = min(PREVIEW_SAMPLES, self.ctx.max_samples)
+            self.target = srgb_target(self.ctx, width, height, samples)
+            self.resolved = srgb_target(self.ctx, width, height)
         self.scene.render(self.target, self.camera, self.exposure_ev, self.shadows)
-        # Copy the sRGB-encoded values as they are: no conversion with GL_FRAMEBUFFER_SRGB off.
+        # Average the samples in linear space, then copy the sRGB-encoded values as they are
+        # (no conversion with GL_FRAMEBUFFER_SRGB off).
+        self.ctx.enable_direct(GL_FRAMEBUFFER_SRGB)
+        self.ctx.copy_framebuffer(self.resolved, self.target)
         self.ctx.disable_direct(GL_FRAMEBUFFER_SRGB)
-        self.ctx.copy_framebuffer(self.ctx.screen, self.target)
+        self.ctx.copy_framebuffer(self.ctx.screen, self.resolved)
 
     def title(self, fps: float) -> str:
         shadows = "on" if self.shadows else "off"
