@@ -637,16 +637,18 @@ def sizes_of(directions: torch.Tensor, sources: torch.Tensor, lum: torch.Tensor)
         return sizes  # type: ignore[return-value]
     pixel_directions, omega = _sketch_grid(*lum.shape)
     weight = lum.double().reshape(-1) * omega
-    cosines = pixel_directions @ directions.T  # (H W, N)
-    nearest = cosines.argmax(dim=1)
+    # Every pixel to its nearest light at once: its share and squared angle, summed per light.
+    cosine, nearest = (pixel_directions @ directions.T).max(dim=1)
+    share = weight * cosine.clamp_min(0.0)
+    squared = torch.acos(cosine.clamp(-1.0, 1.0)).square()
+    shares = torch.zeros(len(directions), dtype=torch.float64).index_add_(0, nearest, share)
+    moments = torch.zeros(len(directions), dtype=torch.float64).index_add_(
+        0, nearest, share * squared
+    )
     for index, size in enumerate(sizes):
         if size is not None:
             continue
-        mine = (nearest == index) & (cosines[:, index] > 0)
-        cosine = cosines[mine, index]
-        share = weight[mine] * cosine
-        angles = torch.acos(cosine.clamp(-1.0, 1.0))
-        mean_square = float((share * angles.square()).sum() / share.sum().clamp_min(1e-300))
+        mean_square = float(moments[index] / shares[index].clamp_min(1e-300))
         radius = min(math.sqrt(2.0 * mean_square), math.pi / 2)
         sizes[index] = LightSize(
             math.degrees(2.0 * radius), 2.0 * math.pi * (1.0 - math.cos(radius)), False, None
@@ -659,7 +661,13 @@ def _sketch_grid(height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(H W, 3) pixel directions and (H W,) solid angles of an H x W latlong image."""
     directions = equirect_directions(height, width, dtype=torch.float64).view(-1, 3)
     omega = equirect_row_solid_angles(height, width).view(-1, 1).expand(height, width)
-    return directions, omega.reshape(-1)
+    return directions, omega.reshape(-1).contiguous()
+
+
+@lru_cache(maxsize=4)
+def _sketch_grid_float(height: int, width: int) -> torch.Tensor:
+    """:func:`_sketch_grid`'s directions in float32 (to pick pixels by angle)."""
+    return _sketch_grid(height, width)[0].float()
 
 
 def sketch_sizes(directions: torch.Tensor, lum: torch.Tensor) -> list[LightSize]:
@@ -683,29 +691,41 @@ def sketch_sizes(directions: torch.Tensor, lum: torch.Tensor) -> list[LightSize]
     rows: list[list[float]] = []
     if total > 0:
         mean = total / (4 * math.pi)
-        cosines = grid @ directions.T  # (h w, N)
+        cosines = _sketch_grid_float(height, width) @ directions.float().T  # to pick pixels
         for index in range(len(directions)):
-            near = cosines[:, index]
-            level = float(flat[near >= math.cos(math.radians(SURROUNDINGS_DEG))].median())
-            reach = near >= math.cos(math.radians(MAX_SOURCE_DEG))
-            bright = reach & (flat >= SOURCE_CONTRAST * level) & (flat >= SOURCE_FLOOR * mean)
-            pixel = bright.nonzero().squeeze(1)
+            # The pixels within MAX_SOURCE_DEG of the light (a few per cent of the sketch),
+            # those within SURROUNDINGS_DEG among them: the rest is never looked at.
+            reach = (cosines[:, index] >= math.cos(math.radians(MAX_SOURCE_DEG))).nonzero()
+            reach = reach.squeeze(1)
+            values = flat[reach]
+            if not bool((values >= SOURCE_FLOOR * mean).any()):
+                continue  # nothing near is bright enough to be a source (most broad lights)
+            near = cosines[reach, index] >= math.cos(math.radians(SURROUNDINGS_DEG))
+            level = float(flat[reach[near]].median())
+            bright = (values >= SOURCE_CONTRAST * level) & (values >= SOURCE_FLOOR * mean)
+            pixel = reach[bright]
             if not len(pixel):
                 continue
             group = _components(pixel, height, width)
-            for k in range(int(group.max()) + 1):
-                mine = pixel[group == k]
-                share = (flat[mine] - level).clamp_min(0.0) * omega[mine]
-                if float(share.sum()) < MIN_SOURCE_SHARE * total:
-                    continue
-                axis = (share.unsqueeze(1) * grid[mine]).sum(0)
-                centre = axis / axis.norm()
-                angles = torch.acos((grid[mine] @ centre).clamp(-1.0, 1.0))
-                spread = angles.square() + omega[mine] / (2 * math.pi)
-                radius = math.sqrt(2.0 * float((share * spread).sum() / share.sum()))
-                if 2.0 * radius <= math.radians(MAX_SOURCE_DEG):
-                    rows.append([*centre.tolist(), math.degrees(2.0 * radius),
-                                 2.0 * math.pi * (1.0 - math.cos(radius)), 0.0])  # fmt: skip
+            count = int(group.max()) + 1
+            # Every touching group's statistics at once (the rule of ``Source``).
+            share = (flat[pixel] - level).clamp_min(0.0) * omega[pixel]
+            shares = torch.zeros(count, dtype=torch.float64).index_add_(0, group, share)
+            axes = torch.zeros(count, 3, dtype=torch.float64).index_add_(
+                0, group, share.unsqueeze(1) * grid[pixel]
+            )
+            centres = axes / axes.norm(dim=1, keepdim=True).clamp_min(1e-300)
+            cosine = (grid[pixel] * centres[group]).sum(dim=1).clamp(-1.0, 1.0)
+            spread = torch.acos(cosine).square() + omega[pixel] / (2 * math.pi)
+            spreads = torch.zeros(count, dtype=torch.float64).index_add_(0, group, share * spread)
+            radii = (2.0 * spreads / shares.clamp_min(1e-300)).sqrt()
+            keep = (shares >= MIN_SOURCE_SHARE * total) & (
+                2.0 * radii <= math.radians(MAX_SOURCE_DEG)
+            )
+            for k in keep.nonzero().squeeze(1).tolist():
+                radius = float(radii[k])
+                rows.append([*centres[k].tolist(), math.degrees(2.0 * radius),
+                             2.0 * math.pi * (1.0 - math.cos(radius)), 0.0])  # fmt: skip
     table = torch.tensor(rows, dtype=torch.float64).reshape(-1, 6)
     return sizes_of(directions, table, lum)
 
@@ -733,6 +753,15 @@ class PanoramaSketch:
     def add(self, planes: np.ndarray, row: int, col: int = 0) -> None:
         """Add a block: (3, n, k) float32 planes of rows [row, row + n), columns [col, col + k)."""
         n, k = planes.shape[1:]
+        tall, wide = len(self._row_bin) // self.rows, len(self._col_bin) // self.cols
+        aligned = tall * self.rows == len(self._row_bin) and wide * self.cols == k
+        if aligned and col == 0 and row % tall == 0 and n % tall == 0:
+            # Whole bins of whole rows (the common case): one pooling pass, the bins' sums.
+            pooled = torch.nn.functional.avg_pool2d(torch.from_numpy(planes)[None], (tall, wide))
+            self._sums[:, row // tall : (row + n) // tall] += pooled[0].double().numpy() * (
+                tall * wide
+            )
+            return
         row_bins, col_bins = self._row_bin[row : row + n], self._col_bin[col : col + k]
         col_starts = np.flatnonzero(np.r_[True, col_bins[1:] != col_bins[:-1]])
         if col == 0 and k == len(self._col_bin) and k % self.cols == 0:  # whole rows: a view
