@@ -392,6 +392,11 @@ class Patch:
         return out
 
 
+def _check_latlong(pixels: torch.Tensor) -> None:
+    if pixels.dim() != 3 or pixels.shape[-1] != 3 or pixels.shape[1] != 2 * pixels.shape[0]:
+        raise LightfitError(f"expected a latlong panorama (H, 2H, 3), got {tuple(pixels.shape)}")
+
+
 def memory_strips(pixels: torch.Tensor) -> Strips:
     """:data:`Strips` of a panorama in memory: views of blocks of rows (``io.BLOCK_PIXELS``)."""
     step = max(1, BLOCK_PIXELS // pixels.shape[1])
@@ -411,8 +416,7 @@ def split_panorama(pixels: torch.Tensor, max_sources: int | None = None) -> Spli
         :class:`Split`: the residual in the input's dtype (its pixels outside the sources are
         the input's, bit for bit), the sources brightest first, the labels of their pixels.
     """
-    if pixels.dim() != 3 or pixels.shape[-1] != 3 or pixels.shape[1] != 2 * pixels.shape[0]:
-        raise LightfitError(f"expected a latlong panorama (H, 2H, 3), got {tuple(pixels.shape)}")
+    _check_latlong(pixels)
     height, width, _ = pixels.shape
     sources, patch = split_strips(memory_strips(pixels), height, width, pixels.dtype, max_sources)
     residual = pixels.clone()
@@ -448,12 +452,14 @@ def split_strips(
     cell_lum = torch.empty(rows, cols)
     cell_rgb = torch.empty(rows, cols, 3, dtype=torch.float64)
     held: list[torch.Tensor] = []
+    held_lum: list[torch.Tensor] = []
     total = 0.0
     first = 0  # the first row held
     for row, strip in strips():
         lum = luminance(strip.float())
         total += float((lum.double().sum(dim=1) * row_omega[row : row + len(strip)]).sum())
         held.append(strip)
+        held_lum.append(lum)
         end = row + len(strip)
         # The cell rows complete by now, all at once where they are as tall as each other.
         done = int(cell_row[end - 1]) + (1 if end == height else 0)
@@ -461,23 +467,24 @@ def split_strips(
             done = int(cell_row[end - 1]) + 1
         start_cell = int(cell_row[first])
         if done > start_cell:
-            block = torch.cat(held)
+            block, block_lum = torch.cat(held), torch.cat(held_lum)
             cut = int((cell_row < done).sum()) - first  # rows of the complete cell rows
             heights = torch.bincount(cell_row[first : first + cut] - start_cell)
             if bool((heights == heights[0]).all()):
-                parts = [(start_cell, done, block[:cut])]
+                parts = [(start_cell, done, 0, cut)]
             else:  # one cell row at a time
                 ends = torch.cumsum(heights, 0).tolist()
                 starts = [0, *ends[:-1]]
                 parts = [
-                    (start_cell + k, start_cell + k + 1, block[starts[k] : ends[k]])
+                    (start_cell + k, start_cell + k + 1, starts[k], ends[k])
                     for k in range(len(ends))
                 ]
-            for low, high, rows_of in parts:
-                values, which = _cell_medians(luminance(rows_of.float()), high - low, cols)
+            for low, high, top, bottom in parts:
+                values, which = _cell_medians(block_lum[top:bottom], high - low, cols)
                 cell_lum[low:high] = values
-                cell_rgb[low:high] = rows_of.reshape(-1, 3)[which].double()
+                cell_rgb[low:high] = block[top:bottom].reshape(-1, 3)[which].double()
             held = [block[cut:]] if cut < len(block) else []
+            held_lum = [block_lum[cut:]] if cut < len(block) else []
             first += cut
     if total <= 0:
         return [], nothing
@@ -828,8 +835,7 @@ def residual_lights(
         pixels: (H, 2H, 3) the panorama, as :func:`split_panorama` takes it.
         max_sources, ka, normals, refined: as for :func:`residual_strips`.
     """
-    if pixels.dim() != 3 or pixels.shape[-1] != 3 or pixels.shape[1] != 2 * pixels.shape[0]:
-        raise LightfitError(f"expected a latlong panorama (H, 2H, 3), got {tuple(pixels.shape)}")
+    _check_latlong(pixels)
     height, width, _ = pixels.shape
     residual = torch.empty_like(pixels)
 

@@ -25,7 +25,7 @@ import torch
 from lightfit_torch.engines import file_stem
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.frames import probe_normals
-from lightfit_torch.io import ExrRows, open_panorama, read_panorama
+from lightfit_torch.io import ExrRows, open_panorama
 from lightfit_torch.limits import AUTO_PROJECTION, FITTING_FACES
 from lightfit_torch.records import BLACK_PANORAMA, error_record, file_identity, fit_record
 from lightfit_torch.split import Strips, memory_strips, residual_strips
@@ -144,19 +144,16 @@ def prepare_residual(
         with open_panorama(path, projection) as reader:
             layout, pixel_type = reader.projection, reader.pixel_type
             height, width, warnings = reader.height, reader.width, reader.warnings
-        if layout != "latlong":
-            return error_record(
-                path, f"{path}: --residual splits latlong panoramas only, this one is {layout}"
-            )
-        half = pixel_type == "half"
-        dtype = torch.float16 if half else torch.float32
-        if height * width <= WHOLE_PIXELS:
-            panorama = read_panorama(path, layout)
-            warnings = panorama.warnings
-            pixels = panorama.pixels.to(dtype)  # exact: a half file's values are halves
-            strips = memory_strips(pixels)
-        else:
-            strips = _file_strips(path, layout, dtype, warnings)
+            if layout != "latlong":
+                return error_record(
+                    path, f"{path}: --residual splits latlong panoramas only, this one is {layout}"
+                )
+            half = pixel_type == "half"
+            dtype = torch.float16 if half else torch.float32
+            whole = height * width <= WHOLE_PIXELS
+            if whole:  # read now, from the file already open
+                pixels = reader.read().pixels.to(dtype)  # exact: a half file's values are halves
+        strips = memory_strips(pixels) if whole else _file_strips(path, layout, dtype, warnings)
         temporary = _temporary(job.residual)
         try:
             with ExrRows(temporary, width, height, half, RESIDUAL_COMPRESSION) as out:

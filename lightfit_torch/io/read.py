@@ -224,6 +224,21 @@ class PanoramaReader:
         if negative:
             self.warnings.append(f"clamped {negative} negative pixel values to zero")
 
+    def read(self) -> Panorama:
+        """Every pixel (:meth:`blocks`), held whole: the :class:`Panorama`, 12 bytes a pixel.
+
+        Raises:
+            LightfitError: as :meth:`blocks`.
+        """
+        pixels = np.empty((self.height, self.width, 3), dtype=np.float32)
+        for block in self.blocks():
+            rows, cols = block.planes.shape[1:]
+            window = pixels[block.row : block.row + rows, block.col : block.col + cols]
+            window[...] = block.planes.transpose(1, 2, 0)
+        return Panorama(
+            self.path, torch.from_numpy(pixels), self.warnings, self.projection, self.pixel_type
+        )
+
     def close(self) -> None:
         """Release the file (and the decoder's hold on it)."""
         self._source.close()
@@ -311,15 +326,7 @@ def read_panorama(path: str | os.PathLike[str], projection: str = AUTO_PROJECTIO
             or NaN or infinite pixels.
     """
     with open_panorama(path, projection) as reader:
-        pixels = np.empty((reader.height, reader.width, 3), dtype=np.float32)
-        for block in reader.blocks():
-            rows, cols = block.planes.shape[1:]
-            window = pixels[block.row : block.row + rows, block.col : block.col + cols]
-            window[...] = block.planes.transpose(1, 2, 0)
-    return Panorama(
-        reader.path, torch.from_numpy(pixels), reader.warnings, reader.projection,
-        reader.pixel_type,
-    )  # fmt: skip
+        return reader.read()
 
 
 def load_panorama(path: str | os.PathLike[str], projection: str = AUTO_PROJECTION) -> torch.Tensor:
