@@ -14,7 +14,6 @@ left to fit in the fitting process.
 from __future__ import annotations
 
 import os
-import secrets
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +24,7 @@ import torch
 from lightfit_torch.engines import file_stem
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.frames import probe_normals
-from lightfit_torch.io import ExrRows, open_panorama
+from lightfit_torch.io import ExrRows, open_panorama, temporary_beside
 from lightfit_torch.limits import AUTO_PROJECTION, FITTING_FACES
 from lightfit_torch.records import BLACK_PANORAMA, error_record, file_identity, fit_record
 from lightfit_torch.split import Strips, memory_strips, residual_strips
@@ -154,7 +153,7 @@ def prepare_residual(
             if whole:  # read now, from the file already open
                 pixels = reader.read().pixels.to(dtype)  # exact: a half file's values are halves
         strips = memory_strips(pixels) if whole else _file_strips(path, layout, dtype, warnings)
-        temporary = _temporary(job.residual)
+        temporary = temporary_beside(job.residual)
         try:
             with ExrRows(temporary, width, height, half, RESIDUAL_COMPRESSION) as out:
                 lights = residual_strips(
@@ -212,9 +211,3 @@ def _file_strips(path: str, projection: str, dtype: torch.dtype, warnings: list[
                 warnings[:] = reader.warnings
 
     return strips
-
-
-def _temporary(target: str) -> Path:
-    """A hidden temporary beside ``target`` (the same file system: the rename is atomic)."""
-    path = Path(target)
-    return path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp.exr")

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import os
 import re
-import secrets
 import unicodedata
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -26,7 +25,7 @@ from lightfit_torch.engines import blender, gltf, threejs, usd
 from lightfit_torch.engines.conventions import UNIT_FACTORS
 from lightfit_torch.engines.scene import ExportScene, NoLightsError, scene_from_record
 from lightfit_torch.errors import LightfitError, UsageError
-from lightfit_torch.io import writable_folder
+from lightfit_torch.io import temporary_beside, writable_folder
 from lightfit_torch.limits import EXPORT_FORMATS
 from lightfit_torch.records import read_records
 
@@ -100,7 +99,7 @@ def file_stem(stem: str) -> str:
 def _write_atomic(path: Path, data: bytes) -> None:
     # A hidden temporary beside the file (same file system, so the rename is atomic), made
     # with the umask's permissions, as open() would give the file itself.
-    temporary = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
+    temporary = temporary_beside(path)
     descriptor = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(descriptor, "wb") as stream:

@@ -27,7 +27,13 @@ from lightfit_torch.io.read import (
     open_panorama,
     read_panorama,
 )
-from lightfit_torch.io.write import ExrRows, writable_folder, write_exr, write_hdr
+from lightfit_torch.io.write import (
+    ExrRows,
+    temporary_beside,
+    writable_folder,
+    write_exr,
+    write_hdr,
+)
 
 __all__ = [
     "BLOCK_PIXELS",
@@ -40,6 +46,7 @@ __all__ = [
     "load_panorama",
     "open_panorama",
     "read_panorama",
+    "temporary_beside",
     "writable_folder",
     "write_exr",
     "write_hdr",

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import os
 import re
+import secrets
 import tempfile
 from collections.abc import Sequence
 from io import StringIO
@@ -24,7 +25,15 @@ from lightfit_torch.errors import LightfitError
 from lightfit_torch.io.common import STDOUT_LOCK, one_line
 from lightfit_torch.io.hdr import RLE_MAX_LEN, RLE_MIN_LEN
 
-__all__ = ["ExrRows", "float_to_rgbe", "rle_encode", "writable_folder", "write_exr", "write_hdr"]
+__all__ = [
+    "ExrRows",
+    "float_to_rgbe",
+    "rle_encode",
+    "temporary_beside",
+    "writable_folder",
+    "write_exr",
+    "write_hdr",
+]
 
 _EXR_COMPRESSIONS = {
     member.name.removesuffix("_COMPRESSION").lower(): member
@@ -36,6 +45,21 @@ _EXR_COMPRESSIONS["none"] = _EXR_COMPRESSIONS.pop("no")
 # The shortest run the encoder emits as a run (Radiance's MINRUN); shorter repeats are cheaper
 # as literals.
 _RLE_MIN_RUN = 4
+
+
+def temporary_beside(path: str | os.PathLike[str]) -> Path:
+    """A hidden name beside ``path`` for a file to be renamed over it once whole: the same
+    folder, so the same file system and an atomic rename; distinct per process and call."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
+
+
+def _exr_compression(name: str, compression: str) -> OpenEXR.Compression:
+    """The bindings' codec of ``compression`` (case-insensitive), or a one-line error."""
+    if compression.lower() not in _EXR_COMPRESSIONS:
+        known = ", ".join(sorted(_EXR_COMPRESSIONS))
+        raise LightfitError(f"{name}: unknown EXR compression {compression!r} (known: {known})")
+    return _EXR_COMPRESSIONS[compression.lower()]
 
 
 def writable_folder(folder: str | os.PathLike[str]) -> Path:
@@ -90,16 +114,14 @@ def write_exr(
         )
     if len(set(names)) != len(names) or not all(names):
         raise LightfitError(f"{name}: channel names must be distinct and non-empty, got {names}")
-    if compression.lower() not in _EXR_COMPRESSIONS:
-        known = ", ".join(sorted(_EXR_COMPRESSIONS))
-        raise LightfitError(f"{name}: unknown EXR compression {compression!r} (known: {known})")
+    codec = _exr_compression(name, compression)
     dtype = np.float16 if half else np.float32
     planes = {
         channel: np.ascontiguousarray(pixels[:, :, i], dtype=dtype)
         for i, channel in enumerate(names)
     }
     header = {
-        "compression": _EXR_COMPRESSIONS[compression.lower()],
+        "compression": codec,
         "type": OpenEXR.scanlineimage,
     }
     try:
@@ -137,16 +159,12 @@ class ExrRows:
         import Imath
 
         self.name = os.fspath(path)
-        if compression.lower() not in _EXR_COMPRESSIONS:
-            known = ", ".join(sorted(_EXR_COMPRESSIONS))
-            raise LightfitError(
-                f"{self.name}: unknown EXR compression {compression!r} (known: {known})"
-            )
+        codec = _exr_compression(self.name, compression)
         self.width, self.height, self.rows = width, height, 0
         self.dtype = np.float16 if half else np.float32
         kind = Imath.PixelType(Imath.PixelType.HALF if half else Imath.PixelType.FLOAT)
         header = OpenEXR.Header(width, height)
-        header["compression"] = Imath.Compression(int(_EXR_COMPRESSIONS[compression.lower()]))
+        header["compression"] = Imath.Compression(int(codec))
         header["channels"] = {channel: Imath.Channel(kind) for channel in "RGB"}
         try:
             with STDOUT_LOCK, contextlib.redirect_stdout(StringIO()):
