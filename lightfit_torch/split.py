@@ -39,7 +39,9 @@ it gives a surface facing it, the convention of the records). Its size, ``angle_
 diameter of the disc of the same spread: a uniform disc of small angular radius r has a mean
 squared angle r^2 / 2 from its centre, so r = sqrt(2 E[a^2]), the mean weighted by the light
 each pixel lost, each pixel counted as a disc of its own solid angle (a source within one
-pixel is about a pixel across). ``solid_angle_sr`` is that disc's solid angle.
+pixel is about a pixel across). ``solid_angle_sr`` is that disc's solid angle. E[a^2] comes
+in the same pass as m_c, from the sums of the luminance each pixel lost s, of s l and of
+s l l^T: with c = |l - d|^2, a^2 = c + c^2 / 12 to within 1e-4 of itself at 25 degrees.
 
 A source is *clipped* when a plateau of its pixels, at least :data:`CLIPPED_PIXELS` and a tenth
 of them, share one white value (R = G = B), its brightest: an LDR-merged sun saturates so,
@@ -268,54 +270,136 @@ def _level(cells: torch.Tensor, height: int, width: int, row: int = 0, count: in
     return by_row[:, x0 % cols] * (1 - wx) + by_row[:, (x0 + 1) % cols] * wx
 
 
-def _neighbours(pixel: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """(8, n) flat indices of the 8 neighbours on the sphere of the flat pixels ``pixel``:
-    columns wrap round, and the row above the first (below the last) is the first (last)
-    row itself, half a turn round (the pixels that meet across the pole)."""
-    ys, xs = pixel // width, pixel % width
-    out = []
-    for dy in (-1, 0, 1):
-        y = ys + dy
-        over = (y < 0) | (y >= height)
-        turn = torch.where(over, width // 2, 0)
-        y = y.clamp(0, height - 1)
-        for dx in (-1, 0, 1):
-            if dy or dx:
-                out.append(y * width + (xs + dx + turn) % width)
-    return torch.stack(out)
+# Candidate pixels worked on together (bounded memory on 16K files).
+_CHUNK = 1 << 18
 
 
-# Candidate pixels whose neighbours are looked at together (bounded memory on 16K files).
-_CHUNK = 1 << 20
+@dataclass(frozen=True)
+class _Runs:
+    """Horizontal runs of pixels: (n,) int64 rows, first columns and ends (exclusive), in
+    row-major order, a row's runs disjoint and apart (a run ends where its row's pixels stop)."""
+
+    row: torch.Tensor
+    start: torch.Tensor
+    end: torch.Tensor
+
+    def __len__(self) -> int:
+        return len(self.row)
+
+    def select(self, index: torch.Tensor | slice) -> _Runs:
+        return _Runs(self.row[index], self.start[index], self.end[index])
+
+    def shifted(self, rows: int = 0, columns: int = 0) -> _Runs:
+        return _Runs(self.row + rows, self.start + columns, self.end + columns)
 
 
-def _touching_pairs(
-    pixel: torch.Tensor, height: int, width: int
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Every pair (i, j), i < j, of the flat pixels ``pixel`` (ascending) that touch (the rule
-    of :func:`_neighbours`), as positions in ``pixel``; found a chunk of pixels at a time."""
+def _runs_of(mask: np.ndarray, first_row: int = 0) -> np.ndarray:
+    """(3, n) int64: the rows, first columns and ends of the runs of the True pixels of an
+    (n, W) mask whose first row is ``first_row``, row-major."""
+    steps = np.diff(mask.view(np.int8), axis=1, prepend=0, append=0)
+    row, start = np.nonzero(steps == 1)
+    end = np.nonzero(steps == -1)[1]
+    return np.stack((row + first_row, start, end))
+
+
+class _RunStore:
+    """Runs gathered a block of rows at a time into one buffer that doubles when full (the
+    blocks' own small arrays, kept, would split the heap's large free blocks: a 16K file's
+    reader then grew by the size of its blocks, 7 MB a block)."""
+
+    def __init__(self) -> None:
+        self._buffer = np.empty((3, 1 << 12), dtype=np.int64)
+        self._count = 0
+
+    def add(self, runs: np.ndarray) -> None:
+        end = self._count + runs.shape[1]
+        if end > self._buffer.shape[1]:
+            grown = np.empty((3, max(2 * self._buffer.shape[1], end)), dtype=np.int64)
+            grown[:, : self._count] = self._buffer[:, : self._count]
+            self._buffer = grown
+        self._buffer[:, self._count : end] = runs
+        self._count = end
+
+    def runs(self) -> _Runs:
+        row, start, end = torch.from_numpy(self._buffer[:, : self._count].copy())
+        return _Runs(row, start, end)
+
+
+def _runs_of_pixels(pixel: torch.Tensor, width: int) -> _Runs:
+    """The runs of the flat pixels ``pixel`` (ascending, distinct) of an image W wide."""
+    row, column = pixel // width, pixel % width
+    opens = torch.ones(len(pixel), dtype=torch.bool)
+    opens[1:] = (pixel[1:] != pixel[:-1] + 1) | (row[1:] != row[:-1])
+    firsts = opens.nonzero().squeeze(1)
+    lasts = torch.cat((firsts[1:], firsts.new_tensor([len(pixel)]))) - 1
+    return _Runs(row[firsts], column[firsts], column[lasts] + 1)
+
+
+def _concat(parts: Sequence[_Runs]) -> tuple[_Runs, torch.Tensor]:
+    """The runs of ``parts`` in one row-major order, and the index of each in their
+    concatenation."""
+    runs = _Runs(*(torch.cat([getattr(p, key) for p in parts]) for key in ("row", "start", "end")))
+    if not len(runs):
+        return runs, torch.zeros(0, dtype=torch.int64)
+    low = runs.start.min()
+    order = torch.argsort(runs.row * (runs.end.max() - low + 1) + (runs.start - low), stable=True)
+    return runs.select(order), order
+
+
+def _touching_runs(a: _Runs, b: _Runs) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every pair (i, j) of run i of ``a`` and run j of ``b`` in the same row that touch (a
+    pixel of j within one column of one of i's): ``b`` is sorted and disjoint as :class:`_Runs`
+    (its columns may be any integers, ``a``'s within [0, W))."""
+    if not len(a) or not len(b):
+        empty = torch.zeros(0, dtype=torch.int64)
+        return empty, empty
+    low = int(torch.minimum(a.start.min(), b.start.min())) - 2
+    stride = int(torch.maximum(a.end.max(), b.end.max())) - low + 2
+    b_start = b.row * stride + (b.start - low)
+    b_end = b.row * stride + (b.end - low)
+    # The first run of b with b.end >= a.start, and past the last with b.start <= a.end.
+    first = torch.searchsorted(b_end, a.row * stride + (a.start - low))
+    past = torch.searchsorted(b_start, a.row * stride + (a.end - low), right=True)
+    count = (past - first).clamp_min(0)
+    i = torch.repeat_interleave(torch.arange(len(a)), count)
+    offsets = torch.cumsum(count, 0) - count
+    j = first[i] + torch.arange(len(i)) - offsets[i]
+    return i, j
+
+
+def _run_components(runs: _Runs, height: int, width: int) -> torch.Tensor:
+    """Labels 0, 1, ... (in the order of their first pixel) of the touching groups of
+    ``runs``, with the touching rule of the split: 8-neighbours, the left and right edges
+    touching, and a first (last) row's pixel touching those of the same row half a turn round
+    (through the pole). Union-find on the runs: each pass hooks the larger root of every
+    touching pair under the smaller, then points every run at its root (pointer jumping),
+    until no pair joins two roots."""
+    if not len(runs):
+        return runs.row.new_zeros(0)
+    # The seam: the runs again a turn to either side (they stay sorted and disjoint).
+    turned, turned_index = _concat(
+        (runs.shifted(columns=-width), runs, runs.shifted(columns=width))
+    )
+    n = len(runs)
     firsts, seconds = [], []
-    for start in range(0, len(pixel), _CHUNK):
-        part = pixel[start : start + _CHUNK]
-        around = _neighbours(part, height, width)  # (8, m)
-        other = torch.searchsorted(pixel, around).clamp_max(len(pixel) - 1)
-        mine = torch.arange(start, start + len(part)).expand(8, -1)
-        touching = (pixel[other] == around) & (other > mine)  # each pair once
-        firsts.append(mine[touching])
-        seconds.append(other[touching])
-    return torch.cat(firsts), torch.cat(seconds)
-
-
-def _components(pixel: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """Labels 0, 1, ... of the touching groups of the flat pixels ``pixel`` (sorted), with
-    the touching rule of :func:`_neighbours`: every pixel points at a root, each pass hooks
-    the larger root of every touching pair under the smaller and then points every pixel at
-    its root again (pointer jumping), until no pair joins two roots (a few passes, whatever
-    a group's shape)."""
-    if not len(pixel):
-        return pixel.new_zeros(0)
-    first, second = _touching_pairs(pixel, height, width)
-    parent = torch.arange(len(pixel))
+    # The next row's runs (b's row moved up by one), and the same row's a turn away.
+    i, j = _touching_runs(runs, turned.shifted(rows=-1))
+    firsts.append(i), seconds.append(turned_index[j] % n)
+    side = turned_index // n != 1
+    i, j = _touching_runs(runs, turned.select(side))
+    firsts.append(i), seconds.append(turned_index[side][j] % n)
+    # Through the poles: a pole row's runs half a turn round, against the same row.
+    for pole in {0, height - 1}:
+        (mine,) = torch.nonzero(runs.row == pole, as_tuple=True)
+        if not len(mine):
+            continue
+        ring = runs.select(mine)
+        half, half_index = _concat([ring.shifted(columns=width // 2 - width),
+                                    ring.shifted(columns=width // 2)])  # fmt: skip
+        i, j = _touching_runs(ring, half)
+        firsts.append(mine[i]), seconds.append(mine[half_index[j] % len(mine)])
+    first, second = torch.cat(firsts), torch.cat(seconds)
+    parent = torch.arange(n)
     while True:
         a, b = parent[first], parent[second]
         joins = a != b
@@ -331,27 +415,83 @@ def _components(pixel: torch.Tensor, height: int, width: int) -> torch.Tensor:
     return torch.unique(parent, return_inverse=True)[1]
 
 
+def _components(pixel: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Labels 0, 1, ... of the touching groups of the flat pixels ``pixel`` (sorted), with the
+    touching rule of :func:`_run_components`."""
+    if not len(pixel):
+        return pixel.new_zeros(0)
+    runs = _runs_of_pixels(pixel, width)
+    labels = _run_components(runs, height, width)
+    return torch.repeat_interleave(labels, runs.end - runs.start)
+
+
+def _bits(packed: np.ndarray, ys: torch.Tensor, xs: torch.Tensor) -> torch.Tensor:
+    """The bits of a packed (H, ceil(W / 8)) mask (``np.packbits`` of its rows) at pixels
+    (ys, xs), as bools."""
+    ys, xs = ys.numpy(), xs.numpy()
+    return torch.from_numpy(((packed[ys, xs >> 3] >> (7 - (xs & 7))) & 1).astype(bool))
+
+
+def _expand(runs: _Runs, width: int) -> torch.Tensor:
+    """The flat pixels of ``runs`` (row * W + column), in their order."""
+    lengths = runs.end - runs.start
+    offsets = torch.cumsum(lengths, 0) - lengths
+    base = runs.row * width + runs.start - offsets
+    return torch.repeat_interleave(base, lengths) + torch.arange(int(lengths.sum()))
+
+
+def _run_chunks(runs: _Runs, pixels: int) -> Iterator[slice]:
+    """Slices of consecutive runs of about ``pixels`` pixels each (a run is never cut)."""
+    ends = torch.cumsum(runs.end - runs.start, 0)
+    begins = ends - (runs.end - runs.start)
+    start = 0
+    while start < len(runs):
+        stop = int(torch.searchsorted(ends, begins[start] + pixels, right=True))
+        stop = max(stop, start + 1)
+        yield slice(start, stop)
+        start = stop
+
+
 def _rim(
-    core: torch.Tensor, group: torch.Tensor, above: np.ndarray, height: int, width: int
+    runs: _Runs, group: torch.Tensor, core: np.ndarray, above: np.ndarray, height: int, width: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The rim of the candidates: the pixels touching a core pixel (``core``, ascending, of
-    candidates ``group``) that are not in the core but above their surroundings at all
-    (``above``: a packed bit per pixel), each with the least candidate it touches; found a
-    chunk of core pixels at a time. Returns the rim's flat pixels (ascending) and candidates."""
+    """The rim of the candidates: the pixels touching a core pixel (``runs``, of candidates
+    ``group``) that are not in the core but above their surroundings at all (``core`` and
+    ``above``: packed bits per pixel), each with the least candidate it touches; found a chunk
+    of runs at a time, from each run's border (the pixels beside it and along the rows above
+    and below it). Returns the rim's flat pixels (ascending) and candidates."""
     near_pixels, near_groups = [], []
-    for start in range(0, len(core), _CHUNK):
-        near = _neighbours(core[start : start + _CHUNK], height, width).reshape(-1)
-        near_group = group[start : start + _CHUNK].expand(8, -1).reshape(-1)
-        in_core = core[torch.searchsorted(core, near).clamp_max(len(core) - 1)] == near
-        ys, xs = (near // width).numpy(), (near % width).numpy()
-        is_above = torch.from_numpy((above[ys, xs >> 3] >> (7 - (xs & 7))) & 1).bool()
-        rim = ~in_core & is_above
-        near_pixels.append(near[rim])
-        near_groups.append(near_group[rim])
+    for part in _run_chunks(runs, _CHUNK):
+        chunk = runs.select(part)
+        mine = group[part]
+        # The rows above and below, from a column before each run to a column after it.
+        span = chunk.shifted(columns=-1)
+        span = _Runs(span.row, span.start, chunk.end + 1)
+        ys, xs, owners = [], [], []
+        for dy in (-1, 1):
+            lengths = span.end - span.start
+            offsets = torch.cumsum(lengths, 0) - lengths
+            step = torch.arange(int(lengths.sum())) - torch.repeat_interleave(offsets, lengths)
+            ys.append(torch.repeat_interleave(span.row + dy, lengths))
+            xs.append(torch.repeat_interleave(span.start, lengths) + step)
+            owners.append(torch.repeat_interleave(mine, lengths))
+        for x in (chunk.start - 1, chunk.end):  # beside each run, in its row
+            ys.append(chunk.row)
+            xs.append(x)
+            owners.append(mine)
+        y, x, owner = torch.cat(ys), torch.cat(xs), torch.cat(owners)
+        over = (y < 0) | (y >= height)  # through the pole: the same row, half a turn round
+        x = (x + torch.where(over, width // 2, 0)) % width
+        y = y.clamp(0, height - 1)
+        rim = ~_bits(core, y, x) & _bits(above, y, x)
+        near_pixels.append(y[rim] * width + x[rim])
+        near_groups.append(owner[rim])
+    if not near_pixels:
+        empty = torch.zeros(0, dtype=torch.int64)
+        return empty, empty
     rim_pixel, rim_slot = torch.unique(torch.cat(near_pixels), return_inverse=True)
-    rim_group = torch.full((len(rim_pixel),), len(core), dtype=torch.int64).scatter_reduce(
-        0, rim_slot, torch.cat(near_groups), "amin"
-    )
+    rim_group = torch.full((len(rim_pixel),), int(group.max()) + 1, dtype=torch.int64)
+    rim_group = rim_group.scatter_reduce(0, rim_slot, torch.cat(near_groups), "amin")
     return rim_pixel, rim_group
 
 
@@ -368,28 +508,104 @@ Strips = Callable[[], Iterator[tuple[int, torch.Tensor]]]
 
 
 @dataclass(frozen=True)
+class _Candidates:
+    """The candidates' pixels: their cores as runs (row-major), each run's candidate, and the
+    rim's flat pixels (ascending) with theirs."""
+
+    runs: _Runs
+    run_group: torch.Tensor
+    rim_pixel: torch.Tensor
+    rim_group: torch.Tensor
+    width: int
+
+    def within(self, row: int, count: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The flat pixels of the candidates in rows [row, row + count), ascending, and the
+        candidate of each."""
+        low, high = torch.searchsorted(self.runs.row, torch.tensor([row, row + count])).tolist()
+        part = self.runs.select(slice(low, high))
+        pixel = _expand(part, self.width)
+        group = torch.repeat_interleave(self.run_group[low:high], part.end - part.start)
+        bounds = torch.tensor([row * self.width, (row + count) * self.width])
+        first, past = torch.searchsorted(self.rim_pixel, bounds).tolist()
+        pixel = torch.cat((pixel, self.rim_pixel[first:past]))
+        group = torch.cat((group, self.rim_group[first:past]))
+        order = torch.argsort(pixel)
+        return pixel[order], group[order]
+
+
+def _no_candidates(width: int) -> _Candidates:
+    empty = torch.zeros(0, dtype=torch.int64)
+    return _Candidates(_Runs(empty, empty, empty), empty, empty, empty, width)
+
+
+def _replacement(
+    colours: torch.Tensor, pixel: torch.Tensor, values: torch.Tensor, height: int, width: int
+) -> torch.Tensor:
+    """(n, 3) float64: what the flat pixels ``pixel`` of values ``values`` (float64) become:
+    the surroundings' colour (bilinear between the (R, Cc, 3) cells' ``colours``), scaled down
+    where it would be brighter than the pixel."""
+    rows, cols, _ = colours.shape
+    ys, xs = pixel // width, pixel % width
+    replacement = _bilinear(
+        colours,
+        (ys.double() + 0.5) * rows / height - 0.5,
+        (xs.double() + 0.5) * cols / width - 0.5,
+    ).clamp_min(0.0)
+    replacement_lum, value_lum = luminance(replacement), luminance(values)
+    scale = torch.where(
+        replacement_lum > value_lum, value_lum / replacement_lum.clamp_min(1e-300), 1.0
+    )
+    return replacement * scale.unsqueeze(-1)
+
+
+@dataclass(frozen=True)
 class Patch:
-    """What a split changes: the kept sources' pixels and what they become.
+    """What a split changes: the kept sources' pixels and what they become, worked out for a
+    block of rows from the candidates and the block's own pixels (nothing is held per pixel).
 
     Attributes:
-        pixel: (n,) flat indices (row * W + column), ascending.
-        values: (n, 3) their residual values, in the input's dtype.
-        rank: (n,) 1 + the index of the source (in :attr:`Split.sources`) each belongs to.
+        candidates: the split's candidates (runs of core pixels, the rim).
+        rank: (candidates,) 1 + the index of the source (in :attr:`Split.sources`) each
+            candidate became, 0 where it is none.
+        colours: (R, Cc, 3) float64, the cells' surroundings colour.
+        height: the panorama's rows.
+        dtype: its pixel type.
     """
 
-    pixel: torch.Tensor
-    values: torch.Tensor
+    candidates: _Candidates
     rank: torch.Tensor
+    colours: torch.Tensor
+    height: int
+    dtype: torch.dtype
+
+    def changed(self, row: int, count: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The flat pixels (row * W + column) of rows [row, row + count) that the residual
+        replaces, ascending, and the rank of the source each belongs to."""
+        pixel, group = self.candidates.within(row, count)
+        rank = self.rank[group]
+        taken = rank > 0
+        return pixel[taken], rank[taken]
 
     def apply(self, row: int, strip: torch.Tensor) -> torch.Tensor:
         """The residual of the rows ``strip`` (n, W, 3) that start at ``row``: a copy."""
         out = strip.clone()
         width = strip.shape[1]
-        low, high = torch.searchsorted(
-            self.pixel, torch.tensor([row * width, (row + len(strip)) * width])
-        ).tolist()
-        out.view(-1, 3)[self.pixel[low:high] - row * width] = self.values[low:high]
+        pixel, _ = self.changed(row, len(strip))
+        local = pixel - row * width
+        values = strip.reshape(-1, 3)[local].double()
+        replacement = _replacement(self.colours, pixel, values, self.height, width)
+        out.view(-1, 3)[local] = _round_down(replacement, self.dtype)
         return out
+
+    def labels(self) -> torch.Tensor:
+        """(H, W) int64: 0 outside the sources, k + 1 in source k's pixels."""
+        width = self.candidates.width
+        labels = torch.zeros(self.height, width, dtype=torch.int64)
+        step = max(1, BLOCK_PIXELS // width)
+        for row in range(0, self.height, step):
+            pixel, rank = self.changed(row, step)
+            labels.view(-1)[pixel] = rank
+        return labels
 
 
 def _check_latlong(pixels: torch.Tensor) -> None:
@@ -418,12 +634,10 @@ def split_panorama(pixels: torch.Tensor, max_sources: int | None = None) -> Spli
     """
     _check_latlong(pixels)
     height, width, _ = pixels.shape
-    sources, patch = split_strips(memory_strips(pixels), height, width, pixels.dtype, max_sources)
-    residual = pixels.clone()
-    residual.view(-1, 3)[patch.pixel] = patch.values
-    labels = torch.zeros(height, width, dtype=torch.int64)
-    labels.view(-1)[patch.pixel] = patch.rank
-    return Split(residual, sources, labels)
+    strips = memory_strips(pixels)
+    sources, patch = split_strips(strips, height, width, pixels.dtype, max_sources)
+    residual = torch.cat([patch.apply(row, strip) for row, strip in strips()])
+    return Split(residual, sources, patch.labels())
 
 
 def split_strips(
@@ -434,8 +648,11 @@ def split_strips(
     max_sources: int | None = None,
 ) -> tuple[list[Source], Patch]:
     """:func:`split_panorama` of a panorama read a block of rows at a time, in three passes
-    (``strips`` called three times), holding a cell row's pixels, a bit per pixel and the
-    candidates' pixels at most: the cells' medians, then the candidates, then their values.
+    (``strips`` called three times): the cells' medians, then the candidates, then their
+    statistics. It holds a cell row's pixels, two bits a pixel, the candidates' cores as runs
+    of pixels along the rows (a few ten thousand on a 16K file) and a block's candidates at
+    most, never a value per candidate pixel: the :class:`Patch` works out the residual of a
+    block from the block itself.
 
     Returns:
         the sources, brightest first, and the :class:`Patch` that makes the residual.
@@ -443,8 +660,8 @@ def split_strips(
     row_omega = equirect_row_solid_angles(height, width)  # (H,) float64
     rows = min(_CELL_ROWS, height)
     cols = min(2 * rows, width)
-    nothing = Patch(torch.zeros(0, dtype=torch.int64), torch.zeros(0, 3, dtype=dtype),
-                    torch.zeros(0, dtype=torch.int64))  # fmt: skip
+    nothing = Patch(_no_candidates(width), torch.zeros(0, dtype=torch.int64),
+                    torch.zeros(rows, cols, 3, dtype=torch.float64), height, dtype)  # fmt: skip
 
     # Pass 1: each cell's median luminance and the colour of the pixel holding it, and the
     # panorama's light; a cell row's pixels are held until it is complete.
@@ -493,55 +710,65 @@ def split_strips(
     level_cells = cell_lum.reshape(-1)[around].view(rows, cols)
     colour_cells = cell_rgb.reshape(-1, 3)[around].view(rows, cols, 3)
 
-    # Pass 2: the candidates' cores (bright pixels), and a bit per pixel: above its level.
-    cores: list[torch.Tensor] = []
-    above = np.zeros((height, (width + 7) // 8), dtype=np.uint8)
+    # Pass 2: the candidates' cores (bright pixels) as runs, and two bits per pixel: bright,
+    # and above its level at all.
+    store = _RunStore()
+    core = np.zeros((height, (width + 7) // 8), dtype=np.uint8)
+    above = np.zeros_like(core)
     for row, strip in strips():
         lum = luminance(strip.float())
         level = _level(level_cells, height, width, row, len(strip))
-        bright = (lum >= SOURCE_CONTRAST * level) & (lum >= SOURCE_FLOOR * mean)
-        cores.append(bright.reshape(-1).nonzero().squeeze(1) + row * width)
+        bright = ((lum >= SOURCE_CONTRAST * level) & (lum >= SOURCE_FLOOR * mean)).numpy()
+        store.add(_runs_of(bright, row))
+        core[row : row + len(strip)] = np.packbits(bright, axis=1)
         above[row : row + len(strip)] = np.packbits((lum > level).numpy(), axis=1)
-    core = torch.cat(cores)
-    if not len(core):
+    runs = store.runs()
+    del store
+    if not len(runs):
         return [], nothing
-    group = _components(core, height, width)
+    run_group = _run_components(runs, height, width)
     # The rim: pixels touching a candidate, not bright, but above their surroundings at all
     # (the anti-aliased edge); each takes the least label among the candidates it touches.
-    rim_pixel, rim_group = _rim(core, group, above, height, width)
-    pixel, order = torch.sort(torch.cat((core, rim_pixel)))  # every candidate's pixel
-    which = torch.cat((group, rim_group))[order]  # and its candidate
-    count = int(group.max()) + 1
+    rim_pixel, rim_group = _rim(runs, run_group, core, above, height, width)
+    del core, above
+    candidates = _Candidates(runs, run_group, rim_pixel, rim_group, width)
+    count = int(run_group.max()) + 1
 
-    # Pass 3: the candidates' pixel values.
-    values = torch.empty(len(pixel), 3, dtype=torch.float64)
+    # Pass 3: each candidate's statistics, a block of rows (and of its candidates) at a time.
+    moments = torch.zeros(count, 3, 3, dtype=torch.float64)  # (candidate, channel, xyz)
+    flux = torch.zeros(count, dtype=torch.float64)  # sum of s, the luminance each pixel lost
+    axis_sums = torch.zeros(count, 3, dtype=torch.float64)  # sum of s l
+    outer_sums = torch.zeros(count, 3, 3, dtype=torch.float64)  # sum of s l l^T
+    omega_sums = torch.zeros(count, dtype=torch.float64)  # sum of s omega
+    sizes = torch.zeros(count, dtype=torch.int64)
+    top = torch.full((count,), -math.inf, dtype=torch.float64)  # the brightest red
+    plateau = torch.zeros(count, dtype=torch.int64)  # white pixels at it
     for row, strip in strips():
-        low, high = torch.searchsorted(
-            pixel, torch.tensor([row * width, (row + len(strip)) * width])
-        ).tolist()
-        values[low:high] = strip.reshape(-1, 3)[pixel[low:high] - row * width].double()
+        pixels, groups = candidates.within(row, len(strip))
+        flat = strip.reshape(-1, 3)
+        for first in range(0, len(pixels), _CHUNK):
+            pixel, which = pixels[first : first + _CHUNK], groups[first : first + _CHUNK]
+            values = flat[pixel - row * width].double()
+            removed = values - _replacement(colour_cells, pixel, values, height, width)
+            ys, xs = pixel // width, pixel % width
+            weight = row_omega[ys]
+            uv = torch.stack(((xs.double() + 0.5) / width, (ys.double() + 0.5) / height), -1)
+            dirs = uv_to_direction(uv)
+            lost = removed * weight.unsqueeze(-1)
+            moments.index_add_(0, which, lost.unsqueeze(-1) * dirs[:, None])
+            share = luminance(removed).clamp_min(0.0) * weight
+            flux.index_add_(0, which, share)
+            axis_sums.index_add_(0, which, share.unsqueeze(-1) * dirs)
+            outer_sums.index_add_(0, which, share[:, None, None] * dirs[:, :, None] * dirs[:, None])
+            omega_sums.index_add_(0, which, share * weight)
+            sizes.index_add_(0, which, torch.ones_like(which))
+            red = values[:, 0]
+            new_top = torch.maximum(top, top.scatter_reduce(0, which, red, "amax"))
+            plateau = torch.where(new_top > top, 0, plateau)
+            white = (red == values[:, 1]) & (values[:, 1] == values[:, 2]) & (red == new_top[which])
+            plateau.index_add_(0, which[white], torch.ones_like(which[white]))
+            top = new_top
 
-    ys, xs = pixel // width, pixel % width
-    replacement = _bilinear(
-        colour_cells,
-        (ys.double() + 0.5) * rows / height - 0.5,
-        (xs.double() + 0.5) * cols / width - 0.5,
-    ).clamp_min(0.0)
-    replacement_lum, value_lum = luminance(replacement), luminance(values)
-    scale = torch.where(
-        replacement_lum > value_lum, value_lum / replacement_lum.clamp_min(1e-300), 1.0
-    )
-    replacement = replacement * scale.unsqueeze(-1)
-    removed = values - replacement  # (n, 3) dL
-    weight = row_omega[ys]
-    uv = torch.stack(((xs.double() + 0.5) / width, (ys.double() + 0.5) / height), dim=-1)
-    dirs = uv_to_direction(uv)
-    moments = torch.zeros(count, 3, 3, dtype=torch.float64)  # (source, channel, xyz)
-    moments.index_add_(0, which, (removed * weight.unsqueeze(-1)).unsqueeze(-1) * dirs[:, None])
-    removed_lum = luminance(removed).clamp_min(0.0) * weight
-    flux = torch.zeros(count, dtype=torch.float64).index_add_(0, which, removed_lum)
-    by_candidate = torch.argsort(which, stable=True)
-    bounds = torch.cumsum(torch.bincount(which, minlength=count), 0).tolist()
     found: list[tuple[float, int, Source]] = []
     for k in range(count):
         if flux[k] < MIN_SOURCE_SHARE * total:
@@ -551,32 +778,37 @@ def split_strips(
             continue
         direction = axis / axis.norm()
         rgb = (moments[k] @ direction).clamp_min(0.0) / math.pi
-        mine = by_candidate[(bounds[k - 1] if k else 0) : bounds[k]]
-        angles = torch.acos((dirs[mine] @ direction).clamp(-1.0, 1.0))
-        spread = angles.square() + weight[mine] / (2 * math.pi)
-        share = removed_lum[mine]
-        mean_square = float((share * spread).sum() / share.sum().clamp_min(1e-300))
+        # E[a^2] about the direction, from the sums: with c = |l - d|^2 = 2 - 2 l.d, the
+        # squared angle is 4 asin^2(sqrt(c) / 2) = c + c^2 / 12 + O(c^3) (1e-4 relative at 25
+        # degrees), and both sums of s c and s c^2 follow from those of s, s l and s l l^T.
+        along = float(direction @ axis_sums[k])
+        chord = max(2.0 * float(flux[k]) - 2.0 * along, 0.0)
+        chord_squared = max(
+            4.0 * float(flux[k]) - 8.0 * along + 4.0 * float(direction @ outer_sums[k] @ direction),
+            0.0,
+        )
+        spread = chord + chord_squared / 12.0 + float(omega_sums[k]) / (2 * math.pi)
+        mean_square = spread / max(float(flux[k]), 1e-300)
         radius = min(math.sqrt(2.0 * mean_square), math.pi)
         if 2.0 * radius > math.radians(MAX_SOURCE_DEG):
             continue
+        n_pixels = int(sizes[k])
         source = Source(
             direction=direction,
             rgb=rgb,
             angle_deg=math.degrees(2.0 * radius),
             solid_angle_sr=2.0 * math.pi * (1.0 - math.cos(radius)),
-            clipped=_clipped(values[mine]),
-            pixels=len(mine),
+            clipped=int(plateau[k]) >= CLIPPED_PIXELS and int(plateau[k]) >= 0.1 * n_pixels,
+            pixels=n_pixels,
         )
         found.append((float(luminance(rgb)), k, source))
     found.sort(key=lambda item: -item[0])
     if max_sources is not None:
         found = found[:max_sources]
-    keep = torch.zeros(count + 1, dtype=torch.int64)
-    for rank, (_, k, _) in enumerate(found):
-        keep[k + 1] = rank + 1
-    rank = keep[which + 1]
-    taken = rank > 0
-    patch = Patch(pixel[taken], _round_down(replacement[taken], dtype), rank[taken])
+    rank = torch.zeros(count, dtype=torch.int64)
+    for place, (_, k, _) in enumerate(found):
+        rank[k] = place + 1
+    patch = Patch(candidates, rank, colour_cells, height, dtype)
     return [source for _, _, source in found], patch
 
 
@@ -846,9 +1078,7 @@ def residual_lights(
         memory_strips(pixels), height, width, pixels.dtype, max_sources, ka, normals, refined,
         keep,
     )  # fmt: skip
-    labels = torch.zeros(height, width, dtype=torch.int64)
-    labels.view(-1)[lights.patch.pixel] = lights.patch.rank
-    lights.split = Split(residual, lights.split.sources, labels)
+    lights.split = Split(residual, lights.split.sources, lights.patch.labels())
     return lights
 
 
@@ -977,14 +1207,3 @@ def _refined(
     if error(new_directions, new_radiance) >= error(directions, radiance):
         return None
     return new_directions, new_radiance
-
-
-def _clipped(values: torch.Tensor) -> bool:
-    """Whether (n, 3) pixel values hold a plateau of one white value, their brightest."""
-    white = (values[:, 0] == values[:, 1]) & (values[:, 1] == values[:, 2])
-    if not bool(white.any()):
-        return False
-    top = values[:, 0].max()
-    plateau = white & (values[:, 0] == top) & (values.max(dim=1).values == top)
-    count = int(plateau.sum())
-    return count >= CLIPPED_PIXELS and count >= 0.1 * len(values)

@@ -221,3 +221,46 @@ def test_the_refined_lights_measure_no_worse_and_stay_on_their_sources() -> None
     for direction, source in zip(refined.directions, refined.split.sources, strict=True):
         assert float(direction @ source.direction) >= math.cos(math.radians(source.angle_deg / 2))
     assert torch.equal(refined.split.residual, computed.split.residual)
+
+
+def _touching_groups(mask: torch.Tensor) -> torch.Tensor:
+    """Reference labels of the True pixels of an (H, W) mask, pixel by pixel (a flood fill
+    with the split's rule: 8-neighbours, the side edges touching, a first or last row's
+    pixel touching the same row's pixels half a turn round), numbered in order of their first
+    pixel; -1 elsewhere."""
+    height, width = mask.shape
+    labels = torch.full((height, width), -1, dtype=torch.int64)
+    count = 0
+    for start in mask.reshape(-1).nonzero().squeeze(1).tolist():
+        if labels.view(-1)[start] >= 0:
+            continue
+        stack = [divmod(start, width)]
+        labels[stack[0]] = count
+        while stack:
+            y, x = stack.pop()
+            for dy in (-1, 0, 1):
+                for dx in (-1, 0, 1):
+                    ny, nx = y + dy, x + dx
+                    if ny < 0 or ny >= height:  # through the pole
+                        ny, nx = y, nx + width // 2
+                    nx %= width
+                    if mask[ny, nx] and labels[ny, nx] < 0:
+                        labels[ny, nx] = count
+                        stack.append((ny, nx))
+        count += 1
+    return labels
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_touching_groups_by_runs_match_a_pixel_by_pixel_flood_fill(seed: int) -> None:
+    from lightfit_torch.split import _components
+
+    generator = torch.Generator().manual_seed(seed)
+    height, width = 12, 24
+    mask = torch.rand(height, width, generator=generator) < 0.3
+    mask[0, :3] = mask[0, width // 2 : width // 2 + 2] = True  # joined only through the pole
+    mask[5, 0] = mask[6, width - 1] = True  # joined only across the seam, diagonally
+    pixel = mask.reshape(-1).nonzero().squeeze(1)
+    labels = _components(pixel, height, width)
+    expected = _touching_groups(mask).view(-1)[pixel]
+    assert torch.equal(labels, expected)
