@@ -6,9 +6,12 @@ Fits PANORAMA (default: the bundled examples/hdri/sunset.exr) with 4 lights, exp
 record as a Blender script, runs it in Blender's Python module (``$LIGHTFIT_BPY_PYTHON`` or
 the ``make setup-blender`` venv) and renders a white Lambertian sphere (Diffuse BSDF,
 albedo 1) with Cycles through an orthographic camera on +Z looking towards -Z, framed as
-``lightfit render-probe`` frames the probe. Left: the probe under the record (the preview
-renderer's GLSL), middle: Cycles (the panorama behind it), right: their difference times 10
-on the sphere. Prints the relative RMS difference on the sphere (Monte Carlo noise included).
+``lightfit render-probe`` frames the probe (``export/cycles_sphere.py``). The paper's mode;
+``export/engines_pictures.py`` draws both modes for every target against the exact IBL.
+Left: the probe under the record (the preview renderer's GLSL, its ambient the record's
+``ambient_sh``, as the script's World gives it), middle: Cycles (the panorama behind it),
+right: their difference times 10 on the sphere. Prints the relative RMS difference on the
+sphere (Monte Carlo noise included).
 """
 
 from __future__ import annotations
@@ -38,44 +41,12 @@ from lightfit_torch.render import (
 ROOT = Path(__file__).resolve().parent.parent
 SIZE = 256
 
-# Run by Blender's Python: argv = script, output EXR, size, samples.
-_RENDER = """
-import runpy, sys
-import bpy
-script, out, size, samples = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
-bpy.ops.wm.read_factory_settings(use_empty=True)
-runpy.run_path(script)["build"]()
-scene = bpy.context.scene
-bpy.ops.mesh.primitive_uv_sphere_add(segments=256, ring_count=128, radius=1.0)
-sphere = bpy.context.active_object
-bpy.ops.object.shade_smooth()
-material = bpy.data.materials.new("white")
-material.use_nodes = True
-nodes = material.node_tree.nodes
-nodes.clear()
-diffuse = nodes.new("ShaderNodeBsdfDiffuse")
-diffuse.inputs["Color"].default_value = (1, 1, 1, 1)
-output = nodes.new("ShaderNodeOutputMaterial")
-material.node_tree.links.new(diffuse.outputs["BSDF"], output.inputs["Surface"])
-sphere.data.materials.append(material)
-camera = bpy.data.objects.new("camera", bpy.data.cameras.new("camera"))
-camera.data.type = "ORTHO"
-camera.data.ortho_scale = 2.0
-camera.location = (0.0, -10.0, 0.0)   # lightfit's +Z
-camera.rotation_euler = (1.5707963267948966, 0.0, 0.0)  # looking along Blender +Y (our -Z)
-scene.collection.objects.link(camera)
-scene.camera = camera
-scene.render.engine = "CYCLES"
-scene.cycles.samples = samples
-scene.cycles.use_denoising = False
-scene.render.resolution_x = scene.render.resolution_y = size
-scene.render.image_settings.file_format = "OPEN_EXR"
-scene.render.filepath = out
-bpy.ops.render.render(write_still=True)
-"""
+# Renders a sphere in Cycles under an exported scene (the render tests' script too).
+CYCLES_SPHERE = ROOT / "export" / "cycles_sphere.py"
 
 
-def _bpy_python() -> str:
+def bpy_python() -> str:
+    """A Python with bpy: ``$LIGHTFIT_BPY_PYTHON`` or the ``make setup-blender`` venv."""
     if os.environ.get("LIGHTFIT_BPY_PYTHON"):
         return os.environ["LIGHTFIT_BPY_PYTHON"]
     venv = ROOT / ".venv-blender" / "bin" / "python"
@@ -84,7 +55,8 @@ def _bpy_python() -> str:
     sys.exit("no Python with bpy: run `make setup-blender` or set LIGHTFIT_BPY_PYTHON")
 
 
-def _read_rgb(path: Path) -> torch.Tensor:
+def read_rgb(path: Path) -> torch.Tensor:
+    """(H, W, 3) float32 linear RGB of an OpenEXR file, rows from the top."""
     with OpenEXR.File(str(path)) as exr:
         channels = exr.channels()
         if "RGBA" in channels:
@@ -100,7 +72,7 @@ def main_picture() -> int:
     parser.add_argument("--out", default=str(ROOT / "export" / "blender_picture.png"))
     parser.add_argument("--samples", type=int, default=64)
     args = parser.parse_args()
-    python = _bpy_python()
+    python = bpy_python()
     with tempfile.TemporaryDirectory() as folder:
         records = Path(folder) / "lights.jsonl"
         fit = ["fit", args.panorama, "--lights", "4", "--out", str(records), "--readers", "1"]
@@ -110,15 +82,17 @@ def main_picture() -> int:
         if main(["export", str(records), "--format", "blender", "--out", folder]):
             return 1
         script = next(Path(folder).glob("*.py"))
-        render = Path(folder) / "render.py"
-        render.write_text(_RENDER)
         out = Path(folder) / "cycles.exr"
-        command = [python, str(render), str(script), str(out), str(SIZE), str(args.samples)]
+        command = [python, str(CYCLES_SPHERE), str(script), str(out), "--size", str(SIZE),
+                   "--samples", str(args.samples)]  # fmt: skip
         subprocess.run(command, check=True, capture_output=True)
-        cycles = _read_rgb(out)
+        cycles = read_rgb(out)
     ctx = create_headless_context()
     try:
-        ours = render_probe(ctx, light_set_from_record(record), SIZE)[..., :3]
+        # The script's World gives non-camera rays the SH of ambient_sh (its default ambient).
+        sh = record.get("ambient_sh")
+        sh = None if sh is None else torch.tensor(sh, dtype=torch.float32)
+        ours = render_probe(ctx, light_set_from_record(record), SIZE, ambient_sh=sh)[..., :3]
     finally:
         ctx.release()
     normals, inside = probe_image_normals(SIZE)

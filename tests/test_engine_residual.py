@@ -18,17 +18,24 @@ import pytest
 import torch
 from chromium import CHROMIUM, run_page
 from synthetic import SAMPLES, ramamoorthi_hanrahan_irradiance, sh_panorama
-from test_engines import JS, NODE, bpy_python, sample_record
+from test_engines import JS, NODE, ROOT, bpy_python, sample_record
 
 from lightfit_torch.cli import main
 from lightfit_torch.dense import ambient_sh, dense_normals
 from lightfit_torch.engines import conventions, export_records, threejs
 from lightfit_torch.engines.blender import blender_data
 from lightfit_torch.engines.scene import scene_from_record
-from lightfit_torch.frames import direction_to_uv, luminance, sh_basis
+from lightfit_torch.engines.spheres import (
+    clear_of_sources,
+    footprint_normals,
+    latlong_radiance,
+    mirror_directions,
+)
+from lightfit_torch.frames import direction_to_uv, equirect_directions, luminance, sh_basis
 from lightfit_torch.ibl import probe_radiance
 from lightfit_torch.io import read_panorama, write_exr
 from lightfit_torch.records import read_records
+from lightfit_torch.render import probe_image_normals
 from lightfit_torch.split import MAX_SOURCE_DEG, residual_lights
 
 FORMATS = ("gltf", "glb", "usd", "threejs", "blender")
@@ -44,6 +51,16 @@ CYCLES_RESIDUAL_RMS = 0.03
 SHADOW_DEPTH_TOL = 0.06
 # Cycles in the paper's mode (the World's SH ambient): the record's dense error plus this.
 CYCLES_PAPER_MARGIN = 0.03
+# Cycles' mirror sphere in residual mode against the residual's radiance in the reflected
+# directions (relative RMS over a patch away from the sources: the issue's bar).
+CYCLES_MIRROR_RMS = 0.05
+# The mirror's patch: reflected directions at least this far outside every source's disc
+# (the suns' discs and their reflections kept out), and pixels within this fraction of the
+# radius (where a pixel's reflected directions span a few degrees).
+MIRROR_CLEARANCE_DEG = 10.0
+MIRROR_PATCH_RADIUS = 0.7
+# The shared script that renders a sphere in Cycles under an exported scene.
+CYCLES_SPHERE = ROOT / "export" / "cycles_sphere.py"
 # Sphere pixels compared: those within this fraction of the radius (the silhouette's
 # anti-aliasing and the tessellation's edge left out).
 CORE_RADIUS = 0.9
@@ -477,79 +494,65 @@ def test_threejs_white_sphere_in_the_paper_mode_with_its_light_probe(serve, name
     assert error < record["rel_rmse_dense"] + THREE_PAPER_MARGIN, (error, record["rel_rmse_dense"])
 
 
-# Run by Blender's Python: argv = the exported script, the output EXR, size, samples. A white
-# Lambertian sphere (Diffuse BSDF) of radius 1 through an orthographic camera on lightfit's +Z
-# (Blender's -Y) looking at it, half-width 1; linear output, no denoising. Reports the suns'
-# angles.
-_CYCLES_SPHERE = """
-import json, runpy, sys
-import bpy
-script, out, size, samples = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
-bpy.ops.wm.read_factory_settings(use_empty=True)
-suns = runpy.run_path(script)["build"]()
-scene = bpy.context.scene
-bpy.ops.mesh.primitive_uv_sphere_add(segments=128, ring_count=64, radius=1.0)
-sphere = bpy.context.active_object
-bpy.ops.object.shade_smooth()
-material = bpy.data.materials.new("white")
-material.use_nodes = True
-nodes = material.node_tree.nodes
-nodes.clear()
-diffuse = nodes.new("ShaderNodeBsdfDiffuse")
-diffuse.inputs["Color"].default_value = (1, 1, 1, 1)
-output = nodes.new("ShaderNodeOutputMaterial")
-material.node_tree.links.new(diffuse.outputs["BSDF"], output.inputs["Surface"])
-sphere.data.materials.append(material)
-camera = bpy.data.objects.new("camera", bpy.data.cameras.new("camera"))
-camera.data.type = "ORTHO"
-camera.data.ortho_scale = 2.0
-camera.location = (0.0, -10.0, 0.0)
-camera.rotation_euler = (1.5707963267948966, 0.0, 0.0)
-scene.collection.objects.link(camera)
-scene.camera = camera
-scene.render.engine = "CYCLES"
-scene.cycles.device = "CPU"
-scene.cycles.samples = samples
-scene.cycles.use_adaptive_sampling = False
-scene.cycles.use_denoising = False
-scene.cycles.max_bounces = 1
-scene.render.threads_mode = "FIXED"
-scene.render.threads = 2
-scene.view_settings.view_transform = "Standard"
-scene.render.resolution_x = scene.render.resolution_y = size
-scene.render.image_settings.file_format = "OPEN_EXR"
-scene.render.image_settings.color_depth = "32"
-scene.render.filepath = out
-bpy.ops.render.render(write_still=True)
-print("REPORT " + json.dumps({"angles": [sun.data.angle for sun in suns]}))
-"""
+def test_the_sphere_checks_know_their_answers():
+    """``engines.spheres``: each pixel's points average to the pixel's centre normal (the
+    probe's), a mirror facing the camera returns its ray and one at 45 degrees turns it onto
+    +X, the panorama lookup of a panorama coding its own directions returns the direction
+    (across the seam too), and a source's disc plus the clearance is kept out."""
+    size = 8
+    points, inside = footprint_normals(size, 4)
+    normals, on_disc = probe_image_normals(size)
+    assert bool((inside <= on_disc).all()) and int(inside.sum()) > 0
+    centres = points[inside].mean(dim=-2)[:, :2]
+    torch.testing.assert_close(centres, normals[inside][:, :2].double(), atol=1e-6, rtol=0)
+    torch.testing.assert_close(points[inside].norm(dim=-1), torch.ones(int(inside.sum()), 16,
+                               dtype=torch.float64))  # fmt: skip
+    half = math.sqrt(0.5)
+    turned = mirror_directions(torch.tensor([[0.0, 0.0, 1.0], [half, 0.0, half]]))
+    torch.testing.assert_close(turned, torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]))
+    coded = equirect_directions(256, 512, torch.float64)
+    ask = torch.nn.functional.normalize(torch.tensor(
+        [[0.3, 0.5, -0.8], [-0.001, 0.2, 1.0], [0.0, -1.0, 0.05], [0.9, 0.1, 0.4]],
+        dtype=torch.float64), dim=-1)  # fmt: skip
+    looked = latlong_radiance(coded, ask)
+    assert float((looked - ask).norm(dim=-1).max()) < 2 * math.pi / 256
+    towards = torch.tensor([[0.0, 1.0, 0.0]], dtype=torch.float64)
+    rays = torch.tensor([[[0.0, 1.0, 0.0]], [[0.0, math.cos(0.3), math.sin(0.3)]]],
+                        dtype=torch.float64)  # fmt: skip
+    clear = clear_of_sources(rays, towards, torch.tensor([20.0]), 5.0)
+    assert clear.tolist() == [False, True]  # 0 and 17.2 degrees from a 10 + 5 degree ring
 
 
-def cycles_sphere_error(
-    python: str, script: Path, panorama: Path, folder: Path, size: int = 32, samples: int = 2048
-) -> tuple[float, dict]:
-    """Cycles' white sphere under an exported Blender script against the exact IBL of
-    ``panorama`` (relative RMS on the sphere's core, Monte Carlo noise included)."""
+def cycles_sphere(
+    python: str, scene: Path, folder: Path, size: int, samples: int, *options: str
+) -> tuple[torch.Tensor, dict]:
+    """``export/cycles_sphere.py`` (the pictures' script too) run on an exported scene (a
+    Blender script or a .usda): the sphere's (size, size, 3) linear RGB, rows from the top,
+    and the script's report (the suns and the World's images as loaded)."""
     import OpenEXR
 
-    runner = folder / "cycles_sphere.py"
-    runner.write_text(_CYCLES_SPHERE)
-    out = folder / "cycles_sphere.exr"
-    result = subprocess.run(
-        [python, str(runner), str(script), str(out), str(size), str(samples)],
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
+    out = folder / f"cycles_{scene.stem}_{len(list(folder.glob('cycles_*.exr')))}.exr"
+    command = [python, str(CYCLES_SPHERE), str(scene), str(out), "--size", str(size),
+               "--samples", str(samples), *options]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
     line = [t for t in result.stdout.splitlines() if t.startswith("REPORT ")][-1]
     with OpenEXR.File(str(out)) as exr:
         rendered = torch.as_tensor(exr.channels()["RGBA"].pixels[..., :3], dtype=torch.float64)
-    centres = (torch.arange(size, dtype=torch.float64) + 0.5) / size * 2 - 1
-    y, x = torch.meshgrid(-centres, centres, indexing="ij")  # OpenEXR rows from the top
-    core = x * x + y * y < CORE_RADIUS**2
-    normals = torch.stack((x, y, (1 - x * x - y * y).clamp_min(0).sqrt()), dim=-1)[core]
-    exact = probe_radiance(read_panorama(panorama).pixels[None], normals.float())[0].double()
-    error = float((rendered[core] - exact).norm() / exact.norm())
-    return error, json.loads(line[len("REPORT ") :])
+    return rendered, json.loads(line[len("REPORT ") :])
+
+
+def cycles_sphere_error(
+    python: str, scene: Path, panorama: Path, folder: Path, size: int = 32,
+    samples: int = 2048, *options: str,
+) -> tuple[float, dict]:  # fmt: skip
+    """Cycles' white sphere under an exported scene against the exact IBL of ``panorama``
+    (relative RMS on the sphere's core, Monte Carlo noise included)."""
+    rendered, report = cycles_sphere(python, scene, folder, size, samples, *options)
+    normals, inside = probe_image_normals(size)
+    core = inside & (normals[..., :2].square().sum(-1) < CORE_RADIUS**2)
+    exact = probe_radiance(read_panorama(panorama).pixels[None], normals[core])[0].double()
+    return float((rendered[core] - exact).norm() / exact.norm()), report
 
 
 def test_cycles_white_sphere_in_residual_mode_is_the_panorama_s_ibl(tmp_path):
@@ -559,15 +562,88 @@ def test_cycles_white_sphere_in_residual_mode_is_the_panorama_s_ibl(tmp_path):
     python = bpy_python()
     if python is None:
         pytest.skip("bpy is not installed: `make setup-blender` (a venv of its own, ~1 GB)")
+    record, panorama, script = _courtyard_residual(tmp_path, "blender")
+    error, report = cycles_sphere_error(python, script, panorama, tmp_path)
+    assert error < CYCLES_RESIDUAL_RMS, error
+    expected = [math.radians(light["angle_deg"]) for light in record["lights"]]
+    np.testing.assert_allclose([sun["angle"] for sun in report["suns"]], expected, rtol=1e-6)
+
+
+def _courtyard_residual(tmp_path: Path, fmt: str) -> tuple[dict, Path, Path]:
+    """courtyard.exr (six broad sources) as a residual-mode record exported as ``fmt``: the
+    record, the panorama's copy and the scene file."""
     panorama = tmp_path / "courtyard.exr"
     shutil.copy(SAMPLES / "courtyard.exr", panorama)
     record = residual_record(panorama, tmp_path)
     lines = _write([record], tmp_path / "lights.jsonl")
-    (script,) = export_records(lines, "blender", tmp_path / "blender").written
-    error, report = cycles_sphere_error(python, script, panorama, tmp_path)
-    assert error < CYCLES_RESIDUAL_RMS, error
-    expected = [math.radians(light["angle_deg"]) for light in record["lights"]]
-    np.testing.assert_allclose(report["angles"], expected, rtol=1e-6)
+    (scene,) = export_records(lines, fmt, tmp_path / fmt).written
+    return record, panorama, scene
+
+
+def test_cycles_mirror_sphere_in_residual_mode_shows_the_residual(tmp_path):
+    """A mirror sphere (Glossy BSDF, roughness 0) under the exported script of courtyard.exr
+    shows the residual, which the World gives every ray but the camera's: on the pixels whose
+    reflected directions all lie at least 10 degrees outside every source's disc, within 5 %
+    (relative RMS) of the residual's radiance averaged over each pixel's reflected
+    directions (8 x 8 a pixel; Cycles' box filter averages the pixel's square), the noise of
+    256 samples a pixel included (about 0.5 %: 3 % at 16); a flat colour (the patch's mean
+    radiance) misses it by far more."""
+    python = bpy_python()
+    if python is None:
+        pytest.skip("bpy is not installed: `make setup-blender` (a venv of its own, ~1 GB)")
+    record, _, script = _courtyard_residual(tmp_path, "blender")
+    size = 64
+    rendered, _ = cycles_sphere(python, script, tmp_path, size, 256, "--material", "mirror")
+    normals, inside = footprint_normals(size, 8)
+    reflected = mirror_directions(normals)
+    residual = read_panorama(Path(record["environment"]["residual"])).pixels
+    expected = latlong_radiance(residual, reflected).mean(dim=-2)
+    towards = torch.tensor([light["direction"] for light in record["lights"]], dtype=torch.float64)
+    angles = torch.tensor([light["angle_deg"] for light in record["lights"]], dtype=torch.float64)
+    clear = clear_of_sources(reflected, towards, angles, MIRROR_CLEARANCE_DEG)
+    central = normals.mean(dim=-2)[..., :2].norm(dim=-1) < MIRROR_PATCH_RADIUS
+    patch = inside & clear & central
+    assert int(patch.sum()) > 0.25 * int(inside.sum()), int(patch.sum())
+    seen, wanted = rendered[patch], expected[patch]
+    error = float((seen - wanted).norm() / wanted.norm())
+    flat = float((wanted.mean(dim=0) - wanted).norm() / wanted.norm())
+    assert error < CYCLES_MIRROR_RMS < flat, (error, flat)
+
+
+def test_blender_s_usd_import_of_a_residual_stage_and_what_it_loses(tmp_path):
+    """Blender's USD importer (bpy 4.5, ``wm.usd_import`` into a scene with a World) on the
+    residual-mode stage of courtyard.exr, rendered by Cycles: each DistantLight becomes a Sun
+    of 4 x ``inputs:intensity`` (the importer's factor for distant lights) and twice
+    ``inputs:angle``; the first dome, /World/Environment (the residual, at its intensity),
+    becomes the World for every ray, camera rays included (``visibleInPrimaryRay`` is not
+    read), and /World/Background (the panorama) is dropped. So the white sphere as imported
+    is far from the exact IBL (the suns 4 x too bright), and the camera sees the residual;
+    with the importer's two factors undone (Sun strengths / 4, angles / 2) it is within the
+    Cycles bar (3 %), as the Blender script is: the stage's directions, colours and dome
+    orientation survive the import. If the importer changes, this test says so, and the
+    README's USD row is to be read again."""
+    python = bpy_python()
+    if python is None:
+        pytest.skip("bpy is not installed: `make setup-blender` (a venv of its own, ~1 GB)")
+    from pxr import Usd, UsdLux
+
+    record, panorama, stage_path = _courtyard_residual(tmp_path, "usd")
+    stage = Usd.Stage.Open(str(stage_path))
+    distant = [UsdLux.DistantLight(p) for p in stage.Traverse() if p.IsA(UsdLux.DistantLight)]
+    imported, report = cycles_sphere_error(python, stage_path, panorama, tmp_path)
+    undo = ("--sun-strength-scale", "0.25", "--sun-angle-scale", "0.5")
+    undone, _ = cycles_sphere_error(python, stage_path, panorama, tmp_path, 32, 2048, *undo)
+    assert len(report["suns"]) == len(distant) == len(record["lights"])
+    for light, sun in zip(distant, report["suns"], strict=True):
+        assert math.isclose(sun["strength"], 4 * light.GetIntensityAttr().Get(), rel_tol=1e-6)
+        assert math.isclose(sun["angle"], math.radians(2 * light.GetAngleAttr().Get()),
+                            rel_tol=1e-6)  # fmt: skip
+    residual = Path(record["environment"]["residual"]).resolve()
+    assert [(Path(w["image"]).resolve(), w["strength"]) for w in report["world"]] == [
+        (residual, 1.0)
+    ]
+    assert imported > 5 * CYCLES_RESIDUAL_RMS, imported
+    assert undone < CYCLES_RESIDUAL_RMS, undone
 
 
 def test_cycles_white_sphere_in_the_paper_mode_with_the_sh_world(tmp_path):
@@ -587,7 +663,7 @@ def test_cycles_white_sphere_in_the_paper_mode_with_the_sh_world(tmp_path):
         math.radians(light["angle_deg"] if light["angle_deg"] <= MAX_SOURCE_DEG else SUN_ANGLE)
         for light in record["lights"]
     ]
-    np.testing.assert_allclose(report["angles"], expected, rtol=1e-6)
+    np.testing.assert_allclose([sun["angle"] for sun in report["suns"]], expected, rtol=1e-6)
 
 
 def test_a_broad_light_keeps_its_size_as_data_and_a_point_like_lamp(tmp_path):

@@ -5,9 +5,10 @@ Each format has its module (``gltf``, ``usd``, ``threejs``, ``blender``) turning
 panorama rotations and SH conversions they share are derived in ``conventions``. A record of
 the paper's mode becomes lights + its ambient with the panorama as background; one of
 residual mode, lights + its residual environment with the panorama shown to the camera
-(``scene``). This module names the files and writes them: one file per fitted record, named
-after its panorama, written to a temporary name and renamed, so a failed export leaves
-nothing half-written.
+(``scene``); ``spheres`` says what an engine's picture of a white or mirror sphere under
+such a scene should show (the render checks and ``export/engines_pictures.py``). This module
+names the files and writes them: one file per fitted record, named after its panorama,
+written to a temporary name and renamed, so a failed export leaves nothing half-written.
 """
 
 from __future__ import annotations

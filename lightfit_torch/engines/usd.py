@@ -24,7 +24,10 @@ Convention:
     attribute of NVIDIA Omniverse RTX (and ovrtx) that hides a light from camera rays and
     keeps its lighting, so such a renderer shows the panorama alone behind the scene. A
     renderer that ignores the attribute and draws every dome shows the background as
-    panorama + residual (Ambient: + the ambient), the lighting unchanged. Each dome's
+    panorama + residual (Ambient: + the ambient), the lighting unchanged. Blender's USD
+    import (4.5) reads the stage otherwise: a Sun of 4 x ``inputs:intensity`` and twice
+    ``inputs:angle`` per DistantLight, the first dome as its World for every ray and the
+    other dropped (measured in ``tests/test_engine_residual.py``). Each dome's
     ``latlong`` image is turned 180 degrees about +Y (the OpenEXR latlong centre faces +Z,
     ours -Z). Written as text here (no dependency on usd-core); the tests read it back with
     ``pxr``.
