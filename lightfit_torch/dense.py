@@ -112,12 +112,21 @@ def ambient_sh(
 
     Args:
         dense_radiance: (..., D, 3) probe radiance at ``normals``.
-        normals: (D, 3); default :func:`dense_normals` in the radiance's dtype.
+        normals: (D, 3); default :func:`dense_normals` in the radiance's dtype (its
+            projection made once).
 
     Returns:
         (..., 9, 3) float64 coefficients c_i, linear radiance in the panorama's units.
     """
     if normals is None:
-        normals = _dense_normals(dense_radiance.dtype).to(dense_radiance.device)
-    basis = sh_basis(normals.to(torch.float64))  # (D, 9)
-    return torch.linalg.pinv(basis) @ dense_radiance.to(torch.float64)
+        projection = _sh_projection(dense_radiance.dtype).to(dense_radiance.device)
+    else:
+        projection = torch.linalg.pinv(sh_basis(normals.to(torch.float64)))  # (9, D)
+    return projection @ dense_radiance.to(torch.float64)
+
+
+@lru_cache(maxsize=4)
+def _sh_projection(dtype: torch.dtype) -> torch.Tensor:
+    """(9, D) float64 least-squares projection onto ``sh_basis`` at the dense normals in
+    ``dtype``: made once, not once a panorama."""
+    return torch.linalg.pinv(sh_basis(_dense_normals(dtype).to(torch.float64)))

@@ -896,8 +896,10 @@ def sizes_of(directions: torch.Tensor, sources: torch.Tensor, lum: torch.Tensor)
 
 
 @lru_cache(maxsize=4)
+@lru_cache(maxsize=4)
 def _sketch_grid(height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """(H W, 3) pixel directions and (H W,) solid angles of an H x W latlong image."""
+    """(H W, 3) pixel directions and (H W,) solid angles of an H x W latlong image: made once
+    for each size (read only)."""
     directions = equirect_directions(height, width, dtype=torch.float64).view(-1, 3)
     omega = equirect_row_solid_angles(height, width).view(-1, 1).expand(height, width)
     return directions, omega.reshape(-1).contiguous()
@@ -1142,7 +1144,7 @@ def residual_strips(
         directions, radiance = fitted
     lights = shade(normals.double(), none, directions, radiance, 0.0)
     lights_dense = shade(dense, none, directions, radiance, 0.0)
-    coefficients = ambient_sh(residual_dense, dense)
+    coefficients = ambient_sh(residual_dense)  # at the dense normals in float64
     total = float(luminance(truth_dense).sum())
     return ResidualLights(
         split=Split(torch.zeros(0, 3, dtype=dtype), sources),

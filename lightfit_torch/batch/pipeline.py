@@ -370,7 +370,7 @@ def _left_by(dense_targets: torch.Tensor, directions: torch.Tensor, radiance: to
         normals, normals.new_zeros(3), directions.detach().double(),
         radiance.detach().double().clamp_min(0.0), 0.0,
     )  # fmt: skip
-    return ambient_sh(dense_targets.double() - lights, normals)
+    return ambient_sh(dense_targets.double() - lights)  # the dense normals in float64
 
 
 def _warnings(prepared: Prepared) -> list[str]:
