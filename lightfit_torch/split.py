@@ -325,16 +325,6 @@ class _RunStore:
         return _Runs(row, start, end)
 
 
-def _runs_of_pixels(pixel: torch.Tensor, width: int) -> _Runs:
-    """The runs of the flat pixels ``pixel`` (ascending, distinct) of an image W wide."""
-    row, column = pixel // width, pixel % width
-    opens = torch.ones(len(pixel), dtype=torch.bool)
-    opens[1:] = (pixel[1:] != pixel[:-1] + 1) | (row[1:] != row[:-1])
-    firsts = opens.nonzero().squeeze(1)
-    lasts = torch.cat((firsts[1:], firsts.new_tensor([len(pixel)]))) - 1
-    return _Runs(row[firsts], column[firsts], column[lasts] + 1)
-
-
 def _concat(parts: Sequence[_Runs]) -> tuple[_Runs, torch.Tensor]:
     """The runs of ``parts`` in one row-major order, and the index of each in their
     concatenation."""
@@ -415,14 +405,42 @@ def _run_components(runs: _Runs, height: int, width: int) -> torch.Tensor:
     return torch.unique(parent, return_inverse=True)[1]
 
 
-def _components(pixel: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """Labels 0, 1, ... of the touching groups of the flat pixels ``pixel`` (sorted), with the
-    touching rule of :func:`_run_components`."""
-    if not len(pixel):
-        return pixel.new_zeros(0)
-    runs = _runs_of_pixels(pixel, width)
-    labels = _run_components(runs, height, width)
-    return torch.repeat_interleave(labels, runs.end - runs.start)
+def _components(pixel: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Labels 0, 1, ... (in the order of their first pixel) of the touching groups of a few
+    flat pixels ``pixel`` (ascending), with the touching rule of :func:`_run_components`,
+    pixel by pixel in NumPy: a light's few hundred pixels on a sketch, where the runs' torch
+    operations would cost more than the work."""
+    n = len(pixel)
+    if not n:
+        return np.zeros(0, dtype=np.int64)
+    ys, xs = np.divmod(pixel, width)
+    firsts, seconds = [], []
+    for dy in (-1, 0, 1):
+        y = ys + dy
+        over = (y < 0) | (y >= height)  # through the pole: the same row, half a turn round
+        turn = np.where(over, width // 2, 0)
+        y = np.clip(y, 0, height - 1)
+        for dx in (-1, 0, 1):
+            if dy or dx:
+                other = y * width + (xs + dx + turn) % width
+                at = np.minimum(np.searchsorted(pixel, other), n - 1)
+                (touching,) = np.nonzero(pixel[at] == other)
+                firsts.append(touching)
+                seconds.append(at[touching])
+    first, second = np.concatenate(firsts), np.concatenate(seconds)
+    parent = np.arange(n)
+    while True:
+        a, b = parent[first], parent[second]
+        joins = a != b
+        if not joins.any():
+            break
+        np.minimum.at(parent, np.maximum(a, b)[joins], np.minimum(a, b)[joins])  # roots only
+        while True:
+            jumped = parent[parent]
+            if np.array_equal(jumped, parent):
+                break
+            parent = jumped
+    return np.unique(parent, return_inverse=True)[1]
 
 
 def _bits(packed: np.ndarray, ys: torch.Tensor, xs: torch.Tensor) -> torch.Tensor:
@@ -864,30 +882,32 @@ def light_sizes(
 def sizes_of(directions: torch.Tensor, sources: torch.Tensor, lum: torch.Tensor) -> list[LightSize]:
     """:func:`light_sizes` from its parts: the sources' :func:`source_table` and the
     panorama's (H, W) luminance (a :class:`PanoramaSketch` of it, in the paper's mode)."""
-    directions = directions.detach().double().cpu()
+    directions = directions.detach().double().cpu().numpy()
     sizes: list[LightSize | None] = [None] * len(directions)
-    for index, direction in enumerate(directions):
-        for k, row in enumerate(sources.tolist()):
-            radius = math.radians(max(row[3] / 2.0, 1.0))
-            if float(direction @ torch.tensor(row[:3], dtype=torch.float64)) >= math.cos(radius):
+    table = sources.tolist()
+    reach = [math.cos(math.radians(max(row[3] / 2.0, 1.0))) for row in table]
+    for index, direction in enumerate(directions.tolist()):
+        for k, row in enumerate(table):
+            if sum(d * c for d, c in zip(direction, row[:3], strict=True)) >= reach[k]:
                 sizes[index] = LightSize(row[3], row[4], bool(row[5]), k)
                 break
     if all(size is not None for size in sizes):
         return sizes  # type: ignore[return-value]
     pixel_directions, omega = _sketch_grid(*lum.shape)
-    weight = lum.double().reshape(-1) * omega
+    weight = lum.double().reshape(-1).numpy() * omega.numpy()
     # Every pixel to its nearest light at once: its share and squared angle, summed per light.
-    cosine, nearest = (pixel_directions @ directions.T).max(dim=1)
-    share = weight * cosine.clamp_min(0.0)
-    squared = torch.acos(cosine.clamp(-1.0, 1.0)).square()
-    shares = torch.zeros(len(directions), dtype=torch.float64).index_add_(0, nearest, share)
-    moments = torch.zeros(len(directions), dtype=torch.float64).index_add_(
-        0, nearest, share * squared
-    )
+    # (The product by torch, on the threads it is given: NumPy's BLAS takes every core.)
+    cosines = (pixel_directions @ torch.from_numpy(directions).T).numpy()
+    nearest = cosines.argmax(axis=1)
+    cosine = np.take_along_axis(cosines, nearest[:, None], axis=1)[:, 0]
+    share = weight * np.maximum(cosine, 0.0)
+    squared = np.arccos(np.clip(cosine, -1.0, 1.0)) ** 2
+    shares = np.bincount(nearest, share, len(directions))
+    moments = np.bincount(nearest, share * squared, len(directions))
     for index, size in enumerate(sizes):
         if size is not None:
             continue
-        mean_square = float(moments[index] / shares[index].clamp_min(1e-300))
+        mean_square = float(moments[index] / max(shares[index], 1e-300))
         radius = min(math.sqrt(2.0 * mean_square), math.pi / 2)
         sizes[index] = LightSize(
             math.degrees(2.0 * radius), 2.0 * math.pi * (1.0 - math.cos(radius)), False, None
@@ -925,24 +945,29 @@ def sketch_sizes(directions: torch.Tensor, lum: torch.Tensor) -> list[LightSize]
     """
     directions = directions.detach().double().cpu()
     height, width = lum.shape
-    grid, omega = _sketch_grid(height, width)
-    flat = lum.reshape(-1).double()
+    # In NumPy: a few hundred pixels a light, where torch's per-operation cost would dominate.
+    grid, omega = (x.numpy() for x in _sketch_grid(height, width))
+    flat = lum.reshape(-1).double().numpy()
     weight = flat * omega
     total = float(weight.sum())
     rows: list[list[float]] = []
     if total > 0:
         mean = total / (4 * math.pi)
-        cosines = _sketch_grid_float(height, width) @ directions.float().T  # to pick pixels
+        # To pick pixels by angle, in float32 (by torch, on the threads it is given: NumPy's
+        # BLAS takes every core).
+        cosines = (_sketch_grid_float(height, width) @ directions.float().T).numpy()
+        reach_cos = np.float32(math.cos(math.radians(MAX_SOURCE_DEG)))
+        near_cos = np.float32(math.cos(math.radians(SURROUNDINGS_DEG)))
         for index in range(len(directions)):
             # The pixels within MAX_SOURCE_DEG of the light (a few per cent of the sketch),
             # those within SURROUNDINGS_DEG among them: the rest is never looked at.
-            reach = (cosines[:, index] >= math.cos(math.radians(MAX_SOURCE_DEG))).nonzero()
-            reach = reach.squeeze(1)
+            reach = np.flatnonzero(cosines[:, index] >= reach_cos)
             values = flat[reach]
             if not bool((values >= SOURCE_FLOOR * mean).any()):
                 continue  # nothing near is bright enough to be a source (most broad lights)
-            near = cosines[reach, index] >= math.cos(math.radians(SURROUNDINGS_DEG))
-            level = float(flat[reach[near]].median())
+            around = values[cosines[reach, index] >= near_cos]
+            middle = (len(around) - 1) // 2  # the lower median, as torch's
+            level = float(np.partition(around, middle)[middle])
             bright = (values >= SOURCE_CONTRAST * level) & (values >= SOURCE_FLOOR * mean)
             pixel = reach[bright]
             if not len(pixel):
@@ -950,20 +975,19 @@ def sketch_sizes(directions: torch.Tensor, lum: torch.Tensor) -> list[LightSize]
             group = _components(pixel, height, width)
             count = int(group.max()) + 1
             # Every touching group's statistics at once (the rule of ``Source``).
-            share = (flat[pixel] - level).clamp_min(0.0) * omega[pixel]
-            shares = torch.zeros(count, dtype=torch.float64).index_add_(0, group, share)
-            axes = torch.zeros(count, 3, dtype=torch.float64).index_add_(
-                0, group, share.unsqueeze(1) * grid[pixel]
-            )
-            centres = axes / axes.norm(dim=1, keepdim=True).clamp_min(1e-300)
-            cosine = (grid[pixel] * centres[group]).sum(dim=1).clamp(-1.0, 1.0)
-            spread = torch.acos(cosine).square() + omega[pixel] / (2 * math.pi)
-            spreads = torch.zeros(count, dtype=torch.float64).index_add_(0, group, share * spread)
-            radii = (2.0 * spreads / shares.clamp_min(1e-300)).sqrt()
+            share = np.maximum(flat[pixel] - level, 0.0) * omega[pixel]
+            shares = np.bincount(group, share, count)
+            at = grid[pixel]
+            axes = np.stack([np.bincount(group, share * at[:, c], count) for c in range(3)], 1)
+            centres = axes / np.maximum(np.linalg.norm(axes, axis=1, keepdims=True), 1e-300)
+            cosine = np.clip((at * centres[group]).sum(axis=1), -1.0, 1.0)
+            spread = np.arccos(cosine) ** 2 + omega[pixel] / (2 * math.pi)
+            spreads = np.bincount(group, share * spread, count)
+            radii = np.sqrt(2.0 * spreads / np.maximum(shares, 1e-300))
             keep = (shares >= MIN_SOURCE_SHARE * total) & (
                 2.0 * radii <= math.radians(MAX_SOURCE_DEG)
             )
-            for k in keep.nonzero().squeeze(1).tolist():
+            for k in np.flatnonzero(keep).tolist():
                 radius = float(radii[k])
                 rows.append([*centres[k].tolist(), math.degrees(2.0 * radius),
                              2.0 * math.pi * (1.0 - math.cos(radius)), 0.0])  # fmt: skip

@@ -252,15 +252,21 @@ def _touching_groups(mask: torch.Tensor) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_touching_groups_by_runs_match_a_pixel_by_pixel_flood_fill(seed: int) -> None:
-    from lightfit_torch.split import _components
+def test_touching_groups_by_runs_and_by_pixels_match_a_flood_fill(seed: int) -> None:
+    from lightfit_torch.split import _components, _run_components, _Runs, _runs_of
 
     generator = torch.Generator().manual_seed(seed)
     height, width = 12, 24
     mask = torch.rand(height, width, generator=generator) < 0.3
     mask[0, :3] = mask[0, width // 2 : width // 2 + 2] = True  # joined only through the pole
+    mask[-1, 5] = mask[-1, 5 + width // 2 + 1] = True  # through the other pole, diagonally
     mask[5, 0] = mask[6, width - 1] = True  # joined only across the seam, diagonally
     pixel = mask.reshape(-1).nonzero().squeeze(1)
-    labels = _components(pixel, height, width)
     expected = _touching_groups(mask).view(-1)[pixel]
-    assert torch.equal(labels, expected)
+    # The streamed split's: runs along the rows, each run's label to its pixels.
+    runs = _Runs(*torch.from_numpy(_runs_of(mask.numpy())))
+    by_runs = torch.repeat_interleave(_run_components(runs, height, width), runs.end - runs.start)
+    assert torch.equal(by_runs, expected)
+    # The sketch's, pixel by pixel.
+    by_pixels = _components(pixel.numpy(), height, width)
+    assert torch.equal(torch.from_numpy(by_pixels), expected)
