@@ -5,13 +5,23 @@ The scene of ``lightfit preview`` on a bundled panorama at 1280 x 720 with 4x mu
 horizon, every one casting a soft shadow (their sizes spread from a sun's 0.53 degrees to 15),
 the objects in the ``glossy`` material reflecting a residual environment (the panorama
 itself stands in for it: what the reflection shows costs the same). The **bare pass** is one
-full-screen draw of the panorama as a texture (one bilinear lookup per pixel) into a target of
-the same size and multisampling, resolved the same way: the least a frame that shows the
-panorama can cost on this GL. The camera turns a little every frame, so nothing can be reused
-from one frame to the next. After a warm-up, ``--rounds`` runs of ``--frames`` frames of each
-are timed, alternating, each ended by ``ctx.finish()``; no pixels are read back. ``fps`` is
-the best round (the least disturbed by other work on the machine, as ``timeit`` reports),
-``fps_median`` the median; ``ratio`` is the scene's best over the bare pass's best.
+full-screen draw of the panorama as a texture (one bilinear lookup per pixel, the display
+encoding as the scene's shaders write it) into a target of the same size and multisampling,
+resolved the same way: the least a frame that shows the panorama can cost on this GL.
+
+The camera turns a little every frame. The camera only turns, so what does not depend on where
+it looks is made once per scene, when the scene (its lights and objects) is made, and reused
+by every frame, as ``lightfit view`` does: the panorama's cube map, the floor's radiance with
+the soft shadows (the analytic disc occlusion on a floor texture), the glossy reflection's cube
+map (the prefiltered environment and the lights' highlights) and the objects' back-to-front
+order. They are made before the timing (``scene_setup_s``: the scene's construction and its
+first frame); each timed frame draws the background and the objects.
+After the warm-up, ``--rounds`` runs of ``--frames`` frames of each are timed, alternating,
+each ended by ``ctx.finish()``; no pixels are read back. ``fps`` is the best round (the least
+disturbed by other work on the machine, as ``timeit`` reports), ``fps_median`` the median;
+``ratio`` is the scene's best over the bare pass's best. ``cpu_ratio`` is the same ratio of
+the best rounds' process CPU time per frame (llvmpipe's threads included): on a machine shared
+with other work, wall-clock rounds stretch with it, the CPU time a frame takes much less.
 
     python bench/render_fps.py [--size 1280x720] [--lights 8] [--frames 100] [--rounds 5]
                                [--material matte|glossy|metal] [--samples 4] [--no-shadows]
@@ -42,7 +52,6 @@ from lightfit_torch.render.context import create_headless_context, renderer_name
 from lightfit_torch.render.gl import set_uniform
 from lightfit_torch.render.lighting import SceneLighting
 from lightfit_torch.render.scene import (
-    GL_FRAMEBUFFER_SRGB,
     HALF_MAX,
     MATERIALS,
     PREVIEW_SAMPLES,
@@ -50,6 +59,7 @@ from lightfit_torch.render.scene import (
     PreviewScene,
     srgb_target,
 )
+from lightfit_torch.render.scene import resolve as resolve_samples
 
 PANORAMA = Path(__file__).resolve().parent.parent / "examples" / "hdri" / "courtyard.exr"
 WARM_UP_FRAMES = 10
@@ -87,23 +97,22 @@ class BarePass:
         pixels = panorama.float().clamp(0.0, HALF_MAX).numpy().astype(np.float16)
         self.texture = ctx.texture((width, height), 3, pixels.tobytes(), dtype="f2")
         self.texture.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        # The display transform as the scene's shaders write it for an 8-bit target.
         self.program = ctx.program(
             vertex_shader=shaders.program_source(shaders.FULLSCREEN_VERTEX),
-            fragment_shader=shaders.program_source(shaders.BARE_FRAGMENT),
+            fragment_shader=shaders.program_source(shaders.BARE_FRAGMENT, 0, "ENCODE_SRGB"),
         )
         self.vertex_array = ctx.vertex_array(self.program, [])
         self.ctx = ctx
 
     def render(self, framebuffer: moderngl.Framebuffer, exposure_ev: float) -> None:
         framebuffer.use()
-        self.ctx.enable_direct(GL_FRAMEBUFFER_SRGB)
         self.ctx.enable_only(moderngl.NOTHING)
         set_uniform(self.program, "panorama", 0)
         set_uniform(self.program, "size", tuple(float(x) for x in framebuffer.size))
         set_uniform(self.program, "exposure_scale", float(2.0**exposure_ev))
         self.texture.use(location=0)
         self.vertex_array.render(moderngl.TRIANGLES, vertices=3)
-        self.ctx.disable_direct(GL_FRAMEBUFFER_SRGB)
 
 
 def main() -> int:
@@ -120,12 +129,17 @@ def main() -> int:
 
     ctx = create_headless_context()
     panorama = load_panorama(PANORAMA)
-    scene = PreviewScene(ctx, panorama, bench_lighting(panorama, args.lights), None, args.material)
-    bare = BarePass(ctx, panorama)
     samples = min(args.samples, ctx.max_samples) if args.samples > 1 else 0
     target = srgb_target(ctx, width, height, samples)
     resolved = srgb_target(ctx, width, height) if samples else target
     shadows = not args.no_shadows
+    # What is made once per scene: the scene's construction and its first frame.
+    start = time.perf_counter()
+    scene = PreviewScene(ctx, panorama, bench_lighting(panorama, args.lights), None, args.material)
+    scene.render(target, Camera(), exposure_ev=-1.0, shadows=shadows)
+    ctx.finish()
+    setup_s = time.perf_counter() - start
+    bare = BarePass(ctx, panorama)
     frame = 0
 
     def scene_frames(count: int) -> None:
@@ -145,29 +159,37 @@ def main() -> int:
 
     def resolve() -> None:
         if resolved is not target:
-            ctx.enable_direct(GL_FRAMEBUFFER_SRGB)
-            ctx.copy_framebuffer(resolved, target)
-            ctx.disable_direct(GL_FRAMEBUFFER_SRGB)
+            resolve_samples(ctx, resolved, target)
 
-    def timed(render_frames) -> float:
-        start = time.perf_counter()
+    def timed(render_frames) -> tuple[float, float]:
+        """Frames per second, and process CPU seconds per frame."""
+        start, cpu = time.perf_counter(), time.process_time()
         render_frames(args.frames)
-        return args.frames / (time.perf_counter() - start)
+        elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
+        return args.frames / elapsed, cpu / args.frames
 
     scene_frames(WARM_UP_FRAMES)
     bare_frames(WARM_UP_FRAMES)
-    scene_rates, bare_rates = [], []
+    scene_rates, bare_rates, scene_cpu, bare_cpu = [], [], [], []
     for _ in range(args.rounds):
-        scene_rates.append(timed(scene_frames))
-        bare_rates.append(timed(bare_frames))
+        rate, cpu = timed(scene_frames)
+        scene_rates.append(rate)
+        scene_cpu.append(cpu)
+        rate, cpu = timed(bare_frames)
+        bare_rates.append(rate)
+        bare_cpu.append(cpu)
     result = {
         "ratio": round(max(scene_rates) / max(bare_rates), 3),
+        "cpu_ratio": round(min(bare_cpu) / min(scene_cpu), 3),
         "fps": round(max(scene_rates), 1),
         "fps_median": round(statistics.median(scene_rates), 1),
         "frame_ms": round(1000.0 / max(scene_rates), 2),
         "bare_fps": round(max(bare_rates), 1),
         "bare_fps_median": round(statistics.median(bare_rates), 1),
         "bare_frame_ms": round(1000.0 / max(bare_rates), 2),
+        "frame_cpu_ms": round(1000.0 * min(scene_cpu), 2),
+        "bare_frame_cpu_ms": round(1000.0 * min(bare_cpu), 2),
+        "scene_setup_s": round(setup_s, 2),
         "width": width,
         "height": height,
         "samples": samples,

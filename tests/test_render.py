@@ -29,6 +29,7 @@ from lightfit_torch.io.layouts import (
 from lightfit_torch.model import shade
 from lightfit_torch.records import LightSet, fit_record, light_set_from_record, read_records
 from lightfit_torch.render import (
+    Box,
     Camera,
     PreviewScene,
     Sphere,
@@ -37,6 +38,7 @@ from lightfit_torch.render import (
     probe_image_normals,
     render_probe,
 )
+from lightfit_torch.render.scene import back_to_front, stage_mesh
 from lightfit_torch.render.sheet import (
     CHOSEN,
     CHOSEN_RING,
@@ -53,7 +55,8 @@ from lightfit_torch.render.sheet import (
 
 # The parity bound of the issue: GLSL shade vs torch shade over the probe disc.
 PROBE_REL_TOL = 1e-3
-# Shadow ratios are kept in an RGBA8 target: each blocked light's share is rounded to 1/255.
+# Shadow ratios are baked through RGBA8 targets: each blocked light's share is rounded to 1/255
+# (the floor's radiance with them is kept in half floats, a part in 2000).
 SHADOW_RATIO_ATOL = 2 * 0.5 / 255 + 1e-4
 FLOOR = -1.0
 
@@ -235,7 +238,7 @@ def test_shadow_ratios_follow_shade_at_the_floor_normal(ctx) -> None:
     clear = on_floor & (lit - background).abs().amax(-1).lt(1e-6)  # floor not hidden by the sphere
     distances = torch.stack([sphere_blocks(points, sphere, d) for d in lights.directions])
     # Away from the outline of each umbra: the casters are polygons within 1.5% of the sphere,
-    # and the shadow target, half the view's resolution, moves its edges by up to two pixels.
+    # and the floor's shadow texture, read bilinearly, moves its edges by a pixel or two.
     blocked, unblocked = erode(distances < 1.0), erode(distances >= 1.0)
     certain = clear & (blocked | unblocked).all(0)
 
@@ -259,6 +262,38 @@ def test_shadow_ratios_follow_shade_at_the_floor_normal(ctx) -> None:
     assert float(ratios[(False, True)].min()) > 0.9  # the weak light: a faint one
     product = ratios[(True, False)] * ratios[(False, True)]
     assert float((product - ratios[(True, True)]).abs().min()) > 10 * SHADOW_RATIO_ATOL
+
+
+@pytest.mark.parametrize("material", ["matte", "glossy"])
+def test_objects_drawn_back_to_front_match_the_depth_test(ctx, material: str) -> None:
+    """The objects laid out back to front (scene.back_to_front: the camera only turns, so one
+    order serves every view) and drawn without depth test give the pixels of the depth test,
+    in views where they hide one another; touching objects have no such order."""
+    lights = lights_from_angles([0.2, 0.2, 0.2], [(20.0, 50.0)], [[1.0, 0.9, 0.8]])
+    panorama = torch.full((32, 64, 3), 0.25)
+    # A sphere before the box, another behind it, one beside: from the camera they overlap.
+    stage = Stage(
+        FLOOR,
+        (Sphere((0.0, FLOOR + 0.2, -1.6), 0.2), Sphere((0.1, FLOOR + 0.3, -3.2), 0.3),
+         Sphere((-0.45, FLOOR + 0.25, -2.3), 0.25)),
+        (Box((0.05, -2.4), (0.4, 0.7, 0.4), yaw_deg=20.0),),
+    )  # fmt: skip
+    order = back_to_front(stage)
+    assert order is not None and order.index(1) < order.index(3) < order.index(0), order
+    ordered = PreviewScene(ctx, panorama, lights, stage, material)
+    depth_tested = PreviewScene(ctx, panorama, lights, stage, material)
+    depth_tested._draw_order = None
+    depth_tested._object_mesh = depth_tested._buffers(*stage_mesh(stage))
+    for camera in (Camera(0.0, -25.0, 40.0), Camera(8.0, -35.0, 25.0)):
+        first = ordered.render_radiance(320, 200, camera, shadows=False)
+        second = depth_tested.render_radiance(320, 200, camera, shadows=False)
+        assert (first - 0.25).abs().amax(-1).gt(1e-3).float().mean() > 0.05
+        torch.testing.assert_close(first, second, rtol=0, atol=0)
+    ordered.release()
+    depth_tested.release()
+    touching = Stage(FLOOR, (Sphere((0.0, FLOOR + 0.2, -2.0), 0.2),
+                             Sphere((0.4, FLOOR + 0.2, -2.0), 0.2)))  # fmt: skip
+    assert back_to_front(touching) is None
 
 
 def test_objects_are_shaded_and_glossy_and_metal_reflect(ctx) -> None:

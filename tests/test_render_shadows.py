@@ -40,8 +40,8 @@ DISC_RADII_DEG = (1.0, 10.0)
 WIDTH_RTOL = 0.20
 CONTACT_PIXELS = 2
 UMBRA_RTOL = 0.02
-# The shadow targets hold each light's blocked fraction in 8 bits: "no darkening" and "all of
-# it" are read to half a step.
+# The occlusion targets the shadows are baked through hold each light's blocked fraction in 8
+# bits: "no darkening" and "all of it" are read to half a step.
 STEP = 0.5 / 255
 
 

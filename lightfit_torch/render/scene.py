@@ -1,30 +1,45 @@
 """The real-time preview of step 3: virtual objects lit by the fitted lights inside the real scene.
 
 One :class:`PreviewScene` serves ``lightfit preview`` (headless, to a PNG), ``lightfit view``
-(a window) and ``bench/render_fps.py``. A frame is three passes:
+(a window) and ``bench/render_fps.py``. The camera only turns about the panorama's centre,
+so what does not depend on where it looks is computed once per scene (the lights and the
+objects are fixed for a scene), and a frame is two passes.
 
-1. soft shadows (skipped when off): for every light above the horizon and every object, one
-   quad on the floor covering the object's shadow and penumbra along that light; its
-   fragments compute, analytically, the fraction of the light's disc (its ``angle_deg``) the
-   object hides from that floor point (``shaders.SHADOW_VERTEX``), into the light's channel of
-   the shadow targets. The penumbra so has its true width: none at contact, 2 L tan(a/2) at
-   distance L from the occluder, a sun's shadow crisp and a softbox's soft.
-2. background: the panorama, unlit, on the inside of a cube around the camera (its faces
-   resampled once from the panorama through the GLSL mirror of :func:`frames.direction_to_uv`);
-   the floor's radiance is multiplied by ``1 - sum_k blocked_k fraction_k`` per channel, with
-   ``fraction_k`` light k's share of the floor's radiance (:func:`floor_shadow_fractions`, from
-   :func:`lightfit_torch.model.shade` at the floor normal): in the umbra of a set of lights,
-   the paper's ratio ``(ka A + unblocked lights) / (ka A + all lights)``.
-3. objects, with depth test, over the background, in one of :data:`MATERIALS`: ``matte``, the
-   GLSL mirror of ``shade`` at their vertices (in residual mode the lights plus the record's
-   ``ambient_sh``, see :mod:`.lighting`); ``glossy`` and ``metal``, per pixel, a mirror lobe
-   of the environment (the residual, or in the paper's mode the uniform ``ka A``) prefiltered
-   by the lobe (:func:`prefilter_environment`), and each light's highlight sized by its angle.
+Once per scene:
 
-Passes 2 and 3 multiply by the exposure 2**EV; an sRGB target (:func:`srgb_target`) then clamps
-and encodes for display, a float target keeps linear radiance (for tests). Edges of the
-objects are smoothed by multisampling (``samples``); the shadows' by their analytic
-penumbra, widened by half a pixel's footprint.
+- the panorama resampled into a cube map (through the GLSL mirror of
+  :func:`frames.direction_to_uv`);
+- soft shadows (on the first frame that shows them): for every light above the horizon and
+  every object, one quad on the floor covering the object's shadow and penumbra along that
+  light, drawn seen from above onto a floor texture (:func:`floor_shadow_region`); its
+  fragments compute, analytically, the fraction of the light's disc (its ``angle_deg``) the
+  object hides from that floor point (``shaders.SHADOW_FRAGMENT``). The penumbra so has its
+  true width: none at contact, 2 L tan(a/2) at distance L from the occluder, a sun's shadow
+  crisp and a softbox's soft. The floor's radiance there is baked with its shadows: the
+  panorama's times ``1 - sum_k blocked_k fraction_k`` per channel, with ``fraction_k`` light
+  k's share of the floor's radiance (:func:`floor_shadow_fractions`, from
+  :func:`lightfit_torch.model.shade` at the floor normal): in the umbra of a set of lights,
+  the paper's ratio ``(ka A + unblocked lights) / (ka A + all lights)``;
+- for glossy and metal objects, a cube map of what their mirror lobe gathers round each
+  reflected direction: the environment (the residual, or in the paper's mode the uniform
+  ``ka A``) prefiltered by the lobe (:func:`prefilter_environment`), and each light's
+  highlight sized by its angle;
+- the objects' drawing order, back to front as the camera sees them (:func:`back_to_front`).
+
+Each frame:
+
+1. background: a closed room round the camera (:func:`background_room`), each pixel the cube
+   map's radiance in its direction, or on the floor under the shadows the baked floor's;
+2. objects, over the background, in that order without depth test (with one where no order
+   exists), in one of :data:`MATERIALS`: ``matte``, the GLSL mirror of ``shade`` at their
+   vertices (in residual mode the lights plus the record's ``ambient_sh``, see
+   :mod:`.lighting`); ``glossy`` and ``metal`` add, per pixel, the reflection cube map's
+   radiance in the mirror direction, weighted by Schlick's Fresnel.
+
+Both passes multiply by the exposure 2**EV and, into an 8-bit target (:func:`srgb_target`),
+clamp and sRGB-encode; a float target keeps linear radiance (for tests). Edges of the objects
+are smoothed by multisampling (``samples``); the shadows' by their analytic penumbra, widened
+by half a texel of the floor texture.
 
 Convention:
     The camera sits at the centre of the panorama (the origin of the world frame of
@@ -37,7 +52,9 @@ Convention:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from graphlib import CycleError, TopologicalSorter
 
 import moderngl
 import numpy as np
@@ -65,9 +82,13 @@ __all__ = [
     "PreviewScene",
     "Sphere",
     "Stage",
+    "back_to_front",
+    "background_room",
     "default_stage",
     "floor_shadow_fractions",
+    "floor_shadow_region",
     "prefilter_environment",
+    "resolve",
     "srgb_target",
     "stage_mesh",
 ]
@@ -93,14 +114,23 @@ _PREFILTER_CHUNK = 2048
 # GL enums moderngl does not name.
 GL_FRAMEBUFFER_SRGB = 0x8DB9
 GL_SRGB8_ALPHA8 = 0x8C43
-# The real-time frame (view, the benchmark) computes its shadows on targets this many times
-# smaller than the view on each side, a quarter of the cost; the PNGs on the view's pixels.
-REALTIME_SHADOW_SCALE = 2
+GL_TEXTURE_CUBE_MAP_SEAMLESS = 0x884F
+# The floor's shadows are baked once per scene on a texture whose longer side has this many
+# texels, over the rectangle the shadows cover, cut to a square of this side (world units)
+# round the objects (a 0.5-unit box's shadow reaches that far for a light 4 degrees up).
+SHADOW_TEXELS = 2048
+MAX_SHADOW_REGION = 16.0
+# Half the side of the room the background is drawn on (world units), well within the far
+# plane even at its corners.
+ROOM_HALF_SIZE = 500.0
 # Multisampling of the previews (edges of the objects): the PNGs, view and the benchmark.
 PREVIEW_SAMPLES = 4
 # Side of the background cube's faces: about one texel per pixel of a 50-degree view at 720p,
 # so nearest lookups look like bilinear ones (which cost llvmpipe twice as much).
 CUBE_FACE_SIZE = 1024
+# Side of the faces of the cube map glossy and metal objects reflect: about 0.7 degrees a
+# texel, a fraction of the narrowest lobe (s = 0.05 rad, about 3 degrees).
+REFLECTION_FACE_SIZE = 128
 # The largest finite half float: brighter pixels (suns) are clipped there on upload.
 HALF_MAX = 65504.0
 
@@ -238,9 +268,13 @@ def _box_mesh(box: Box, floor_height: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def stage_mesh(
-    stage: Stage, sphere_subdivisions: int = SPHERE_SUBDIVISIONS
+    stage: Stage,
+    sphere_subdivisions: int = SPHERE_SUBDIVISIONS,
+    order: Sequence[int] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Triangles of the stage's objects, counter-clockwise seen from outside.
+    """Triangles of the stage's objects, counter-clockwise seen from outside, object after
+    object: the spheres then the boxes, or in ``order`` (their indices in that numbering,
+    e.g. :func:`back_to_front`).
 
     Returns:
         vertices (V, 6) float32: world position and unit normal; faces (T, 3) uint32 indices.
@@ -256,11 +290,100 @@ def stage_mesh(
     ]
     parts += [_box_mesh(box, stage.floor_height) for box in stage.boxes]
     vertices, faces, offset = [], [], 0
-    for part_vertices, part_faces in parts:
+    for index in order if order is not None else range(len(parts)):
+        part_vertices, part_faces = parts[index]
         vertices.append(part_vertices)
         faces.append(part_faces + offset)
         offset += len(part_vertices)
     return np.concatenate(vertices).astype(np.float32), np.concatenate(faces).astype(np.uint32)
+
+
+def _box_footprint(box: Box) -> tuple[np.ndarray, np.ndarray]:
+    """The box's corners on the floor (4, 2) (x, z) and its two horizontal axes (2, 2)."""
+    turn = math.radians(box.yaw_deg)
+    axes = np.array([[math.cos(turn), -math.sin(turn)], [math.sin(turn), math.cos(turn)]])
+    half = np.array([box.size[0], box.size[2]]) / 2.0
+    signs = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=np.float64)
+    return np.array(box.base) + (signs * half) @ axes, axes
+
+
+def _camera_sees_first(stage: Stage, a: int, b: int) -> bool | None:
+    """Whether object ``a`` can hide object ``b`` (and not the other way round) from the
+    camera at the origin: the camera is on a's side of a plane between them. None where no
+    such plane is found (the objects touch, or the camera is inside one)."""
+    n_spheres = len(stage.spheres)
+
+    def sphere(i):
+        return np.array(stage.spheres[i].centre), stage.spheres[i].radius
+
+    if a < n_spheres and b < n_spheres:
+        (ca, ra), (cb, rb) = sphere(a), sphere(b)
+        power_a, power_b = ca @ ca - ra**2, cb @ cb - rb**2
+        if np.linalg.norm(ca - cb) <= ra + rb or min(power_a, power_b) <= 0:
+            return None
+        # The radical plane (equal powers) separates disjoint spheres; the origin is on the
+        # side of the one of lesser power.
+        return bool(power_a < power_b)
+    if a >= n_spheres and b >= n_spheres:
+        # Boxes standing on the floor overlap in height: apart, their footprints are, along
+        # one of their sides' normals.
+        (corners_a, axes_a), (corners_b, axes_b) = (
+            _box_footprint(stage.boxes[i - n_spheres]) for i in (a, b)
+        )
+        for axis in np.concatenate((axes_a, axes_b)):
+            low_a, high_a = (corners_a @ axis).min(), (corners_a @ axis).max()
+            low_b, high_b = (corners_b @ axis).min(), (corners_b @ axis).max()
+            if high_a < low_b:  # the camera (at 0 along the axis) before the plane between
+                return bool(0.0 < (high_a + low_b) / 2.0)
+            if high_b < low_a:
+                return bool(0.0 > (high_b + low_a) / 2.0)
+        return None
+    flipped = a >= n_spheres
+    centre, radius = sphere(b if flipped else a)
+    box = stage.boxes[(a if flipped else b) - n_spheres]
+    corners = _box_corners(box, stage.floor_height)
+    middle = corners.mean(axis=0)
+    turn = math.radians(box.yaw_deg)
+    axes = np.array(
+        [
+            [math.cos(turn), 0.0, -math.sin(turn)],
+            [0.0, 1.0, 0.0],
+            [math.sin(turn), 0.0, math.cos(turn)],
+        ]
+    )  # rows: the box's axes in the world frame
+    half = np.array(box.size) / 2.0
+    # The box's point nearest the sphere's centre; the plane through it across the line to
+    # the centre separates them (the box is convex).
+    nearest = middle + np.clip(axes @ (centre - middle), -half, half) @ axes
+    gap = centre - nearest
+    distance = float(np.linalg.norm(gap))
+    if distance <= radius:
+        return None
+    side = float(gap @ -nearest)  # > 0: the camera on the sphere's side
+    if side == 0.0:
+        return True
+    return bool((side > 0) != flipped)
+
+
+def back_to_front(stage: Stage) -> list[int] | None:
+    """An order of the stage's objects (the spheres then the boxes, by index) in which each
+    is drawn after every object it can hide, seen from the camera at the origin, which only
+    turns: drawn so (back faces culled: each object is convex), they need no depth buffer.
+    None where objects touch or no such order exists (a cycle), for a depth test to settle.
+    """
+    n_objects = len(stage.spheres) + len(stage.boxes)
+    behind: dict[int, set[int]] = {i: set() for i in range(n_objects)}
+    for a in range(n_objects):
+        for b in range(a + 1, n_objects):
+            first = _camera_sees_first(stage, a, b)
+            if first is None:
+                return None
+            front, back = (a, b) if first else (b, a)
+            behind[front].add(back)
+    try:
+        return list(TopologicalSorter(behind).static_order())
+    except CycleError:
+        return None
 
 
 @dataclass(frozen=True)
@@ -292,7 +415,7 @@ def prefilter_environment(environment: torch.Tensor, roughness: float) -> torch.
     """The environment seen through a mirror lobe of angular spread ``roughness``.
 
     ``out(r) = sum_j L_j w(r . l_j) omega_j / sum_j w(r . l_j) omega_j`` with the lobe
-    ``w(c) = exp((c - 1) / roughness^2)`` (the lobe of ``shaders.OBJECT_FRAGMENT``), over the
+    ``w(c) = exp((c - 1) / roughness^2)`` (the lobe of ``shaders.REFLECTION_FRAGMENT``), over the
     environment brought to :data:`PREFILTER_HEIGHT` rows by area means (a sharper lobe than
     its pixels, about 3 degrees, shows them).
 
@@ -428,21 +551,22 @@ def floor_shadow_fractions(
     return torch.where(total > 0, fractions.clamp(0.0, 1.0), torch.zeros_like(per_light))
 
 
-# The faces of the cube around the camera that the background is drawn on: the direction of
-# face coordinates (s, t) in [-1, 1]^2. Faces are resampled and drawn from this one table.
+# The faces of the cube map the background looks up, in OpenGL's order and orientation
+# (+X, -X, +Y, -Y, +Z, -Z): the direction of face coordinates (s, t) in [-1, 1]^2, t along
+# the texture's rows.
 _CUBE_FACES = (
-    lambda s, t: (1.0, t, -s),
-    lambda s, t: (-1.0, t, s),
-    lambda s, t: (s, 1.0, -t),
-    lambda s, t: (s, -1.0, t),
-    lambda s, t: (s, t, 1.0),
-    lambda s, t: (-s, t, -1.0),
+    lambda s, t: (1.0, -t, -s),
+    lambda s, t: (-1.0, -t, s),
+    lambda s, t: (s, 1.0, t),
+    lambda s, t: (s, -1.0, -t),
+    lambda s, t: (s, -t, 1.0),
+    lambda s, t: (-s, -t, -1.0),
 )
 
 
-def _background_cube() -> tuple[np.ndarray, np.ndarray]:
-    """The cube the background is drawn on, face after face: vertices (24, 5) float32, a
-    direction and the texture coordinates (s, t) in [0, 1] on its face; faces (12, 3) uint32."""
+def _cube_face_quads() -> tuple[np.ndarray, np.ndarray]:
+    """The cube map's faces as quads, face after face: vertices (24, 5) float32, a direction
+    and the texture coordinates (s, t) in [0, 1] on its face; faces (12, 3) uint32."""
     vertices, faces = [], []
     for face in _CUBE_FACES:
         start = len(vertices)
@@ -452,9 +576,94 @@ def _background_cube() -> tuple[np.ndarray, np.ndarray]:
     return np.array(vertices, dtype=np.float32), np.array(faces, dtype=np.uint32)
 
 
+def _rectangle(x0: float, z0: float, x1: float, z1: float, y: float) -> list[tuple]:
+    """Two triangles of the rectangle [x0, x1] x [z0, z1] of the plane at height y."""
+    corners = [(x0, y, z0), (x1, y, z0), (x1, y, z1), (x0, y, z1)]
+    return [corners[i] for i in (0, 1, 2, 0, 2, 3)]
+
+
+def background_room(
+    floor_height: float, region: tuple[float, float, float, float] | None
+) -> np.ndarray:
+    """The closed room the background is drawn on (the camera at the origin inside it): the
+    floor plane y = ``floor_height`` out to :data:`ROOM_HALF_SIZE` on each side, walls there up
+    to as high, and a ceiling. Every direction from the camera meets it once, so drawing it
+    shows the panorama in every direction, and a floor point is where its pixel's ray meets
+    the floor.
+
+    Args:
+        floor_height: the floor's height (< 0: below the camera).
+        region: (x0, z0, x1, z1), the floor's rectangle under the shadows, or None.
+
+    Returns:
+        (V, 3) float32 triangle vertices, world frame; with a region, its rectangle's two
+        triangles first (six vertices).
+    """
+    half, y = ROOM_HALF_SIZE, floor_height
+    triangles = []
+    if region is not None:
+        x0, z0, x1, z1 = region
+        triangles += _rectangle(x0, z0, x1, z1, y)
+        # The floor around it: strips left and right of it, then before and behind it.
+        triangles += _rectangle(-half, -half, x0, half, y) + _rectangle(x1, -half, half, half, y)
+        triangles += _rectangle(x0, -half, x1, z0, y) + _rectangle(x0, z1, x1, half, y)
+    else:
+        triangles += _rectangle(-half, -half, half, half, y)
+    triangles += _rectangle(-half, -half, half, half, half)  # the ceiling
+    wall = [(-half, y), (half, y), (half, half), (-half, y), (half, half), (-half, half)]
+    for sign in (-1.0, 1.0):  # the walls at x = +-half and z = +-half: (across, height)
+        triangles += [(sign * half, height, across) for across, height in wall]
+        triangles += [(across, height, sign * half) for across, height in wall]
+    return np.array(triangles, dtype=np.float32)
+
+
+def floor_shadow_region(
+    stage: Stage, quad_corners: np.ndarray
+) -> tuple[tuple[float, float, float, float], tuple[int, int]]:
+    """The floor's rectangle the shadows are baked on and the texture's size for it.
+
+    The rectangle bounds the shadow quads' corners (``quad_corners`` (Q, 2) floor (x, z)),
+    cut to a square of side :data:`MAX_SHADOW_REGION` round the objects (longer shadows, of
+    lights a few degrees above the horizon, end there); its texels are square, the longer
+    side :data:`SHADOW_TEXELS`.
+
+    Returns:
+        (x0, z0, x1, z1) world units, and the texture's (width, height) in texels.
+    """
+    centres = [s.centre[::2] for s in stage.spheres] + [b.base for b in stage.boxes]
+    middle = np.mean(np.array(centres, dtype=np.float64), axis=0)
+    low = np.maximum(quad_corners.min(axis=0), middle - MAX_SHADOW_REGION / 2.0)
+    high = np.minimum(quad_corners.max(axis=0), middle + MAX_SHADOW_REGION / 2.0)
+    texel = float((high - low).max()) / SHADOW_TEXELS
+    size = np.maximum(np.ceil((high - low) / texel), 1).astype(int)
+    high = low + size * texel
+    return (float(low[0]), float(low[1]), float(high[0]), float(high[1])), (
+        int(size[0]),
+        int(size[1]),
+    )
+
+
+def _floor_projection(region: tuple[float, float, float, float]) -> np.ndarray:
+    """(4, 4) float32 clip-from-world matrix, column-major as GLSL reads it, that maps the
+    floor's rectangle ``region`` onto the whole target, seen from above (x to the right, z
+    up the rows): what the shadow quads are drawn with to bake them."""
+    x0, z0, x1, z1 = region
+    matrix = np.zeros((4, 4))
+    matrix[0, 0], matrix[0, 3] = 2.0 / (x1 - x0), -(x1 + x0) / (x1 - x0)
+    matrix[1, 2], matrix[1, 3] = 2.0 / (z1 - z0), -(z1 + z0) / (z1 - z0)
+    matrix[3, 3] = 1.0
+    return matrix.T.astype(np.float32).copy()
+
+
 def _mat4(matrix: torch.Tensor) -> np.ndarray:
     """Row-major torch matrix -> the column-major float32 layout GLSL reads."""
     return matrix.T.contiguous().numpy().astype(np.float32)
+
+
+def _encodes(framebuffer: moderngl.Framebuffer) -> bool:
+    """Whether the shaders sRGB-encode for this target: 8-bit colour (display values), not a
+    float one (linear radiance)."""
+    return framebuffer.color_attachments[0].dtype == "f1"
 
 
 class PreviewScene:
@@ -466,7 +675,8 @@ class PreviewScene:
         lights: the ambient + N lights that shade the objects and cast the shadows: a
             :class:`~.lighting.SceneLighting` (sizes, residual mode), or a bare ``LightSet``
             (the paper's mode, every light the sun's size).
-        stage: the virtual objects; ``default_stage()`` when omitted.
+        stage: the virtual objects; ``default_stage()`` when omitted (its floor below the
+            camera).
         material: the objects' material, a name of :data:`MATERIALS` or a :class:`Material`.
     """
 
@@ -488,13 +698,18 @@ class PreviewScene:
                     f"expected a material among {', '.join(MATERIALS)}, got {material!r}"
                 )
             material = MATERIALS[material]
+        stage = stage if stage is not None else default_stage()
+        if not stage.floor_height < 0:
+            raise LightfitError(
+                f"expected the floor below the camera (floor_height < 0), got {stage.floor_height}"
+            )
         lighting = lights if isinstance(lights, SceneLighting) else SceneLighting.of_lights(lights)
         lights = lighting.lights
         self.ctx = ctx
         self.lighting = lighting
         self.lights = lights
         self.material = material
-        self.stage = stage if stage is not None else default_stage()
+        self.stage = stage
         n_lights = check_light_count(lights)
         self._n_lights = n_lights
         radii = np.radians(lighting.angles_deg.double().numpy()) / 2.0
@@ -503,112 +718,201 @@ class PreviewScene:
             np.nonzero(directions[:, 1] > MIN_SHADOW_SINE)[0] if n_lights else np.zeros(0, int)
         )
         self._shadow_slots = len(casting)
+        self._casting = casting
         self._resources: list = []
+        self._programs: dict[tuple, moderngl.Program] = {}
+        self._vertex_arrays: dict[tuple, moderngl.VertexArray] = {}
 
-        def keep(resource):
-            self._resources.append(resource)
-            return resource
+        self._cube = self._keep(self._resample_cube(panorama))
+        self._environment = self._keep(self._reflection(material)) if material.reflects else None
+        # Laid out back to front where the objects allow it (the camera only turns, so one
+        # order serves every frame): drawn so, without depth test; else with one.
+        self._draw_order = back_to_front(self.stage)
+        self._object_mesh = self._buffers(*stage_mesh(self.stage, order=self._draw_order))
+        # The corners of boxes round the objects: what bounds them on the view.
+        self._object_bounds = np.array(
+            [np.array(s.centre) + s.radius * (2.0 * np.array(c) - 1.0)
+             for s in stage.spheres for c in np.ndindex(2, 2, 2)]
+            + [corner for box in stage.boxes for corner in _box_corners(box, stage.floor_height)]
+        ).reshape(-1, 3)  # fmt: skip
 
-        def program(vertex: str, fragment: str, *flags: str) -> moderngl.Program:
-            return keep(
-                ctx.program(
+        # The shadows' geometry; the floor they darken is baked on first use (_floor_texture).
+        self._shadow_region = None
+        self._shadow_draws: list[tuple] = []
+        if self._shadow_slots:
+            spheres, boxes = shadow_quads(self.stage, directions[casting], radii[casting])
+            # (vertices, flags, layout, attribute names) of the spheres' and the boxes' quads.
+            self._shadow_draws = [
+                draw
+                for draw in (
+                    (spheres, (), "2f 1f 4f 4f", ("in_corner", "in_slot", "in_light", "in_sphere")),
+                    (
+                        boxes,
+                        ("BOX",),
+                        "2f 1f 4f 3f 3f 2f",
+                        ("in_corner", "in_slot", "in_light", "in_box_centre", "in_box_half",
+                         "in_box_turn"),
+                    ),
+                )
+                if len(draw[0])
+            ]  # fmt: skip
+        if self._shadow_draws:
+            corners = np.concatenate([draw[0][:, :2] for draw in self._shadow_draws])
+            self._shadow_region, self._shadow_size = floor_shadow_region(self.stage, corners)
+        self._room = self._buffers(background_room(self.stage.floor_height, self._shadow_region))
+        self._floor: dict[bool, moderngl.Texture] = {}
+        self._offscreen: dict[tuple, tuple[moderngl.Framebuffer, moderngl.Framebuffer]] = {}
+
+    def _keep(self, resource):
+        self._resources.append(resource)
+        return resource
+
+    def _buffers(self, vertices: np.ndarray, faces: np.ndarray | None = None) -> tuple:
+        vbo = self._keep(self.ctx.buffer(np.ascontiguousarray(vertices).tobytes()))
+        ibo = self._keep(self.ctx.buffer(faces.tobytes())) if faces is not None else None
+        return vbo, ibo
+
+    def _program(self, vertex: str, fragment: str, *flags: str) -> moderngl.Program:
+        """The program of these sources and flags, compiled on first use."""
+        key = (vertex, fragment, flags)
+        if key not in self._programs:
+            n_lights = self._n_lights
+            self._programs[key] = self._keep(
+                self.ctx.program(
                     vertex_shader=shaders.program_source(vertex, n_lights, *flags),
                     fragment_shader=shaders.program_source(fragment, n_lights, *flags),
                 )
             )
+        return self._programs[key]
 
-        def mesh(prog, vertices, faces, layout, *names):
-            vbo = keep(ctx.buffer(vertices.tobytes()))
-            ibo = keep(ctx.buffer(faces.tobytes())) if faces is not None else None
+    def _vertex_array(self, program: moderngl.Program, buffers: tuple, layout: str,
+                      *names: str) -> moderngl.VertexArray:  # fmt: skip
+        key = (id(program), id(buffers[0]))
+        if key not in self._vertex_arrays:
+            vbo, ibo = buffers
             # skip_errors: the compiler drops attributes a program does not use.
-            return keep(
-                ctx.vertex_array(
-                    prog, [(vbo, layout, *names)], ibo, index_element_size=4, skip_errors=True
+            self._vertex_arrays[key] = self._keep(
+                self.ctx.vertex_array(
+                    program, [(vbo, layout, *names)], ibo, index_element_size=4, skip_errors=True
                 )
             )
+        return self._vertex_arrays[key]
 
-        cube = _background_cube()
-        self._faces = [keep(face) for face in self._resample_faces(panorama, cube)]
-        # Without and with the shadow lookups (llvmpipe would pay for them even when
-        # skipped), for each scale of the shadow targets: made on first use.
-        self._cube, self._casting = cube, casting
-        self._program, self._mesh = program, mesh
-        self._backgrounds: dict[int, tuple] = {}
-
-        flags = ["AMBIENT_SH"] if lighting.ambient_sh is not None else []
-        if material.reflects:
-            flags.append("GLOSSY" if material.diffuse else "METAL")
-        self._objects = program(shaders.OBJECT_VERTEX, shaders.OBJECT_FRAGMENT, *flags)
-        set_light_uniforms(self._objects, lights)
-        if lighting.ambient_sh is not None:
-            set_uniform(self._objects, "ambient_sh", lighting.ambient_sh.float().numpy())
-        set_uniform(self._objects, "light_radius", radii.astype(np.float32))
-        set_uniform(self._objects, "roughness", float(material.roughness))
-        set_uniform(self._objects, "f0", float(material.f0))
-        set_uniform(self._objects, "environment", 0)
-        self._environment = (
-            keep(self._reflected_environment(material)) if material.reflects else None
+    def _objects(self, encode: bool) -> tuple[moderngl.Program, moderngl.VertexArray]:
+        """The objects' program (the material's, encoding for display or not) and mesh."""
+        flags = ["AMBIENT_SH"] if self.lighting.ambient_sh is not None else []
+        if self.material.reflects:
+            flags.append("GLOSSY" if self.material.diffuse else "METAL")
+        if encode:
+            flags.append("ENCODE_SRGB")
+        fresh = (shaders.OBJECT_VERTEX, shaders.OBJECT_FRAGMENT, tuple(flags)) not in self._programs
+        program = self._program(shaders.OBJECT_VERTEX, shaders.OBJECT_FRAGMENT, *flags)
+        vertex_array = self._vertex_array(
+            program, self._object_mesh, "3f 3f", "in_position", "in_normal"
         )
-        self._object_vao = mesh(
-            self._objects, *stage_mesh(self.stage), "3f 3f", "in_position", "in_normal"
-        )
+        if not fresh:
+            return program, vertex_array
+        set_light_uniforms(program, self.lights)
+        if self.lighting.ambient_sh is not None:
+            set_uniform(program, "ambient_sh", self.lighting.ambient_sh.float().numpy())
+        set_uniform(program, "f0", float(self.material.f0))
+        set_uniform(program, "reflection", 0)
+        return program, vertex_array
 
-        # Per shadow target (four casting lights each), the draws of its lights' quads:
-        # (program, vertex array, first vertex, vertex count).
-        self._shadow_passes: list[list[tuple]] = []
-        if self._shadow_slots:
-            spheres, boxes = shadow_quads(self.stage, directions[casting], radii[casting])
-            n_targets = -(-self._shadow_slots // shaders.SHADOW_CHANNELS)
-            self._shadow_passes = [[] for _ in range(n_targets)]
-            for vertices, flag, layout, names in (
-                (spheres, (), "2f 1f 4f 4f", ("in_corner", "in_slot", "in_light", "in_sphere")),
-                (
-                    boxes,
-                    ("BOX",),
-                    "2f 1f 4f 3f 3f 2f",
-                    ("in_corner", "in_slot", "in_light", "in_box_centre", "in_box_half",
-                     "in_box_turn"),
-                ),
-            ):  # fmt: skip
-                if len(vertices) == 0:
+    def _background(self, shadowed: bool, encode: bool) -> moderngl.Program:
+        """The background's program: with ``shadowed`` the floor's part under the shadows."""
+        flags = (("FLOOR_SHADOW",) if shadowed else ()) + (("ENCODE_SRGB",) if encode else ())
+        program = self._program(shaders.BACKGROUND_VERTEX, shaders.BACKGROUND_FRAGMENT, *flags)
+        set_uniform(program, "panorama", 0)
+        set_uniform(program, "floor_radiance", 1)
+        if shadowed:
+            x0, z0, x1, z1 = self._shadow_region
+            floor_map = (1.0 / (x1 - x0), 1.0 / (z1 - z0), -x0 / (x1 - x0), -z0 / (z1 - z0))
+            set_uniform(program, "floor_map", floor_map)
+        return program
+
+    def _floor_texture(self, shadows: bool) -> moderngl.Texture:
+        """The floor's radiance on the texels of the shadow region (:func:`floor_shadow_region`),
+        with its shadows or without (the same resampling of the panorama, so that shadows only
+        darken), baked once each, on first use: the lights and the objects are the scene's,
+        and the camera, which only turns, plays no part.
+
+        The shadow quads are drawn seen from above onto the region, their fragments computing
+        each light's blocked fraction (``shaders.SHADOW_FRAGMENT``) into its channel of RGBA8
+        targets (four lights a target, blended by MAX: overlapping shadows of one light count
+        the darker), then ``shaders.floor_shadow_fragment`` multiplies the panorama's radiance
+        there by what the lights leave (:func:`floor_shadow_fractions`) into a half-float
+        texture, read bilinearly."""
+        if shadows in self._floor:
+            return self._floor[shadows]
+        ctx, size = self.ctx, self._shadow_size
+        slots = self._shadow_slots if shadows else 0
+        n_targets = -(-slots // shaders.SHADOW_CHANNELS)
+        occlusion = [
+            ctx.framebuffer(color_attachments=[ctx.texture(size, 4)]) for _ in range(n_targets)
+        ]
+        projection = _floor_projection(self._shadow_region)
+        ctx.enable_only(moderngl.BLEND)
+        ctx.blend_equation = moderngl.MAX
+        ctx.blend_func = moderngl.ONE, moderngl.ONE
+        for j, target in enumerate(occlusion):
+            target.use()
+            target.clear(0.0, 0.0, 0.0, 0.0)
+            for vertices, flag, layout, names in self._shadow_draws:
+                # The quads come light after light: this target's are one range.
+                (indices,) = np.nonzero(vertices[:, 2].astype(int) // shaders.SHADOW_CHANNELS == j)
+                if not len(indices):
                     continue
-                shadow = program(shaders.SHADOW_VERTEX, shaders.SHADOW_FRAGMENT, *flag)
-                set_uniform(shadow, "floor_height", float(self.stage.floor_height))
-                vao = mesh(shadow, np.ascontiguousarray(vertices), None, layout, *names)
-                # The quads come light after light: each target's are one range.
-                targets = vertices[:, 2].astype(int) // shaders.SHADOW_CHANNELS
-                for j in range(n_targets):
-                    (indices,) = np.nonzero(targets == j)
-                    if len(indices):
-                        first, count = int(indices[0]), len(indices)
-                        self._shadow_passes[j].append((shadow, vao, first, count))
+                program = self._program(shaders.SHADOW_VERTEX, shaders.SHADOW_FRAGMENT, *flag)
+                set_uniform(program, "floor_height", float(self.stage.floor_height))
+                set_uniform(program, "view_projection", projection)
+                buffer = ctx.buffer(np.ascontiguousarray(vertices).tobytes())
+                vertex_array = ctx.vertex_array(
+                    program, [(buffer, layout, *names)], skip_errors=True
+                )
+                vertex_array.render(
+                    moderngl.TRIANGLES, vertices=len(indices), first=int(indices[0])
+                )
+                vertex_array.release()
+                buffer.release()
+        ctx.blend_equation = moderngl.FUNC_ADD
+        ctx.enable_only(moderngl.NOTHING)
 
-        # Targets made on first use for each size: the shadows', render_image's and
-        # render_radiance's.
-        self._shadow_targets: list[moderngl.Framebuffer] = []
-        self._shadow_key: tuple | None = None
-        self._offscreen: dict[tuple, tuple[moderngl.Framebuffer, moderngl.Framebuffer]] = {}
+        floor = self._keep(ctx.texture(size, 4, dtype="f2"))
+        floor.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        floor.repeat_x = floor.repeat_y = False
+        program = ctx.program(
+            vertex_shader=shaders.program_source(shaders.FULLSCREEN_VERTEX),
+            fragment_shader=shaders.program_source(shaders.floor_shadow_fragment(slots)),
+        )
+        fractions = floor_shadow_fractions(self.lights, self.lighting.ambient_sh)
+        set_uniform(program, "floor_fraction", fractions[self._casting].numpy())
+        x0, z0, x1, z1 = self._shadow_region
+        texel = ((x1 - x0) / size[0], (z1 - z0) / size[1])
+        set_uniform(program, "texel_to_floor", (*texel, x0, z0))
+        set_uniform(program, "floor_height", float(self.stage.floor_height))
+        set_uniform(program, "panorama", 0)
+        self._cube.use(location=0)
+        for j, target in enumerate(occlusion):
+            set_uniform(program, f"occlusion{j}", 1 + j)
+            target.color_attachments[0].use(location=1 + j)
+        combine = ctx.framebuffer(color_attachments=[floor])
+        combine.use()
+        vertex_array = ctx.vertex_array(program, [])
+        vertex_array.render(moderngl.TRIANGLES, vertices=3)
+        for resource in (vertex_array, program, combine):
+            resource.release()
+        for target in occlusion:
+            _release_framebuffer(target)
+        self._floor[shadows] = floor
+        return floor
 
-    def _background(self, shadow_scale: int) -> tuple:
-        """The background's program and vertex array, reading shadow targets of that scale
-        (0: no shadows)."""
-        if shadow_scale not in self._backgrounds:
-            slots = self._shadow_slots if shadow_scale else 0
-            fragment = shaders.background_fragment(slots, max(shadow_scale, 1))
-            background = self._program(shaders.BACKGROUND_VERTEX, fragment)
-            set_uniform(background, "panorama", 0)
-            for j in range(-(-slots // shaders.SHADOW_CHANNELS)):
-                set_uniform(background, f"occlusion{j}", 1 + j)
-            if slots:
-                fractions = floor_shadow_fractions(self.lights, self.lighting.ambient_sh)
-                set_uniform(background, "floor_fraction", fractions[self._casting].numpy())
-            vao = self._mesh(background, *self._cube, "3f 2f", "in_direction", "in_texcoord")
-            self._backgrounds[shadow_scale] = (background, vao)
-        return self._backgrounds[shadow_scale]
-
-    def _reflected_environment(self, material: Material) -> moderngl.Texture:
-        """What glossy and metal objects reflect, prefiltered: the residual (residual mode) or
-        the uniform ``ka A`` (the paper's mode, where the lights stand for the rest)."""
+    def _reflection(self, material: Material) -> moderngl.TextureCube:
+        """What glossy and metal objects reflect, baked into a cube map of
+        :data:`REFLECTION_FACE_SIZE` (``shaders.REFLECTION_FRAGMENT``, bilinear lookups): the
+        environment prefiltered by the material's lobe, the residual (residual mode) or the
+        uniform ``ka A`` (the paper's mode, where the lights stand for the rest), and the
+        lights' highlights."""
         residual = self.lighting.residual
         if residual is None:
             ambient = (self.lights.ka * self.lights.ambient).float().clamp(0.0, HALF_MAX)
@@ -617,13 +921,27 @@ class PreviewScene:
             pixels = prefilter_environment(residual, material.roughness).clamp(0.0, HALF_MAX)
         height, width, _ = pixels.shape
         data = pixels.numpy().astype(np.float16).tobytes()
-        texture = self.ctx.texture((width, height), 3, data, dtype="f2")
-        texture.filter = (moderngl.LINEAR, moderngl.LINEAR)
-        texture.repeat_x, texture.repeat_y = True, False
-        return texture
+        environment = self.ctx.texture((width, height), 3, data, dtype="f2")
+        environment.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        environment.repeat_x, environment.repeat_y = True, False
+        program = self.ctx.program(
+            vertex_shader=shaders.program_source(shaders.CUBE_FACE_VERTEX, self._n_lights),
+            fragment_shader=shaders.program_source(shaders.REFLECTION_FRAGMENT, self._n_lights),
+        )
+        set_light_uniforms(program, self.lights)
+        radii = np.radians(self.lighting.angles_deg.double().numpy()) / 2.0
+        set_uniform(program, "light_radius", radii.astype(np.float32))
+        set_uniform(program, "roughness", float(material.roughness))
+        set_uniform(program, "environment", 0)
+        environment.use(location=0)
+        cube = self._render_cube(program, REFLECTION_FACE_SIZE, moderngl.LINEAR)
+        program.release()
+        environment.release()
+        return cube
 
-    def _resample_faces(self, panorama: torch.Tensor, cube: tuple) -> list[moderngl.Texture]:
-        """The panorama resampled into the cube's faces, on the GPU (see shaders.CUBE_FACE_*)."""
+    def _resample_cube(self, panorama: torch.Tensor) -> moderngl.TextureCube:
+        """The panorama resampled into a cube map of :data:`CUBE_FACE_SIZE` (nearest
+        lookups), on the GPU (``shaders.CUBE_FACE_FRAGMENT``)."""
         ctx = self.ctx
         height, width, _ = panorama.shape
         pixels = panorama.detach().cpu().float().clamp(0.0, HALF_MAX).numpy().astype(np.float16)
@@ -634,28 +952,36 @@ class PreviewScene:
             vertex_shader=shaders.program_source(shaders.CUBE_FACE_VERTEX),
             fragment_shader=shaders.program_source(shaders.CUBE_FACE_FRAGMENT),
         )
-        vertices, faces = (ctx.buffer(array.tobytes()) for array in cube)
+        equirect.use(location=0)
+        cube = self._render_cube(program, CUBE_FACE_SIZE, moderngl.NEAREST)
+        program.release()
+        equirect.release()
+        return cube
+
+    def _render_cube(self, program: moderngl.Program, side: int, filtering: int):
+        """A half-float cube map of ``side`` texels a face, each face drawn by ``program``
+        (vertex shader ``shaders.CUBE_FACE_VERTEX``, its textures bound) into a texture and
+        copied into the cube map."""
+        ctx = self.ctx
+        vertices, faces = (ctx.buffer(array.tobytes()) for array in _cube_face_quads())
         quad = ctx.vertex_array(
             program,
             [(vertices, "3f 2f", "in_direction", "in_texcoord")],
             faces,
             index_element_size=4,
         )
-        textures = []
-        equirect.use(location=0)
+        cube = ctx.texture_cube((side, side), 4, dtype="f2")
+        cube.filter = (filtering, filtering)
+        face_texture = ctx.texture((side, side), 4, dtype="f2")
+        target = ctx.framebuffer(color_attachments=[face_texture])
         ctx.enable_only(moderngl.NOTHING)
+        target.use()
         for face in range(len(_CUBE_FACES)):
-            texture = ctx.texture((CUBE_FACE_SIZE, CUBE_FACE_SIZE), 4, dtype="f2")
-            texture.filter = (moderngl.NEAREST, moderngl.NEAREST)
-            texture.repeat_x = texture.repeat_y = False
-            target = ctx.framebuffer(color_attachments=[texture])
-            target.use()
             quad.render(vertices=6, first=6 * face)
-            target.release()
-            textures.append(texture)
-        for resource in (quad, vertices, faces, program, equirect):
+            cube.write(face, face_texture.read())
+        for resource in (target, face_texture, quad, vertices, faces):
             resource.release()
-        return textures
+        return cube
 
     def render(
         self,
@@ -663,82 +989,89 @@ class PreviewScene:
         camera: Camera,
         exposure_ev: float = 0.0,
         shadows: bool = True,
-        shadow_scale: int = REALTIME_SHADOW_SCALE,
     ) -> None:
         """Draw one frame into ``framebuffer``'s viewport (from (0, 0); a depth buffer needed;
         multisampled or not).
 
-        The shaders write radiance * 2**``exposure_ev``: give an sRGB target
-        (:func:`srgb_target`) for display, a float one for linear radiance. The shadows are
-        computed on targets ``shadow_scale`` times smaller than the view on each side (1: one
-        value a pixel, what the PNGs get; 2, the real-time default: a quarter of the cost,
-        read back bilinearly, edges some 3 pixels wide instead of 1 or 2).
+        The shaders write radiance * 2**``exposure_ev``, sRGB-encoded for a target of 8-bit
+        colour (display values: an sRGB one, :func:`srgb_target`, decodes them for a linear
+        resolve) and linear for a float target. The floor under the shadows is drawn from its
+        baked texture, with or without them (:meth:`_floor_texture`, made on the first frame
+        of each and kept).
         """
         ctx = self.ctx
         x0, y0, width, height = framebuffer.viewport
         if (x0, y0) != (0, 0):
             raise ValueError(f"expected a viewport starting at (0, 0), got {framebuffer.viewport}")
-        view_projection = _mat4(camera.view_projection(width / height))
+        clip_from_world = camera.view_projection(width / height)
+        view_projection = _mat4(clip_from_world)
         exposure_scale = float(2.0**exposure_ev)
-        draw_shadows = shadows and bool(self._shadow_passes)
-        if draw_shadows:
-            targets = self._shadow_target(width, height, shadow_scale)
-            ctx.enable_only(moderngl.BLEND)
-            ctx.blend_equation = moderngl.MAX
-            ctx.blend_func = moderngl.ONE, moderngl.ONE
-            for j, (target, draws) in enumerate(zip(targets, self._shadow_passes, strict=True)):
-                target.use()
-                target.clear(0.0, 0.0, 0.0, 0.0)
-                for shadow, vao, first, count in draws:
-                    set_uniform(shadow, "view_projection", view_projection)
-                    vao.render(moderngl.TRIANGLES, vertices=count, first=first)
-                target.color_attachments[0].use(location=1 + j)
-            ctx.blend_equation = moderngl.FUNC_ADD
+        encode = _encodes(framebuffer)
+        shadowed = self._shadow_region is not None
+        if shadowed:
+            self._floor_texture(shadows).use(location=1)
 
-        # The background first, without depth test (llvmpipe's fast path for an sRGB target),
-        # then the objects over it with depth test: they cover a small part of the view.
+        # The background first, without depth test (llvmpipe's fast path), the floor's part
+        # under the shadows from the floor's texture, the rest from the cube map; then the
+        # objects over it, back to front (or with depth test, the depth buffer cleared only
+        # where they can be).
         framebuffer.use()
-        framebuffer.clear(depth=1.0)
-        ctx.enable_direct(GL_FRAMEBUFFER_SRGB)
-        ctx.enable_only(moderngl.NOTHING)
-        background, background_vao = self._background(shadow_scale if draw_shadows else 0)
-        set_uniform(background, "view_projection", view_projection)
-        set_uniform(background, "exposure_scale", exposure_scale)
-        if draw_shadows and shadow_scale != 1:
-            texel = tuple(1.0 / (shadow_scale * side) for side in targets[0].size)
-            set_uniform(background, "shadow_texel", texel)
-        for face, texture in enumerate(self._faces):
-            texture.use(location=0)
-            background_vao.render(vertices=6, first=6 * face)
-
-        ctx.enable_only(moderngl.DEPTH_TEST | moderngl.CULL_FACE)
-        ctx.depth_func = "<"
-        if self._environment is not None:
-            self._environment.use(location=0)
-        set_uniform(self._objects, "view_projection", view_projection)
-        set_uniform(self._objects, "exposure_scale", exposure_scale)
-        self._object_vao.render()
-        ctx.enable_only(moderngl.NOTHING)
         ctx.disable_direct(GL_FRAMEBUFFER_SRGB)
+        ctx.enable_only(moderngl.NOTHING)
+        self._cube.use(location=0)
+        first = 0
+        if shadowed:
+            program = self._background(True, encode)
+            set_uniform(program, "view_projection", view_projection)
+            set_uniform(program, "exposure_scale", exposure_scale)
+            self._vertex_array(program, self._room, "3f", "in_position").render(vertices=6)
+            first = 6
+        program = self._background(False, encode)
+        set_uniform(program, "view_projection", view_projection)
+        set_uniform(program, "exposure_scale", exposure_scale)
+        room = self._vertex_array(program, self._room, "3f", "in_position")
+        room.render(first=first, vertices=room.vertices - first)
 
-    def _shadow_target(self, width: int, height: int, scale: int) -> list[moderngl.Framebuffer]:
-        """The shadow targets for a view of width x height, ``scale`` times smaller on each
-        side: one RGBA8 texture per four casting lights (the fraction of each light's disc
-        hidden, to 1/255), no depth; bilinear when smaller than the view."""
-        size = (-(-width // scale), -(-height // scale))
-        key = (size, scale)
-        if self._shadow_key != key:
-            for target in self._shadow_targets:
-                _release_framebuffer(target)
-            self._shadow_targets = []
-            filtering = moderngl.NEAREST if scale == 1 else moderngl.LINEAR
-            for _ in self._shadow_passes:
-                texture = self.ctx.texture(size, 4)
-                texture.filter = (filtering, filtering)
-                texture.repeat_x = texture.repeat_y = False
-                self._shadow_targets.append(self.ctx.framebuffer(color_attachments=[texture]))
-            self._shadow_key = key
-        return self._shadow_targets
+        extent = self._object_extent(clip_from_world, width, height)
+        if extent is None:
+            return
+        if self._draw_order is not None:
+            ctx.enable_only(moderngl.CULL_FACE)
+        else:
+            framebuffer.color_mask = (False, False, False, False)
+            framebuffer.clear(depth=1.0, viewport=extent)
+            framebuffer.color_mask = (True, True, True, True)
+            framebuffer.use()  # moderngl applies the mask when the framebuffer is bound
+            ctx.enable_only(moderngl.DEPTH_TEST | moderngl.CULL_FACE)
+            ctx.depth_func = "<"
+        if self._environment is not None:
+            ctx.enable_direct(GL_TEXTURE_CUBE_MAP_SEAMLESS)  # bilinear across the faces' edges
+            self._environment.use(location=0)
+        program, objects = self._objects(encode)
+        set_uniform(program, "view_projection", view_projection)
+        set_uniform(program, "exposure_scale", exposure_scale)
+        objects.render()
+        ctx.enable_only(moderngl.NOTHING)
+        ctx.disable_direct(GL_TEXTURE_CUBE_MAP_SEAMLESS)
+
+    def _object_extent(self, clip_from_world: torch.Tensor, width: int,
+                       height: int) -> tuple[int, int, int, int] | None:  # fmt: skip
+        """The pixels (x, y, w, h) the objects can cover (the bounds of their boxes' corners
+        on the view, a pixel wider), the whole view where some are behind the camera, None
+        where none is in view."""
+        if len(self._object_bounds) == 0:
+            return None
+        points = np.concatenate((self._object_bounds, np.ones((len(self._object_bounds), 1))), 1)
+        clip = points @ clip_from_world.numpy().T
+        if (clip[:, 3] <= NEAR_PLANE).any():
+            return (0, 0, width, height)
+        ndc = clip[:, :2] / clip[:, 3:]
+        low = np.floor((ndc.min(axis=0) + 1.0) / 2.0 * (width, height)) - 1
+        high = np.ceil((ndc.max(axis=0) + 1.0) / 2.0 * (width, height)) + 1
+        low, high = np.maximum(low, 0), np.minimum(high, (width, height))
+        if (high <= low).any():
+            return None
+        return (int(low[0]), int(low[1]), int(high[0] - low[0]), int(high[1] - low[1]))
 
     def _target(self, width: int, height: int, linear: bool, samples: int) -> tuple:
         key = (width, height, linear, samples)
@@ -762,27 +1095,22 @@ class PreviewScene:
         exposure_ev: float = 0.0,
         shadows: bool = True,
         samples: int = PREVIEW_SAMPLES,
-        shadow_scale: int = 1,
     ) -> np.ndarray:
-        """Render offscreen and read back: (height, width, 3) uint8 sRGB, top row first
-        (shadows on the view's pixels unless ``shadow_scale`` says otherwise)."""
+        """Render offscreen and read back: (height, width, 3) uint8 sRGB, top row first."""
         samples = min(samples, self.ctx.max_samples) if samples > 1 else 0
         target, resolved = self._target(width, height, False, samples)
-        self.render(target, camera, exposure_ev, shadows, shadow_scale)
+        self.render(target, camera, exposure_ev, shadows)
         if resolved is not target:
-            self.ctx.enable_direct(GL_FRAMEBUFFER_SRGB)  # average the samples in linear space
-            self.ctx.copy_framebuffer(resolved, target)
-            self.ctx.disable_direct(GL_FRAMEBUFFER_SRGB)
+            resolve(self.ctx, resolved, target)
         return read_pixels(resolved, 4, "f1")[..., :3]
 
     def render_radiance(
-        self, width: int, height: int, camera: Camera, shadows: bool = True,
-        shadow_scale: int = 1,
-    ) -> torch.Tensor:  # fmt: skip
+        self, width: int, height: int, camera: Camera, shadows: bool = True
+    ) -> torch.Tensor:
         """Render linear radiance offscreen (no exposure, no display transform, no
         multisampling): (height, width, 3) float32, top row first."""
         target, _ = self._target(width, height, True, 0)
-        self.render(target, camera, shadows=shadows, shadow_scale=shadow_scale)
+        self.render(target, camera, shadows=shadows)
         return torch.from_numpy(read_pixels(target, 4, "f4")[..., :3].copy())
 
     def release(self) -> None:
@@ -792,12 +1120,21 @@ class PreviewScene:
             if resolved is not target:
                 _release_framebuffer(resolved)
         self._offscreen.clear()
-        for target in self._shadow_targets:
-            _release_framebuffer(target)
-        self._shadow_targets, self._shadow_key = [], None
         for resource in reversed(self._resources):
             resource.release()
         self._resources.clear()
+        self._programs.clear()
+        self._vertex_arrays.clear()
+        self._floor.clear()
+
+
+def resolve(ctx: moderngl.Context, resolved: moderngl.Framebuffer,
+            multisampled: moderngl.Framebuffer) -> None:  # fmt: skip
+    """Average a multisampled sRGB target's samples into ``resolved`` in linear space (GL
+    decodes, averages and encodes again with GL_FRAMEBUFFER_SRGB on)."""
+    ctx.enable_direct(GL_FRAMEBUFFER_SRGB)
+    ctx.copy_framebuffer(resolved, multisampled)
+    ctx.disable_direct(GL_FRAMEBUFFER_SRGB)
 
 
 def srgb_target(

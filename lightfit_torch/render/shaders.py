@@ -7,7 +7,8 @@ evaluated with the basis of :func:`lightfit_torch.frames.sh_basis`. The parity t
 (``tests/test_render.py``) render both through :mod:`.probe` and compare them with torch.
 ``DIRECTION_TO_UV`` mirrors :func:`lightfit_torch.frames.direction_to_uv` and ``DISPLAY``
 :func:`lightfit_torch.render.display.to_display`. The rest is the preview's passes: a
-full-screen triangle, a cube around the camera, soft shadows, the objects' materials.
+full-screen triangle, the cube maps baked once per scene, the background, soft shadows, the
+objects' materials.
 
 Sources are completed by :func:`program_source`, which fixes the number of lights at compile
 time: llvmpipe runs an unrolled loop several times faster than one bounded by a uniform.
@@ -16,6 +17,7 @@ time: llvmpipe runs an unrolled loop several times faster than one bounded by a 
 from __future__ import annotations
 
 __all__ = [
+    "BACKGROUND_FRAGMENT",
     "BACKGROUND_VERTEX",
     "BARE_FRAGMENT",
     "CUBE_FACE_FRAGMENT",
@@ -24,14 +26,15 @@ __all__ = [
     "OBJECT_FRAGMENT",
     "OBJECT_VERTEX",
     "PROBE_FRAGMENT",
+    "REFLECTION_FRAGMENT",
     "SHADOW_CHANNELS",
     "SHADOW_FRAGMENT",
     "SHADOW_VERTEX",
-    "background_fragment",
+    "floor_shadow_fragment",
     "program_source",
 ]
 
-# Occlusion channels of one shadow target (RGBA8): light slot k is channel k % 4 of target
+# Occlusion channels of one occlusion target (RGBA8): light slot k is channel k % 4 of target
 # k // 4.
 SHADOW_CHANNELS = 4
 
@@ -39,7 +42,8 @@ SHADOW_CHANNELS = 4
 def program_source(source: str, n_lights: int = 0, *flags: str) -> str:
     """``source`` as GLSL 3.30 with ``N_LIGHTS`` defined (light uniform arrays hold
     ``LIGHT_SLOTS`` = max(N, 1) entries: GLSL has no empty arrays) and each of ``flags``
-    (``"AMBIENT_SH"``, ``"GLOSSY"``, ``"METAL"``, ``"BOX"``) defined."""
+    (``"AMBIENT_SH"``, ``"GLOSSY"``, ``"METAL"``, ``"BOX"``, ``"FLOOR_SHADOW"``,
+    ``"ENCODE_SRGB"``) defined."""
     defines = [f"#define N_LIGHTS {n_lights}", f"#define LIGHT_SLOTS {max(n_lights, 1)}"]
     defines += [f"#define {flag}" for flag in flags]
     return "\n".join(["#version 330", *defines, source])
@@ -94,14 +98,21 @@ vec3 shade(vec3 normal) {
 )
 
 # The display transform of lightfit_torch.render.display.to_display: the shaders multiply by
-# the exposure 2^EV, the target clamps and sRGB-encodes (an SRGB8_ALPHA8 attachment with
-# GL_FRAMEBUFFER_SRGB on: llvmpipe encodes there far faster than a pow per pixel). Linear
-# renders use exposure_scale = 1 and a float target.
+# the exposure 2^EV and, with ENCODE_SRGB defined (display targets), clamp and sRGB-encode
+# once per pixel; the SRGB8_ALPHA8 target stores the encoded values as they are
+# (GL_FRAMEBUFFER_SRGB off while drawing) and decodes them for the linear resolve. On llvmpipe
+# that is about three times cheaper than GL's own encoding, which runs once per sample of a
+# multisampled target. Linear renders use exposure_scale = 1 and a float target.
 DISPLAY = """
 uniform float exposure_scale;
 
 vec4 to_display(vec3 radiance) {
-    return vec4(radiance * exposure_scale, 1.0);
+    vec3 c = radiance * exposure_scale;
+#ifdef ENCODE_SRGB
+    c = clamp(c, 0.0, 1.0);
+    c = mix(12.92 * c, 1.055 * pow(c, vec3(1.0 / 2.4)) - 0.055, step(0.0031308, c));
+#endif
+    return vec4(c, 1.0);
 }
 """
 
@@ -117,7 +128,7 @@ vec2 direction_to_uv(vec3 direction) {
 }
 """
 
-# Once per scene: one face of the cube the background is drawn on, resampled from the
+# Once per scene: one face of the cube map the background looks up, resampled from the
 # equirectangular panorama (bilinear, wrapping round in azimuth). The face's quad fills the
 # target; its corners carry their directions, interpolated across the (planar) face.
 CUBE_FACE_VERTEX = """
@@ -145,68 +156,83 @@ void main() {
 """
 )
 
-# The real scene, unlit, on the inside of that cube around the camera, at the far plane:
-# texture coordinates on a planar face are exact under perspective, so a pixel costs one
-# nearest lookup (the faces hold about a texel per pixel) and no trigonometry.
+# The real scene, unlit, on the inside of a closed room around the camera: the floor plane
+# and, far away, walls and a ceiling (scene.background_room). Each pixel looks the panorama up
+# in the direction of its point of the room (the camera is at the origin), one nearest lookup
+# in a cube map of about a texel per pixel, no trigonometry. FLOOR_SHADOW, the floor's part
+# under the shadows, looks up instead the floor's radiance with its shadows, baked once per
+# scene in floor coordinates (floor_shadow_fragment): one bilinear lookup at the point's (x, z).
 BACKGROUND_VERTEX = """
 uniform mat4 view_projection;
-in vec3 in_direction;
-in vec2 in_texcoord;
-out vec2 texcoord;
+uniform vec4 floor_map;     // floor (x, z) -> texture (u, v): u = x floor_map.x + floor_map.z
+in vec3 in_position;
+out vec3 direction;
+#ifdef FLOOR_SHADOW
+out vec2 floor_uv;
+#endif
 
 void main() {
-    texcoord = in_texcoord;
-    gl_Position = (view_projection * vec4(in_direction, 0.0)).xyww;
+    direction = in_position;
+#ifdef FLOOR_SHADOW
+    floor_uv = in_position.xz * floor_map.xy + floor_map.zw;
+#endif
+    gl_Position = view_projection * vec4(in_position, 1.0);
 }
 """
 
+BACKGROUND_FRAGMENT = (
+    """
+#ifdef FLOOR_SHADOW
+uniform sampler2D floor_radiance;
+in vec2 floor_uv;
+#else
+uniform samplerCube panorama;
+#endif
+in vec3 direction;
+"""
+    + DISPLAY
+    + """
+out vec4 color;
 
-def background_fragment(shadow_slots: int, shadow_scale: int = 1) -> str:
-    """The background's fragment shader; with ``shadow_slots`` > 0 casting lights, the
-    radiance is multiplied by ``1 - sum_k occlusion_k floor_fraction_k`` per channel: the
-    paper's ratio (ka A + unblocked lights) / (ka A + all lights) at the floor normal, each
-    light blocked by the fraction of its disc the objects hide from this floor point (the
-    shadow targets, see ``SHADOW_FRAGMENT``; 0 off the shadows). The targets have the
-    view's pixels (``shadow_scale`` 1: one lookup of the pixel's own) or ``shadow_scale``
-    times fewer on each side (bilinear lookups at ``gl_FragCoord * shadow_texel``). The view
-    must start at the targets' origin (the scene renders to its own targets)."""
+void main() {
+#ifdef FLOOR_SHADOW
+    vec3 radiance = texture(floor_radiance, floor_uv).rgb;
+#else
+    vec3 radiance = texture(panorama, direction).rgb;
+#endif
+    color = to_display(radiance);
+}
+"""
+)
+
+
+def floor_shadow_fragment(shadow_slots: int) -> str:
+    """The fragment shader that bakes the floor's radiance with its shadows (none for
+    ``shadow_slots`` 0) on each texel of the floor's shadow texture: the panorama's (the
+    background's cube map, nearest, in the direction of the texel's floor point) times
+    ``1 - sum_k occlusion_k floor_fraction_k`` per channel, the paper's ratio
+    (ka A + unblocked lights) / (ka A + all lights) at the floor normal, each light blocked by
+    the fraction of its disc the objects hide from that floor point (the occlusion targets,
+    of the same texels, see ``SHADOW_FRAGMENT``). ``texel_to_floor`` maps the texel's centre
+    to the floor's (x, z), ``floor_height`` is y."""
     targets = -(-shadow_slots // SHADOW_CHANNELS)
-    samplers = "".join(f"uniform sampler2D occlusion{j};\n" for j in range(targets))
-    terms = []
+    lines = ["uniform samplerCube panorama;", "uniform vec4 texel_to_floor;"]
+    lines += ["uniform float floor_height;"]
+    lines += [f"uniform sampler2D occlusion{j};" for j in range(targets)]
+    if shadow_slots:
+        lines.append(f"uniform vec3 floor_fraction[{shadow_slots}];")
+    lines += ["out vec4 color;", ""]
+    lines += ["void main() {", "    ivec2 texel = ivec2(gl_FragCoord.xy);"]
+    lines.append("    vec2 point = gl_FragCoord.xy * texel_to_floor.xy + texel_to_floor.zw;")
+    lines.append("    vec3 kept = vec3(1.0);")
     for j in range(targets):
-        lookup = (
-            f"texelFetch(occlusion{j}, pixel, 0)"
-            if shadow_scale == 1
-            else f"texture(occlusion{j}, gl_FragCoord.xy * shadow_texel)"
-        )
-        terms.append(f"    vec4 blocked{j} = {lookup};")
+        lines.append(f"    vec4 blocked{j} = texelFetch(occlusion{j}, texel, 0);")
         for c in range(min(SHADOW_CHANNELS, shadow_slots - SHADOW_CHANNELS * j)):
             k = SHADOW_CHANNELS * j + c
-            terms.append(f"    kept -= blocked{j}[{c}] * floor_fraction[{k}];")
-    shadows = ""
-    if shadow_slots:
-        shadows = "\n".join(
-            [
-                "    ivec2 pixel = ivec2(gl_FragCoord.xy);",
-                "    vec3 kept = vec3(1.0);",
-                *terms,
-                "    radiance *= max(kept, vec3(0.0));",
-            ]
-        )
-    fractions = f"uniform vec3 floor_fraction[{shadow_slots}];\n" if shadow_slots else ""
-    if shadow_slots and shadow_scale != 1:
-        fractions += "uniform vec2 shadow_texel;\n"
-    return (
-        "uniform sampler2D panorama;  // the face being drawn\n"
-        + samplers
-        + fractions
-        + "in vec2 texcoord;\n"
-        + DISPLAY
-        + "out vec4 color;\n\nvoid main() {\n"
-        + "    vec3 radiance = texture(panorama, texcoord).rgb;\n"
-        + shadows
-        + "\n    color = to_display(radiance);\n}\n"
-    )
+            lines.append(f"    kept -= blocked{j}[{c}] * floor_fraction[{k}];")
+    lines.append("    vec3 radiance = texture(panorama, vec3(point.x, floor_height, point.y)).rgb;")
+    lines += ["    color = vec4(radiance * max(kept, vec3(0.0)), 1.0);", "}", ""]
+    return "\n".join(lines)
 
 
 # The bare pass bench/render_fps.py compares the preview with: the panorama as one texture,
@@ -230,13 +256,12 @@ void main() {
 # triangles (Gouraud, as the OpenGL lights of the paper were; per pixel it costs llvmpipe four
 # times as much on the spheres' small triangles, for no visible difference at 1280 faces a
 # sphere). GLOSSY (a white dielectric: Schlick's Fresnel from F0 = f0 weights a mirror lobe over
-# the diffuse part, which keeps 1 - F) and METAL (the lobe alone) add, per pixel, the
-# environment seen in the reflected direction, prefiltered by the lobe (``environment``, a
-# latlong texture, see scene.prefilter_environment), and each light's highlight: a light of
-# angular radius r is a disc whose directions spread with variance r^2 / 4 per axis, so seen
-# through a lobe exp((cos t - 1) / s^2) (variance s^2, ``roughness`` = s in radians) its
-# highlight is the lobe of s_k^2 = s^2 + r^2 / 4, of weight pi rgb (the source's irradiance)
-# over the lobe's solid angle 2 pi s_k^2. The camera is at the origin.
+# the diffuse part, which keeps 1 - F) and METAL (the lobe alone) add, per pixel, what the
+# mirror lobe gathers in the reflected direction: one bilinear lookup in a cube map baked once
+# per scene by REFLECTION_FRAGMENT. The camera is at the origin. The mirror direction and the
+# cosine of Fresnel's term are interpolated from the vertices (a cube map needs no unit
+# vector; against the mirror of the interpolated normal they differ by the square of the
+# vertices' spacing, some 0.1 degree at 1280 faces a sphere), Fresnel's power per pixel.
 OBJECT_VERTEX = (
     SHADE
     + """
@@ -244,13 +269,14 @@ uniform mat4 view_projection;
 in vec3 in_position;
 in vec3 in_normal;
 out vec3 diffuse;
-out vec3 world_position;
-out vec3 world_normal;
+out vec3 reflected;     // the view ray's mirror direction
+out float facing;       // the cosine between the normal and the direction to the eye
 
 void main() {
     diffuse = shade(in_normal);
-    world_position = in_position;
-    world_normal = in_normal;
+    vec3 towards_eye = normalize(-in_position);
+    reflected = reflect(-towards_eye, in_normal);
+    facing = max(dot(in_normal, towards_eye), 0.0);
     gl_Position = view_projection * vec4(in_position, 1.0);
 }
 """
@@ -258,40 +284,23 @@ void main() {
 
 OBJECT_FRAGMENT = (
     """
-uniform vec3 light_directions[LIGHT_SLOTS];
-uniform vec3 light_radiance[LIGHT_SLOTS];
-uniform float light_radius[LIGHT_SLOTS];
-uniform sampler2D environment;
-uniform float roughness;
+uniform samplerCube reflection;
 uniform float f0;
 """
     + DISPLAY
-    + DIRECTION_TO_UV
     + """
 in vec3 diffuse;
-in vec3 world_position;
-in vec3 world_normal;
+in vec3 reflected;
+in float facing;
 out vec4 color;
-
-vec3 mirror_lobe(vec3 reflected, vec3 normal) {
-    vec3 radiance = texture(environment, direction_to_uv(reflected)).rgb;
-    for (int k = 0; k < N_LIGHTS; ++k) {
-        vec3 d = light_directions[k];
-        float spread = roughness * roughness + 0.25 * light_radius[k] * light_radius[k];
-        float lobe = exp((dot(reflected, d) - 1.0) / spread) / (2.0 * spread);
-        radiance += step(0.0, dot(normal, d)) * lobe * light_radiance[k];
-    }
-    return radiance;
-}
 
 void main() {
     vec3 radiance = diffuse;
 #if defined(GLOSSY) || defined(METAL)
-    vec3 normal = normalize(world_normal);
-    vec3 towards_eye = normalize(-world_position);
-    vec3 reflected = reflect(-towards_eye, normal);
-    float fresnel = f0 + (1.0 - f0) * pow(1.0 - max(dot(normal, towards_eye), 0.0), 5.0);
-    vec3 mirrored = fresnel * mirror_lobe(reflected, normal);
+    float grazing = 1.0 - facing;
+    float grazing2 = grazing * grazing;
+    float fresnel = f0 + (1.0 - f0) * grazing2 * grazing2 * grazing;
+    vec3 mirrored = fresnel * texture(reflection, reflected).rgb;
 #ifdef METAL
     radiance = mirrored;
 #else
@@ -303,7 +312,43 @@ void main() {
 """
 )
 
-# Soft shadows, analytically: each (light, object) pair draws one quad on the floor plane
+# Once per scene, for glossy and metal objects: one face of the cube map of what a mirror lobe
+# exp((cos t - 1) / s^2) (variance s^2, ``roughness`` = s in radians) gathers around each
+# reflected direction (drawn with CUBE_FACE_VERTEX): the environment prefiltered by that lobe
+# (``environment``, a latlong texture, see scene.prefilter_environment), plus each light's
+# highlight: a light of angular radius r is a disc whose directions spread with variance
+# r^2 / 4 per axis, so its highlight is the lobe of s_k^2 = s^2 + r^2 / 4, of weight pi rgb (the
+# source's irradiance) over the lobe's solid angle 2 pi s_k^2.
+REFLECTION_FRAGMENT = (
+    """
+uniform vec3 light_directions[LIGHT_SLOTS];
+uniform vec3 light_radiance[LIGHT_SLOTS];
+uniform float light_radius[LIGHT_SLOTS];
+uniform sampler2D environment;
+uniform float roughness;
+"""
+    + DIRECTION_TO_UV
+    + """
+in vec3 direction;
+out vec4 color;
+
+void main() {
+    vec3 reflected = normalize(direction);
+    vec3 radiance = texture(environment, direction_to_uv(reflected)).rgb;
+    for (int k = 0; k < N_LIGHTS; ++k) {
+        vec3 d = light_directions[k];
+        float spread = roughness * roughness + 0.25 * light_radius[k] * light_radius[k];
+        float lobe = exp((dot(reflected, d) - 1.0) / spread) / (2.0 * spread);
+        radiance += lobe * light_radiance[k];
+    }
+    color = vec4(radiance, 1.0);
+}
+"""
+)
+
+# Soft shadows, analytically, baked once per scene onto the floor's texture (its texels are
+# this pass's pixels; ``view_projection`` is the floor seen from above, scene._floor_projection):
+# each (light, object) pair draws one quad on the floor plane
 # covering the object's shadow and penumbra along that light, and its fragments compute the
 # fraction of the light's disc (angular radius r) the object hides from that floor point:
 # for a sphere the overlap of two discs on the sphere of directions (the light's and the
@@ -311,15 +356,15 @@ void main() {
 # outline seen from the point (the planes through the point and its silhouette edges). The
 # penumbra so has its exact width, growing
 # with the distance to the occluder (0 at contact, 2 L tan r at distance L, stretched on the
-# plane by 1 / sin(elevation) along the light's azimuth). A pixel's own footprint is added to
-# the disc (as its radius half a pixel), so a crisp shadow's edge is anti-aliased. The fraction
-# goes to the light's channel of the shadow targets, blended by MAX: where objects' shadows of
-# one light overlap the darker counts, and each light counts once per pixel.
+# plane by 1 / sin(elevation) along the light's azimuth). A texel's own footprint is added to
+# the disc (as its radius half a texel), so a crisp shadow's edge is anti-aliased. The fraction
+# goes to the light's channel of the occlusion targets, blended by MAX: where objects' shadows
+# of one light overlap the darker counts, and each light counts once per texel.
 SHADOW_VERTEX = """
 uniform mat4 view_projection;
 uniform float floor_height;
 in vec2 in_corner;          // the quad's corner on the floor, (x, z)
-in float in_slot;           // which casting light: its channel of the shadow targets
+in float in_slot;           // which casting light: its channel of the occlusion targets
 in vec4 in_light;           // direction towards it, angular radius (radians)
 #ifdef BOX
 in vec3 in_box_centre;
@@ -393,9 +438,9 @@ float behind_disc(float rho, float sigma, float s) {
     return clamp((a + b - 0.5 * sqrt(max(lens, 0.0))) / (PI * r2), 0.0, 1.0);
 }
 
-// The light's radius widened by half a pixel: half of how much the signed angle ``inside``
-// between the light's centre and the occluder's outline changes from one pixel to the next
-// (so a crisp edge is a ramp one pixel wide across, in whichever direction it runs). Steps
+// The light's radius widened by half a texel: half of how much the signed angle ``inside``
+// between the light's centre and the occluder's outline changes from one texel to the next
+// (so a crisp edge is a ramp one texel wide across, in whichever direction it runs). Steps
 // beyond MAX_PIXEL_ANGLE are the jump at the foot of a box (under it the angle is 90 degrees).
 const float MAX_PIXEL_ANGLE = 0.5;
 

@@ -24,11 +24,11 @@ from lightfit_torch.records import LightSet
 from lightfit_torch.render.context import MIN_GL_VERSION, check_gl_version
 from lightfit_torch.render.lighting import SceneLighting
 from lightfit_torch.render.scene import (
-    GL_FRAMEBUFFER_SRGB,
     PREVIEW_SAMPLES,
     Camera,
     PreviewScene,
     default_stage,
+    resolve,
     srgb_target,
 )
 
@@ -167,9 +167,7 @@ class _Viewer:
         self.scene.render(self.target, self.camera, self.exposure_ev, self.shadows)
         # Average the samples in linear space, then copy the sRGB-encoded values as they are
         # (no conversion with GL_FRAMEBUFFER_SRGB off).
-        self.ctx.enable_direct(GL_FRAMEBUFFER_SRGB)
-        self.ctx.copy_framebuffer(self.resolved, self.target)
-        self.ctx.disable_direct(GL_FRAMEBUFFER_SRGB)
+        resolve(self.ctx, self.resolved, self.target)
         self.ctx.copy_framebuffer(self.ctx.screen, self.resolved)
 
     def title(self, fps: float) -> str:
