@@ -64,6 +64,7 @@ from functools import lru_cache
 import numpy as np
 import torch
 
+from lightfit_torch import native
 from lightfit_torch.dense import ambient_sh, dense_normals
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.fit import fit_lights
@@ -995,6 +996,22 @@ def sketch_sizes(directions: torch.Tensor, lum: torch.Tensor) -> list[LightSize]
     return sizes_of(directions, table, lum)
 
 
+@lru_cache(maxsize=4)
+def _sketch_bins(height: int, width: int) -> tuple:
+    """A :class:`PanoramaSketch`'s bins for an H x W panorama, made once per size (read only):
+    each pixel row's and column's bin (NumPy int64, and torch int32 for ``native.box_sums``)
+    and each bin's pixel count."""
+    rows = min(SKETCH_ROWS, height)
+    cols = min(2 * rows, width)
+    row_bin = np.arange(height) * rows // height
+    col_bin = np.arange(width) * cols // width
+    counts = np.outer(
+        np.bincount(row_bin, minlength=rows), np.bincount(col_bin, minlength=cols)
+    ).astype(np.float64)
+    return (row_bin, col_bin, counts, torch.from_numpy(row_bin.astype(np.int32)),
+            torch.from_numpy(col_bin.astype(np.int32)))  # fmt: skip
+
+
 class PanoramaSketch:
     """A box-filtered copy of a latlong panorama, at most :data:`SKETCH_ROWS` x
     2 :data:`SKETCH_ROWS` pixels, gathered block by block in the pass that reads the file:
@@ -1008,16 +1025,20 @@ class PanoramaSketch:
     def __init__(self, height: int, width: int) -> None:
         self.rows = min(SKETCH_ROWS, height)
         self.cols = min(2 * self.rows, width)
-        self._row_bin = np.arange(height) * self.rows // height
-        self._col_bin = np.arange(width) * self.cols // width
+        (self._row_bin, self._col_bin, self._counts, self._row_bin_tensor,
+         self._col_bin_tensor) = _sketch_bins(height, width)  # fmt: skip
         self._sums = np.zeros((3, self.rows, self.cols))
-        rows = np.bincount(self._row_bin, minlength=self.rows)
-        cols = np.bincount(self._col_bin, minlength=self.cols)
-        self._counts = np.outer(rows, cols).astype(np.float64)
+        self._sums_tensor = torch.from_numpy(self._sums)  # the same memory, for native
 
     def add(self, planes: np.ndarray, row: int, col: int = 0) -> None:
         """Add a block: (3, n, k) float32 planes of rows [row, row + n), columns [col, col + k)."""
         n, k = planes.shape[1:]
+        if native.built() and planes.dtype == np.float32:  # in C, in the read's pass
+            native.box_sums(
+                self._sums_tensor, torch.from_numpy(np.ascontiguousarray(planes)),
+                self._row_bin_tensor[row : row + n], self._col_bin_tensor[col : col + k],
+            )  # fmt: skip
+            return
         tall, wide = len(self._row_bin) // self.rows, len(self._col_bin) // self.cols
         aligned = tall * self.rows == len(self._row_bin) and wide * self.cols == k
         if aligned and col == 0 and row % tall == 0 and n % tall == 0:

@@ -270,3 +270,30 @@ def test_touching_groups_by_runs_and_by_pixels_match_a_flood_fill(seed: int) -> 
     # The sketch's, pixel by pixel.
     by_pixels = _components(pixel.numpy(), height, width)
     assert torch.equal(torch.from_numpy(by_pixels), expected)
+
+
+def test_the_compiled_sketch_sums_are_the_pooled_ones(monkeypatch: pytest.MonkeyPatch) -> None:
+    from lightfit_torch import native
+    from lightfit_torch.split import PanoramaSketch
+
+    if not native.available():
+        pytest.skip(f"no compiled library: {native.unavailable_reason()}")
+    generator = torch.Generator().manual_seed(3)
+    height, width = 300, 600  # bins of 2 or 3 rows and columns: uneven
+    planes = torch.rand(3, height, width, generator=generator).square().numpy()
+
+    def sketch(compiled: bool) -> torch.Tensor:
+        monkeypatch.setattr(native, "built", lambda: compiled)
+        made = PanoramaSketch(height, width)
+        for row in range(0, height, 70):  # blocks that cut bins
+            made.add(planes[:, row : row + 70], row)
+        return made.image()
+
+    pooled, compiled = sketch(False), sketch(True)
+    # float32 row sums of at most 3 rows, then float64: within a few float32 roundings.
+    torch.testing.assert_close(compiled, pooled, rtol=4 * torch.finfo(torch.float32).eps, atol=0)
+    with pytest.raises(ValueError):  # bins must ascend within the sketch
+        native.box_sums(
+            torch.zeros(3, 2, 2, dtype=torch.float64), torch.zeros(3, 2, 2),
+            torch.tensor([1, 0], dtype=torch.int32), torch.tensor([0, 1], dtype=torch.int32),
+        )  # fmt: skip

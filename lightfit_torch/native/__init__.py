@@ -16,7 +16,9 @@ against each other, problem by problem.
 ``probe.c`` is the probe step compiled: the cell moments of float32 pixel blocks in one pass
 (``kernels.add_moments``), and the end of the step (cell moments to probe radiance, normal by
 normal, an antipode from its pair's sums by one dot product) as loops instead of three sparse
-products; ``tests/test_ibl.py`` checks both against the torch operators.
+products; ``tests/test_ibl.py`` checks both against the torch operators. It also sums a
+panorama's sketch in the same read (``kernels.box_sums``; ``tests/test_split.py`` checks it
+against the pooling it stands in for).
 
 Entry points: :func:`run_lm`, :func:`linearize`, :func:`first_lobes`, :func:`greedy_lobes`,
 :func:`probe` on a :func:`probe_plan` (:mod:`~lightfit_torch.native.kernels` says what each
@@ -30,6 +32,7 @@ Where no compiler works, or with ``LIGHTFIT_NATIVE=0``, :func:`available` is fal
 from lightfit_torch.native.build import available, built, needs_build, unavailable_reason
 from lightfit_torch.native.kernels import (
     ProbePlan,
+    box_sums,
     first_lobes,
     greedy_lobes,
     linearize,
@@ -40,6 +43,7 @@ from lightfit_torch.native.kernels import (
 
 __all__ = [
     "available",
+    "box_sums",
     "first_lobes",
     "greedy_lobes",
     "linearize",

@@ -289,6 +289,8 @@ def _declare(library: ctypes.CDLL) -> None:
         i64, i32, i32, pointer, i32, i32, i32, i32, pointer, pointer, pointer, pointer, i32, i32,
         pointer,
     ]  # fmt: skip
+    library.lf_box_sums.restype = ctypes.c_int
+    library.lf_box_sums.argtypes = [i32, i32, pointer, pointer, pointer, i32, i32, pointer]
     library.lf_probe.restype = ctypes.c_int
     library.lf_probe.argtypes = [
         i64, i32, i32, pointer, pointer, pointer, i64, pointer, pointer, i64, pointer, pointer,

@@ -29,6 +29,7 @@ __all__ = [
     "MomentPlan",
     "ProbePlan",
     "add_moments",
+    "box_sums",
     "first_lobes",
     "greedy_lobes",
     "linearize",
@@ -488,6 +489,46 @@ def add_moments(
         batch, n, k, pointers[0], height, width, row, col, *pointers[1:5], *plan.grid,
         pointers[5],
     ), "moments")  # fmt: skip
+
+
+def box_sums(
+    sums: torch.Tensor, planes: torch.Tensor, row_bin: torch.Tensor, col_bin: torch.Tensor
+) -> None:
+    """Add the box sums of a block of pixels to a sketch's bins by ``probe.c``.
+
+    Args:
+        sums: (3, R, C) float64, contiguous: the bins' sums so far, written in place.
+        planes: (3, n, k) float32 contiguous channel planes of the block.
+        row_bin: (n,) int32, ascending in [0, R): each pixel row's bin row.
+        col_bin: (k,) int32, ascending in [0, C): each pixel column's bin column.
+
+    Raises:
+        ValueError: an argument of the wrong dtype, shape or range (bins out of range or
+            not ascending: refused by ``probe.c``).
+    """
+    sums, planes = _tensor("sums", sums, "float", 3), _tensor("planes", planes, "float", 3)
+    row_bin, col_bin = _tensor("row_bin", row_bin, "int", 1), _tensor("col_bin", col_bin, "int", 1)
+    bins_rows, bins_cols = sums.shape[1:]
+    n, k = planes.shape[1:]
+    _shape("sums", sums, (3, bins_rows, bins_cols), "(3, R, C)")
+    _shape("planes", planes, (3, n, k), "(3, n, k)")
+    _shape("row_bin", row_bin, (n,), f"({n},) for the planes")
+    _shape("col_bin", col_bin, (k,), f"({k},) for the planes")
+    _size("planes' rows", n, 1)
+    _size("planes' columns", k, 1)
+    if sums.dtype != torch.float64 or not sums.is_contiguous() or sums.is_cuda:
+        raise ValueError("native: sums must be contiguous float64 on the CPU (written in place)")
+    if planes.dtype != torch.float32 or not planes.is_contiguous() or planes.is_cuda:
+        raise ValueError("native: planes must be contiguous float32 on the CPU")
+    # probe.c checks that the bins ascend within [0, R) and [0, C) before it sums.
+    row_bin, col_bin = _copy(row_bin, torch.int32), _copy(col_bin, torch.int32)
+    pointers = _pointers(
+        (planes, torch.float32, (3, n, k)), (row_bin, torch.int32, (n,)),
+        (col_bin, torch.int32, (k,)), (sums, torch.float64, (3, bins_rows, bins_cols)),
+    )  # fmt: skip
+    _check(required().lf_box_sums(
+        n, k, pointers[0], pointers[1], pointers[2], bins_rows, bins_cols, pointers[3]
+    ), "box_sums")  # fmt: skip
 
 
 @dataclass(frozen=True)

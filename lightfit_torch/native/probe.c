@@ -127,6 +127,46 @@ int lf_moments(int64_t n_images, int32_t n_rows, int32_t n_cols, const float *pl
     return LF_OK;
 }
 
+/* The box sums of a block of pixels into bins (a panorama's sketch): for each of the 3
+ * planes (n_rows x n_cols float32, row-major), sums[plane][row_bin[i]][col_bin[j]] +=
+ * planes[plane][i][j]. The rows of one bin row are summed first, column by column (in
+ * float32, as the moments' row sums: a few rows), then each bin's run of columns in double. */
+int lf_box_sums(int32_t n_rows, int32_t n_cols, const float *planes, const int32_t *row_bin,
+                const int32_t *col_bin, int32_t bin_rows, int32_t bin_cols, double *sums) {
+    if (n_rows < 1 || n_cols < 1 || bin_rows < 1 || bin_cols < 1) return LF_BAD_ARGUMENT;
+    if (!cells_ok(n_rows, row_bin, bin_rows) || !cells_ok(n_cols, col_bin, bin_cols))
+        return LF_BAD_ARGUMENT;
+    /* The row sums of a bin row, then where each bin column of the block begins. */
+    float *line_sums = NULL;
+    const size_t n = (size_t)n_cols;
+    if (posix_memalign((void **)&line_sums, 64, sizeof(float) * n + sizeof(int32_t) * (n + 1)))
+        return LF_NO_MEMORY;
+    int32_t *bin_start = (int32_t *)(line_sums + n), n_bins = 0;
+    for (int32_t j = 0; j < n_cols; j++)
+        if (j == 0 || col_bin[j] != col_bin[j - 1]) bin_start[n_bins++] = j;
+    bin_start[n_bins] = n_cols;
+    const int64_t plane_pixels = (int64_t)n_rows * n_cols, plane_bins = (int64_t)bin_rows * bin_cols;
+    for (int plane = 0; plane < 3; plane++) {
+        const float *pixels = planes + plane * plane_pixels;
+        for (int32_t first = 0, last; first < n_rows; first = last) {
+            const float *line = pixels + (int64_t)first * n_cols;
+            for (int32_t j = 0; j < n_cols; j++) line_sums[j] = line[j];
+            for (last = first + 1; last < n_rows && row_bin[last] == row_bin[first]; last++) {
+                line = pixels + (int64_t)last * n_cols;
+                for (int32_t j = 0; j < n_cols; j++) line_sums[j] += line[j];
+            }
+            double *bins = sums + plane * plane_bins + (int64_t)row_bin[first] * bin_cols;
+            for (int32_t q = 0; q < n_bins; q++) {
+                double run = 0.0;
+                for (int32_t j = bin_start[q]; j < bin_start[q + 1]; j++) run += line_sums[j];
+                bins[col_bin[bin_start[q]]] += run;
+            }
+        }
+    }
+    free(line_sums);
+    return LF_OK;
+}
+
 /* n . v for the three channel lanes of v (xyz rows). */
 static inline lanes dot(const double *normal, lanes x, lanes y, lanes z) {
     return normal[0] * x + normal[1] * y + normal[2] * z;
