@@ -224,7 +224,13 @@ def test_the_paper_s_lights_and_their_ambient_sh_give_the_samples_light(path: Pa
     lights = shade(normals, torch.zeros(3, dtype=torch.float64), directions, radiance, 0.0)
     sh = sh_basis(normals) @ torch.tensor(record["ambient_sh"], dtype=torch.float64)
     # The issue asks 3 %: forest gives 3.02 % (bench/split_quality.py prints every sample's).
+    # No 9 coefficients do better with these lights: what they leave unexplained is
+    # orthogonal to every Y_i on the dense normals (least squares), up to the probe step's
+    # documented 1e-4 (the record's targets are the moments', the truth here pixel by pixel).
     assert float((lights + sh - truth).norm() / truth.norm()) < 0.035
+    basis = sh_basis(normals)
+    left = basis.T @ (lights + sh - truth)
+    assert float(left.norm() / (basis.T @ truth).norm()) < 1e-3
     # The SH ambient holds the constant one (l = 0) and does no worse than it.
     assert float((lights + sh - truth).norm()) <= (1 + 1e-4) * math.sqrt(
         float(((lights + record["ka"] * torch.tensor(record["ambient"]) - truth) ** 2).sum())

@@ -159,6 +159,8 @@ def test_lights_and_the_residual_add_up_to_the_samples_light(path: Path) -> None
     lights = shade(normals, torch.zeros(3, dtype=torch.float64), directions, rgb, 0.0)
     assert float((lights + residual - truth).norm() / truth.norm()) < 0.005
     with_sh = lights + sh_basis(normals) @ ambient_sh(residual, normals)
+    # The issue asks 3 %: courtyard gives 3.15 %, as does the least-squares best of any 9
+    # coefficients beside these lights (the residual holds light beyond l = 2).
     assert float((with_sh - truth).norm() / truth.norm()) < 0.035
 
 
