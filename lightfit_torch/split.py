@@ -362,9 +362,7 @@ def _run_components(runs: _Runs, height: int, width: int) -> torch.Tensor:
     """Labels 0, 1, ... (in the order of their first pixel) of the touching groups of
     ``runs``, with the touching rule of the split: 8-neighbours, the left and right edges
     touching, and a first (last) row's pixel touching those of the same row half a turn round
-    (through the pole). Union-find on the runs: each pass hooks the larger root of every
-    touching pair under the smaller, then points every run at its root (pointer jumping),
-    until no pair joins two roots."""
+    (through the pole). Union-find on the runs (:func:`_union_labels`)."""
     if not len(runs):
         return runs.row.new_zeros(0)
     # The seam: the runs again a turn to either side (they stay sorted and disjoint).
@@ -389,21 +387,8 @@ def _run_components(runs: _Runs, height: int, width: int) -> torch.Tensor:
                                     ring.shifted(columns=width // 2)])  # fmt: skip
         i, j = _touching_runs(ring, half)
         firsts.append(mine[i]), seconds.append(mine[half_index[j] % len(mine)])
-    first, second = torch.cat(firsts), torch.cat(seconds)
-    parent = torch.arange(n)
-    while True:
-        a, b = parent[first], parent[second]
-        joins = a != b
-        if not bool(joins.any()):
-            break
-        low, high = torch.minimum(a, b)[joins], torch.maximum(a, b)[joins]
-        parent = parent.scatter_reduce(0, high, low, "amin")  # roots only: no cycle
-        while True:
-            jumped = parent[parent]
-            if torch.equal(jumped, parent):
-                break
-            parent = jumped
-    return torch.unique(parent, return_inverse=True)[1]
+    first, second = torch.cat(firsts).numpy(), torch.cat(seconds).numpy()
+    return torch.from_numpy(_union_labels(first, second, n))
 
 
 def _components(pixel: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -428,7 +413,14 @@ def _components(pixel: np.ndarray, height: int, width: int) -> np.ndarray:
                 (touching,) = np.nonzero(pixel[at] == other)
                 firsts.append(touching)
                 seconds.append(at[touching])
-    first, second = np.concatenate(firsts), np.concatenate(seconds)
+    return _union_labels(np.concatenate(firsts), np.concatenate(seconds), n)
+
+
+def _union_labels(first: np.ndarray, second: np.ndarray, n: int) -> np.ndarray:
+    """Labels 0, 1, ... (in the order of their least member) of the groups of n things that
+    the pairs (first[i], second[i]) join: every thing points at a root; each pass hooks the
+    larger root of every pair that joins two roots under the smaller, then points every thing
+    at its root again (pointer jumping), until no pair joins two (a few passes)."""
     parent = np.arange(n)
     while True:
         a, b = parent[first], parent[second]
