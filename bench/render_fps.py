@@ -12,10 +12,11 @@ resolved the same way: the least a frame that shows the panorama can cost on thi
 The camera turns a little every frame. The camera only turns, so what does not depend on where
 it looks is made once per scene, when the scene (its lights and objects) is made, and reused
 by every frame, as ``lightfit view`` does: the panorama's cube map, the floor's radiance with
-the soft shadows (the analytic disc occlusion on a floor texture), the glossy reflection's cube
-map (the prefiltered environment and the lights' highlights) and the objects' back-to-front
-order. They are made before the timing (``scene_setup_s``: the scene's construction and its
-first frame); each timed frame draws the background and the objects.
+the soft shadows (the analytic disc occlusion on a floor texture, at this view shown through a
+copy of the background's cube map with it baked in), the glossy reflection's cube map (the
+prefiltered environment and the lights' highlights) and the objects' back-to-front order.
+They are made before the timing (``scene_setup_s``: the scene's construction and its first
+frame); each timed frame draws the background and the objects.
 After the warm-up, ``--rounds`` runs of ``--frames`` frames of each are timed, alternating,
 each ended by ``ctx.finish()``; no pixels are read back. ``fps`` is the best round (the least
 disturbed by other work on the machine, as ``timeit`` reports), ``fps_median`` the median;

@@ -28,8 +28,11 @@ Once per scene:
 
 Each frame:
 
-1. background: a closed room round the camera (:func:`background_room`), each pixel the cube
-   map's radiance in its direction, or on the floor under the shadows the baked floor's;
+1. background: one full-screen triangle, each pixel the cube map's radiance in its view ray's
+   direction; the floor's shadows are in that cube map (baked from the floor's texture, once
+   per scene) where the view's pixels are about as large as its texels
+   (:data:`FLOOR_CUBE_MIN_PIXEL`: the default view), else drawn over it from the floor's
+   texture, the floor's rectangle under the shadows;
 2. objects, over the background, in that order without depth test (with one where no order
    exists), in one of :data:`MATERIALS`: ``matte``, the GLSL mirror of ``shade`` at their
    vertices (in residual mode the lights plus the record's ``ambient_sh``, see
@@ -83,7 +86,6 @@ __all__ = [
     "Sphere",
     "Stage",
     "back_to_front",
-    "background_room",
     "default_stage",
     "floor_shadow_fractions",
     "floor_shadow_region",
@@ -120,9 +122,12 @@ GL_TEXTURE_CUBE_MAP_SEAMLESS = 0x884F
 # round the objects (a 0.5-unit box's shadow reaches that far for a light 4 degrees up).
 SHADOW_TEXELS = 2048
 MAX_SHADOW_REGION = 16.0
-# Half the side of the room the background is drawn on (world units), well within the far
-# plane even at its corners.
-ROOM_HALF_SIZE = 500.0
+# The background shows the floor's shadows from a cube map baked with them (one lookup a
+# pixel over the whole view) where the view's pixel, at the view's centre, is at least this
+# fraction of the cube's texel at a face's centre (the default view's is 0.66: 2 tan(25 deg) /
+# 720 against 2 / 1024), and draws the floor under them from the floor's texture over the
+# cube's panorama in finer views, where the cube's texels would show.
+FLOOR_CUBE_MIN_PIXEL = 0.5
 # Multisampling of the previews (edges of the objects): the PNGs, view and the benchmark.
 PREVIEW_SAMPLES = 4
 # Side of the background cube's faces: about one texel per pixel of a 50-degree view at 720p,
@@ -576,47 +581,6 @@ def _cube_face_quads() -> tuple[np.ndarray, np.ndarray]:
     return np.array(vertices, dtype=np.float32), np.array(faces, dtype=np.uint32)
 
 
-def _rectangle(x0: float, z0: float, x1: float, z1: float, y: float) -> list[tuple]:
-    """Two triangles of the rectangle [x0, x1] x [z0, z1] of the plane at height y."""
-    corners = [(x0, y, z0), (x1, y, z0), (x1, y, z1), (x0, y, z1)]
-    return [corners[i] for i in (0, 1, 2, 0, 2, 3)]
-
-
-def background_room(
-    floor_height: float, region: tuple[float, float, float, float] | None
-) -> np.ndarray:
-    """The closed room the background is drawn on (the camera at the origin inside it): the
-    floor plane y = ``floor_height`` out to :data:`ROOM_HALF_SIZE` on each side, walls there up
-    to as high, and a ceiling. Every direction from the camera meets it once, so drawing it
-    shows the panorama in every direction, and a floor point is where its pixel's ray meets
-    the floor.
-
-    Args:
-        floor_height: the floor's height (< 0: below the camera).
-        region: (x0, z0, x1, z1), the floor's rectangle under the shadows, or None.
-
-    Returns:
-        (V, 3) float32 triangle vertices, world frame; with a region, its rectangle's two
-        triangles first (six vertices).
-    """
-    half, y = ROOM_HALF_SIZE, floor_height
-    triangles = []
-    if region is not None:
-        x0, z0, x1, z1 = region
-        triangles += _rectangle(x0, z0, x1, z1, y)
-        # The floor around it: strips left and right of it, then before and behind it.
-        triangles += _rectangle(-half, -half, x0, half, y) + _rectangle(x1, -half, half, half, y)
-        triangles += _rectangle(x0, -half, x1, z0, y) + _rectangle(x0, z1, x1, half, y)
-    else:
-        triangles += _rectangle(-half, -half, half, half, y)
-    triangles += _rectangle(-half, -half, half, half, half)  # the ceiling
-    wall = [(-half, y), (half, y), (half, half), (-half, y), (half, half), (-half, half)]
-    for sign in (-1.0, 1.0):  # the walls at x = +-half and z = +-half: (across, height)
-        triangles += [(sign * half, height, across) for across, height in wall]
-        triangles += [(across, height, sign * half) for across, height in wall]
-    return np.array(triangles, dtype=np.float32)
-
-
 def floor_shadow_region(
     stage: Stage, quad_corners: np.ndarray
 ) -> tuple[tuple[float, float, float, float], tuple[int, int]]:
@@ -759,8 +723,14 @@ class PreviewScene:
         if self._shadow_draws:
             corners = np.concatenate([draw[0][:, :2] for draw in self._shadow_draws])
             self._shadow_region, self._shadow_size = floor_shadow_region(self.stage, corners)
-        self._room = self._buffers(background_room(self.stage.floor_height, self._shadow_region))
+        self._floor_rectangle = None
+        if self._shadow_region is not None:
+            x0, z0, x1, z1 = self._shadow_region
+            corners = [(x0, z0), (x1, z0), (x1, z1), (x0, z0), (x1, z1), (x0, z1)]
+            rectangle = [(x, self.stage.floor_height, z) for x, z in corners]
+            self._floor_rectangle = self._buffers(np.array(rectangle, dtype=np.float32))
         self._floor: dict[bool, moderngl.Texture] = {}
+        self._floor_cube: dict[bool, moderngl.TextureCube] = {}
         self._offscreen: dict[tuple, tuple[moderngl.Framebuffer, moderngl.Framebuffer]] = {}
 
     def _keep(self, resource):
@@ -798,6 +768,13 @@ class PreviewScene:
             )
         return self._vertex_arrays[key]
 
+    def _full_screen(self, program: moderngl.Program) -> moderngl.VertexArray:
+        """``program``'s draw of one triangle from gl_VertexID alone (no vertex buffer)."""
+        key = (id(program), None)
+        if key not in self._vertex_arrays:
+            self._vertex_arrays[key] = self._keep(self.ctx.vertex_array(program, []))
+        return self._vertex_arrays[key]
+
     def _objects(self, encode: bool) -> tuple[moderngl.Program, moderngl.VertexArray]:
         """The objects' program (the material's, encoding for display or not) and mesh."""
         flags = ["AMBIENT_SH"] if self.lighting.ambient_sh is not None else []
@@ -819,17 +796,35 @@ class PreviewScene:
         set_uniform(program, "reflection", 0)
         return program, vertex_array
 
-    def _background(self, shadowed: bool, encode: bool) -> moderngl.Program:
-        """The background's program: with ``shadowed`` the floor's part under the shadows."""
-        flags = (("FLOOR_SHADOW",) if shadowed else ()) + (("ENCODE_SRGB",) if encode else ())
-        program = self._program(shaders.BACKGROUND_VERTEX, shaders.BACKGROUND_FRAGMENT, *flags)
-        set_uniform(program, "panorama", 0)
-        set_uniform(program, "floor_radiance", 1)
-        if shadowed:
-            x0, z0, x1, z1 = self._shadow_region
-            floor_map = (1.0 / (x1 - x0), 1.0 / (z1 - z0), -x0 / (x1 - x0), -z0 / (z1 - z0))
-            set_uniform(program, "floor_map", floor_map)
-        return program
+    def _floor_map(self) -> tuple[float, float, float, float]:
+        """Floor (x, z) -> the floor texture's (u, v): u = x map[0] + map[2], v = z map[1] +
+        map[3]."""
+        x0, z0, x1, z1 = self._shadow_region
+        return (1.0 / (x1 - x0), 1.0 / (z1 - z0), -x0 / (x1 - x0), -z0 / (z1 - z0))
+
+    def _background_cube(self, shadows: bool) -> moderngl.TextureCube:
+        """The panorama's cube map with the floor's radiance under the shadows (with them or
+        without: both through the same resampling, so that shadows only darken) baked in, once
+        each, on first use (``shaders.FLOOR_CUBE_FRAGMENT``); the panorama's own without a
+        shadow region."""
+        if self._shadow_region is None:
+            return self._cube
+        if shadows not in self._floor_cube:
+            floor = self._floor_texture(shadows)
+            program = self.ctx.program(
+                vertex_shader=shaders.program_source(shaders.CUBE_FACE_VERTEX),
+                fragment_shader=shaders.program_source(shaders.FLOOR_CUBE_FRAGMENT),
+            )
+            set_uniform(program, "panorama", 0)
+            set_uniform(program, "floor_radiance", 1)
+            set_uniform(program, "floor_map", self._floor_map())
+            set_uniform(program, "floor_height", float(self.stage.floor_height))
+            self._cube.use(location=0)
+            floor.use(location=1)
+            cube = self._render_cube(program, CUBE_FACE_SIZE, moderngl.NEAREST)
+            program.release()
+            self._floor_cube[shadows] = self._keep(cube)
+        return self._floor_cube[shadows]
 
     def _floor_texture(self, shadows: bool) -> moderngl.Texture:
         """The floor's radiance on the texels of the shadow region (:func:`floor_shadow_region`),
@@ -997,7 +992,9 @@ class PreviewScene:
         colour (display values: an sRGB one, :func:`srgb_target`, decodes them for a linear
         resolve) and linear for a float target. The floor under the shadows is drawn from its
         baked texture, with or without them (:meth:`_floor_texture`, made on the first frame
-        of each and kept).
+        of each and kept), or where the view's pixels are about as large as the background
+        cube's texels (:data:`FLOOR_CUBE_MIN_PIXEL`, the default view) from that cube with
+        the floor texture baked in (:meth:`_background_cube`).
         """
         ctx = self.ctx
         x0, y0, width, height = framebuffer.viewport
@@ -1007,30 +1004,38 @@ class PreviewScene:
         view_projection = _mat4(clip_from_world)
         exposure_scale = float(2.0**exposure_ev)
         encode = _encodes(framebuffer)
-        shadowed = self._shadow_region is not None
-        if shadowed:
-            self._floor_texture(shadows).use(location=1)
+        # The floor's shadows from the background's cube map where its texels are about the
+        # view's pixels, else drawn from the floor's texture over the panorama's cube map.
+        pixel = 2.0 * math.tan(math.radians(camera.fov_deg) / 2.0) / height
+        floor_in_cube = pixel >= FLOOR_CUBE_MIN_PIXEL * 2.0 / CUBE_FACE_SIZE
+        draw_floor = self._shadow_region is not None and not floor_in_cube
+        # (Made before the framebuffer is bound: the first frame bakes them.)
+        cube = self._background_cube(shadows) if floor_in_cube else self._cube
+        floor = self._floor_texture(shadows) if draw_floor else None
 
-        # The background first, without depth test (llvmpipe's fast path), the floor's part
-        # under the shadows from the floor's texture, the rest from the cube map; then the
-        # objects over it, back to front (or with depth test, the depth buffer cleared only
-        # where they can be).
+        # The background first, one full-screen triangle without depth test (llvmpipe's fast
+        # path); then, in fine views, the floor under the shadows; then the objects over it,
+        # back to front (or with depth test, the depth buffer cleared only where they can be).
         framebuffer.use()
         ctx.disable_direct(GL_FRAMEBUFFER_SRGB)
         ctx.enable_only(moderngl.NOTHING)
-        self._cube.use(location=0)
-        first = 0
-        if shadowed:
-            program = self._background(True, encode)
+        cube.use(location=0)
+        flags = ("ENCODE_SRGB",) if encode else ()
+        program = self._program(shaders.BACKGROUND_VERTEX, shaders.BACKGROUND_FRAGMENT, *flags)
+        forward, right, up = camera.ray_axes(width / height)
+        for name, axis in (("ray_forward", forward), ("ray_right", right), ("ray_up", up)):
+            set_uniform(program, name, tuple(float(x) for x in axis))
+        set_uniform(program, "panorama", 0)
+        set_uniform(program, "exposure_scale", exposure_scale)
+        self._full_screen(program).render(moderngl.TRIANGLES, vertices=3)
+        if draw_floor:
+            program = self._program(shaders.FLOOR_VERTEX, shaders.FLOOR_FRAGMENT, *flags)
+            set_uniform(program, "floor_radiance", 1)
+            set_uniform(program, "floor_map", self._floor_map())
             set_uniform(program, "view_projection", view_projection)
             set_uniform(program, "exposure_scale", exposure_scale)
-            self._vertex_array(program, self._room, "3f", "in_position").render(vertices=6)
-            first = 6
-        program = self._background(False, encode)
-        set_uniform(program, "view_projection", view_projection)
-        set_uniform(program, "exposure_scale", exposure_scale)
-        room = self._vertex_array(program, self._room, "3f", "in_position")
-        room.render(first=first, vertices=room.vertices - first)
+            floor.use(location=1)
+            self._vertex_array(program, self._floor_rectangle, "3f", "in_position").render()
 
         extent = self._object_extent(clip_from_world, width, height)
         if extent is None:
@@ -1126,6 +1131,7 @@ class PreviewScene:
         self._programs.clear()
         self._vertex_arrays.clear()
         self._floor.clear()
+        self._floor_cube.clear()
 
 
 def resolve(ctx: moderngl.Context, resolved: moderngl.Framebuffer,

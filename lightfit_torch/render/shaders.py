@@ -22,6 +22,9 @@ __all__ = [
     "BARE_FRAGMENT",
     "CUBE_FACE_FRAGMENT",
     "CUBE_FACE_VERTEX",
+    "FLOOR_CUBE_FRAGMENT",
+    "FLOOR_FRAGMENT",
+    "FLOOR_VERTEX",
     "FULLSCREEN_VERTEX",
     "OBJECT_FRAGMENT",
     "OBJECT_VERTEX",
@@ -42,8 +45,7 @@ SHADOW_CHANNELS = 4
 def program_source(source: str, n_lights: int = 0, *flags: str) -> str:
     """``source`` as GLSL 3.30 with ``N_LIGHTS`` defined (light uniform arrays hold
     ``LIGHT_SLOTS`` = max(N, 1) entries: GLSL has no empty arrays) and each of ``flags``
-    (``"AMBIENT_SH"``, ``"GLOSSY"``, ``"METAL"``, ``"BOX"``, ``"FLOOR_SHADOW"``,
-    ``"ENCODE_SRGB"``) defined."""
+    (``"AMBIENT_SH"``, ``"GLOSSY"``, ``"METAL"``, ``"BOX"``, ``"ENCODE_SRGB"``) defined."""
     defines = [f"#define N_LIGHTS {n_lights}", f"#define LIGHT_SLOTS {max(n_lights, 1)}"]
     defines += [f"#define {flag}" for flag in flags]
     return "\n".join(["#version 330", *defines, source])
@@ -156,54 +158,94 @@ void main() {
 """
 )
 
-# The real scene, unlit, on the inside of a closed room around the camera: the floor plane
-# and, far away, walls and a ceiling (scene.background_room). Each pixel looks the panorama up
-# in the direction of its point of the room (the camera is at the origin), one nearest lookup
-# in a cube map of about a texel per pixel, no trigonometry. FLOOR_SHADOW, the floor's part
-# under the shadows, looks up instead the floor's radiance with its shadows, baked once per
-# scene in floor coordinates (floor_shadow_fragment): one bilinear lookup at the point's (x, z).
+# The real scene, unlit, one full-screen triangle: each pixel looks the panorama up in its
+# view ray's direction, one nearest lookup in a cube map of about a texel per pixel, no
+# trigonometry. The ray through normalised device coordinates (x, y) is forward + x right +
+# y up (scene.Camera.ray_axes), linear on the screen, so interpolated without perspective it is
+# exact (a cube map needs no unit vector). Where the view's pixels are at least about as large
+# as the cube's texels that cube map holds the floor's shadows too (FLOOR_CUBE_FRAGMENT's
+# bake); elsewhere FLOOR_VERTEX and FLOOR_FRAGMENT draw the floor's rectangle under the
+# shadows over it from the floor's radiance baked in floor coordinates
+# (floor_shadow_fragment): one bilinear lookup at the point's (x, z).
 BACKGROUND_VERTEX = """
-uniform mat4 view_projection;
-uniform vec4 floor_map;     // floor (x, z) -> texture (u, v): u = x floor_map.x + floor_map.z
-in vec3 in_position;
-out vec3 direction;
-#ifdef FLOOR_SHADOW
-out vec2 floor_uv;
-#endif
+uniform vec3 ray_forward;
+uniform vec3 ray_right;
+uniform vec3 ray_up;
+noperspective out vec3 direction;
 
 void main() {
-    direction = in_position;
-#ifdef FLOOR_SHADOW
-    floor_uv = in_position.xz * floor_map.xy + floor_map.zw;
-#endif
-    gl_Position = view_projection * vec4(in_position, 1.0);
+    vec2 corner = vec2((gl_VertexID << 1) & 2, gl_VertexID & 2) * 2.0 - 1.0;
+    direction = ray_forward + corner.x * ray_right + corner.y * ray_up;
+    gl_Position = vec4(corner, 0.0, 1.0);
 }
 """
 
 BACKGROUND_FRAGMENT = (
     """
-#ifdef FLOOR_SHADOW
-uniform sampler2D floor_radiance;
-in vec2 floor_uv;
-#else
 uniform samplerCube panorama;
-#endif
-in vec3 direction;
+noperspective in vec3 direction;
 """
     + DISPLAY
     + """
 out vec4 color;
 
 void main() {
-#ifdef FLOOR_SHADOW
-    vec3 radiance = texture(floor_radiance, floor_uv).rgb;
-#else
-    vec3 radiance = texture(panorama, direction).rgb;
-#endif
-    color = to_display(radiance);
+    color = to_display(texture(panorama, direction).rgb);
 }
 """
 )
+
+FLOOR_VERTEX = """
+uniform mat4 view_projection;
+uniform vec4 floor_map;     // floor (x, z) -> texture (u, v): u = x floor_map.x + floor_map.z
+in vec3 in_position;
+out vec2 floor_uv;
+
+void main() {
+    floor_uv = in_position.xz * floor_map.xy + floor_map.zw;
+    gl_Position = view_projection * vec4(in_position, 1.0);
+}
+"""
+
+FLOOR_FRAGMENT = (
+    """
+uniform sampler2D floor_radiance;
+in vec2 floor_uv;
+"""
+    + DISPLAY
+    + """
+out vec4 color;
+
+void main() {
+    color = to_display(texture(floor_radiance, floor_uv).rgb);
+}
+"""
+)
+
+# Once per scene (drawn with CUBE_FACE_VERTEX): one face of the background's cube map with the
+# floor's shadows, for views whose pixels are about as large as its texels: in the directions
+# that meet the floor's rectangle under the shadows, the floor's radiance baked there
+# (bilinear at the point the direction meets the floor plane, floor_height down), elsewhere
+# the panorama's cube map, texel for texel.
+FLOOR_CUBE_FRAGMENT = """
+uniform samplerCube panorama;
+uniform sampler2D floor_radiance;
+uniform vec4 floor_map;
+uniform float floor_height;
+in vec3 direction;
+out vec4 color;
+
+void main() {
+    vec3 radiance = texture(panorama, direction).rgb;
+    if (direction.y < 0.0) {
+        vec2 uv = direction.xz * (floor_height / direction.y) * floor_map.xy + floor_map.zw;
+        if (all(greaterThanEqual(uv, vec2(0.0))) && all(lessThanEqual(uv, vec2(1.0)))) {
+            radiance = texture(floor_radiance, uv).rgb;
+        }
+    }
+    color = vec4(radiance, 1.0);
+}
+"""
 
 
 def floor_shadow_fragment(shadow_slots: int) -> str:
