@@ -125,6 +125,7 @@ def _decode_seconds(files: list[Path], processes: int) -> float:
 def _fit(folder: Path, out: Path, lights: list[str]) -> tuple[float, dict]:
     """Seconds of ``lightfit fit folder --lights ...`` and the peak memory of its process
     tree."""
+    out.unlink(missing_ok=True)  # this bench's own records of the last repeat: fit anew
     command = [sys.executable, "-m", "lightfit_torch", "fit", str(folder), "--out", str(out),
                "--lights", *lights]  # fmt: skip
     seconds, memory, _ = run_measured([*command, "--no-progress"])
