@@ -337,6 +337,14 @@ def _concat(parts: Sequence[_Runs]) -> tuple[_Runs, torch.Tensor]:
     return runs.select(order), order
 
 
+def _ranges(starts: torch.Tensor, counts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The integers of the ranges [starts_k, starts_k + counts_k) one after the other, and the
+    k of each: (owner, value), each (sum of counts,)."""
+    owner = torch.repeat_interleave(torch.arange(len(counts)), counts)
+    offsets = torch.cumsum(counts, 0) - counts
+    return owner, starts[owner] + torch.arange(len(owner)) - offsets[owner]
+
+
 def _touching_runs(a: _Runs, b: _Runs) -> tuple[torch.Tensor, torch.Tensor]:
     """Every pair (i, j) of run i of ``a`` and run j of ``b`` in the same row that touch (a
     pixel of j within one column of one of i's): ``b`` is sorted and disjoint as :class:`_Runs`
@@ -351,11 +359,7 @@ def _touching_runs(a: _Runs, b: _Runs) -> tuple[torch.Tensor, torch.Tensor]:
     # The first run of b with b.end >= a.start, and past the last with b.start <= a.end.
     first = torch.searchsorted(b_end, a.row * stride + (a.start - low))
     past = torch.searchsorted(b_start, a.row * stride + (a.end - low), right=True)
-    count = (past - first).clamp_min(0)
-    i = torch.repeat_interleave(torch.arange(len(a)), count)
-    offsets = torch.cumsum(count, 0) - count
-    j = first[i] + torch.arange(len(i)) - offsets[i]
-    return i, j
+    return _ranges(first, (past - first).clamp_min(0))
 
 
 def _run_components(runs: _Runs, height: int, width: int) -> torch.Tensor:
@@ -373,10 +377,12 @@ def _run_components(runs: _Runs, height: int, width: int) -> torch.Tensor:
     firsts, seconds = [], []
     # The next row's runs (b's row moved up by one), and the same row's a turn away.
     i, j = _touching_runs(runs, turned.shifted(rows=-1))
-    firsts.append(i), seconds.append(turned_index[j] % n)
+    firsts.append(i)
+    seconds.append(turned_index[j] % n)
     side = turned_index // n != 1
     i, j = _touching_runs(runs, turned.select(side))
-    firsts.append(i), seconds.append(turned_index[side][j] % n)
+    firsts.append(i)
+    seconds.append(turned_index[side][j] % n)
     # Through the poles: a pole row's runs half a turn round, against the same row.
     for pole in {0, height - 1}:
         (mine,) = torch.nonzero(runs.row == pole, as_tuple=True)
@@ -386,7 +392,8 @@ def _run_components(runs: _Runs, height: int, width: int) -> torch.Tensor:
         half, half_index = _concat([ring.shifted(columns=width // 2 - width),
                                     ring.shifted(columns=width // 2)])  # fmt: skip
         i, j = _touching_runs(ring, half)
-        firsts.append(mine[i]), seconds.append(mine[half_index[j] % len(mine)])
+        firsts.append(mine[i])
+        seconds.append(mine[half_index[j] % len(mine)])
     first, second = torch.cat(firsts).numpy(), torch.cat(seconds).numpy()
     return torch.from_numpy(_union_labels(first, second, n))
 
@@ -445,10 +452,7 @@ def _bits(packed: np.ndarray, ys: torch.Tensor, xs: torch.Tensor) -> torch.Tenso
 
 def _expand(runs: _Runs, width: int) -> torch.Tensor:
     """The flat pixels of ``runs`` (row * W + column), in their order."""
-    lengths = runs.end - runs.start
-    offsets = torch.cumsum(lengths, 0) - lengths
-    base = runs.row * width + runs.start - offsets
-    return torch.repeat_interleave(base, lengths) + torch.arange(int(lengths.sum()))
+    return _ranges(runs.row * width + runs.start, runs.end - runs.start)[1]
 
 
 def _run_chunks(runs: _Runs, pixels: int) -> Iterator[slice]:
@@ -476,16 +480,12 @@ def _rim(
         chunk = runs.select(part)
         mine = group[part]
         # The rows above and below, from a column before each run to a column after it.
-        span = chunk.shifted(columns=-1)
-        span = _Runs(span.row, span.start, chunk.end + 1)
+        run, column = _ranges(chunk.start - 1, chunk.end - chunk.start + 2)
         ys, xs, owners = [], [], []
         for dy in (-1, 1):
-            lengths = span.end - span.start
-            offsets = torch.cumsum(lengths, 0) - lengths
-            step = torch.arange(int(lengths.sum())) - torch.repeat_interleave(offsets, lengths)
-            ys.append(torch.repeat_interleave(span.row + dy, lengths))
-            xs.append(torch.repeat_interleave(span.start, lengths) + step)
-            owners.append(torch.repeat_interleave(mine, lengths))
+            ys.append(chunk.row[run] + dy)
+            xs.append(column)
+            owners.append(mine[run])
         for x in (chunk.start - 1, chunk.end):  # beside each run, in its row
             ys.append(chunk.row)
             xs.append(x)
