@@ -380,6 +380,19 @@ def test_the_cli_s_ambient_choices_are_the_engines():
 # ----- renders -----------------------------------------------------------------------------
 
 
+def _exported(folder: Path, name: str, fmt: str, make_record) -> tuple[dict, Path, Path]:
+    """The sample ``name`` copied into ``folder``, its record (``make_record``: residual or
+    paper mode) exported as ``fmt`` into ``folder / fmt``: the record, the panorama's copy
+    and the scene file."""
+    folder.mkdir(parents=True, exist_ok=True)
+    panorama = folder / f"{name}.exr"
+    shutil.copy(SAMPLES / f"{name}.exr", panorama)
+    record = make_record(panorama, folder)
+    lines = _write([record], folder / "lights.jsonl")
+    (scene,) = export_records(lines, fmt, folder / fmt).written
+    return record, panorama, scene
+
+
 def _chromium_render(serve: Path, scene_ref: str, size: int = 64) -> dict:
     """white_sphere.html run in headless Chromium (SwiftShader WebGL) on ``serve``."""
     return run_page(serve, f"white_sphere.html?scene={scene_ref}&size={size}")
@@ -424,13 +437,8 @@ def test_threejs_white_sphere_in_residual_mode_is_the_panorama_s_ibl(serve, name
     """three.js (lights + the residual's PMREM, MeshStandardMaterial roughness 1) within 5 %
     of the exact IBL of the original panorama; the background along each light shows the
     panorama's source, not the residual's hole; the lights' shadows fall on a floor."""
-    folder = serve / name
-    folder.mkdir()
-    panorama = folder / f"{name}.exr"
-    shutil.copy(SAMPLES / f"{name}.exr", panorama)
-    record = residual_record(panorama, folder)
-    (scene,) = export_records(_write([record], folder / "lights.jsonl"), "threejs", folder).written
-    report = _chromium_render(serve, f"{name}/{scene.name}")
+    record, panorama, scene = _exported(serve / name, name, "threejs", residual_record)
+    report = _chromium_render(serve, scene.relative_to(serve).as_posix())
     error = _sphere_error(report, read_panorama(panorama).pixels)
     assert error < THREE_RESIDUAL_RMS, error
     residual = read_panorama(Path(record["environment"]["residual"])).pixels
@@ -482,14 +490,9 @@ def _pixel(pixels: torch.Tensor, direction: torch.Tensor) -> torch.Tensor:
 def test_threejs_white_sphere_in_the_paper_mode_with_its_light_probe(serve, name):
     """The paper's mode: lights + the LightProbe of ambient_sh within the record's dense
     error + 3 % of the exact IBL (no environment)."""
-    folder = serve / name
-    folder.mkdir()
-    panorama = folder / f"{name}.exr"
-    shutil.copy(SAMPLES / f"{name}.exr", panorama)
-    record = paper_record(panorama, folder)
-    (scene,) = export_records(_write([record], folder / "lights.jsonl"), "threejs", folder).written
+    record, panorama, scene = _exported(serve / name, name, "threejs", paper_record)
     assert "LightProbe" in scene.read_text()
-    report = _chromium_render(serve, f"{name}/{scene.name}")
+    report = _chromium_render(serve, scene.relative_to(serve).as_posix())
     error = _sphere_error(report, read_panorama(panorama).pixels)
     assert error < record["rel_rmse_dense"] + THREE_PAPER_MARGIN, (error, record["rel_rmse_dense"])
 
@@ -570,14 +573,8 @@ def test_cycles_white_sphere_in_residual_mode_is_the_panorama_s_ibl(tmp_path):
 
 
 def _courtyard_residual(tmp_path: Path, fmt: str) -> tuple[dict, Path, Path]:
-    """courtyard.exr (six broad sources) as a residual-mode record exported as ``fmt``: the
-    record, the panorama's copy and the scene file."""
-    panorama = tmp_path / "courtyard.exr"
-    shutil.copy(SAMPLES / "courtyard.exr", panorama)
-    record = residual_record(panorama, tmp_path)
-    lines = _write([record], tmp_path / "lights.jsonl")
-    (scene,) = export_records(lines, fmt, tmp_path / fmt).written
-    return record, panorama, scene
+    """courtyard.exr (six broad sources) as a residual-mode record exported as ``fmt``."""
+    return _exported(tmp_path, "courtyard", fmt, residual_record)
 
 
 def test_cycles_mirror_sphere_in_residual_mode_shows_the_residual(tmp_path):
@@ -653,10 +650,7 @@ def test_cycles_white_sphere_in_the_paper_mode_with_the_sh_world(tmp_path):
     python = bpy_python()
     if python is None:
         pytest.skip("bpy is not installed: `make setup-blender` (a venv of its own, ~1 GB)")
-    panorama = tmp_path / "city.exr"
-    shutil.copy(SAMPLES / "city.exr", panorama)
-    record = paper_record(panorama, tmp_path)
-    (script,) = export_records(_write([record], tmp_path / "l.jsonl"), "blender", tmp_path).written
+    record, panorama, script = _exported(tmp_path, "city", "blender", paper_record)
     error, report = cycles_sphere_error(python, script, panorama, tmp_path)
     assert error < record["rel_rmse_dense"] + CYCLES_PAPER_MARGIN, (error, record)
     expected = [
