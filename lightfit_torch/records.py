@@ -57,11 +57,14 @@ from lightfit_torch.io.layouts import direction_to_image_uv
 __all__ = [
     "BLACK_PANORAMA",
     "RECORD_START",
+    "SH_COEFFICIENTS",
     "LightSet",
     "Output",
+    "ambient_sh_of",
     "dumps",
     "error_record",
     "file_identity",
+    "finite_number",
     "fit_record",
     "identified",
     "light_set_from_record",
@@ -69,6 +72,7 @@ __all__ = [
     "read_output",
     "read_records",
     "record_identity",
+    "residual_of",
     "resume_output",
 ]
 
@@ -198,13 +202,13 @@ def dumps(record: dict[str, Any]) -> str:
         )
 
 
+def finite_number(value: Any) -> bool:
+    """Whether a JSON value is a finite number (not a bool)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def _vector(value: Any, length: int, what: str, where: str) -> list[float]:
-    if (
-        not isinstance(value, list)
-        or len(value) != length
-        or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value)
-        or not all(math.isfinite(x) for x in value)
-    ):
+    if not isinstance(value, list) or len(value) != length or not all(map(finite_number, value)):
         raise LightfitError(f"{where}: expected {what} to be a list of {length} finite numbers")
     return [float(x) for x in value]
 
@@ -227,7 +231,7 @@ def light_set_from_record(record: Any, where: str = "record") -> LightSet:
         if field not in record:
             raise LightfitError(f"{where}: missing field '{field}'")
     ka = record["ka"]
-    if not isinstance(ka, (int, float)) or isinstance(ka, bool) or not math.isfinite(ka) or ka < 0:
+    if not finite_number(ka) or ka < 0:
         raise LightfitError(f"{where}: expected 'ka' to be a non-negative number")
     ambient = _vector(record["ambient"], 3, "'ambient'", where)
     lights = record["lights"]
@@ -252,6 +256,47 @@ def light_set_from_record(record: Any, where: str = "record") -> LightSet:
         radiance=torch.tensor(radiances, dtype=torch.float32).reshape(-1, 3),
         ka=float(ka),
     )
+
+
+# Coefficients of ``ambient_sh``: the bands l = 0, 1, 2 (``frames.sh_basis``).
+SH_COEFFICIENTS = 9
+
+
+def ambient_sh_of(record: dict[str, Any], where: str) -> list[list[float]] | None:
+    """A record's ``ambient_sh`` (9 rows of RGB), None where it has none.
+
+    Raises:
+        LightfitError: one that is not 9 rows of 3 finite numbers, in one line.
+    """
+    rows = record.get("ambient_sh")
+    if rows is None:
+        return None
+    if (
+        not isinstance(rows, list)
+        or len(rows) != SH_COEFFICIENTS
+        or not all(isinstance(row, list) and len(row) == 3 and all(map(finite_number, row))
+                   for row in rows)
+    ):  # fmt: skip
+        raise LightfitError(f"{where}: expected 'ambient_sh' to be 9 rows of 3 finite numbers")
+    return [[float(x) for x in row] for row in rows]
+
+
+def residual_of(record: dict[str, Any], where: str) -> str | None:
+    """A residual-mode record's ``environment.residual`` as written; None where the record
+    has no ``environment`` (the paper's mode).
+
+    Raises:
+        LightfitError: an ``environment`` that is not an object naming a residual, in one line.
+    """
+    environment = record.get("environment")
+    if environment is None:
+        return None
+    if not isinstance(environment, dict):
+        raise LightfitError(f"{where}: expected 'environment' to be a JSON object")
+    residual = environment.get("residual")
+    if not isinstance(residual, str) or not residual:
+        raise LightfitError(f"{where}: expected 'environment.residual' to name an OpenEXR file")
+    return residual
 
 
 def read_records(path: str | Path) -> list[dict[str, Any]]:

@@ -24,14 +24,17 @@ from typing import Any
 
 from lightfit_torch.engines.conventions import SUN_ANGLE_DEG, UNIT_FACTORS
 from lightfit_torch.errors import LightfitError, UsageError
-from lightfit_torch.records import light_set_from_record
+from lightfit_torch.records import (
+    ambient_sh_of,
+    finite_number,
+    light_set_from_record,
+    residual_of,
+)
 from lightfit_torch.split import MAX_SOURCE_DEG
 
 __all__ = ["ExportLight", "ExportScene", "NoLightsError", "scene_from_record"]
 
 Vector = tuple[float, float, float]
-# Number of spherical-harmonic coefficients of ``ambient_sh`` (bands l = 0, 1, 2).
-SH_COEFFICIENTS = 9
 
 
 class NoLightsError(LightfitError):
@@ -122,10 +125,6 @@ def _vector(values: Any) -> Vector:
     return (x, y, z)
 
 
-def _number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
 def _relative_to(file: str, out_dir: str | Path) -> str:
     """``file`` (relative ones from the current directory) relative to ``out_dir``, POSIX."""
     return Path(os.path.relpath(os.path.abspath(file), os.path.abspath(out_dir))).as_posix()
@@ -136,11 +135,11 @@ def _light(light: dict[str, Any], index: int, where: str) -> ExportLight:
     d = _vector(light["direction"])
     norm = math.sqrt(sum(c * c for c in d))
     angle = light.get("angle_deg", SUN_ANGLE_DEG)
-    if not _number(angle) or not 0.0 < angle <= 360.0:
+    if not finite_number(angle) or not 0.0 < angle <= 360.0:
         raise LightfitError(f"{where}: expected light {index} 'angle_deg' in (0, 360] degrees")
     solid_angle = light.get("solid_angle_sr")
     if solid_angle is not None and (
-        not _number(solid_angle) or not 0.0 <= solid_angle <= 4 * math.pi
+        not finite_number(solid_angle) or not 0.0 <= solid_angle <= 4 * math.pi
     ):
         raise LightfitError(f"{where}: expected light {index} 'solid_angle_sr' in [0, 4 pi]")
     clipped = light.get("clipped", False)
@@ -156,36 +155,20 @@ def _light(light: dict[str, Any], index: int, where: str) -> ExportLight:
 
 
 def _ambient_sh(record: dict[str, Any], where: str) -> tuple[Vector, ...] | None:
-    rows = record.get("ambient_sh")
-    if rows is None:
-        return None
-    if (
-        not isinstance(rows, list)
-        or len(rows) != SH_COEFFICIENTS
-        or not all(
-            isinstance(row, list) and len(row) == 3 and all(map(_number, row)) for row in rows
-        )
-    ):
-        raise LightfitError(f"{where}: expected 'ambient_sh' to be 9 rows of 3 finite numbers")
-    return tuple(_vector(row) for row in rows)
+    rows = ambient_sh_of(record, where)
+    return None if rows is None else tuple(_vector(row) for row in rows)
 
 
 def _environment(record: dict[str, Any], where: str) -> tuple[str | None, float | None]:
     """The residual's path and the lights' share, or (None, None) in the paper's mode."""
-    environment = record.get("environment")
+    residual = residual_of(record, where)
     options = record.get("options")
-    asked = isinstance(options, dict) and options.get("residual") is True
-    if environment is None:
-        if asked:
+    if residual is None:
+        if isinstance(options, dict) and options.get("residual") is True:
             raise LightfitError(f"{where}: a residual-mode record needs 'environment.residual'")
         return None, None
-    if not isinstance(environment, dict):
-        raise LightfitError(f"{where}: expected 'environment' to be a JSON object")
-    residual = environment.get("residual")
-    if not isinstance(residual, str) or not residual:
-        raise LightfitError(f"{where}: expected 'environment.residual' to name an OpenEXR file")
-    share = environment.get("light_share")
-    if share is not None and not _number(share):
+    share = record["environment"].get("light_share")
+    if share is not None and not finite_number(share):
         raise LightfitError(f"{where}: expected 'environment.light_share' to be a number")
     return residual, None if share is None else float(share)
 

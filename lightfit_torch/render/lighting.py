@@ -20,7 +20,6 @@ a record without one (older records, lights of ``--lights`` fitted on the spot) 
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -30,7 +29,13 @@ import torch
 from lightfit_torch.errors import LightfitError
 from lightfit_torch.io import read_panorama
 from lightfit_torch.io.layouts import to_latlong
-from lightfit_torch.records import LightSet, light_set_from_record
+from lightfit_torch.records import (
+    LightSet,
+    ambient_sh_of,
+    finite_number,
+    light_set_from_record,
+    residual_of,
+)
 
 __all__ = [
     "SUN_ANGLE_DEG",
@@ -89,15 +94,11 @@ def _checked_angles(angles_deg: torch.Tensor, n_lights: int) -> torch.Tensor:
     return angles
 
 
-def _number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
 def _angles_of(record: dict, where: str) -> torch.Tensor:
     angles = []
     for k, light in enumerate(record["lights"]):
         angle = light.get("angle_deg", SUN_ANGLE_DEG)
-        if not _number(angle) or not MIN_ANGLE_DEG <= angle <= MAX_ANGLE_DEG:
+        if not finite_number(angle) or not MIN_ANGLE_DEG <= angle <= MAX_ANGLE_DEG:
             raise LightfitError(
                 f"{where}: light {k} 'angle_deg' must be a number of degrees from "
                 f"{MIN_ANGLE_DEG:g} to {MAX_ANGLE_DEG:g}"
@@ -107,12 +108,8 @@ def _angles_of(record: dict, where: str) -> torch.Tensor:
 
 
 def _ambient_sh_of(record: dict, where: str) -> torch.Tensor:
-    rows = record.get("ambient_sh")
-    if (
-        not isinstance(rows, list)
-        or len(rows) != 9
-        or not all(isinstance(r, list) and len(r) == 3 and all(map(_number, r)) for r in rows)
-    ):
+    rows = ambient_sh_of(record, where)
+    if rows is None:
         raise LightfitError(f"{where}: residual mode needs 'ambient_sh', 9 rows of 3 numbers")
     return torch.tensor(rows, dtype=torch.float32)
 
@@ -125,9 +122,8 @@ def residual_path(record: dict, where: str, records_path: str | None) -> str:
     Raises:
         LightfitError: the record names no residual, or no such file is found.
     """
-    environment = record["environment"]
-    path = environment.get("residual") if isinstance(environment, dict) else None
-    if not isinstance(path, str) or not path:
+    path = residual_of(record, where)
+    if path is None:
         raise LightfitError(f"{where}: 'environment' needs 'residual', the residual's path")
     if os.path.isabs(path):
         return path
