@@ -2,12 +2,13 @@ import math
 import os
 import signal
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from crashing_reader import prepare_or_die
+from crashing_reader import prepare_or_die, prepare_slowly
 from processes import descendants, running
 from synthetic import STORED_LAYOUTS, latlong_of, reproject, two_lamp_scene
 
@@ -68,6 +69,37 @@ def test_a_pool_that_breaks_between_reads_loses_no_file(tmp_path: Path) -> None:
     assert [item.path if isinstance(item, Prepared) else item["file"] for item in got] == paths
     assert isinstance(got[1], dict) and "died" in got[1]["error"]
     assert all(isinstance(item, Prepared) for i, item in enumerate(got) if i != 1)
+
+
+def test_the_fit_takes_the_cores_its_readers_leave(tmp_path: Path, monkeypatch) -> None:
+    """While every reader is still at work the fit runs on one thread (more would only spin
+    while the readers hold the cores); once the readers wait for the fit, on all of them; and
+    torch's thread count is as it was after the run."""
+    paths = _files(tmp_path, [f"p{i}.exr" for i in range(8)])
+    seen: list[int] = []
+    real = pipeline.fit_or_explain
+
+    def counted(prepared, options, normals, pause=0.0):
+        seen.append(torch.get_num_threads())
+        time.sleep(pause)
+        return real(prepared, options, normals)
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        options = FitOptions(n_lights=1, probe_faces=80, readers=2, batch_size=64)
+        monkeypatch.setattr(pipeline, "fit_or_explain", counted)
+        monkeypatch.setattr(pipeline, "reader_for", lambda options: prepare_slowly)
+        assert len(list(pipeline.fit_files(paths, options))) == len(paths)
+        assert seen[0] == 1 and torch.get_num_threads() == 2  # both readers were reading
+        # Fast readers, a slow fit: after the first group the readers have the window read.
+        seen.clear()
+        monkeypatch.setattr(pipeline, "fit_or_explain", partial(counted, pause=1.0))
+        monkeypatch.setattr(pipeline, "reader_for", lambda options: prepare)
+        assert len(list(pipeline.fit_files(paths, options))) == len(paths)
+        assert seen[-1] == 2 and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_a_failing_fit_costs_only_its_culprit(monkeypatch) -> None:

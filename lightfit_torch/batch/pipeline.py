@@ -11,6 +11,7 @@ A file that cannot be read or fitted yields an error record in its place; the ru
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import multiprocessing
 import multiprocessing.forkserver
@@ -59,6 +60,7 @@ from lightfit_torch.split import PanoramaSketch, sketch_sizes
 
 __all__ = [
     "FitOptions",
+    "Group",
     "Prepared",
     "find_work",
     "fit_entries",
@@ -459,6 +461,16 @@ def _reader_pool(workers: int) -> ProcessPoolExecutor:
     )
 
 
+class Group(list):
+    """A group of :func:`prepared_groups` (a list of its results), with ``busy_readers``: the
+    reader processes still at work on later files when it was handed over (0: none, all idle
+    or reading in this process), what the fit may leave them of the cores."""
+
+    def __init__(self, items: Iterable[Prepared | dict] = (), busy_readers: int = 0) -> None:
+        super().__init__(items)
+        self.busy_readers = busy_readers
+
+
 def prepared_groups(
     paths: Sequence[Any],
     probe_faces: int,
@@ -484,7 +496,8 @@ def prepared_groups(
     the culprit gets an error record, and a new pool takes the rest.
 
     Yields:
-        lists of consecutive results (``Prepared``, or an error record), one per path.
+        :class:`Group`\ s: lists of consecutive results (``Prepared``, or an error record), one
+        per path, each with how many readers were still busy when it was handed over.
     """
     if workers <= 1 or len(paths) < 2 * workers:
         queue, held = deque(paths), 0.0
@@ -493,7 +506,7 @@ def prepared_groups(
             while queue and len(group) < batch_size and time.perf_counter() - started < held:
                 group.append(work(queue.popleft(), probe_faces))
             handed = time.perf_counter()
-            yield group
+            yield Group(group)
             held = time.perf_counter() - handed
         return
     queue = deque(paths)
@@ -508,7 +521,8 @@ def prepared_groups(
                 pending.popleft()
                 _submit(pool, queue, pending, window, work, probe_faces)
                 if len(group) == batch_size or not (pending and pending[0][1].done()):
-                    yield group
+                    busy = min(workers, sum(not future.done() for _, future in pending))
+                    yield Group(group, busy)
                     group = []
         except BrokenProcessPool:
             pass  # what is still pending was in flight when the pool broke
@@ -518,9 +532,9 @@ def prepared_groups(
         finally:
             pool.shutdown(cancel_futures=True)
         if group:
-            yield group
+            yield Group(group)
         for path, _ in pending:
-            yield [_isolated(path, probe_faces, work)]
+            yield Group([_isolated(path, probe_faces, work)])
 
 
 def _submit(
@@ -637,6 +651,26 @@ def find_work(paths: Sequence[str], skip: Iterable[str] = ()) -> list[tuple[str,
     return unfinished(find_panoramas(paths), skip)
 
 
+@contextlib.contextmanager
+def _threads(count: int) -> Iterator[None]:
+    """torch's threads set to ``count`` meanwhile (then as they were).
+
+    The fit of a group takes the cores its readers leave (``Group.busy_readers``): with every
+    core reading, a fit on several threads only spins in its parallel regions while the
+    readers hold the cores (on 2 cores and 2 readers, the fitting process's CPU time per file
+    tripled), and with the readers idle (the fit is what they wait for) it takes them all.
+    """
+    before = torch.get_num_threads()
+    if count == before:
+        yield
+        return
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def fit_files(paths: Sequence[str], options: FitOptions) -> Iterator[dict]:
     """Records for every panorama found under ``paths``, in input order.
 
@@ -682,13 +716,15 @@ def fit_entries(
         readable, options.probe_faces, readers, window=max(4 * readers, options.batch_size),
         batch_size=options.batch_size, work=reader_for(options),
     )  # fmt: skip
+    cores = torch.get_num_threads()
     try:
         yield from (identified(record, asked) for record in due[0])
         done = 0
         for group in groups:
-            fitted = iter(
-                fit_or_explain([i for i in group if isinstance(i, Prepared)], options, normals)
-            )
+            with _threads(max(1, cores - group.busy_readers)):
+                fitted = iter(
+                    fit_or_explain([i for i in group if isinstance(i, Prepared)], options, normals)
+                )
             for item in group:
                 done += 1
                 yield identified(next(fitted) if isinstance(item, Prepared) else item, asked)
