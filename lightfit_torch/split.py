@@ -909,7 +909,6 @@ def sizes_of(directions: torch.Tensor, sources: torch.Tensor, lum: torch.Tensor)
 
 
 @lru_cache(maxsize=4)
-@lru_cache(maxsize=4)
 def _sketch_grid(height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(H W, 3) pixel directions and (H W,) solid angles of an H x W latlong image: made once
     for each size (read only)."""
@@ -918,13 +917,9 @@ def _sketch_grid(height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
     return directions, omega.reshape(-1).contiguous()
 
 
-@lru_cache(maxsize=4)
-def _sketch_grid_float(height: int, width: int) -> torch.Tensor:
-    """:func:`_sketch_grid`'s directions in float32 (to pick pixels by angle)."""
-    return _sketch_grid(height, width)[0].float()
-
-
-def sketch_sizes(directions: torch.Tensor, lum: torch.Tensor) -> list[LightSize]:
+def sketch_sizes(
+    directions: torch.Tensor, lum: torch.Tensor, compiled: bool | None = None
+) -> list[LightSize]:
     """The paper's mode: :func:`light_sizes` of fitted lights on a panorama's sketch (the
     (h, 2h) luminance of a :class:`PanoramaSketch`), the split's rule applied around each
     light alone (a few thousand pixels a light, not the whole sketch's surroundings).
@@ -935,9 +930,27 @@ def sketch_sizes(directions: torch.Tensor, lum: torch.Tensor) -> list[LightSize]
     split) that carries MIN_SOURCE_SHARE of the light, is at most MAX_SOURCE_DEG across, and
     that the light points at, is its source (its size as :class:`Source`'s). Any other light
     is as wide as the light it stands for (:func:`sizes_of`).
+
+    ``compiled``: by ``native.sketch_sizes`` (the same rule in C; default: where the kernels
+    are built), or in NumPy (this function's body: the definition the C is checked against).
     """
     directions = directions.detach().double().cpu()
     height, width = lum.shape
+    if native.built() if compiled is None else compiled:
+        grid, omega = _sketch_grid(height, width)
+        flat = lum.reshape(-1).double()
+        total = float((flat.numpy() * omega.numpy()).sum())
+        constants = (
+            SOURCE_CONTRAST, SOURCE_FLOOR, MIN_SOURCE_SHARE, math.radians(MAX_SOURCE_DEG),
+            math.cos(math.radians(MAX_SOURCE_DEG)), math.cos(math.radians(SURROUNDINGS_DEG)),
+        )  # fmt: skip
+        sizes = native.sketch_sizes(
+            flat.view(height, width), grid, omega[::width], total, directions, constants
+        ).tolist()
+        return [
+            LightSize(angle, solid, bool(clipped), None if source < 0 else int(source))
+            for angle, solid, clipped, source in sizes
+        ]  # fmt: skip
     # In NumPy: a few hundred pixels a light, where torch's per-operation cost would dominate.
     grid, omega = (x.numpy() for x in _sketch_grid(height, width))
     flat = lum.reshape(-1).double().numpy()
@@ -946,11 +959,11 @@ def sketch_sizes(directions: torch.Tensor, lum: torch.Tensor) -> list[LightSize]
     rows: list[list[float]] = []
     if total > 0:
         mean = total / (4 * math.pi)
-        # To pick pixels by angle, in float32 (by torch, on the threads it is given: NumPy's
-        # BLAS takes every core).
-        cosines = (_sketch_grid_float(height, width) @ directions.float().T).numpy()
-        reach_cos = np.float32(math.cos(math.radians(MAX_SOURCE_DEG)))
-        near_cos = np.float32(math.cos(math.radians(SURROUNDINGS_DEG)))
+        # To pick pixels by angle (by torch, on the threads it is given: NumPy's BLAS takes
+        # every core).
+        cosines = (_sketch_grid(height, width)[0] @ directions.T).numpy()
+        reach_cos = math.cos(math.radians(MAX_SOURCE_DEG))
+        near_cos = math.cos(math.radians(SURROUNDINGS_DEG))
         for index in range(len(directions)):
             # The pixels within MAX_SOURCE_DEG of the light (a few per cent of the sketch),
             # those within SURROUNDINGS_DEG among them: the rest is never looked at.

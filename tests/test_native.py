@@ -853,6 +853,21 @@ for h, w, normals in ((64, 128, probe_normals(80)[:37]), (37, 70, probe_normals(
     operator = ibl._probe_operator(h, w, grid, normals.double(), f64, torch.device("cpu"))
     moments = torch.randn(3, grid[0] * grid[1], 3, 3, generator=g, dtype=f64)
     assert torch.allclose(operator.native_product(moments), operator.torch_product(moments))
+from lightfit_torch import split
+from lightfit_torch.frames import equirect_directions
+for h in (1, 2, 64):  # a sketch of one row, and sources through the poles and the seam
+    sketch = split.PanoramaSketch(h, 2 * h)
+    planes = torch.rand(3, h, 2 * h, generator=g).numpy()
+    planes[:, 0, :3] = planes[:, -1, -1] = planes[:, -1, 0] = 500.0
+    sketch.add(planes, 0)
+    lum = sketch.image().mean(dim=-1)
+    d = torch.randn(6, 3, generator=g, dtype=f64)
+    at = equirect_directions(h, 2 * h, dtype=f64)
+    d[0], d[1] = at[0, 1], at[-1, -1] + at[-1, 0]  # at the spots
+    d = d / d.norm(dim=-1, keepdim=True)
+    for a, b in zip(split.sketch_sizes(d, lum, compiled=True),
+                    split.sketch_sizes(d, lum, compiled=False)):
+        assert a.source == b.source and abs(a.angle_deg - b.angle_deg) <= 1e-9 * b.angle_deg
 print("sanitized run clean")
 """
 

@@ -299,3 +299,51 @@ def test_the_compiled_sketch_sums_are_the_pooled_ones(monkeypatch: pytest.Monkey
             torch.zeros(3, 2, 2, dtype=torch.float64), torch.zeros(3, 2, 2),
             torch.tensor([1, 0], dtype=torch.int32), torch.tensor([0, 1], dtype=torch.int32),
         )  # fmt: skip
+
+
+def test_the_compiled_sketch_sizes_are_the_numpy_ones() -> None:
+    """``native.sketch_sizes`` (sizes.c) against the NumPy rule it stands in for, on the
+    samples' sketches and on discs on a sky: lights at each sketch's brightest pixel (on its
+    source, if it has one), at the discs and at random, so that both the sources and the
+    spread of broad lights are compared."""
+    from lightfit_torch import native
+    from lightfit_torch.split import PanoramaSketch, sketch_sizes
+
+    if not native.available():
+        pytest.skip(f"no compiled library: {native.unavailable_reason()}")
+    generator = torch.Generator().manual_seed(7)
+    centres = _separated(4, 40, generator)
+    discs, _ = _discs_on_sky(centres, 4.0, torch.tensor([[60.0] * 3, [90.0] * 3, [30.0] * 3,
+                                                          [45.0] * 3]))  # fmt: skip
+    panoramas = [load_panorama(path) for path in SAMPLES] + [discs.float()]
+    with_source = without = 0
+    for pixels in panoramas:
+        height, width, _ = pixels.shape
+        sketch = PanoramaSketch(height, width)
+        sketch.add(pixels.permute(2, 0, 1).contiguous().numpy(), 0)
+        lum = luminance(sketch.image())
+        # Off the pixels' centres: two lights placed symmetrically on the grid would tie on
+        # whole rows of pixels, each pixel's nearest light then a matter of rounding.
+        brightest = equirect_directions(*lum.shape, dtype=torch.float64).view(-1, 3)[
+            lum.reshape(-1).argmax()
+        ] + 0.003 * torch.randn(3, generator=generator, dtype=torch.float64)
+        scattered = torch.randn(5, 3, generator=generator, dtype=torch.float64)
+        for directions in (brightest[None], scattered, torch.cat((brightest[None], centres))):
+            directions = torch.nn.functional.normalize(directions, dim=1)
+            compiled = sketch_sizes(directions, lum, compiled=True)
+            reference = sketch_sizes(directions, lum, compiled=False)
+            assert [s.source for s in compiled] == [s.source for s in reference]
+            # Sums of up to H W = 32768 float64 terms in another order, and acos to an ulp.
+            for got, want in zip(compiled, reference, strict=True):
+                assert got.angle_deg == pytest.approx(want.angle_deg, rel=1e-10)
+                assert got.solid_angle_sr == pytest.approx(want.solid_angle_sr, rel=1e-10)
+                assert got.clipped == want.clipped
+            with_source += sum(s.source is not None for s in reference)
+            without += sum(s.source is None for s in reference)
+    assert with_source >= 10 and without >= 10
+    with pytest.raises(ValueError):  # a sketch of odd width
+        native.sketch_sizes(
+            torch.zeros(2, 3, dtype=torch.float64), torch.zeros(6, 3, dtype=torch.float64),
+            torch.zeros(2, dtype=torch.float64), 0.0, torch.zeros(1, 3, dtype=torch.float64),
+            (4.0, 2.0, 0.002, 0.4, 0.9, 0.95),
+        )  # fmt: skip

@@ -319,7 +319,8 @@ def fit_prepared(
     normals = probe_normals(options.probe_faces) if normals is None else normals
     targets = torch.stack([p.targets for p in prepared])
     dense_targets = torch.stack([p.dense_targets for p in prepared])
-    if options.n_lights == AUTO_LIGHTS:
+    auto = options.n_lights == AUTO_LIGHTS
+    if auto:
         counted = fit_light_count(
             targets, normals, dense_targets, options.max_error,
             options.max_lights or DEFAULT_MAX_LIGHTS, options.ka, backend=options.solver,
@@ -342,14 +343,17 @@ def fit_prepared(
              float(dense[i]), int(fit.iterations[i]), bool(fit.converged[i]), None)
             for i in range(len(prepared))
         ]  # fmt: skip
+        # Every panorama's at once: the same N lights each.
+        left = _left_by(dense_targets, fit.directions, fit.radiance)
     return [
         fit_record(
             p.path, p.width, p.height, options.ka, ambient, directions, radiance, rel_rmse,
             rel_rmse_dense, iterations, converged, _warnings(p), p.projection, light_count,
-            sizes=_sizes(p, directions), ambient_sh=_left_by(p.dense_targets, directions, radiance),
+            sizes=_sizes(p, directions),
+            ambient_sh=_left_by(p.dense_targets, directions, radiance) if auto else left[i],
         )  # fmt: skip
-        for p, (ambient, directions, radiance, rel_rmse, rel_rmse_dense, iterations, converged,
-                light_count) in zip(prepared, results, strict=True)
+        for i, (p, (ambient, directions, radiance, rel_rmse, rel_rmse_dense, iterations,
+                    converged, light_count)) in enumerate(zip(prepared, results, strict=True))
     ]  # fmt: skip
 
 
@@ -365,11 +369,12 @@ def _sizes(prepared: Prepared, directions: torch.Tensor) -> list[dict[str, Any]]
 
 
 def _left_by(dense_targets: torch.Tensor, directions: torch.Tensor, radiance: torch.Tensor):
-    """(9, 3) ``ambient_sh`` of the paper's mode: the SH of what the fitted lights leave of
-    the true IBL, on the dense normals (the lights unchanged)."""
+    """(..., 9, 3) ``ambient_sh`` of the paper's mode: the SH of what the fitted lights leave of
+    the true IBL, on the dense normals (the lights unchanged); dense_targets (..., D, 3),
+    directions and radiance (..., N, 3)."""
     normals = _dense_normals().double()
     lights = shade(
-        normals, normals.new_zeros(3), directions.detach().double(),
+        normals, normals.new_zeros(directions.shape[:-2] + (3,)), directions.detach().double(),
         radiance.detach().double().clamp_min(0.0), 0.0,
     )  # fmt: skip
     return ambient_sh(dense_targets.double() - lights)  # the dense normals in float64
@@ -496,8 +501,9 @@ def prepared_groups(
     the culprit gets an error record, and a new pool takes the rest.
 
     Yields:
-        :class:`Group`\ s: lists of consecutive results (``Prepared``, or an error record), one
-        per path, each with how many readers were still busy when it was handed over.
+        one :class:`Group` after another: lists of consecutive results (``Prepared``, or an
+        error record), one per path, each with how many readers were still busy when it was
+        handed over.
     """
     if workers <= 1 or len(paths) < 2 * workers:
         queue, held = deque(paths), 0.0

@@ -39,6 +39,7 @@ from lightfit_torch.native.kernels import (
     probe,
     probe_plan,
     run_lm,
+    sketch_sizes,
 )
 
 __all__ = [
@@ -53,5 +54,6 @@ __all__ = [
     "probe",
     "probe_plan",
     "run_lm",
+    "sketch_sizes",
     "unavailable_reason",
 ]

@@ -50,7 +50,7 @@ __all__ = [
 
 SOURCE = Path(__file__).with_name("projected.c")
 # Every source of the library, compiled together.
-SOURCES = (SOURCE, Path(__file__).with_name("probe.c"))
+SOURCES = (SOURCE, Path(__file__).with_name("probe.c"), Path(__file__).with_name("sizes.c"))
 # Reassociation lets the compiler vectorise the dot products, and contraction fuse their
 # multiply-adds (which ISO C mode leaves apart: 25 % of an evaluation); NaN and infinity keep
 # their IEEE meaning (no -ffinite-math-only): failed solves are detected by their NaNs.
@@ -291,6 +291,11 @@ def _declare(library: ctypes.CDLL) -> None:
     ]  # fmt: skip
     library.lf_box_sums.restype = ctypes.c_int
     library.lf_box_sums.argtypes = [i32, i32, pointer, pointer, pointer, i32, i32, pointer]
+    library.lf_sketch_sizes.restype = ctypes.c_int
+    library.lf_sketch_sizes.argtypes = [
+        i32, i32, pointer, pointer, pointer, f64, i32, pointer, f64, f64, f64, f64, f64, f64,
+        pointer,
+    ]  # fmt: skip
     library.lf_probe.restype = ctypes.c_int
     library.lf_probe.argtypes = [
         i64, i32, i32, pointer, pointer, pointer, i64, pointer, pointer, i64, pointer, pointer,

@@ -37,6 +37,7 @@ __all__ = [
     "probe",
     "probe_plan",
     "run_lm",
+    "sketch_sizes",
 ]
 
 # Statuses of projected.c's entry points.
@@ -529,6 +530,59 @@ def box_sums(
     _check(required().lf_box_sums(
         n, k, pointers[0], pointers[1], pointers[2], bins_rows, bins_cols, pointers[3]
     ), "box_sums")  # fmt: skip
+
+
+def sketch_sizes(
+    lum: torch.Tensor,
+    grid: torch.Tensor,
+    omega: torch.Tensor,
+    total: float,
+    directions: torch.Tensor,
+    rule: tuple[float, float, float, float, float, float],
+) -> torch.Tensor:
+    """``split.sketch_sizes`` by ``sizes.c``: the sizes of N lights on a sketch.
+
+    Args:
+        lum: (H, W) float64 luminance of the sketch (W = 2 H); grid: (H W, 3) float64 its
+            pixel directions; omega: (H,) float64 the solid angle of a pixel of each row.
+        total: the sketch's sum of luminance times solid angle (>= 0).
+        directions: (N, 3) float64 unit vectors towards the lights.
+        rule: the split's constants: contrast, floor, min_share, the largest source's
+            diameter (radians), and the cosines of the reach and of the surroundings.
+
+    Returns:
+        (N, 4) float64: per light angle_deg, solid_angle_sr, clipped (0 or 1) and the index
+        of its source in the sketch's table of sources (-1: none).
+
+    Raises:
+        ValueError: an argument of the wrong dtype, shape or range.
+    """
+    lum = _tensor("lum", lum, "float", 2)
+    grid, omega = _tensor("grid", grid, "float", 2), _tensor("omega", omega, "float", 1)
+    directions = _tensor("directions", directions, "float", 2)
+    height, width = lum.shape
+    _size("the sketch's rows", height, 1)
+    if width < 2 or width % 2 or height * width > _INT32_MAX:
+        raise ValueError(f"native: the sketch must be (H, W) with W even, got {tuple(lum.shape)}")
+    _shape("grid", grid, (height * width, 3), "(H W, 3)")
+    _shape("omega", omega, (height,), "(H,)")
+    n_lights = directions.shape[0]
+    _shape("directions", directions, (n_lights, 3), "(N, 3)")
+    constants = [_finite("rule", value) for value in rule]
+    total = _finite("total", total, 0.0)
+    lum, grid = _copy(lum, torch.float64), _copy(grid, torch.float64)
+    omega, directions = _copy(omega, torch.float64), _copy(directions, torch.float64)
+    out = torch.empty(n_lights, 4, dtype=torch.float64)
+    pointers = _pointers(
+        (lum, torch.float64, (height, width)), (grid, torch.float64, (height * width, 3)),
+        (omega, torch.float64, (height,)), (directions, torch.float64, (n_lights, 3)),
+        (out, torch.float64, (n_lights, 4)),
+    )  # fmt: skip
+    _check(required().lf_sketch_sizes(
+        height, width, pointers[0], pointers[1], pointers[2], total, n_lights, pointers[3],
+        *constants, pointers[4],
+    ), "sketch_sizes")  # fmt: skip
+    return out
 
 
 @dataclass(frozen=True)
