@@ -431,6 +431,29 @@ def test_first_lobes_match_the_torch_version() -> None:
     assert _firsts_torch(flat, everything, 3).tolist() == [[0, 0, 0], [0, 0, 0]]
 
 
+def test_the_judge_s_errors_are_the_torch_ones() -> None:
+    """``native.shade_errors`` against ``dense.dense_squared_error`` (the definition), per
+    problem: lights on both sides of the normals, zero lights, and problems sharing targets."""
+    from lightfit_torch.dense import dense_normals, dense_squared_error
+
+    generator = torch.Generator().manual_seed(21)
+    normals = dense_normals(F64)
+    targets = torch.rand(3, normals.shape[0], 3, generator=generator, dtype=F64)
+    for n_lights, ka in ((0, 1.0), (1, 0.0), (4, 1.0), (9, 0.5)):
+        which = torch.tensor([0, 2, 2, 1, 0])
+        linear = torch.rand(5, 1 + n_lights, 3, generator=generator, dtype=F64)
+        directions = torch.randn(5, n_lights, 3, generator=generator, dtype=F64)
+        directions = directions / directions.norm(dim=-1, keepdim=True)
+        got = native.shade_errors(normals, targets, which, linear, directions, ka)
+        want = dense_squared_error(
+            targets[which], linear[:, 0], directions, linear[:, 1:], ka, normals
+        )  # fmt: skip
+        # Sums of 3 D = 7686 squares in another order: a few thousand roundings at most.
+        torch.testing.assert_close(got, want, rtol=1e4 * U64, atol=0)
+    with pytest.raises(ValueError, match="which must"):
+        native.shade_errors(normals, targets, torch.tensor([3]), linear[:1], directions[:1], 1.0)
+
+
 @pytest.mark.parametrize("n_lights", [2, 4])
 def test_fit_lights_is_as_good_by_either_solver(monkeypatch, n_lights: int) -> None:
     targets = _targets(48, n_lights, seed=30 + n_lights).float()
@@ -853,6 +876,15 @@ for h, w, normals in ((64, 128, probe_normals(80)[:37]), (37, 70, probe_normals(
     operator = ibl._probe_operator(h, w, grid, normals.double(), f64, torch.device("cpu"))
     moments = torch.randn(3, grid[0] * grid[1], 3, 3, generator=g, dtype=f64)
     assert torch.allclose(operator.native_product(moments), operator.torch_product(moments))
+from lightfit_torch.dense import dense_squared_error
+at = probe_normals(80, dtype=f64)[:37]
+truth = torch.rand(3, 37, 3, generator=g, dtype=f64)
+lights = torch.randn(5, 3, 3, generator=g, dtype=f64)
+lights = lights / lights.norm(dim=-1, keepdim=True)
+linear = torch.rand(5, 4, 3, generator=g, dtype=f64)
+errors = native.shade_errors(at, truth, which, linear, lights, 1.0)
+assert torch.allclose(errors, dense_squared_error(
+    truth[which], linear[:, 0], lights, linear[:, 1:], 1.0, at))
 from lightfit_torch import split
 from lightfit_torch.frames import equirect_directions
 for h in (1, 2, 64):  # a sketch of one row, and sources through the poles and the seam

@@ -39,6 +39,7 @@ from lightfit_torch.native.kernels import (
     probe,
     probe_plan,
     run_lm,
+    shade_errors,
     sketch_sizes,
 )
 
@@ -54,6 +55,7 @@ __all__ = [
     "probe",
     "probe_plan",
     "run_lm",
+    "shade_errors",
     "sketch_sizes",
     "unavailable_reason",
 ]

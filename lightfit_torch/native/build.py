@@ -50,7 +50,7 @@ __all__ = [
 
 SOURCE = Path(__file__).with_name("projected.c")
 # Every source of the library, compiled together.
-SOURCES = (SOURCE, Path(__file__).with_name("probe.c"), Path(__file__).with_name("sizes.c"))
+SOURCES = (SOURCE, *(Path(__file__).with_name(name) for name in ("probe.c", "sizes.c", "shade.c")))
 # Reassociation lets the compiler vectorise the dot products, and contraction fuse their
 # multiply-adds (which ISO C mode leaves apart: 25 % of an evaluation); NaN and infinity keep
 # their IEEE meaning (no -ffinite-math-only): failed solves are detected by their NaNs.
@@ -296,6 +296,8 @@ def _declare(library: ctypes.CDLL) -> None:
         i32, i32, pointer, pointer, pointer, f64, i32, pointer, f64, f64, f64, f64, f64, f64,
         pointer,
     ]  # fmt: skip
+    library.lf_shade_errors.restype = ctypes.c_int
+    library.lf_shade_errors.argtypes = [i64, i32, i32, i64, *[pointer] * 5, f64, pointer]
     library.lf_probe.restype = ctypes.c_int
     library.lf_probe.argtypes = [
         i64, i32, i32, pointer, pointer, pointer, i64, pointer, pointer, i64, pointer, pointer,

@@ -37,6 +37,7 @@ __all__ = [
     "probe",
     "probe_plan",
     "run_lm",
+    "shade_errors",
     "sketch_sizes",
 ]
 
@@ -530,6 +531,58 @@ def box_sums(
     _check(required().lf_box_sums(
         n, k, pointers[0], pointers[1], pointers[2], bins_rows, bins_cols, pointers[3]
     ), "box_sums")  # fmt: skip
+
+
+def shade_errors(
+    normals: torch.Tensor,
+    targets: torch.Tensor,
+    which: torch.Tensor,
+    linear: torch.Tensor,
+    directions: torch.Tensor,
+    ka: float,
+) -> torch.Tensor:
+    """``dense.dense_squared_error`` of the default model by ``shade.c``, for many lights.
+
+    Args:
+        normals: (P, 3) unit normals; targets: (T, P, 3) true probe radiances at them.
+        which: (count,) integer, the targets of each problem (in [0, T)).
+        linear: (count, 1 + N, 3) each problem's ambient, then its lights' radiance.
+        directions: (count, N, 3) unit vectors towards its lights.
+        ka: the ambient coefficient.
+
+    Returns:
+        (count,) float64: each problem's squared error, summed over normals and channels.
+
+    Raises:
+        ValueError: an argument of the wrong dtype, shape or range.
+    """
+    normals = _tensor("normals", normals, "float", 2)
+    targets, which = _tensor("targets", targets, "float", 3), _tensor("which", which, "int", 1)
+    linear = _tensor("linear", linear, "float", 3)
+    directions = _tensor("directions", directions, "float", 3)
+    n_points, count, n_lights = normals.shape[0], which.shape[0], directions.shape[1]
+    _size("P (normals.shape[0])", n_points, 1)
+    _shape("normals", normals, (n_points, 3), "(P, 3)")
+    n_targets = targets.shape[0]
+    _size("T (targets.shape[0])", n_targets, 1)
+    _shape("targets", targets, (n_targets, n_points, 3), "(T, P, 3)")
+    _shape("directions", directions, (count, n_lights, 3), "(count, N, 3)")
+    _shape("linear", linear, (count, 1 + n_lights, 3), "(count, 1 + N, 3)")
+    _indices("which", which, n_targets, "targets")
+    ka = _finite("ka", ka)
+    normals, targets = _copy(normals, torch.float64), _copy(targets, torch.float64)
+    which, linear = _copy(which, torch.int64), _copy(linear, torch.float64)
+    directions = _copy(directions, torch.float64)
+    out = torch.empty(count, dtype=torch.float64)
+    pointers = _pointers(
+        (normals, torch.float64, (n_points, 3)), (targets, torch.float64, (n_targets, n_points, 3)),
+        (which, torch.int64, (count,)), (linear, torch.float64, (count, 1 + n_lights, 3)),
+        (directions, torch.float64, (count, n_lights, 3)), (out, torch.float64, (count,)),
+    )  # fmt: skip
+    _check(required().lf_shade_errors(
+        count, n_points, n_lights, n_targets, *pointers[:5], ka, pointers[5]
+    ), "shade_errors")  # fmt: skip
+    return out
 
 
 def sketch_sizes(

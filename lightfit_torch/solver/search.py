@@ -26,6 +26,7 @@ from typing import NamedTuple
 
 import torch
 
+from lightfit_torch import native
 from lightfit_torch.dense import dense_squared_error
 from lightfit_torch.model import LightModel
 from lightfit_torch.solver import driver
@@ -236,10 +237,18 @@ def search(
 JUDGE_CHUNK = 64
 
 
-def _judged(refined: Solved, judge: Judge, ka: torch.Tensor, model: LightModel, alive: int):
+def _judged(
+    refined: Solved, judge: Judge, ka: torch.Tensor, model: LightModel, alive: int, backend: str
+) -> torch.Tensor:
     """(count,) squared error of each refined start's lights (the linear part optimal on the
-    probe points) on the judge's normals against its targets (``dense.dense_squared_error``)."""
+    probe points) on the judge's normals against its targets (``dense.dense_squared_error``;
+    with the compiled kernel, its copy ``native.shade_errors``)."""
     which = torch.arange(refined.cost.shape[0], device=refined.cost.device) // alive
+    if backend == "native":  # the default model (backends.choose)
+        return native.shade_errors(
+            judge.normals, judge.targets, which, refined.linear, refined.directions,
+            float(ka.item()),
+        )  # fmt: skip
     scores = []
     for first in range(0, which.shape[0], JUDGE_CHUNK):
         part = slice(first, first + JUDGE_CHUNK)
@@ -309,7 +318,7 @@ def _search_block(
         backend, normals, targets, panorama.repeat_interleave(alive), directions, shape,
         damping, iterations, ka_value, plan[-1].until, effort.tolerance, model,
     )  # fmt: skip
-    scores = refined.cost if judge is None else _judged(refined, judge, ka, model, alive)
+    scores = refined.cost if judge is None else _judged(refined, judge, ka, model, alive, backend)
     # A failed start (NaN: its linear solve broke down) never wins: argmin would take a NaN.
     scores = torch.where(scores.isnan(), torch.inf, scores)
     winner = scores.view(batch, alive).argmin(dim=1) + alive * panorama
