@@ -561,9 +561,11 @@ class _ProbeOperator:
         self.gather = _csr(normal, torch.arange(len(cell)), ones, (n_normals, len(cell)))
         # For native.probe, by cell boundary (prefix index) then normal: p where a run of
         # normal p ends (+n_p), -1 - p where one starts (-n_p); the crossed normals by cell.
-        prefix, normal = torch.nonzero(edges.T, as_tuple=True)
-        signed = torch.where(edges.T[prefix, normal] < 0, normal, -1 - normal)
-        cell, crossing = torch.nonzero(crossed.T, as_tuple=True)
+        # (The entries of the row-major nonzeros, reordered: nonzero of a transposed view
+        # took ten times as long, a third of a reader's first file.)
+        prefix, normal = _by_column(*torch.nonzero(edges, as_tuple=True), n_normals)
+        signed = torch.where(edges[normal, prefix] < 0, normal, -1 - normal)
+        cell, crossing = _by_column(*torch.nonzero(crossed, as_tuple=True), n_normals)
         self.plan = native.probe_plan(
             n_cells, normals64, _starts(prefix, n_cells + 1), signed, _starts(cell, n_cells),
             crossing, _antipodes(normals64, lit, crossed),
@@ -602,6 +604,13 @@ class _ProbeOperator:
         crossed = torch.relu_(_sparse_product(self.crossed, columns.to(self.crossed.dtype)))
         radiance += _sparse_product(self.gather, crossed)
         return (radiance / math.pi).view(-1, batch, 3).transpose(0, 1)
+
+
+def _by_column(row: torch.Tensor, column: torch.Tensor, rows: int) -> tuple[torch.Tensor, ...]:
+    """The (row, column) entries of a row-major nonzero as (column, row), in column-major
+    order: ``torch.nonzero(matrix.T)``'s result."""
+    order = torch.argsort(column * rows + row)
+    return column[order], row[order]
 
 
 def _antipodes(normals: torch.Tensor, lit: torch.Tensor, crossed: torch.Tensor) -> torch.Tensor:

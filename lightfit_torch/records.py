@@ -148,16 +148,18 @@ def fit_record(
     sized = [{}] * len(order) if sizes is None else [dict(sizes[k]) for k in order.tolist()]
     uv = direction_to_image_uv(projection, directions)
     az_el = torch.rad2deg(direction_to_azimuth_elevation(directions))
+    # One conversion to Python floats for every light's fields (not one per field).
+    rows = torch.cat((directions, uv, az_el, radiance), dim=-1).tolist()
     lights = [
         {
-            "direction": _floats(directions[k]),
-            "uv": _floats(uv[k]),
-            "azimuth_deg": float(az_el[k, 0]),
-            "elevation_deg": float(az_el[k, 1]),
-            "rgb": _floats(radiance[k]),
+            "direction": row[0:3],
+            "uv": row[3:5],
+            "azimuth_deg": row[5],
+            "elevation_deg": row[6],
+            "rgb": row[7:10],
             **sized[k],
         }
-        for k in range(directions.shape[0])
+        for k, row in enumerate(rows)
     ]
     record: dict[str, Any] = {
         "file": file,

@@ -95,7 +95,13 @@ def search_effort(n_lights: int) -> Effort:
         # Five survivors, not four: at N = 4 on the first 56 views the worst ratio fell from
         # 1.10 to 1.009 (one pair had been 10 % above scipy's best, one other 5 %); all 80
         # within 5 % (worst 1.011), as with six, for a tenth less time.
-        return Effort(n_random=8, keep=5)
+        # The five are narrowed on 320 points until 25 iterations and the best two finish on
+        # all 1280 (at most 5 iterations more; the five's refinement on 1280 had been 98 %
+        # of the work): 3.2 times as fast (bench/fit_throughput.py), and on the 24 views of
+        # seed 0 the same worst ratio (1.009) and median (1.0000).
+        return Effort(
+            n_random=8, keep=5, narrow_points=320, narrow_until=25, narrow_keep=2
+        )  # fmt: skip
     if n_lights > GROW_AFTER:
         # fit.fit_lights adds the fit of N - 1 grown by one light as a start: that start
         # carries the search, and the 16 starts of N = 4 look for a better basin besides.
