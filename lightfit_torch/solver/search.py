@@ -123,9 +123,12 @@ def search_effort(n_lights: int) -> Effort:
     # the 320 points (61 of the first 64 views against 62, 4 kept).
     # Long runs of few starts: the kernel's blocks are single panoramas, which share out
     # evenly.
+    # Narrowed on 480 points instead, 3 going on to all 1280 rather than 5: on the 24 views of
+    # seed 0 all within 5 % (worst 1.047, median 0.998) where the 320 and 5 had one at 1.067
+    # (median 0.999), and 6 % faster (9.1 against 9.7 ms a fit in a batch, one thread).
     return Effort(
         n_random=48, screen_points=120, halve_after=0, prune_after=10, keep=16,
-        narrow_points=320, narrow_until=50, narrow_keep=5, max_iterations=120, native_block=1,
+        narrow_points=480, narrow_until=50, narrow_keep=3, max_iterations=120, native_block=1,
     )  # fmt: skip
 
 
