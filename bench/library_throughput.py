@@ -9,10 +9,13 @@ memory is that of the command's whole process tree (itself, its reader processes
 forkserver), sampled from /proc (``_memory.py``).
 
     python bench/library_throughput.py [--small 64] [--large 512] [--repeats 3]
-        [--lights 4 | --lights 'auto --max-error 0.02'] [--height 2048]
+        [--lights 4 [--lights 8 | --lights 'auto --max-error 0.02' ...]] [--height 2048]
+        [--readers K]
 
-``--height 2048`` makes the files 4K (the samples scaled, half-float PIZ). Beside the rates it
-prints the CPU seconds per file of each stage on one thread (decode, probe step, fit).
+``--height 2048`` makes the files 4K (the samples scaled, half-float PIZ). Per ``--lights``
+(each flag one light count; default 4) it prints the rates, their ratio and the CPU seconds
+per file of each stage on one thread (decode, probe step, fit). ``--readers K`` is passed to
+the command (default: its own, one per core).
 
 Each of the four timings is the median of ``--repeats`` runs, taken in turns (fit small, fit
 large, decode small, decode large, again), so a machine shared with other work disturbs the
@@ -122,49 +125,35 @@ def _decode_seconds(files: list[Path], processes: int) -> float:
         return time.perf_counter() - start
 
 
-def _fit(folder: Path, out: Path, lights: list[str]) -> tuple[float, dict]:
+def _fit(folder: Path, out: Path, lights: list[str], readers: int | None) -> tuple[float, dict]:
     """Seconds of ``lightfit fit folder --lights ...`` and the peak memory of its process
     tree."""
     out.unlink(missing_ok=True)  # this bench's own records of the last repeat: fit anew
     command = [sys.executable, "-m", "lightfit_torch", "fit", str(folder), "--out", str(out),
                "--lights", *lights]  # fmt: skip
+    if readers is not None:
+        command += ["--readers", str(readers)]
     seconds, memory, _ = run_measured([*command, "--no-progress"])
     return seconds, memory
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--small", type=int, default=64)
-    parser.add_argument("--large", type=int, default=512)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument(
-        "--lights", default="4", help="what follows the command's --lights, e.g. 8 or "
-        "'auto --max-error 0.02'",
-    )  # fmt: skip
-    parser.add_argument(
-        "--height", type=int, default=512,
-        help="the files' height: 512 copies the 1K samples, more scales them (2048: 4K)",
-    )  # fmt: skip
-    args = parser.parse_args()
-    lights = args.lights.split()
-    cores = os.cpu_count() or 1
+def _measure(
+    asked: str, args: argparse.Namespace, cores: int, sources: list[Path], small: list[Path],
+    large: list[Path], scratch: Path,
+) -> dict:
+    """The rates of ``lightfit fit --lights asked`` against decoding, as ``main`` prints them."""
+    lights = asked.split()
     runs: dict[str, list[float]] = {
         "fit_small": [], "fit_large": [], "decode_small": [], "decode_large": []
     }  # fmt: skip
-    with tempfile.TemporaryDirectory() as scratch:
-        sources = SAMPLES
-        if args.height != 512:
-            sources = _scaled_samples(Path(scratch) / "scaled", args.height)
-        small = _library(Path(scratch) / "small", args.small, sources)
-        large = _library(Path(scratch) / "large", args.large, sources)
-        stages = _stage_seconds(sources, lights)
-        for _ in range(args.repeats):
-            small_out, large_out = Path(scratch) / "small.jsonl", Path(scratch) / "large.jsonl"
-            runs["fit_small"].append(_fit(small[0].parent, small_out, lights)[0])
-            seconds, memory = _fit(large[0].parent, large_out, lights)
-            runs["fit_large"].append(seconds)
-            runs["decode_small"].append(_decode_seconds(small, cores))
-            runs["decode_large"].append(_decode_seconds(large, cores))
+    stages = _stage_seconds(sources, lights)
+    for _ in range(args.repeats):
+        small_out, large_out = scratch / "small.jsonl", scratch / "large.jsonl"
+        runs["fit_small"].append(_fit(small[0].parent, small_out, lights, args.readers)[0])
+        seconds, memory = _fit(large[0].parent, large_out, lights, args.readers)
+        runs["fit_large"].append(seconds)
+        runs["decode_small"].append(_decode_seconds(small, cores))
+        runs["decode_large"].append(_decode_seconds(large, cores))
     extra = args.large - args.small
 
     def rates(pick) -> tuple[float, float]:
@@ -174,12 +163,13 @@ def main() -> int:
 
     fit_rate, decode_rate = rates(statistics.median)
     best_fit, best_decode = rates(min)
-    report = {
+    return {
         "benchmark": "library_throughput",
         "cores": cores,
+        "readers": args.readers,
         "files": [args.small, args.large],
         "size": [2 * args.height, args.height],
-        "lights": args.lights,
+        "lights": asked,
         "cpu_seconds_per_file_one_thread": stages,
         "fit_marginal_files_per_second": fit_rate,
         "decode_only_marginal_files_per_second": decode_rate,
@@ -192,6 +182,36 @@ def main() -> int:
         "fit_memory_large": memory,
         "runs_seconds": runs,
     }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--small", type=int, default=64)
+    parser.add_argument("--large", type=int, default=512)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--lights", action="append", help="what follows the command's --lights, e.g. 8 or "
+        "'auto --max-error 0.02' (repeat the flag for several; default 4)",
+    )  # fmt: skip
+    parser.add_argument("--readers", type=int, default=None, help="the command's --readers")
+    parser.add_argument(
+        "--height", type=int, default=512,
+        help="the files' height: 512 copies the 1K samples, more scales them (2048: 4K)",
+    )  # fmt: skip
+    args = parser.parse_args()
+    cores = os.cpu_count() or 1
+    reports = []
+    with tempfile.TemporaryDirectory() as scratch:
+        sources = SAMPLES
+        if args.height != 512:
+            sources = _scaled_samples(Path(scratch) / "scaled", args.height)
+        small = _library(Path(scratch) / "small", args.small, sources)
+        large = _library(Path(scratch) / "large", args.large, sources)
+        for asked in args.lights or ["4"]:
+            reports.append(_measure(asked, args, cores, sources, small, large, Path(scratch)))
+    report = reports[0] if len(reports) == 1 else {
+        "benchmark": "library_throughput", "by_lights": reports
+    }  # fmt: skip
     print(json.dumps(report, indent=1))
     return 0
 

@@ -21,7 +21,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from functools import lru_cache, partial
@@ -476,6 +476,12 @@ class Group(list):
         self.busy_readers = busy_readers
 
 
+# How long a group read by reader processes waits for more files (at most ``batch_size``): a
+# fit of one or two panoramas costs twice the CPU per file of one of sixteen (the search's
+# per-call work), CPU the readers then lack. At 80 files a second a quarter second gathers 20.
+GATHER_SECONDS = 0.25
+
+
 def prepared_groups(
     paths: Sequence[Any],
     probe_faces: int,
@@ -489,11 +495,13 @@ def prepared_groups(
     ``paths`` are what ``work`` takes for a file: its path, or (residual mode) a
     ``residual.ResidualJob``, whose ``str`` is its path.
 
-    A group is the next file as soon as it is read, with the files after it that are read
-    by then, never waiting for one more (at most ``batch_size``): files are fitted as they
-    come, and together where reading outpaces fitting. Read in this process (one worker, or
-    fewer than two files per worker), a group is read for as long as the caller took over the
-    last one (its fit), so that fitting one file at a time never costs more than the reading.
+    A group is the next file as soon as it is read, with the files after it that are read by
+    then or within :data:`GATHER_SECONDS` of it (at most ``batch_size``): files are fitted
+    as they come, together where reading outpaces fitting, and where fitting is the faster
+    in groups large enough that the fit's CPU per file is near its least. Read in this
+    process (one worker, or fewer than two files per worker), a group is read for as long as
+    the caller took over the last one (its fit), so that fitting one file at a time never
+    costs more than the reading.
 
     At most ``window`` files are in flight, so memory stays bounded whatever the number of
     files. A reader process that dies (a decoder crash on a hostile file) breaks the pool: the
@@ -522,14 +530,19 @@ def prepared_groups(
         pool = _reader_pool(workers)
         try:
             _submit(pool, queue, pending, window, work, probe_faces)
+            started = 0.0
             while pending:
                 group.append(_from_portable(pending[0][1].result()))
                 pending.popleft()
                 _submit(pool, queue, pending, window, work, probe_faces)
-                if len(group) == batch_size or not (pending and pending[0][1].done()):
-                    busy = min(workers, sum(not future.done() for _, future in pending))
-                    yield Group(group, busy)
-                    group = []
+                started = started or time.perf_counter()  # when the group's first file came
+                if len(group) < batch_size and pending:
+                    left = GATHER_SECONDS - (time.perf_counter() - started)
+                    if pending[0][1].done() or (left > 0 and wait([pending[0][1]], left).done):
+                        continue
+                busy = min(workers, sum(not future.done() for _, future in pending))
+                yield Group(group, busy)
+                group, started = [], 0.0
         except BrokenProcessPool:
             pass  # what is still pending was in flight when the pool broke
         except BaseException:  # interrupted, or closed early: nothing more is wanted
