@@ -16,3 +16,8 @@ def prepare_or_die(path: str, probe_faces: int):
 def prepare_slowly(path: str, probe_faces: int):
     time.sleep(0.4)  # a large file: the readers are still at work when a fit begins
     return prepare(path, probe_faces)
+
+
+def prepare_briskly(path: str, probe_faces: int):
+    time.sleep(0.05)  # a file a twentieth of a second: one reader's rate of 1K files
+    return prepare(path, probe_faces)

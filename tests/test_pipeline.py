@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from crashing_reader import prepare_or_die, prepare_slowly
+from crashing_reader import prepare_briskly, prepare_or_die, prepare_slowly
 from processes import descendants, running
 from synthetic import STORED_LAYOUTS, latlong_of, reproject, two_lamp_scene
 
@@ -100,6 +100,22 @@ def test_the_fit_takes_the_cores_its_readers_leave(tmp_path: Path, monkeypatch) 
         assert seen[-1] == 2 and torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+def test_files_read_while_a_group_waits_are_fitted_with_it(tmp_path: Path, monkeypatch) -> None:
+    """Readers slower than the fit: a group waits up to GATHER_SECONDS after its first file
+    for more, rather than fitting each file or two as it comes (24 files at 40 a second:
+    two or three groups, where one per pair of files was the rule before)."""
+    paths = _files(tmp_path, [f"p{i}.exr" for i in range(24)])
+    sizes: list[int] = []
+    monkeypatch.setattr(pipeline, "GATHER_SECONDS", 1.0)
+    groups = pipeline.prepared_groups(paths, 80, 2, 64, 64, prepare_briskly)
+    got = [item for group in groups if not sizes.append(len(group)) for item in group]
+    assert [item.path for item in got] == paths
+    assert len(sizes) <= 4, sizes
+    assert all(isinstance(group, pipeline.Group) for group in pipeline.prepared_groups(
+        paths[:4], 80, 2, 64, 2, prepare_briskly
+    ))  # fmt: skip
 
 
 def test_a_failing_fit_costs_only_its_culprit(monkeypatch) -> None:

@@ -1,6 +1,7 @@
-"""The compiled kernels (``projected.c``, ``probe.c``), compiled on first use and cached per
-machine: :mod:`~lightfit_torch.native.build` compiles, caches, trusts and loads the library,
-:mod:`~lightfit_torch.native.kernels` holds the bindings, re-exported here.
+"""The compiled kernels (``projected.c``, ``probe.c``, ``sizes.c``, ``shade.c``), compiled on
+first use and cached per machine: :mod:`~lightfit_torch.native.build` compiles, caches,
+trusts and loads the library, :mod:`~lightfit_torch.native.kernels` holds the bindings,
+re-exported here.
 
 ``projected.c`` is the driver's step (:mod:`lightfit_torch.solver.driver`) on the
 variable-projection problem of :mod:`lightfit_torch.solver.varpro`, for the default light
@@ -20,9 +21,16 @@ products; ``tests/test_ibl.py`` checks both against the torch operators. It also
 panorama's sketch in the same read (``kernels.box_sums``; ``tests/test_split.py`` checks it
 against the pooling it stands in for).
 
+``sizes.c`` is the paper's mode's rule for the lights' sizes on that sketch
+(``kernels.sketch_sizes``; ``tests/test_split.py`` checks it against the NumPy rule of
+``split.sketch_sizes``), and ``shade.c`` the search's judge, the dense squared error of many
+refined starts' lights (``kernels.shade_errors``; ``tests/test_native.py`` checks it against
+``dense.dense_squared_error``).
+
 Entry points: :func:`run_lm`, :func:`linearize`, :func:`first_lobes`, :func:`greedy_lobes`,
-:func:`probe` on a :func:`probe_plan` (:mod:`~lightfit_torch.native.kernels` says what each
-does); :func:`built` says whether they can run without compiling.
+:func:`probe` on a :func:`probe_plan`, :func:`box_sums`, :func:`sketch_sizes`,
+:func:`shade_errors` (:mod:`~lightfit_torch.native.kernels` says what each does);
+:func:`built` says whether they can run without compiling.
 
 Where no compiler works, or with ``LIGHTFIT_NATIVE=0``, :func:`available` is false,
 :func:`unavailable_reason` says why, and ``fit_lights(backend="auto")`` uses the torch backend
