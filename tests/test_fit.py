@@ -232,19 +232,22 @@ def test_with_dense_targets_the_refined_start_that_shades_them_best_wins() -> No
     errors = torch.cat([fit.rel_rmse for fit in alone])
     best, worst = int(errors.argmin()), int(errors.argmax())
     assert float(errors[worst]) > 1.01 * float(errors[best])  # two distinct minima
-    plain = fit_lights(targets, NORMALS, 3, starts=starts, keep=0)  # every start refined
+    # Every start refined on every point (no screening, no narrowing).
+    plain = fit_lights(targets, NORMALS, 3, starts=starts, keep=0, narrow_points=0)
     assert torch.allclose(plain.directions, alone[best].directions, atol=1e-5)
     dense = dense_normals()
     loser = alone[worst]
     judge = shade(dense, loser.ambient, loser.directions, loser.radiance)
-    judged = fit_lights(targets, NORMALS, 3, starts=starts, dense_targets=judge, keep=0)
+    judged = fit_lights(
+        targets, NORMALS, 3, starts=starts, dense_targets=judge, keep=0, narrow_points=0
+    )  # fmt: skip
     assert torch.allclose(judged.directions, loser.directions, atol=1e-5)
     assert float(judged.rel_rmse[0]) == pytest.approx(float(errors[worst]), rel=1e-5)
 
 
-def test_five_to_eight_lights_narrow_the_refined_starts_on_320_points(monkeypatch) -> None:
+def test_five_to_eight_lights_narrow_the_refined_starts_on_480_points(monkeypatch) -> None:
     """N = 5-8 (``search_effort``): 56 starts screened on 120 points, the best 16 refined on
-    320 until 50 iterations, the best 5 of those by their cost there go on to all 1280."""
+    480 until 50 iterations, the best 3 of those by their cost there go on to all 1280."""
     effort = search_effort(5)
     calls = []
 
@@ -262,14 +265,14 @@ def test_five_to_eight_lights_narrow_the_refined_starts_on_320_points(monkeypatc
     starts = effort.n_starts + effort.n_random
     assert [call[:3] for call in calls] == [
         (effort.screen_points, 2 * starts, effort.prune_after),
-        (320, 2 * 16, 50),
-        (1280, 2 * 5, effort.max_iterations),
+        (480, 2 * 16, 50),
+        (1280, 2 * 3, effort.max_iterations),
     ]
     narrowed, final = calls[1][4], calls[2]
-    best = narrowed.cost.view(2, 16).argsort(dim=1)[:, :5] + 16 * torch.arange(2)[:, None]
+    best = narrowed.cost.view(2, 16).argsort(dim=1)[:, :3] + 16 * torch.arange(2)[:, None]
     assert torch.equal(final[3], narrowed.directions[best.reshape(-1)].to(final[3].dtype))
     # The lowest cost on all the points wins (no judge given).
-    winner = final[4].cost.view(2, 5).argmin(dim=1) + 5 * torch.arange(2)
+    winner = final[4].cost.view(2, 3).argmin(dim=1) + 3 * torch.arange(2)
     assert torch.allclose(fit.directions, final[4].directions[winner].float(), atol=1e-6)
 
 

@@ -337,8 +337,9 @@ def test_probe_onnx_equals_probe_radiance_on_the_samples(models) -> None:
         onnx_probe.run_probe(session, torch.rand(100, 200, 3))
 
 
-# N = 3's effort, and one with a narrowing stage as N = 5-8's (refined on 160 of the 320
-# points first, the best two of each panorama then on all of them).
+# N = 3's effort (its five narrowed on 320 points, here all of the paper's probe, the best two
+# going on), and one narrowing on 160 of the 320 points first, the best two of each panorama
+# then on all of them.
 NARROWING = replace(search_effort(3), keep=4, narrow_points=160, narrow_until=12, narrow_keep=2)
 
 
