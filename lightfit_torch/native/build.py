@@ -269,40 +269,37 @@ def _open(path: Path) -> ctypes.CDLL:
 
 
 def _declare(library: ctypes.CDLL) -> None:
+    """Every entry point's arguments (each returns an int status)."""
     i32, i64, f64, pointer = ctypes.c_int32, ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
-    library.lf_run_lm.restype = ctypes.c_int
-    library.lf_run_lm.argtypes = [
-        i64, i32, i32, i64, pointer, pointer, pointer, f64, i32, i32, f64, pointer,
-        pointer, pointer, pointer, pointer, pointer, pointer,
-    ]  # fmt: skip
-    library.lf_linearize.restype = ctypes.c_int
-    library.lf_linearize.argtypes = [
-        i64, i32, i32, i64, pointer, pointer, pointer, f64, i32,
-        pointer, pointer, pointer, pointer, pointer,
-    ]  # fmt: skip
-    library.lf_first_lobes.restype = ctypes.c_int
-    library.lf_first_lobes.argtypes = [i64, i32, i32, pointer, pointer, pointer]
-    library.lf_greedy_lobes.restype = ctypes.c_int
-    library.lf_greedy_lobes.argtypes = [i64, i32, i32, i32, i64, f64, i32, *[pointer] * 9]
-    library.lf_moments.restype = ctypes.c_int
-    library.lf_moments.argtypes = [
-        i64, i32, i32, pointer, i32, i32, i32, i32, pointer, pointer, pointer, pointer, i32, i32,
-        pointer,
-    ]  # fmt: skip
-    library.lf_box_sums.restype = ctypes.c_int
-    library.lf_box_sums.argtypes = [i32, i32, pointer, pointer, pointer, i32, i32, pointer]
-    library.lf_sketch_sizes.restype = ctypes.c_int
-    library.lf_sketch_sizes.argtypes = [
-        i32, i32, pointer, pointer, pointer, f64, i32, pointer, f64, f64, f64, f64, f64, f64,
-        pointer,
-    ]  # fmt: skip
-    library.lf_shade_errors.restype = ctypes.c_int
-    library.lf_shade_errors.argtypes = [i64, i32, i32, i64, *[pointer] * 5, f64, pointer]
-    library.lf_probe.restype = ctypes.c_int
-    library.lf_probe.argtypes = [
-        i64, i32, i32, pointer, pointer, pointer, i64, pointer, pointer, i64, pointer, pointer,
-        pointer,
-    ]  # fmt: skip
+    signatures = {
+        "lf_run_lm": [
+            i64, i32, i32, i64, pointer, pointer, pointer, f64, i32, i32, f64, pointer,
+            pointer, pointer, pointer, pointer, pointer, pointer,
+        ],
+        "lf_linearize": [
+            i64, i32, i32, i64, pointer, pointer, pointer, f64, i32,
+            pointer, pointer, pointer, pointer, pointer,
+        ],
+        "lf_first_lobes": [i64, i32, i32, pointer, pointer, pointer],
+        "lf_greedy_lobes": [i64, i32, i32, i32, i64, f64, i32, *[pointer] * 9],
+        "lf_moments": [
+            i64, i32, i32, pointer, i32, i32, i32, i32, pointer, pointer, pointer, pointer, i32,
+            i32, pointer,
+        ],
+        "lf_box_sums": [i32, i32, pointer, pointer, pointer, i32, i32, pointer],
+        "lf_sketch_sizes": [
+            i32, i32, pointer, pointer, pointer, f64, i32, pointer, f64, f64, f64, f64, f64,
+            f64, pointer,
+        ],
+        "lf_shade_errors": [i64, i32, i32, i64, *[pointer] * 5, f64, pointer],
+        "lf_probe": [
+            i64, i32, i32, pointer, pointer, pointer, i64, pointer, pointer, i64, pointer,
+            pointer, pointer,
+        ],
+    }  # fmt: skip
+    for name, arguments in signatures.items():
+        entry = getattr(library, name)
+        entry.restype, entry.argtypes = ctypes.c_int, arguments
 
 
 def _library() -> ctypes.CDLL | None:
