@@ -936,34 +936,32 @@ def sketch_sizes(
     """
     directions = directions.detach().double().cpu()
     height, width = lum.shape
+    pixel_directions, pixel_omega = _sketch_grid(height, width)
+    flat = lum.reshape(-1).double().numpy()
+    total = float((flat * pixel_omega.numpy()).sum())  # the sketch's light, the rule's unit
+    reach_cos = math.cos(math.radians(MAX_SOURCE_DEG))
+    near_cos = math.cos(math.radians(SURROUNDINGS_DEG))
     if native.built() if compiled is None else compiled:
-        grid, omega = _sketch_grid(height, width)
-        flat = lum.reshape(-1).double()
-        total = float((flat.numpy() * omega.numpy()).sum())
         constants = (
             SOURCE_CONTRAST, SOURCE_FLOOR, MIN_SOURCE_SHARE, math.radians(MAX_SOURCE_DEG),
-            math.cos(math.radians(MAX_SOURCE_DEG)), math.cos(math.radians(SURROUNDINGS_DEG)),
+            reach_cos, near_cos,
         )  # fmt: skip
         sizes = native.sketch_sizes(
-            flat.view(height, width), grid, omega[::width], total, directions, constants
-        ).tolist()
+            torch.from_numpy(flat).view(height, width), pixel_directions, pixel_omega[::width],
+            total, directions, constants,
+        ).tolist()  # fmt: skip
         return [
             LightSize(angle, solid, bool(clipped), None if source < 0 else int(source))
             for angle, solid, clipped, source in sizes
         ]  # fmt: skip
     # In NumPy: a few hundred pixels a light, where torch's per-operation cost would dominate.
-    grid, omega = (x.numpy() for x in _sketch_grid(height, width))
-    flat = lum.reshape(-1).double().numpy()
-    weight = flat * omega
-    total = float(weight.sum())
+    grid, omega = pixel_directions.numpy(), pixel_omega.numpy()
     rows: list[list[float]] = []
     if total > 0:
         mean = total / (4 * math.pi)
         # To pick pixels by angle (by torch, on the threads it is given: NumPy's BLAS takes
         # every core).
-        cosines = (_sketch_grid(height, width)[0] @ directions.T).numpy()
-        reach_cos = math.cos(math.radians(MAX_SOURCE_DEG))
-        near_cos = math.cos(math.radians(SURROUNDINGS_DEG))
+        cosines = (pixel_directions @ directions.T).numpy()
         for index in range(len(directions)):
             # The pixels within MAX_SOURCE_DEG of the light (a few per cent of the sketch),
             # those within SURROUNDINGS_DEG among them: the rest is never looked at.

@@ -97,8 +97,9 @@ def search_effort(n_lights: int) -> Effort:
         # within 5 % (worst 1.011), as with six, for a tenth less time.
         # The five are narrowed on 320 points until 25 iterations and the best two finish on
         # all 1280 (at most 5 iterations more; the five's refinement on 1280 had been 98 %
-        # of the work): 3.2 times as fast (bench/fit_throughput.py), and on the 24 views of
-        # seed 0 the same worst ratio (1.009) and median (1.0000).
+        # of the work): 0.86 against 1.58 ms a fit (24 views in one batch, one thread), on
+        # the 24 views of seed 0 the same worst ratio (1.009) and median (1.0000), and on the
+        # 24 of seed 1 all within 5 % (worst 1.013, median 1.0000).
         return Effort(
             n_random=8, keep=5, narrow_points=320, narrow_until=25, narrow_keep=2
         )  # fmt: skip
@@ -125,7 +126,8 @@ def search_effort(n_lights: int) -> Effort:
     # evenly.
     # Narrowed on 480 points instead, 3 going on to all 1280 rather than 5: on the 24 views of
     # seed 0 all within 5 % (worst 1.047, median 0.998) where the 320 and 5 had one at 1.067
-    # (median 0.999), and 6 % faster (9.1 against 9.7 ms a fit in a batch, one thread).
+    # (median 0.999), on the 24 of seed 1 all within 5 % (worst 1.040, median 0.997), and
+    # 6 % faster (9.1 against 9.7 ms a fit in a batch, one thread).
     return Effort(
         n_random=48, screen_points=120, halve_after=0, prune_after=10, keep=16,
         narrow_points=480, narrow_until=50, narrow_keep=3, max_iterations=120, native_block=1,
