@@ -118,6 +118,19 @@ vec4 to_display(vec3 radiance) {
 }
 """
 
+
+def _displayed(declarations: str, radiance: str) -> str:
+    """A fragment shader that shows one lookup: ``radiance``, a GLSL vec3 expression of what
+    ``declarations`` declare, through the display transform."""
+    return declarations + DISPLAY + f"""
+out vec4 color;
+
+void main() {{
+    color = to_display({radiance});
+}}
+"""
+
+
 # Mirrors lightfit_torch.frames.direction_to_uv.
 DIRECTION_TO_UV = """
 const float PI = 3.14159265358979;
@@ -180,19 +193,12 @@ void main() {
 }
 """
 
-BACKGROUND_FRAGMENT = (
+BACKGROUND_FRAGMENT = _displayed(
     """
 uniform samplerCube panorama;
 noperspective in vec3 direction;
-"""
-    + DISPLAY
-    + """
-out vec4 color;
-
-void main() {
-    color = to_display(texture(panorama, direction).rgb);
-}
-"""
+""",
+    "texture(panorama, direction).rgb",
 )
 
 FLOOR_VERTEX = """
@@ -207,19 +213,12 @@ void main() {
 }
 """
 
-FLOOR_FRAGMENT = (
+FLOOR_FRAGMENT = _displayed(
     """
 uniform sampler2D floor_radiance;
 in vec2 floor_uv;
-"""
-    + DISPLAY
-    + """
-out vec4 color;
-
-void main() {
-    color = to_display(texture(floor_radiance, floor_uv).rgb);
-}
-"""
+""",
+    "texture(floor_radiance, floor_uv).rgb",
 )
 
 # Once per scene (drawn with CUBE_FACE_VERTEX): one face of the background's cube map with the
@@ -279,19 +278,12 @@ def floor_shadow_fragment(shadow_slots: int) -> str:
 
 # The bare pass bench/render_fps.py compares the preview with: the panorama as one texture,
 # one full-screen draw, no lighting.
-BARE_FRAGMENT = (
+BARE_FRAGMENT = _displayed(
     """
 uniform sampler2D panorama;
 uniform vec2 size;
-"""
-    + DISPLAY
-    + """
-out vec4 color;
-
-void main() {
-    color = to_display(texture(panorama, gl_FragCoord.xy / size).rgb);
-}
-"""
+""",
+    "texture(panorama, gl_FragCoord.xy / size).rgb",
 )
 
 # The objects. Their diffuse part is ``shade`` at each vertex, interpolated across the
