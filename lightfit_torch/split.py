@@ -917,6 +917,13 @@ def _sketch_grid(height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
     return directions, omega.reshape(-1).contiguous()
 
 
+@lru_cache(maxsize=4)
+def _sketch_grid_by_component(height: int, width: int) -> torch.Tensor:
+    """(3, H W): :func:`_sketch_grid`'s pixel directions by component, as ``sizes.c`` reads
+    them (read only)."""
+    return _sketch_grid(height, width)[0].T.contiguous()
+
+
 def sketch_sizes(
     directions: torch.Tensor, lum: torch.Tensor, compiled: bool | None = None
 ) -> list[LightSize]:
@@ -947,7 +954,8 @@ def sketch_sizes(
             reach_cos, near_cos,
         )  # fmt: skip
         sizes = native.sketch_sizes(
-            torch.from_numpy(flat).view(height, width), pixel_directions, pixel_omega[::width],
+            torch.from_numpy(flat).view(height, width), _sketch_grid_by_component(height, width),
+            pixel_omega[::width],
             total, directions, constants,
         ).tolist()  # fmt: skip
         return [

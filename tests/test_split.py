@@ -343,7 +343,7 @@ def test_the_compiled_sketch_sizes_are_the_numpy_ones() -> None:
     assert with_source >= 10 and without >= 10
     with pytest.raises(ValueError):  # a sketch of odd width
         native.sketch_sizes(
-            torch.zeros(2, 3, dtype=torch.float64), torch.zeros(6, 3, dtype=torch.float64),
+            torch.zeros(2, 3, dtype=torch.float64), torch.zeros(3, 6, dtype=torch.float64),
             torch.zeros(2, dtype=torch.float64), 0.0, torch.zeros(1, 3, dtype=torch.float64),
             (4.0, 2.0, 0.002, 0.4, 0.9, 0.95),
         )  # fmt: skip

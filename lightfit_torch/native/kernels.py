@@ -596,8 +596,8 @@ def sketch_sizes(
     """``split.sketch_sizes`` by ``sizes.c``: the sizes of N lights on a sketch.
 
     Args:
-        lum: (H, W) float64 luminance of the sketch (W = 2 H); grid: (H W, 3) float64 its
-            pixel directions; omega: (H,) float64 the solid angle of a pixel of each row.
+        lum: (H, W) float64 luminance of the sketch (W = 2 H); grid: (3, H W) float64 its
+            pixel directions by component (x, y, z rows); omega: (H,) float64 the solid angle of a pixel of each row.
         total: the sketch's sum of luminance times solid angle (>= 0).
         directions: (N, 3) float64 unit vectors towards the lights.
         rule: the split's constants: contrast, floor, min_share, the largest source's
@@ -617,7 +617,7 @@ def sketch_sizes(
     _size("the sketch's rows", height, 1)
     if width < 2 or width % 2 or height * width > _INT32_MAX:
         raise ValueError(f"native: the sketch must be (H, W) with W even, got {tuple(lum.shape)}")
-    _shape("grid", grid, (height * width, 3), "(H W, 3)")
+    _shape("grid", grid, (3, height * width), "(3, H W)")
     _shape("omega", omega, (height,), "(H,)")
     n_lights = directions.shape[0]
     _shape("directions", directions, (n_lights, 3), "(N, 3)")
@@ -627,7 +627,7 @@ def sketch_sizes(
     omega, directions = _copy(omega, torch.float64), _copy(directions, torch.float64)
     out = torch.empty(n_lights, 4, dtype=torch.float64)
     pointers = _pointers(
-        (lum, torch.float64, (height, width)), (grid, torch.float64, (height * width, 3)),
+        (lum, torch.float64, (height, width)), (grid, torch.float64, (3, height * width)),
         (omega, torch.float64, (height,)), (directions, torch.float64, (n_lights, 3)),
         (out, torch.float64, (n_lights, 4)),
     )  # fmt: skip

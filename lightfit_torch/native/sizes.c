@@ -21,11 +21,13 @@
  * sums of w max(cos, 0) and w max(cos, 0) acos(cos)^2 (w = l omega), radius sqrt(2 E) at most
  * pi / 2.
  *
- * Sums are in pixel order, as NumPy's bincount; the results agree with the NumPy version to
- * rounding (the selections are made on the same double-precision cosines).
+ * Sums are in pixel order, as NumPy's bincount, but for the nearest pass's (by row, each row's
+ * in vector lanes); the results agree with the NumPy version to rounding (the selections are
+ * made on the same double-precision cosines).
  *
- * Layout: lum (H W) float64, grid (H W, 3) float64 row-major, omega (H) the solid angle of a
- * pixel of each row, directions (N, 3), out (N, 4): angle_deg, solid_angle_sr, clipped (0),
+ * Layout: lum (H W) float64, grid (3, H W) float64 the pixel directions by component (x, then
+ * y, then z: the loops over pixels read whole vectors), omega (H) the solid angle of a pixel
+ * of each row, directions (N, 3), out (N, 4): angle_deg, solid_angle_sr, clipped (0),
  * source (its row in the table, or -1).
  */
 #define _POSIX_C_SOURCE 200112L
@@ -106,21 +108,42 @@ static void acos_all(int32_t n, const double *restrict xs, double *restrict y) {
     }
 }
 
-/* For each of n pixels (directions g, (n, 3)), the first of the lights nearest it (the largest
- * cosine) and that cosine: light by light over the pixels, so that the loop vectorises. */
-static void nearest_row(int32_t n, const double *restrict g, int32_t n_lights,
+/* Four pixels' doubles, and their lights' indices (the same lanes). */
+typedef double quad __attribute__((vector_size(4 * sizeof(double))));
+typedef int64_t quad_index __attribute__((vector_size(4 * sizeof(double))));
+
+/* For each of n pixels (directions by component gx, gy, gz), the first of the lights nearest it
+ * (the largest cosine) and that cosine: four pixels at a time, every light in registers (light
+ * by light over memory, the loop had waited on its loads and stores). */
+static void nearest_row(int32_t n, const double *restrict gx, const double *restrict gy,
+                        const double *restrict gz, int32_t n_lights,
                         const double *restrict directions, double *restrict most,
                         int32_t *restrict best) {
-    for (int32_t c = 0; c < n; c++) most[c] = -INFINITY, best[c] = 0;
-    for (int32_t i = 0; i < n_lights; i++) {
-        const double dx = directions[3 * i], dy = directions[3 * i + 1],
-                     dz = directions[3 * i + 2];
-        for (int32_t c = 0; c < n; c++) {
-            const double cos_ = g[3 * c] * dx + g[3 * c + 1] * dy + g[3 * c + 2] * dz;
-            const int nearer = cos_ > most[c];
-            most[c] = nearer ? cos_ : most[c];
-            best[c] = nearer ? i : best[c];
+    int32_t c = 0;
+    for (; c + 4 <= n; c += 4) {
+        quad x, y, z;
+        memcpy(&x, gx + c, sizeof x), memcpy(&y, gy + c, sizeof y), memcpy(&z, gz + c, sizeof z);
+        quad top = x * directions[0] + y * directions[1] + z * directions[2];
+        quad_index which = {0, 0, 0, 0};
+        for (int32_t i = 1; i < n_lights; i++) {
+            const double *d = directions + 3 * i;
+            const quad cos_ = x * d[0] + y * d[1] + z * d[2];
+            const quad_index nearer = cos_ > top, light = {i, i, i, i};
+            top = (quad)(((quad_index)cos_ & nearer) | ((quad_index)top & ~nearer));
+            which = (light & nearer) | (which & ~nearer);
         }
+        memcpy(most + c, &top, sizeof top);
+        for (int k = 0; k < 4; k++) best[c + k] = (int32_t)which[k];
+    }
+    for (; c < n; c++) {
+        double top = gx[c] * directions[0] + gy[c] * directions[1] + gz[c] * directions[2];
+        int32_t which = 0;
+        for (int32_t i = 1; i < n_lights; i++) {
+            const double *d = directions + 3 * i;
+            const double cos_ = gx[c] * d[0] + gy[c] * d[1] + gz[c] * d[2];
+            if (cos_ > top) top = cos_, which = i;
+        }
+        most[c] = top, best[c] = which;
     }
 }
 
@@ -137,16 +160,18 @@ int lf_sketch_sizes(int32_t height, int32_t width, const double *lum, const doub
     const int64_t pixels = (int64_t)height * width;
     if (pixels > INT32_MAX) return LF_BAD_ARGUMENT;
     /* Per light: the reach's pixels, values and cosines, the values around, the bright
-     * pixels, their parents and labels, and per group five sums. */
+     * pixels, their parents and labels, and per group five sums; a row's cosines. */
     const size_t n = (size_t)pixels;
     char *memory = malloc(n * (4 * sizeof(int32_t) + 8 * sizeof(double)) +
-                          2 * sizeof(double) * ((size_t)n_lights + 1));
+                          sizeof(double) * (2 * ((size_t)n_lights + 1) + (size_t)width));
     if (!memory) return LF_NO_MEMORY;
     int32_t *reach = (int32_t *)memory, *bright = reach + n, *parent = bright + n;
     int32_t *label = parent + n;
     double *value = (double *)(label + n), *cosine = value + n, *around = cosine + n;
     double *share = around + n, *ax = share + n, *ay = ax + n, *az = ay + n, *spread = az + n;
     double *sums = spread + n, *moments = sums + n_lights; /* the nearest pass's, per light */
+    double *row_cos = moments + n_lights;
+    const double *gx = grid, *gy = grid + n, *gz = grid + 2 * n;
     source_row *rows = NULL;
     int64_t n_rows = 0, room = 0;
     int status = LF_OK;
@@ -157,14 +182,15 @@ int lf_sketch_sizes(int32_t height, int32_t width, const double *lum, const doub
         const double polar = acos(fmin(1.0, fmax(-1.0, d[1])));
         int32_t count = 0, any = 0;
         for (int32_t r = 0; r < height; r++) {
-            const double *g = grid + 3 * (int64_t)r * width;
-            const double row_polar = acos(fmin(1.0, fmax(-1.0, g[1])));
+            const int64_t first = (int64_t)r * width;
+            const double row_polar = acos(fmin(1.0, fmax(-1.0, gy[first])));
             if (fabs(row_polar - polar) > reach_angle + 1e-9) continue;
-            for (int32_t c = 0; c < width; c++, g += 3) {
-                const double cos_ = g[0] * d[0] + g[1] * d[1] + g[2] * d[2];
-                if (cos_ >= reach_cos) {
-                    const int32_t p = r * width + c;
-                    reach[count] = p, value[count] = lum[p], cosine[count] = cos_;
+            for (int32_t c = 0; c < width; c++) /* vectorises; the selection below does not */
+                row_cos[c] = gx[first + c] * d[0] + gy[first + c] * d[1] + gz[first + c] * d[2];
+            for (int32_t c = 0; c < width; c++) {
+                if (row_cos[c] >= reach_cos) {
+                    const int32_t p = (int32_t)first + c;
+                    reach[count] = p, value[count] = lum[p], cosine[count] = row_cos[c];
                     any |= lum[p] >= floor_ * mean;
                     count++;
                 }
@@ -211,9 +237,9 @@ int lf_sketch_sizes(int32_t height, int32_t width, const double *lum, const doub
             const int32_t p = bright[k], g = label[k];
             const double s = fmax(lum[p] - level, 0.0) * omega[p / width];
             share[g] += s;
-            ax[g] += s * grid[3 * (int64_t)p];
-            ay[g] += s * grid[3 * (int64_t)p + 1];
-            az[g] += s * grid[3 * (int64_t)p + 2];
+            ax[g] += s * gx[p];
+            ay[g] += s * gy[p];
+            az[g] += s * gz[p];
         }
         for (int32_t g = 0; g < groups; g++) {
             const double norm = fmax(sqrt(ax[g] * ax[g] + ay[g] * ay[g] + az[g] * az[g]), 1e-300);
@@ -221,10 +247,9 @@ int lf_sketch_sizes(int32_t height, int32_t width, const double *lum, const doub
         }
         for (int32_t k = 0; k < m; k++) {
             const int32_t p = bright[k], g = label[k];
-            const double *at = grid + 3 * (int64_t)p;
             const double w = omega[p / width];
             const double s = fmax(lum[p] - level, 0.0) * w;
-            const double c = fmin(1.0, fmax(-1.0, at[0] * ax[g] + at[1] * ay[g] + at[2] * az[g]));
+            const double c = fmin(1.0, fmax(-1.0, gx[p] * ax[g] + gy[p] * ay[g] + gz[p] * az[g]));
             const double a = acos(c);
             spread[g] += s * (a * a + w / (2.0 * PI));
         }
@@ -263,21 +288,31 @@ int lf_sketch_sizes(int32_t height, int32_t width, const double *lum, const doub
     if (unmatched) {
         memset(sums, 0, sizeof(double) * (size_t)n_lights);
         memset(moments, 0, sizeof(double) * (size_t)n_lights);
-        /* A row at a time: each pixel's nearest light and cosine, the angles (a loop that
-         * vectorises), then the sums in pixel order. */
-        double *best_cos = value, *angle = cosine;
+        /* A row at a time: each pixel's nearest light and cosine, the angles, each pixel's
+         * weight s and s a^2, then per light without a source the row's sums of those of its
+         * pixels (loops that vectorise: a sum into one light's total per pixel, in pixel
+         * order, waited on its own previous addition). */
+        double *best_cos = value, *angle = cosine, *weight = around, *spread_of = share;
         int32_t *best = reach;
         for (int32_t r = 0; r < height; r++) {
             const int64_t first = (int64_t)r * width;
-            nearest_row(width, grid + 3 * first, n_lights, directions, best_cos, best);
+            nearest_row(width, gx + first, gy + first, gz + first, n_lights, directions,
+                        best_cos, best);
             acos_all(width, best_cos, angle);
             for (int32_t c = 0; c < width; c++) {
-                const int32_t i = best[c];
-                if (out[4 * i + 3] >= 0.0) continue; /* its light has a source */
                 const double lit = best_cos[c] > 0.0 ? best_cos[c] : 0.0;
-                const double s = lum[first + c] * omega[r] * lit;
-                sums[i] += s;
-                moments[i] += s * (angle[c] * angle[c]);
+                weight[c] = lum[first + c] * omega[r] * lit;
+                spread_of[c] = weight[c] * (angle[c] * angle[c]);
+            }
+            for (int32_t i = 0; i < n_lights; i++) {
+                if (out[4 * i + 3] >= 0.0) continue; /* its light has a source */
+                double row_sum = 0.0, row_moment = 0.0;
+                for (int32_t c = 0; c < width; c++) {
+                    const int mine = best[c] == i;
+                    row_sum += mine ? weight[c] : 0.0;
+                    row_moment += mine ? spread_of[c] : 0.0;
+                }
+                sums[i] += row_sum, moments[i] += row_moment;
             }
         }
         for (int32_t i = 0; i < n_lights; i++) {
