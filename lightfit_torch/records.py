@@ -180,7 +180,7 @@ def fit_record(
     if light_count is not None:
         record.update(light_count)
     if ambient_sh is not None:
-        record["ambient_sh"] = [_floats(row) for row in ambient_sh.detach().cpu()]
+        record["ambient_sh"] = ambient_sh.detach().cpu().double().tolist()  # one conversion
     if environment is not None:
         record["environment"] = dict(environment)
     if warnings:
