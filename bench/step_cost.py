@@ -2,7 +2,7 @@
 
 A step's time is a fixed part (the small solves, the tiles' lane sums, the step's
 bookkeeping, independent of P) plus a part per point (the rows and their Gram products).
-The search runs its screening on 120 points, its narrowing on 320 and its refinement on 1280,
+At N = 5-8 the search screens on 120 points, narrows on 240 and 480 and refines on 1280,
 so the fixed part weighs most where most steps are taken. This script runs the same
 problems (greedy starts of rotated sample panoramas) for ``--steps`` steps each with the
 stopping tolerance at zero, on even subsets of the 1280-point probe, one thread, and prints

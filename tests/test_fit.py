@@ -245,9 +245,10 @@ def test_with_dense_targets_the_refined_start_that_shades_them_best_wins() -> No
     assert float(judged.rel_rmse[0]) == pytest.approx(float(errors[worst]), rel=1e-5)
 
 
-def test_five_to_eight_lights_narrow_the_refined_starts_on_480_points(monkeypatch) -> None:
-    """N = 5-8 (``search_effort``): 56 starts screened on 120 points, the best 16 refined on
-    480 until 50 iterations, the best 3 of those by their cost there go on to all 1280."""
+def test_five_to_eight_lights_narrow_the_refined_starts_twice(monkeypatch) -> None:
+    """N = 5-8 (``search_effort``): 56 starts screened on 120 points (the best 32 after 7 of
+    the 10 iterations), the best 16 refined on 240 points until 20 iterations, the best 8 of
+    those on 480 until 40, and the best 3 of those by their cost there go on to all 1280."""
     effort = search_effort(5)
     calls = []
 
@@ -264,14 +265,19 @@ def test_five_to_eight_lights_narrow_the_refined_starts_on_480_points(monkeypatc
     fit = fit_lights(targets, normals, 5, native_block=2)  # one block: the calls in order
     starts = effort.n_starts + effort.n_random
     assert [call[:3] for call in calls] == [
-        (effort.screen_points, 2 * starts, effort.prune_after),
-        (480, 2 * 16, 50),
+        (effort.screen_points, 2 * starts, 7),
+        (effort.screen_points, 2 * 32, effort.prune_after),
+        (240, 2 * 16, 20),
+        (480, 2 * 8, 40),
         (1280, 2 * 3, effort.max_iterations),
     ]
-    narrowed, final = calls[1][4], calls[2]
-    best = narrowed.cost.view(2, 16).argsort(dim=1)[:, :3] + 16 * torch.arange(2)[:, None]
-    assert torch.equal(final[3], narrowed.directions[best.reshape(-1)].to(final[3].dtype))
+    # Each stage goes on with the lowest costs of the one before, panorama by panorama.
+    for (_, _, _, _, before), (_, count, _, after, _) in zip(calls[:-1], calls[1:]):
+        alive, kept = before.cost.shape[0] // 2, count // 2
+        best = before.cost.view(2, alive).argsort(dim=1)[:, :kept] + alive * torch.arange(2)[:, None]
+        assert torch.equal(after, before.directions[best.reshape(-1)].to(after.dtype))
     # The lowest cost on all the points wins (no judge given).
+    final = calls[-1]
     winner = final[4].cost.view(2, 3).argmin(dim=1) + 3 * torch.arange(2)
     assert torch.allclose(fit.directions, final[4].directions[winner].float(), atol=1e-6)
 

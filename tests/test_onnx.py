@@ -341,9 +341,14 @@ def test_probe_onnx_equals_probe_radiance_on_the_samples(models) -> None:
 # going on), and one narrowing on 160 of the 320 points first, the best two of each panorama
 # then on all of them.
 NARROWING = replace(search_effort(3), keep=4, narrow_points=160, narrow_until=12, narrow_keep=2)
+# And narrowing twice, as N = 5-8 does: the four on 120 points until 8 iterations, the best
+# three on 160 until 12, the best two on all of them.
+TWICE = replace(NARROWING, pre_narrow_points=120, pre_narrow_until=8, pre_narrow_keep=3)
 
 
-@pytest.mark.parametrize("effort", [search_effort(3), NARROWING], ids=["n3", "narrowing"])
+@pytest.mark.parametrize(
+    "effort", [search_effort(3), NARROWING, TWICE], ids=["n3", "narrowing", "twice"]
+)
 def test_traced_estimator_is_the_torch_backends_search(effort) -> None:
     """The traceable estimator in torch against fit_lights (torch backend, float64, the starts
     of lightfit fit, judged by the dense targets), problem by problem, at N = 3 (scattered
@@ -358,9 +363,10 @@ def test_traced_estimator_is_the_torch_backends_search(effort) -> None:
         [probe_radiance(p, dense) for p in pixels] + [synthetic["synthetic_dense"]]
     )
     estimator = onnx_estimator.Estimator(normals, n_lights, effort=effort)
-    assert [stage.points for stage in estimator.plan][-2:] == (
-        ["narrow", "all"] if effort.narrow_points else ["screen", "all"]
-    )
+    assert [stage.points for stage in estimator.plan][-3:] == (
+        ["pre_narrow", "narrow", "all"] if effort.pre_narrow_points
+        else ["screen", "narrow", "all"] if effort.narrow_points else ["screen", "screen", "all"]
+    )  # fmt: skip
     with torch.no_grad():
         got = estimator(targets, dense_targets)
     want = onnx_fit.reference_search(targets, dense_targets, n_lights, 1.0, effort, faces=320)

@@ -51,7 +51,9 @@ from lightfit_torch.solver.linalg import (
     nonnegative_linear,
     ridge_least_squares,
 )
-from lightfit_torch.solver.search import Effort, SearchStage, search_effort, stages
+from lightfit_torch.solver.search import (
+    Effort, SearchStage, narrowing_points, search_effort, stages,
+)
 from lightfit_torch.solver.starts import ka_tensor, lobe_tables, screening_points
 from lightfit_torch.solver.varpro import Projected
 
@@ -172,9 +174,11 @@ class Estimator(torch.nn.Module):
         self.register_buffer("subset", subset)
         self.register_buffer("normals", normals)
         self.register_buffer("coarse_normals", coarse)
-        narrow = screening_points(normals, max(1, self.effort.narrow_points))
-        self.register_buffer("narrow", narrow)
-        self.register_buffer("narrow_normals", normals[narrow])
+        # Each narrowing stage's subset (one point where the effort has no such stage).
+        for name, count in narrowing_points(self.effort).items():
+            narrow = screening_points(normals, max(1, count))
+            self.register_buffer(name, narrow)
+            self.register_buffer(f"{name}_normals", normals[narrow])
         for name in ("candidates", "basis", "lobes", "lobe_scores", "ambient_scores", "near"):
             self.register_buffer(name, getattr(tables, name).clone())
         self.register_buffer(
@@ -242,20 +246,22 @@ class Estimator(torch.nn.Module):
 
     def stage_points(self, stage: SearchStage) -> str | int:
         """The points a stage fits, for the description: ``all`` or how many."""
-        subsets = {"screen": self.subset, "narrow": self.narrow}
-        return "all" if stage.points == "all" else int(subsets[stage.points].numel())
+        if stage.points == "all":
+            return "all"
+        return int((self.subset if stage.points == "screen" else getattr(self, stage.points)).numel())
 
     def stage_targets(self, index: int, full: torch.Tensor, coarse: torch.Tensor):
         """The targets stage ``index`` fits, from those of :meth:`begin`."""
         points = self.plan[index].points
-        if points == "narrow":
-            return full[:, self.narrow]
+        if points in ("pre_narrow", "narrow"):
+            return full[:, getattr(self, points)]
         return coarse if points == "screen" else full
 
     def _problem(self, stage: SearchStage, targets_t, goal, target_sums) -> TracedProjected:
-        normals = {"screen": self.coarse_normals, "narrow": self.narrow_normals}.get(
-            stage.points, self.normals
-        )
+        normals = {
+            "screen": self.coarse_normals, "pre_narrow": self.pre_narrow_normals,
+            "narrow": self.narrow_normals,
+        }.get(stage.points, self.normals)  # fmt: skip
         return TracedProjected(normals, targets_t, self.ka, self.ka == 0.0, goal, target_sums)
 
     def stage_start(

@@ -44,7 +44,7 @@ from lightfit_torch.onnx.common import (
     spec,
 )
 from lightfit_torch.onnx.estimator import Estimator, looped, scattered_directions
-from lightfit_torch.solver.search import Effort
+from lightfit_torch.solver.search import Effort, narrowing_points
 from lightfit_torch.solver.starts import ka_tensor, screening_points, start_directions
 
 if TYPE_CHECKING:
@@ -332,9 +332,16 @@ def _each_start(
     starts = reference_starts(targets, n_lights, ka, effort, faces)
     count = starts.shape[1]
     alone = starts.reshape(-1, 1, n_lights, 3)
-    if effort.narrow_points and effort.narrow_keep:
-        # A narrowing stage only runs with more survivors than it keeps: the start twice.
-        alone, effort = alone.repeat(1, 2, 1, 1), replace(effort, keep=2, narrow_keep=1)
+    # A narrowing stage only runs with more survivors than it keeps: the start twice for one
+    # such stage, four times for two (each keeps half).
+    narrowings = [
+        name for name, points in narrowing_points(effort).items()
+        if points and getattr(effort, f"{name}_keep")
+    ]  # fmt: skip
+    if narrowings:
+        copies = 2 ** len(narrowings)
+        halves = {f"{name}_keep": copies >> (k + 1) for k, name in enumerate(narrowings)}
+        alone, effort = alone.repeat(1, copies, 1, 1), replace(effort, keep=copies, **halves)
     return fit_lights(
         torch.as_tensor(targets).double().repeat_interleave(count, dim=0),
         probe_normals(faces, dtype=torch.float64), n_lights, ka, backend="torch",
@@ -358,7 +365,9 @@ def _refined(
     return fit_lights(
         torch.as_tensor(targets).double(), probe_normals(faces, dtype=torch.float64), n_lights,
         ka, backend="torch",
-        effort=replace(effort, prune_after=0, narrow_points=0, max_iterations=budget),
+        effort=replace(
+            effort, prune_after=0, pre_narrow_points=0, narrow_points=0, max_iterations=budget
+        ),
         starts=torch.as_tensor(lights.directions).double().unsqueeze(1),
     )  # fmt: skip
 

@@ -6,7 +6,9 @@ are more than twice ``keep``; the better half after), then the ``keep`` best of 
 are refined on every point until ``max_iterations`` (screening included, counted per start,
 each start keeping its damping). Where the effort narrows (``narrow_points``), the ``keep``
 are first refined on a larger even subset until ``narrow_until`` iterations, and only the
-``narrow_keep`` of lowest cost there go on to every point. The lowest cost wins, or, given
+``narrow_keep`` of lowest cost there go on to every point; where it narrows twice
+(``pre_narrow_points``), the ``keep`` are refined on a subset between the two first, until
+``pre_narrow_until``, and the ``pre_narrow_keep`` of lowest cost there go on to the narrowing. The lowest cost wins, or, given
 the panoramas' true IBL at dense normals (``judge``), the lowest dense error: a start that
 fits the probe points a little better can shade worse between them. Every stage is one call
 of the driver (``backends.run_lm``) on all the block's problems at once.
@@ -34,7 +36,8 @@ from lightfit_torch.solver.backends import Solved, run_lm
 from lightfit_torch.solver.starts import screening_points, start_directions
 
 __all__ = [
-    "GROW_AFTER", "Effort", "Found", "Judge", "SearchStage", "search", "search_effort", "stages",
+    "GROW_AFTER", "Effort", "Found", "Judge", "SearchStage", "narrowing_points", "search",
+    "search_effort", "stages",
 ]  # fmt: skip
 
 # Panoramas per block of the compiled kernel: bounds the starts' (B, Q) score tables.
@@ -56,8 +59,11 @@ class Effort:
         halve_after: screening iterations after which only the better half of the starts go
             on (0: all of them throughout); prune_after: screening iterations in all.
         keep: starts refined per panorama (0: all of them).
+        pre_narrow_points: probe points (an even subset) on which the kept starts are refined
+            first of all, until ``pre_narrow_until`` iterations, after which the
+            ``pre_narrow_keep`` best of each panorama go on (0: no such stage).
         narrow_points: probe points (an even subset) on which the kept starts are refined
-            first, until ``narrow_until`` iterations, after which the ``narrow_keep`` best of
+            next, until ``narrow_until`` iterations, after which the ``narrow_keep`` best of
             each panorama go on to every point (0: no such stage).
         max_iterations: iteration limit per start, screening included.
         tolerance: the driver's stopping tolerance.
@@ -70,6 +76,9 @@ class Effort:
     halve_after: int = 2
     prune_after: int = 4
     keep: int = 2
+    pre_narrow_points: int = 0
+    pre_narrow_until: int = 0
+    pre_narrow_keep: int = 0
     narrow_points: int = 0
     narrow_until: int = 0
     narrow_keep: int = 0
@@ -128,16 +137,30 @@ def search_effort(n_lights: int) -> Effort:
     # seed 0 all within 5 % (worst 1.047, median 0.998) where the 320 and 5 had one at 1.067
     # (median 0.999), on the 24 of seed 1 all within 5 % (worst 1.040, median 0.997), and
     # 6 % faster (9.1 against 9.7 ms a fit in a batch, one thread).
+    # Narrowed twice, and the screening halved late: the 16 on 240 points until 20 iterations,
+    # the best 8 on 480 until 40, the best 3 on all 1280; the best 32 of the 56 screened
+    # after 7 of the 10 iterations. The driver's work (start-iterations times the kernel's
+    # cost at each stage's points) fell from 9.6-9.9 to 6.8-6.9 ms a fit; on the 24 views of
+    # seed 0 all within 5 % (worst 1.049, median 0.999), on the 24 of seed 1 all within 5 %
+    # (worst 1.029, median 0.9995), the same as or nearer scipy's best than before. Halving
+    # after 5 iterations lost one view of seed 0 (1.097), as did pre-narrowing on 200 points
+    # (1.099); in a scratch copy of the search, keeping 6 of the 16 lost one too (1.107).
     return Effort(
-        n_random=48, screen_points=120, halve_after=0, prune_after=10, keep=16,
-        narrow_points=480, narrow_until=50, narrow_keep=3, max_iterations=120, native_block=1,
+        n_random=48, screen_points=120, halve_after=7, prune_after=10, keep=16,
+        pre_narrow_points=240, pre_narrow_until=20, pre_narrow_keep=8,
+        narrow_points=480, narrow_until=40, narrow_keep=3, max_iterations=120, native_block=1,
     )  # fmt: skip
+
+
+def narrowing_points(effort: Effort) -> dict[str, int]:
+    """The points of each narrowing stage of :func:`stages` (by its name) for this effort."""
+    return {"pre_narrow": effort.pre_narrow_points, "narrow": effort.narrow_points}
 
 
 class SearchStage(NamedTuple):
     """One stage of the search: its starts per panorama run ``steps`` driver steps (each start
     at most until its count reaches ``until``) on ``points`` (``screen``: the screening
-    points; ``narrow``: the narrowing stage's; ``all``), and the ``survivors`` best of each
+    points; ``pre_narrow``, ``narrow``: the narrowing stages'; ``all``), and the ``survivors`` best of each
     panorama go on (after the last stage, the one the judge prefers)."""
 
     points: str
@@ -162,10 +185,14 @@ def stages(effort: Effort, n_starts: int) -> list[SearchStage]:
             break  # nothing to screen
         plan.append(SearchStage("screen", alive, until, max(0, until - taken), survivors))
         alive, taken = survivors, max(taken, min(until, 1))
-    if effort.narrow_points and 0 < effort.narrow_keep < alive:
-        until = min(effort.narrow_until, effort.max_iterations)
-        plan.append(SearchStage("narrow", alive, until, max(0, until - taken), effort.narrow_keep))
-        alive, taken = effort.narrow_keep, max(taken, min(until, 1))
+    for name, points, until, keep in (
+        ("pre_narrow", effort.pre_narrow_points, effort.pre_narrow_until, effort.pre_narrow_keep),
+        ("narrow", effort.narrow_points, effort.narrow_until, effort.narrow_keep),
+    ):
+        if points and 0 < keep < alive:
+            until = min(until, effort.max_iterations)
+            plan.append(SearchStage(name, alive, until, max(0, until - taken), keep))
+            alive, taken = keep, max(taken, min(until, 1))
     until = effort.max_iterations
     return plan + [SearchStage("all", alive, until, max(0, until - taken), 1)]
 
@@ -308,9 +335,10 @@ def _search_block(
 
     plan = stages(effort, n_starts)
     points = {"screen": (coarse_normals, coarse_targets)}
-    if any(stage.points == "narrow" for stage in plan):
-        narrow = screening_points(normals, effort.narrow_points)
-        points["narrow"] = (normals[narrow], targets[:, narrow])
+    for name, count in narrowing_points(effort).items():
+        if any(stage.points == name for stage in plan):
+            narrow = screening_points(normals, count)
+            points[name] = (normals[narrow], targets[:, narrow])
     for stage in plan[:-1]:
         stage_normals, stage_targets = points[stage.points]
         screened = run_lm(
