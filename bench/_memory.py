@@ -98,6 +98,19 @@ class TreeMemory:
         }
 
 
+def run_timed(command: list[str]) -> float:
+    """Wall seconds of ``command`` run to completion (it must succeed), with nothing sampled
+    meanwhile: :func:`run_measured`'s sampling reads every process's page tables 20 times a
+    second, work that competes with the command for the cores (a quarter of one core beside
+    a 2-core ``lightfit fit``, whose runs took a fifth longer)."""
+    start = time.perf_counter()
+    done = subprocess.run(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    seconds = time.perf_counter() - start
+    if done.returncode != 0:
+        raise RuntimeError(f"{command} failed ({done.returncode}): {done.stderr.decode()[-2000:]}")
+    return seconds
+
+
 def run_measured(command: list[str], interval: float = 0.05) -> tuple[float, dict, str]:
     """Run ``command`` to completion (it must succeed).
 

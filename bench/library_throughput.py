@@ -6,7 +6,8 @@ out). The reference is the marginal rate at which the same number of processes (
 one torch thread each, as the command's readers) only decode the same files
 (``io.load_panorama``: pixels read and validated, nothing computed from them). Peak resident
 memory is that of the command's whole process tree (itself, its reader processes, their
-forkserver), sampled from /proc (``_memory.py``).
+forkserver), sampled from /proc (``_memory.py``) in one more run of the large directory: the
+timed runs sample nothing, since the sampling takes a quarter of a core.
 
     python bench/library_throughput.py [--small 64] [--large 512] [--repeats 3]
         [--lights 4 [--lights 8 | --lights 'auto --max-error 0.02' ...]] [--height 2048]
@@ -40,7 +41,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _memory import run_measured  # noqa: E402
+from _memory import run_measured, run_timed  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLES = sorted((ROOT / "examples" / "hdri").glob("*.exr"))
@@ -125,16 +126,13 @@ def _decode_seconds(files: list[Path], processes: int) -> float:
         return time.perf_counter() - start
 
 
-def _fit(folder: Path, out: Path, lights: list[str], readers: int | None) -> tuple[float, dict]:
-    """Seconds of ``lightfit fit folder --lights ...`` and the peak memory of its process
-    tree."""
-    out.unlink(missing_ok=True)  # this bench's own records of the last repeat: fit anew
+def _fit_command(folder: Path, out: Path, lights: list[str], readers: int | None) -> list[str]:
+    """``lightfit fit folder --lights ...``, its records written anew (this bench's own of the
+    last run are removed)."""
+    out.unlink(missing_ok=True)
     command = [sys.executable, "-m", "lightfit_torch", "fit", str(folder), "--out", str(out),
-               "--lights", *lights]  # fmt: skip
-    if readers is not None:
-        command += ["--readers", str(readers)]
-    seconds, memory, _ = run_measured([*command, "--no-progress"])
-    return seconds, memory
+               "--lights", *lights, "--no-progress"]  # fmt: skip
+    return command + ([] if readers is None else ["--readers", str(readers)])
 
 
 def _measure(
@@ -147,13 +145,17 @@ def _measure(
         "fit_small": [], "fit_large": [], "decode_small": [], "decode_large": []
     }  # fmt: skip
     stages = _stage_seconds(sources, lights)
+    small_out, large_out = scratch / "small.jsonl", scratch / "large.jsonl"
     for _ in range(args.repeats):
-        small_out, large_out = scratch / "small.jsonl", scratch / "large.jsonl"
-        runs["fit_small"].append(_fit(small[0].parent, small_out, lights, args.readers)[0])
-        seconds, memory = _fit(large[0].parent, large_out, lights, args.readers)
-        runs["fit_large"].append(seconds)
+        runs["fit_small"].append(
+            run_timed(_fit_command(small[0].parent, small_out, lights, args.readers))
+        )
+        runs["fit_large"].append(
+            run_timed(_fit_command(large[0].parent, large_out, lights, args.readers))
+        )
         runs["decode_small"].append(_decode_seconds(small, cores))
         runs["decode_large"].append(_decode_seconds(large, cores))
+    _, memory, _ = run_measured(_fit_command(large[0].parent, large_out, lights, args.readers))
     extra = args.large - args.small
 
     def rates(pick) -> tuple[float, float]:
