@@ -272,9 +272,10 @@ def test_five_to_eight_lights_narrow_the_refined_starts_twice(monkeypatch) -> No
         (1280, 2 * 3, effort.max_iterations),
     ]
     # Each stage goes on with the lowest costs of the one before, panorama by panorama.
-    for (_, _, _, _, before), (_, count, _, after, _) in zip(calls[:-1], calls[1:]):
+    for (_, _, _, _, before), (_, count, _, after, _) in zip(calls[:-1], calls[1:], strict=True):
         alive, kept = before.cost.shape[0] // 2, count // 2
-        best = before.cost.view(2, alive).argsort(dim=1)[:, :kept] + alive * torch.arange(2)[:, None]
+        order = before.cost.view(2, alive).argsort(dim=1)
+        best = order[:, :kept] + alive * torch.arange(2)[:, None]
         assert torch.equal(after, before.directions[best.reshape(-1)].to(after.dtype))
     # The lowest cost on all the points wins (no judge given).
     final = calls[-1]

@@ -597,7 +597,8 @@ def sketch_sizes(
 
     Args:
         lum: (H, W) float64 luminance of the sketch (W = 2 H); grid: (3, H W) float64 its
-            pixel directions by component (x, y, z rows); omega: (H,) float64 the solid angle of a pixel of each row.
+            pixel directions by component (x, y, z rows); omega: (H,) float64 the solid
+            angle of a pixel of each row.
         total: the sketch's sum of luminance times solid angle (>= 0).
         directions: (N, 3) float64 unit vectors towards the lights.
         rule: the split's constants: contrast, floor, min_share, the largest source's

@@ -52,7 +52,11 @@ from lightfit_torch.solver.linalg import (
     ridge_least_squares,
 )
 from lightfit_torch.solver.search import (
-    Effort, SearchStage, narrowing_points, search_effort, stages,
+    Effort,
+    SearchStage,
+    narrowing_points,
+    search_effort,
+    stages,
 )
 from lightfit_torch.solver.starts import ka_tensor, lobe_tables, screening_points
 from lightfit_torch.solver.varpro import Projected
@@ -248,7 +252,8 @@ class Estimator(torch.nn.Module):
         """The points a stage fits, for the description: ``all`` or how many."""
         if stage.points == "all":
             return "all"
-        return int((self.subset if stage.points == "screen" else getattr(self, stage.points)).numel())
+        subset = self.subset if stage.points == "screen" else getattr(self, stage.points)
+        return int(subset.numel())
 
     def stage_targets(self, index: int, full: torch.Tensor, coarse: torch.Tensor):
         """The targets stage ``index`` fits, from those of :meth:`begin`."""

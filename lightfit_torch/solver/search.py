@@ -8,10 +8,11 @@ each start keeping its damping). Where the effort narrows (``narrow_points``), t
 are first refined on a larger even subset until ``narrow_until`` iterations, and only the
 ``narrow_keep`` of lowest cost there go on to every point; where it narrows twice
 (``pre_narrow_points``), the ``keep`` are refined on a subset between the two first, until
-``pre_narrow_until``, and the ``pre_narrow_keep`` of lowest cost there go on to the narrowing. The lowest cost wins, or, given
-the panoramas' true IBL at dense normals (``judge``), the lowest dense error: a start that
-fits the probe points a little better can shade worse between them. Every stage is one call
-of the driver (``backends.run_lm``) on all the block's problems at once.
+``pre_narrow_until``, and the ``pre_narrow_keep`` of lowest cost there go on to the
+narrowing. The lowest cost wins, or, given the panoramas' true IBL at dense normals
+(``judge``), the lowest dense error: a start that fits the probe points a little better can
+shade worse between them. Every stage is one call of the driver (``backends.run_lm``) on all
+the block's problems at once.
 
 Blocks: the compiled kernel releases the GIL, so its blocks run side by side in as many Python
 threads as torch has intra-op threads (read, never set); the torch backend runs its blocks
@@ -160,8 +161,9 @@ def narrowing_points(effort: Effort) -> dict[str, int]:
 class SearchStage(NamedTuple):
     """One stage of the search: its starts per panorama run ``steps`` driver steps (each start
     at most until its count reaches ``until``) on ``points`` (``screen``: the screening
-    points; ``pre_narrow``, ``narrow``: the narrowing stages'; ``all``), and the ``survivors`` best of each
-    panorama go on (after the last stage, the one the judge prefers)."""
+    points; ``pre_narrow``, ``narrow``: the narrowing stages'; ``all``), and the
+    ``survivors`` best of each panorama go on (after the last stage, the one the judge
+    prefers)."""
 
     points: str
     starts: int
