@@ -178,9 +178,11 @@ class Estimator(torch.nn.Module):
         self.register_buffer("subset", subset)
         self.register_buffer("normals", normals)
         self.register_buffer("coarse_normals", coarse)
-        # Each narrowing stage's subset (one point where the effort has no such stage).
+        # Each narrowing stage's subset (one point where the effort has no such stage), a copy
+        # of its own: screening_points caches its subsets, and a traced module refuses two
+        # buffers that are one tensor.
         for name, count in narrowing_points(self.effort).items():
-            narrow = screening_points(normals, max(1, count))
+            narrow = screening_points(normals, max(1, count)).clone()
             self.register_buffer(name, narrow)
             self.register_buffer(f"{name}_normals", normals[narrow])
         for name in ("candidates", "basis", "lobes", "lobe_scores", "ambient_scores", "near"):
