@@ -955,8 +955,7 @@ def sketch_sizes(
         )  # fmt: skip
         sizes = native.sketch_sizes(
             torch.from_numpy(flat).view(height, width), _sketch_grid_by_component(height, width),
-            pixel_omega[::width],
-            total, directions, constants,
+            pixel_omega[::width], total, directions, constants,
         ).tolist()  # fmt: skip
         return [
             LightSize(angle, solid, bool(clipped), None if source < 0 else int(source))

@@ -54,7 +54,7 @@ from lightfit_torch.solver.linalg import (
 from lightfit_torch.solver.search import (
     Effort,
     SearchStage,
-    narrowing_points,
+    narrowings,
     search_effort,
     stages,
 )
@@ -172,19 +172,19 @@ class Estimator(torch.nn.Module):
             dense_normals = default_dense_normals(torch.float64)
         self.register_buffer("dense_normals", dense_normals.to(torch.float64))
         normals = normals.to(dtype)
-        subset = screening_points(normals, self.effort.screen_points)
+        # Each subset a copy of its own: screening_points caches its subsets (one tensor for
+        # every stage of one count), and a traced module refuses two buffers that are one.
+        subset = screening_points(normals, self.effort.screen_points).clone()
         coarse = normals[subset]
         tables = lobe_tables(coarse, ka_tensor(self.ka, coarse))
         self.register_buffer("subset", subset)
         self.register_buffer("normals", normals)
         self.register_buffer("coarse_normals", coarse)
-        # Each narrowing stage's subset (one point where the effort has no such stage), a copy
-        # of its own: screening_points caches its subsets, and a traced module refuses two
-        # buffers that are one tensor.
-        for name, count in narrowing_points(self.effort).items():
-            narrow = screening_points(normals, max(1, count)).clone()
-            self.register_buffer(name, narrow)
-            self.register_buffer(f"{name}_normals", normals[narrow])
+        # Each narrowing stage's subset (one point where the effort has no such stage).
+        for narrowing in narrowings(self.effort):
+            narrow = screening_points(normals, max(1, narrowing.points)).clone()
+            self.register_buffer(narrowing.name, narrow)
+            self.register_buffer(f"{narrowing.name}_normals", normals[narrow])
         for name in ("candidates", "basis", "lobes", "lobe_scores", "ambient_scores", "near"):
             self.register_buffer(name, getattr(tables, name).clone())
         self.register_buffer(
@@ -260,15 +260,15 @@ class Estimator(torch.nn.Module):
     def stage_targets(self, index: int, full: torch.Tensor, coarse: torch.Tensor):
         """The targets stage ``index`` fits, from those of :meth:`begin`."""
         points = self.plan[index].points
-        if points in ("pre_narrow", "narrow"):
-            return full[:, getattr(self, points)]
-        return coarse if points == "screen" else full
+        if points in ("screen", "all"):
+            return coarse if points == "screen" else full
+        return full[:, getattr(self, points)]  # a narrowing stage's subset
 
     def _problem(self, stage: SearchStage, targets_t, goal, target_sums) -> TracedProjected:
-        normals = {
-            "screen": self.coarse_normals, "pre_narrow": self.pre_narrow_normals,
-            "narrow": self.narrow_normals,
-        }.get(stage.points, self.normals)  # fmt: skip
+        if stage.points in ("screen", "all"):
+            normals = self.coarse_normals if stage.points == "screen" else self.normals
+        else:  # a narrowing stage's subset
+            normals = getattr(self, f"{stage.points}_normals")
         return TracedProjected(normals, targets_t, self.ka, self.ka == 0.0, goal, target_sums)
 
     def stage_start(

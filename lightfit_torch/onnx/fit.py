@@ -44,7 +44,7 @@ from lightfit_torch.onnx.common import (
     spec,
 )
 from lightfit_torch.onnx.estimator import Estimator, looped, scattered_directions
-from lightfit_torch.solver.search import Effort, narrowing_points
+from lightfit_torch.solver.search import Effort, narrowings
 from lightfit_torch.solver.starts import ka_tensor, screening_points, start_directions
 
 if TYPE_CHECKING:
@@ -334,13 +334,10 @@ def _each_start(
     alone = starts.reshape(-1, 1, n_lights, 3)
     # A narrowing stage only runs with more survivors than it keeps: the start twice for one
     # such stage, four times for two (each keeps half).
-    narrowings = [
-        name for name, points in narrowing_points(effort).items()
-        if points and getattr(effort, f"{name}_keep")
-    ]  # fmt: skip
-    if narrowings:
-        copies = 2 ** len(narrowings)
-        halves = {f"{name}_keep": copies >> (k + 1) for k, name in enumerate(narrowings)}
+    kept = [stage.name for stage in narrowings(effort) if stage.points and stage.keep]
+    if kept:
+        copies = 2 ** len(kept)
+        halves = {f"{name}_keep": copies >> (k + 1) for k, name in enumerate(kept)}
         alone, effort = alone.repeat(1, copies, 1, 1), replace(effort, keep=copies, **halves)
     return fit_lights(
         torch.as_tensor(targets).double().repeat_interleave(count, dim=0),

@@ -37,7 +37,7 @@ from lightfit_torch.solver.backends import Solved, run_lm
 from lightfit_torch.solver.starts import screening_points, start_directions
 
 __all__ = [
-    "GROW_AFTER", "Effort", "Found", "Judge", "SearchStage", "narrowing_points", "search",
+    "GROW_AFTER", "Effort", "Found", "Judge", "Narrowing", "SearchStage", "narrowings", "search",
     "search_effort", "stages",
 ]  # fmt: skip
 
@@ -153,9 +153,25 @@ def search_effort(n_lights: int) -> Effort:
     )  # fmt: skip
 
 
-def narrowing_points(effort: Effort) -> dict[str, int]:
-    """The points of each narrowing stage of :func:`stages` (by its name) for this effort."""
-    return {"pre_narrow": effort.pre_narrow_points, "narrow": effort.narrow_points}
+class Narrowing(NamedTuple):
+    """One of an effort's narrowing stages: its name (a :class:`SearchStage`'s ``points``),
+    its points (0: the effort has no such stage), ``until`` and ``keep``."""
+
+    name: str
+    points: int
+    until: int
+    keep: int
+
+
+def narrowings(effort: Effort) -> tuple[Narrowing, ...]:
+    """The effort's narrowing stages, in the order :func:`stages` runs them."""
+    return (
+        Narrowing(
+            "pre_narrow", effort.pre_narrow_points, effort.pre_narrow_until,
+            effort.pre_narrow_keep,
+        ),
+        Narrowing("narrow", effort.narrow_points, effort.narrow_until, effort.narrow_keep),
+    )  # fmt: skip
 
 
 class SearchStage(NamedTuple):
@@ -187,10 +203,7 @@ def stages(effort: Effort, n_starts: int) -> list[SearchStage]:
             break  # nothing to screen
         plan.append(SearchStage("screen", alive, until, max(0, until - taken), survivors))
         alive, taken = survivors, max(taken, min(until, 1))
-    for name, points, until, keep in (
-        ("pre_narrow", effort.pre_narrow_points, effort.pre_narrow_until, effort.pre_narrow_keep),
-        ("narrow", effort.narrow_points, effort.narrow_until, effort.narrow_keep),
-    ):
+    for name, points, until, keep in narrowings(effort):
         if points and 0 < keep < alive:
             until = min(until, effort.max_iterations)
             plan.append(SearchStage(name, alive, until, max(0, until - taken), keep))
@@ -337,10 +350,10 @@ def _search_block(
 
     plan = stages(effort, n_starts)
     points = {"screen": (coarse_normals, coarse_targets)}
-    for name, count in narrowing_points(effort).items():
-        if any(stage.points == name for stage in plan):
-            narrow = screening_points(normals, count)
-            points[name] = (normals[narrow], targets[:, narrow])
+    for narrowing in narrowings(effort):
+        if any(stage.points == narrowing.name for stage in plan):
+            narrow = screening_points(normals, narrowing.points)
+            points[narrowing.name] = (normals[narrow], targets[:, narrow])
     for stage in plan[:-1]:
         stage_normals, stage_targets = points[stage.points]
         screened = run_lm(
