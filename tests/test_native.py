@@ -433,13 +433,15 @@ def test_first_lobes_match_the_torch_version() -> None:
 
 def test_the_judge_s_errors_are_the_torch_ones() -> None:
     """``native.shade_errors`` against ``dense.dense_squared_error`` (the definition), per
-    problem: lights on both sides of the normals, zero lights, and problems sharing targets."""
+    problem: lights on both sides of the normals, zero lights, and problems sharing targets;
+    on the dense normals (2562: four a vector, two left) and on three (none a vector)."""
     from lightfit_torch.dense import dense_normals, dense_squared_error
 
     generator = torch.Generator().manual_seed(21)
-    normals = dense_normals(F64)
-    targets = torch.rand(3, normals.shape[0], 3, generator=generator, dtype=F64)
-    for n_lights, ka in ((0, 1.0), (1, 0.0), (4, 1.0), (9, 0.5)):
+    cases = ((0, 1.0, None), (1, 0.0, None), (4, 1.0, None), (9, 0.5, None), (4, 1.0, 3))
+    for n_lights, ka, n_points in cases:
+        normals = dense_normals(F64)[:n_points]
+        targets = torch.rand(3, normals.shape[0], 3, generator=generator, dtype=F64)
         which = torch.tensor([0, 2, 2, 1, 0])
         linear = torch.rand(5, 1 + n_lights, 3, generator=generator, dtype=F64)
         directions = torch.randn(5, n_lights, 3, generator=generator, dtype=F64)

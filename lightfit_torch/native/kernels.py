@@ -121,6 +121,12 @@ def _copy(x: torch.Tensor, dtype: torch.dtype, own: bool = False) -> torch.Tenso
     return x.clone(memory_format=torch.contiguous_format) if own else x.contiguous()
 
 
+def _by_component(x: torch.Tensor) -> torch.Tensor:
+    """(..., P, 3) as a contiguous float64 CPU (..., 3, P): one copy, whatever x's dtype."""
+    out = torch.empty(*x.shape[:-2], x.shape[-1], x.shape[-2], dtype=torch.float64)
+    return out.copy_(x.transpose(-1, -2))
+
+
 def _pointers(*arrays: tuple[torch.Tensor, torch.dtype, tuple[int, ...]]) -> list[int]:
     """The data pointers, each array checked last for the layout C assumes."""
     for x, dtype, shape in arrays:
@@ -570,12 +576,16 @@ def shade_errors(
     _shape("linear", linear, (count, 1 + n_lights, 3), "(count, 1 + N, 3)")
     _indices("which", which, n_targets, "targets")
     ka = _finite("ka", ka)
-    normals, targets = _copy(normals, torch.float64), _copy(targets, torch.float64)
+    if n_lights > MAX_LIGHTS:
+        raise ValueError(f"native: at most {MAX_LIGHTS} lights, got {n_lights}")
+    # shade.c reads the normals and targets by component (four normals a load).
+    normals = _by_component(normals)
+    targets = _by_component(targets)
     which, linear = _copy(which, torch.int64), _copy(linear, torch.float64)
     directions = _copy(directions, torch.float64)
     out = torch.empty(count, dtype=torch.float64)
     pointers = _pointers(
-        (normals, torch.float64, (n_points, 3)), (targets, torch.float64, (n_targets, n_points, 3)),
+        (normals, torch.float64, (3, n_points)), (targets, torch.float64, (n_targets, 3, n_points)),
         (which, torch.int64, (count,)), (linear, torch.float64, (count, 1 + n_lights, 3)),
         (directions, torch.float64, (count, n_lights, 3)), (out, torch.float64, (count,)),
     )  # fmt: skip
