@@ -293,8 +293,8 @@ def _declare(library: ctypes.CDLL) -> None:
         ],
         "lf_shade_errors": [i64, i32, i32, i64, *[pointer] * 5, f64, pointer],
         "lf_probe": [
-            i64, i32, i32, pointer, pointer, pointer, i64, pointer, pointer, i64, pointer,
-            pointer, pointer,
+            i64, i32, i32, pointer, pointer, pointer, i32, pointer, pointer, i64, pointer,
+            pointer, i64, pointer, pointer, i64, pointer, pointer, pointer,
         ],
     }  # fmt: skip
     for name, arguments in signatures.items():

@@ -652,15 +652,19 @@ def sketch_sizes(
 @dataclass(frozen=True)
 class ProbePlan:
     """Which sums :func:`probe` makes, checked once (:func:`probe_plan`) and kept as private
-    contiguous int32 / float64 copies, normal by normal (``probe.c``'s layout)."""
+    contiguous int32 / float64 copies, cell by cell (``probe.c``'s layout)."""
 
     n_cells: int
     normals: torch.Tensor  # (P, 3) float64
     antipodes: torch.Tensor  # (P,) int32: -1, or the summed normal this one is the antipode of
-    edge_start: torch.Tensor  # (2 P + 1,) int32: per normal, its ends then its starts
-    edges: torch.Tensor  # (E,) int32 cell boundaries in [0, C]
-    crossed_start: torch.Tensor  # (P + 1,) int32
-    crossed: torch.Tensor  # (K,) int32 cells in [0, C)
+    summed: torch.Tensor  # (S,) int32: the normals summed (antipodes -1), ascending
+    summed_normals: torch.Tensor  # (S, 4) float64: them, the fourth lane 0
+    end_start: torch.Tensor  # (C + 2,) int32: per cell boundary, into ends
+    ends: torch.Tensor  # (E,) int32 in [0, S): the summed normals a run of ends at
+    begin_start: torch.Tensor  # (C + 2,) int32, likewise into begins
+    begins: torch.Tensor  # (B,) int32 in [0, S): the summed normals a run of starts at
+    cross_start: torch.Tensor  # (C + 1,) int32: per cell, into crossed
+    crossed: torch.Tensor  # (K,) int32: 2 s + h, summed normal s's partial sum h in {0, 1}
 
 
 def probe_plan(
@@ -701,7 +705,7 @@ def probe_plan(
     if not bool(torch.isfinite(normals).all()):
         raise ValueError("native: normals must be finite")
     antipodes = _antipodes(antipodes, normals)
-    lists = []
+    checked = {}
     for name, x, start, boundaries, low in (
         ("edges", edges, edge_start, n_cells + 1, -n_normals),
         ("crossed", crossed, crossed_start, n_cells, 0),
@@ -714,19 +718,48 @@ def probe_plan(
             raise ValueError(f"native: {name} must be in [{low}, {n_normals}) for P normals")
         if start[0] != 0 or start[-1] != x.shape[0] or bool((start.diff() < 0).any()):
             raise ValueError(f"native: {start_name} must ascend from 0 to {x.shape[0]}")
-        # Regrouped normal by normal (probe.c's order), the antipodes' entries dropped; a
-        # stable sort keeps each normal's cells ascending, so that it reads the moments in order.
         x, start = x.long(), start.long()
-        cell = torch.repeat_interleave(torch.arange(boundaries), start.diff())
-        normal = torch.where(x < 0, -1 - x, x)
-        summed = antipodes.long()[normal] < 0
-        group = (2 * normal + (x < 0) if name == "edges" else x)[summed]
-        order = torch.sort(group, stable=True).indices
-        counts = torch.bincount(group, minlength=n_normals * (2 if name == "edges" else 1))
-        grouped_start = torch.zeros(len(counts) + 1, dtype=torch.int32)
-        torch.cumsum(counts, dim=0, out=grouped_start[1:])
-        lists += [grouped_start, _copy(cell[summed][order], torch.int32, own=True)]
-    return ProbePlan(n_cells, normals, antipodes, *lists)
+        checked[name] = (x, torch.repeat_interleave(torch.arange(boundaries), start.diff()))
+    # probe.c goes cell by cell and adds each entry to its normal's sums, the antipodes'
+    # entries dropped; the normals become indices s among the summed ones.
+    is_summed = antipodes.long() < 0
+    summed = torch.nonzero(is_summed).view(-1)
+    index = torch.cumsum(is_summed.long(), dim=0) - 1  # normal -> s, where summed
+    summed_normals = torch.zeros(len(summed), 4, dtype=torch.float64)
+    summed_normals[:, :3] = normals[summed]
+    x, cell = checked["edges"]
+    normal = torch.where(x < 0, -1 - x, x)
+    keep = is_summed[normal]
+    runs = []
+    for starts_here in (False, True):  # the ends, then the starts
+        chosen = keep & ((x < 0) == starts_here)
+        runs += list(_by_cell(cell[chosen], index[normal[chosen]], n_cells + 1))
+    x, cell = checked["crossed"]
+    keep = is_summed[x]
+    x, cell = x[keep], cell[keep]
+    # Which of its two partial sums each of a normal's crossed cells goes to, as normal by
+    # normal: its cells in ascending order alternately into sum 0 and sum 1, the last of an
+    # odd count into sum 1. The entries come cell by cell, so a normal's come in its order.
+    order = torch.sort(x, stable=True).indices
+    counts = torch.bincount(x, minlength=n_normals)
+    first = torch.cumsum(counts, dim=0) - counts
+    rank = torch.empty_like(x)
+    rank[order] = torch.arange(len(x)) - first[x[order]]
+    half = (rank % 2 == 1) | ((counts[x] % 2 == 1) & (rank == counts[x] - 1))
+    cross_start, crossed = _by_cell(cell, 2 * index[x] + half.long(), n_cells)
+    return ProbePlan(
+        n_cells, normals, antipodes, _copy(summed, torch.int32, own=True), summed_normals,
+        *runs, cross_start, crossed,
+    )  # fmt: skip
+
+
+def _by_cell(cell: torch.Tensor, entry: torch.Tensor, n_cells: int) -> tuple[torch.Tensor, ...]:
+    """Entries grouped by ``cell`` (ascending, in [0, n_cells)), keeping their order within a
+    cell: the (n_cells + 1,) int32 starts and the int32 entries."""
+    order = torch.sort(cell, stable=True).indices
+    start = torch.zeros(n_cells + 1, dtype=torch.int32)
+    torch.cumsum(torch.bincount(cell, minlength=n_cells), dim=0, out=start[1:])
+    return start, _copy(entry[order], torch.int32, own=True)
 
 
 def _antipodes(antipodes: torch.Tensor | None, normals: torch.Tensor) -> torch.Tensor:
@@ -772,18 +805,22 @@ def probe(moments: torch.Tensor, plan: ProbePlan) -> torch.Tensor:
     lanes = _lanes(moments)
     library = required()
     out = torch.empty(batch, n_normals, 3, dtype=torch.float64)
-    n_edges, n_crossed = plan.edges.shape[0], plan.crossed.shape[0]
+    n_summed, n_ends = plan.summed.shape[0], plan.ends.shape[0]
+    n_begins, n_crossed = plan.begins.shape[0], plan.crossed.shape[0]
+    boundaries = n_cells + 2
     pointers = _pointers(
         (lanes, torch.float64, (batch, n_cells, 3, 4)),
         (plan.normals, torch.float64, (n_normals, 3)),
-        (plan.antipodes, torch.int32, (n_normals,)),
-        (plan.edge_start, torch.int32, (2 * n_normals + 1,)),
-        (plan.edges, torch.int32, (n_edges,)), (plan.crossed_start, torch.int32, (n_normals + 1,)),
+        (plan.antipodes, torch.int32, (n_normals,)), (plan.summed, torch.int32, (n_summed,)),
+        (plan.summed_normals, torch.float64, (n_summed, 4)),
+        (plan.end_start, torch.int32, (boundaries,)), (plan.ends, torch.int32, (n_ends,)),
+        (plan.begin_start, torch.int32, (boundaries,)), (plan.begins, torch.int32, (n_begins,)),
+        (plan.cross_start, torch.int32, (n_cells + 1,)),
         (plan.crossed, torch.int32, (n_crossed,)), (out, torch.float64, (batch, n_normals, 3)),
     )  # fmt: skip
-    _check(library.lf_probe(
-        batch, n_cells, n_normals, *pointers[:3], n_edges, *pointers[3:5], n_crossed,
-        *pointers[5:],
+    _check(required().lf_probe(
+        batch, n_cells, n_normals, *pointers[:3], n_summed, *pointers[3:5], n_ends,
+        *pointers[5:7], n_begins, *pointers[7:9], n_crossed, *pointers[9:],
     ), "probe")  # fmt: skip
     return out
 

@@ -17,10 +17,15 @@
  *
  *     L(n) = (1 / pi) (n . sum over runs of (S[end] - S[first]) + sum over crossed of max(0, n . m))
  *
- * per channel, in double precision. Normal by normal: S is made once per image (the prefix
- * sums of every run at once), each normal's sums stay in registers, and it reads only its own
- * entries, in order (the cells of one normal's runs and crossings are near each other, and
- * those of consecutive normals of an icosphere too).
+ * per channel, in double precision. Cell by cell, in order: each cell's moments (and the
+ * running prefix sum S) are read once, in order, and added to the sums of the normals whose
+ * runs end or start there, or whose terminator crosses it; those sums (a few hundred KiB for
+ * the two icospheres) stay in cache. Normal by normal instead, each normal gathered its own
+ * few hundred cells from all over the grid: 15-20 % slower after a decode had emptied the
+ * caches. Each normal's sums are made in the order they were normal by normal (its runs' ends
+ * then its starts, each in ascending cell order; its crossed cells in ascending order into two
+ * partial sums, alternately, the last of an odd count into the second), so the result is the
+ * same to the bit.
  *
  * Antipodes. Cell by cell max(0, x) - max(0, -x) = x, so where the terminator split of -n
  * mirrors that of n (the same crossed cells, the others lit for one exactly where dark for the
@@ -30,13 +35,14 @@
  *
  * Layout: moments and sums (batch, cells, 3xyz, 4) with the three channels in the first three of
  * the four lanes (the fourth is ignored), normals (P, 3), out (batch, P, 3). antipode (P): -1
- * for a normal summed, else the summed normal it is the antipode of. edge_start
- * (2 P + 1): normal p adds S[c] for the boundaries c in edges[edge_start[2p] .. edge_start[2p+1])
- * (where its runs end) and subtracts it for those in edges[edge_start[2p+1] .. edge_start[2p+2])
- * (where they start), c in 0..cells. crossed_start (P + 1): the cells normal p's terminator
- * crosses, crossed[crossed_start[p] .. crossed_start[p+1]); an antipode has no entries. All
- * row-major and contiguous. The sizes and ranges are checked here; the entries of antipode,
- * edges and crossed, which native.probe_plan checked once, are not (a pass over them took a
+ * for a normal summed, else the summed normal it is the antipode of. The S summed normals:
+ * summed (S) their indices, summed_normals (S, 4) them (the fourth lane ignored). end_start
+ * (cells + 2): at boundary c (0..cells), S[c] is added to the runs of the summed normals
+ * ends[end_start[c] .. end_start[c+1]) (indices into 0..S), and subtracted, likewise, for
+ * begins[begin_start[c] ..). cross_start (cells + 1): cell c's entries crossed[cross_start[c]
+ * .. cross_start[c+1]), each 2 s + h: summed normal s's partial sum h (0 or 1). All row-major
+ * and contiguous. The sizes and ranges are checked here; the entries of antipode, summed, ends,
+ * begins and crossed, which native.probe_plan checked once, are not (a pass over them took a
  * fifth of the time).
  */
 #define _POSIX_C_SOURCE 200112L
@@ -179,62 +185,73 @@ static inline lanes clamped(lanes d) {
 }
 
 int lf_probe(int64_t batch, int32_t n_cells, int32_t n_normals, const double *moments,
-             const double *normals, const int32_t *antipode, int64_t n_edges, const int32_t *edge_start,
-             const int32_t *edges, int64_t n_crossed, const int32_t *crossed_start,
-             const int32_t *crossed, double *out) {
-    if (batch < 0 || n_cells < 1 || n_normals < 0 || n_edges < 0 || n_crossed < 0)
+             const double *normals, const int32_t *antipode, int32_t n_summed,
+             const int32_t *summed, const double *summed_normals, int64_t n_ends,
+             const int32_t *end_start, const int32_t *ends, int64_t n_begins,
+             const int32_t *begin_start, const int32_t *begins, int64_t n_crossed,
+             const int32_t *cross_start, const int32_t *crossed, double *out) {
+    if (batch < 0 || n_cells < 1 || n_normals < 0 || n_summed < 0 || n_summed > n_normals ||
+        n_ends < 0 || n_begins < 0 || n_crossed < 0)
         return LF_BAD_ARGUMENT;
-    if (!ranges_ok(2 * (int64_t)n_normals, edge_start, n_edges) ||
-        !ranges_ok(n_normals, crossed_start, n_crossed))
+    if (!ranges_ok((int64_t)n_cells + 1, end_start, n_ends) ||
+        !ranges_ok((int64_t)n_cells + 1, begin_start, n_begins) ||
+        !ranges_ok(n_cells, cross_start, n_crossed))
         return LF_BAD_ARGUMENT;
 
-    lanes *prefix = NULL; /* S: (cells + 1, 3xyz) */
-    if (posix_memalign((void **)&prefix, 64, sizeof(lanes) * 3 * ((size_t)n_cells + 1)))
+    /* Per summed normal: its runs' moments (3xyz lanes), then its two partial sums. */
+    lanes *sums = NULL;
+    if (posix_memalign((void **)&sums, 64, sizeof(lanes) * (5 * (size_t)n_summed + 1)))
         return LF_NO_MEMORY;
+    lanes *runs = sums, *partial = sums + 3 * (size_t)n_summed;
     const double inv_pi = 0.318309886183790671537767526745028724;
     const lanes zero = {0.0, 0.0, 0.0, 0.0};
     for (int64_t b = 0; b < batch; b++) {
         const lanes_unaligned *m = (const lanes_unaligned *)(moments + b * (int64_t)n_cells * 12);
-        prefix[0] = prefix[1] = prefix[2] = zero;
-        for (int64_t i = 0; i < 3 * (int64_t)n_cells; i++) prefix[i + 3] = prefix[i] + m[i];
         double *o = out + b * (int64_t)n_normals * 3;
-        for (int32_t p = 0; p < n_normals; p++) {
-            if (antipode[p] >= 0) continue;
-            const double *normal = normals + 3 * p;
-            lanes sx = zero, sy = zero, sz = zero; /* the runs' moments */
-            for (int32_t e = edge_start[2 * p]; e < edge_start[2 * p + 1]; e++) {
-                const lanes *s = prefix + 3 * (int64_t)edges[e];
-                sx += s[0], sy += s[1], sz += s[2];
+        for (int64_t i = 0; i < 3 * (int64_t)n_summed; i++) runs[i] = zero;
+        /* The runs: S[c] at each boundary, ends first, then starts (two passes, as a normal's
+         * ends were all summed before its starts). */
+        lanes sx, sy, sz;
+        for (int pass = 0; pass < 2; pass++) {
+            const int32_t *start = pass ? begin_start : end_start, *entry = pass ? begins : ends;
+            sx = sy = sz = zero;
+            for (int32_t c = 0; c <= n_cells; c++) {
+                for (int32_t e = start[c]; e < start[c + 1]; e++) {
+                    lanes *r = runs + 3 * (int64_t)entry[e];
+                    if (pass)
+                        r[0] -= sx, r[1] -= sy, r[2] -= sz;
+                    else
+                        r[0] += sx, r[1] += sy, r[2] += sz;
+                }
+                if (c < n_cells) sx += m[3 * c], sy += m[3 * c + 1], sz += m[3 * c + 2];
             }
-            for (int32_t e = edge_start[2 * p + 1]; e < edge_start[2 * p + 2]; e++) {
-                const lanes *s = prefix + 3 * (int64_t)edges[e];
-                sx -= s[0], sy -= s[1], sz -= s[2];
-            }
-            /* Two sums of the crossed cells: one would wait on its own additions. */
-            lanes lit = dot(normal, sx, sy, sz), crossing = zero;
-            int32_t k = crossed_start[p];
-            for (; k + 1 < crossed_start[p + 1]; k += 2) {
-                const lanes_unaligned *a = m + 3 * (int64_t)crossed[k];
-                const lanes_unaligned *c = m + 3 * (int64_t)crossed[k + 1];
-                lit += clamped(dot(normal, a[0], a[1], a[2]));
-                crossing += clamped(dot(normal, c[0], c[1], c[2]));
-            }
-            if (k < crossed_start[p + 1]) {
-                const lanes_unaligned *a = m + 3 * (int64_t)crossed[k];
-                crossing += clamped(dot(normal, a[0], a[1], a[2]));
-            }
-            const lanes total = (lit + crossing) * inv_pi;
-            o[3 * p] = total[0], o[3 * p + 1] = total[1], o[3 * p + 2] = total[2];
         }
-        const lanes *sum = prefix + 3 * (int64_t)n_cells;
+        for (int32_t s = 0; s < n_summed; s++) {
+            partial[2 * s] = dot(summed_normals + 4 * s, runs[3 * s], runs[3 * s + 1], runs[3 * s + 2]);
+            partial[2 * s + 1] = zero;
+        }
+        /* The crossed cells, each clamped into one of its normal's two partial sums. */
+        for (int32_t c = 0; c < n_cells; c++) {
+            const lanes x = m[3 * c], y = m[3 * c + 1], z = m[3 * c + 2];
+            for (int32_t e = cross_start[c]; e < cross_start[c + 1]; e++) {
+                const int32_t k = crossed[e];
+                partial[k] += clamped(dot(summed_normals + 4 * (k >> 1), x, y, z));
+            }
+        }
+        for (int32_t s = 0; s < n_summed; s++) {
+            const lanes total = (partial[2 * s] + partial[2 * s + 1]) * inv_pi;
+            double *to = o + 3 * (int64_t)summed[s];
+            to[0] = total[0], to[1] = total[1], to[2] = total[2];
+        }
+        /* sx, sy, sz: S[cells], the moments' sum M. */
         for (int32_t p = 0; p < n_normals; p++) {
             const int32_t q = antipode[p];
             if (q < 0) continue;
-            const lanes total = dot(normals + 3 * q, sum[0], sum[1], sum[2]) * inv_pi;
+            const lanes total = dot(normals + 3 * q, sx, sy, sz) * inv_pi;
             o[3 * p] = o[3 * q] - total[0], o[3 * p + 1] = o[3 * q + 1] - total[1],
                   o[3 * p + 2] = o[3 * q + 2] - total[2];
         }
     }
-    free(prefix);
+    free(sums);
     return LF_OK;
 }
