@@ -818,7 +818,7 @@ def probe(moments: torch.Tensor, plan: ProbePlan) -> torch.Tensor:
         (plan.cross_start, torch.int32, (n_cells + 1,)),
         (plan.crossed, torch.int32, (n_crossed,)), (out, torch.float64, (batch, n_normals, 3)),
     )  # fmt: skip
-    _check(required().lf_probe(
+    _check(library.lf_probe(
         batch, n_cells, n_normals, *pointers[:3], n_summed, *pointers[3:5], n_ends,
         *pointers[5:7], n_begins, *pointers[7:9], n_crossed, *pointers[9:],
     ), "probe")  # fmt: skip
