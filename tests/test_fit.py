@@ -233,13 +233,16 @@ def test_with_dense_targets_the_refined_start_that_shades_them_best_wins() -> No
     best, worst = int(errors.argmin()), int(errors.argmax())
     assert float(errors[worst]) > 1.01 * float(errors[best])  # two distinct minima
     # Every start refined on every point (no screening, no narrowing).
-    plain = fit_lights(targets, NORMALS, 3, starts=starts, keep=0, narrow_points=0)
+    plain = fit_lights(
+        targets, NORMALS, 3, starts=starts, keep=0, pre_narrow_points=0, narrow_points=0
+    )  # fmt: skip
     assert torch.allclose(plain.directions, alone[best].directions, atol=1e-5)
     dense = dense_normals()
     loser = alone[worst]
     judge = shade(dense, loser.ambient, loser.directions, loser.radiance)
     judged = fit_lights(
-        targets, NORMALS, 3, starts=starts, dense_targets=judge, keep=0, narrow_points=0
+        targets, NORMALS, 3, starts=starts, dense_targets=judge, keep=0, pre_narrow_points=0,
+        narrow_points=0,
     )  # fmt: skip
     assert torch.allclose(judged.directions, loser.directions, atol=1e-5)
     assert float(judged.rel_rmse[0]) == pytest.approx(float(errors[worst]), rel=1e-5)

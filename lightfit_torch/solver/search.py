@@ -110,8 +110,15 @@ def search_effort(n_lights: int) -> Effort:
         # of the work): 0.86 against 1.58 ms a fit (24 views in one batch, one thread), on
         # the 24 views of seed 0 the same worst ratio (1.009) and median (1.0000), and on the
         # 24 of seed 1 all within 5 % (worst 1.013, median 1.0000).
+        # The five are narrowed on 160 points until 15 iterations first, the best three going
+        # on to the 320: 10 % less driver work (0.58-0.63 -> 0.52-0.55 ms a fit by the
+        # kernel's step cost), every view of seeds 0, 1 and 2 (the last not tuned on) within
+        # 5 % (worst 1.006, 1.020, 1.014 against 1.009, 1.013, 1.011), medians 1.0000,
+        # 1.0000, 0.99995; at N = 3 on the 24 of seed 0, 8 % less work and the same worst
+        # (1.004) and median (1.0000).
         return Effort(
-            n_random=8, keep=5, narrow_points=320, narrow_until=25, narrow_keep=2
+            n_random=8, keep=5, pre_narrow_points=160, pre_narrow_until=15, pre_narrow_keep=3,
+            narrow_points=320, narrow_until=25, narrow_keep=2,
         )  # fmt: skip
     if n_lights > GROW_AFTER:
         # fit.fit_lights adds the fit of N - 1 grown by one light as a start: that start
