@@ -21,8 +21,8 @@
  * running prefix sum S) are read once, in order, and added to the sums of the normals whose
  * runs end or start there, or whose terminator crosses it; those sums (a few hundred KiB for
  * the two icospheres) stay in cache. Normal by normal instead, each normal gathered its own
- * few hundred cells from all over the grid: 15-20 % slower after a decode had emptied the
- * caches. Each normal's sums are made in the order they were normal by normal (its runs' ends
+ * few hundred cells from all over the grid: after a decode, 5 % slower by the median of
+ * interleaved calls, 10-13 % by the best. Each normal's sums are made in the order they were normal by normal (its runs' ends
  * then its starts, each in ascending cell order; its crossed cells in ascending order into two
  * partial sums, alternately, the last of an odd count into the second), so the result is the
  * same to the bit.
