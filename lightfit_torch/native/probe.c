@@ -22,10 +22,10 @@
  * runs end or start there, or whose terminator crosses it; those sums (a few hundred KiB for
  * the two icospheres) stay in cache. Normal by normal instead, each normal gathered its own
  * few hundred cells from all over the grid: after a decode, 5 % slower by the median of
- * interleaved calls, 10-13 % by the best. Each normal's sums are made in the order they were normal by normal (its runs' ends
- * then its starts, each in ascending cell order; its crossed cells in ascending order into two
- * partial sums, alternately, the last of an odd count into the second), so the result is the
- * same to the bit.
+ * interleaved calls, 10-13 % by the best. Each normal's sums are made in the order they were
+ * normal by normal (its runs' ends then its starts, each in ascending cell order; its crossed
+ * cells in ascending order into two partial sums, alternately, the last of an odd count into
+ * the second), so the result is the same to the bit.
  *
  * Antipodes. Cell by cell max(0, x) - max(0, -x) = x, so where the terminator split of -n
  * mirrors that of n (the same crossed cells, the others lit for one exactly where dark for the
@@ -227,7 +227,8 @@ int lf_probe(int64_t batch, int32_t n_cells, int32_t n_normals, const double *mo
             }
         }
         for (int32_t s = 0; s < n_summed; s++) {
-            partial[2 * s] = dot(summed_normals + 4 * s, runs[3 * s], runs[3 * s + 1], runs[3 * s + 2]);
+            const lanes *r = runs + 3 * (int64_t)s;
+            partial[2 * s] = dot(summed_normals + 4 * s, r[0], r[1], r[2]);
             partial[2 * s + 1] = zero;
         }
         /* The crossed cells, each clamped into one of its normal's two partial sums. */

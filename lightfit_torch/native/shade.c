@@ -53,7 +53,7 @@ int lf_shade_errors(int64_t count, int32_t n_points, int32_t n_lights, int64_t n
         if (which[i] < 0 || which[i] >= n_targets) return LF_BAD_ARGUMENT;
     const double *nx = normals, *ny = normals + n_points, *nz = normals + 2 * (int64_t)n_points;
     const int32_t whole = n_points - n_points % 4;
-    lanes light[6 * (LF_MAX_LIGHTS > 0 ? LF_MAX_LIGHTS : 1)]; /* d_k, then S_k, broadcast */
+    lanes light[6 * LF_MAX_LIGHTS]; /* per light d_k, then S_k, each component broadcast */
     for (int64_t i = 0; i < count; i++) {
         const double *l = linear + i * 3 * (int64_t)(1 + n_lights);
         const double *d = directions + i * 3 * (int64_t)n_lights;
